@@ -1,0 +1,1 @@
+"""Ground control station: depth, policy, pilot, trainer, evaluation."""

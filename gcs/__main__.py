@@ -1,0 +1,44 @@
+"""``python -m gcs``: the ground control station's tools, one subcommand each."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from shared.logs import setup_logging
+
+# Subcommand -> module in gcs.commands with ``add_arguments(parser)`` and ``run(args) -> int``.
+# Modules are imported lazily so ``--help`` and light tools never load torch.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "fly": ("fly", "fly a vehicle (sim or drone) closed-loop: depth -> policy -> commands"),
+    "train": ("train", "train the D-PPO policy with PPO on a simulator worker pool"),
+    "eval": ("evaluate", "Mean Safe Flight over seeded runs, with baselines, tables and plots"),
+    "depth-train": ("depth_train", "train the embedded student depth network on simulator data"),
+    "depth-distill": ("depth_distill", "distil a teacher depth backend into the student on recorded frames"),
+    "depth-export": ("depth_export", "export a depth backend to ONNX"),
+    "record": ("record", "record every message of a vehicle to an MCAP file"),
+    "replay": ("replay", "publish a recording back on the vehicle's keys"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m gcs", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod = importlib.import_module(f"gcs.commands.{module}")
+        mod.add_arguments(p)
+        p.set_defaults(_module=mod)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    return int(args._module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

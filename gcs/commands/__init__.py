@@ -1,0 +1,1 @@
+"""One module per ``python -m gcs`` subcommand; each keeps heavy imports inside ``run``."""

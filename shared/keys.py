@@ -1,0 +1,125 @@
+"""The Zenoh keyspace. Every key string in the project is built here and nowhere else.
+
+Layout (see the design): ``<prefix>/<vehicle>/{camera,state,cmd,event,depth,decision,heartbeat}``,
+liveliness ``<prefix>/<vehicle>/alive/<role>``, and the training pool
+``train/<pool>/worker/<n>/{reset,step,info}`` with liveliness ``train/<pool>/alive/<n>``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Literal, get_args
+
+DEFAULT_PREFIX = "mav"
+DEFAULT_VEHICLE = "mav0"
+TRAIN_PREFIX = "train"
+
+Role = Literal["edge", "sim", "pilot", "gcs", "operator"]
+ROLES: tuple[str, ...] = get_args(Role)
+
+# A key chunk may not hold Zenoh's wildcard or separator characters.
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def _check_chunk(what: str, value: str) -> str:
+    if not _CHUNK.match(value):
+        raise ValueError(f"{what} {value!r} is not a valid key chunk (letters, digits, '_', '-', '.')")
+    return value
+
+
+@dataclass(frozen=True)
+class Keyspace:
+    """Keys of one vehicle."""
+
+    vehicle: str = DEFAULT_VEHICLE
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self) -> None:
+        _check_chunk("vehicle id", self.vehicle)
+        _check_chunk("prefix", self.prefix)
+
+    @property
+    def base(self) -> str:
+        return f"{self.prefix}/{self.vehicle}"
+
+    def camera(self) -> str:
+        return f"{self.base}/camera"
+
+    def state(self) -> str:
+        return f"{self.base}/state"
+
+    def cmd(self) -> str:
+        return f"{self.base}/cmd"
+
+    def event(self) -> str:
+        return f"{self.base}/event"
+
+    def depth(self) -> str:
+        return f"{self.base}/depth"
+
+    def decision(self) -> str:
+        return f"{self.base}/decision"
+
+    def heartbeat(self) -> str:
+        return f"{self.base}/heartbeat"
+
+    def alive(self, role: Role) -> str:
+        if role not in ROLES:
+            raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")
+        return f"{self.base}/alive/{role}"
+
+    def alive_any(self) -> str:
+        return f"{self.base}/alive/*"
+
+    def all(self) -> str:
+        """Everything of this vehicle (for recording)."""
+        return f"{self.base}/**"
+
+    def role_of(self, alive_key: str) -> str:
+        """The role named by a liveliness key of this vehicle."""
+        head = f"{self.base}/alive/"
+        if not alive_key.startswith(head):
+            raise ValueError(f"{alive_key!r} is not a liveliness key under {head!r}")
+        return alive_key[len(head) :]
+
+    def leaf(self, key: str) -> str:
+        """The part of a key after ``<prefix>/<vehicle>/`` (e.g. ``camera``)."""
+        head = f"{self.base}/"
+        if not key.startswith(head):
+            raise ValueError(f"{key!r} is not under {head!r}")
+        return key[len(head) :]
+
+
+@dataclass(frozen=True)
+class TrainKeys:
+    """Keys of one pool of remote training workers."""
+
+    pool: str = "default"
+
+    def __post_init__(self) -> None:
+        _check_chunk("pool", self.pool)
+
+    def worker(self, n: int) -> str:
+        return f"{TRAIN_PREFIX}/{self.pool}/worker/{int(n)}"
+
+    def reset(self, n: int) -> str:
+        return f"{self.worker(n)}/reset"
+
+    def step(self, n: int) -> str:
+        return f"{self.worker(n)}/step"
+
+    def info(self, n: int) -> str:
+        return f"{self.worker(n)}/info"
+
+    def alive(self, n: int) -> str:
+        return f"{TRAIN_PREFIX}/{self.pool}/alive/{int(n)}"
+
+    def alive_any(self) -> str:
+        return f"{TRAIN_PREFIX}/{self.pool}/alive/*"
+
+    def worker_of(self, alive_key: str) -> int:
+        head = f"{TRAIN_PREFIX}/{self.pool}/alive/"
+        if not alive_key.startswith(head):
+            raise ValueError(f"{alive_key!r} is not a worker liveliness key of pool {self.pool!r}")
+        return int(alive_key[len(head) :])
