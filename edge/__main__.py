@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import signal
 import sys
+import threading
 
+from edge.failsafe import FailsafeConfig
+from edge.relay import Edge, EdgeConfig
+from edge.tello import TelloConfig
 from shared.logs import setup_logging
-from shared.transport import add_zenoh_args
+from shared.transport import ZenohOptions, add_zenoh_args, keyspace_from_args, open_session
+
+log = logging.getLogger("edge")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,14 +24,84 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--tello-cmd-port", type=int, default=8889)
     parser.add_argument("--tello-state-port", type=int, default=8890)
     parser.add_argument("--tello-video-port", type=int, default=11111)
+    t = parser.add_argument_group("tello link")
+    t.add_argument("--tello-local-port", type=int, default=0, help="local command socket port (0: any)")
+    t.add_argument("--bind-ip", default="0.0.0.0", help="address the state and video sockets listen on")
+    t.add_argument("--no-video", action="store_true", help="do not ask for or relay video")
+    t.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality of the relayed frames (1..100)")
+    d = FailsafeConfig()
+    f = parser.add_argument_group("failsafes (0 switches a rule off)")
+    f.add_argument("--rc-max", type=int, default=d.rc_max, help="largest |stick| relayed (rc is scaled down)")
+    f.add_argument("--pilot-hover-s", type=float, default=d.pilot_hover_s, help="pilot silent: hover (s)")
+    f.add_argument("--pilot-land-s", type=float, default=d.pilot_land_s, help="pilot silent this long: land")
+    f.add_argument("--battery-land-pct", type=float, default=d.battery_land_pct, help="land at this battery")
+    f.add_argument(
+        "--preflight-battery-pct", type=float, default=d.preflight_battery_pct, help="no takeoff below this"
+    )
+    f.add_argument(
+        "--preflight-max-temp-c", type=float, default=d.preflight_max_temp_c, help="no takeoff above"
+    )
+    f.add_argument("--max-height-cm", type=float, default=d.max_height_cm, help="height envelope (cm)")
+    f.add_argument("--max-flight-s", type=float, default=d.max_flight_s, help="land after this flight time")
+    f.add_argument("--collision-accel-mg", type=float, default=d.collision_accel_mg, help="jolt threshold")
+    f.add_argument("--collision-tilt-deg", type=float, default=d.collision_tilt_deg, help="tilt threshold")
+    f.add_argument("--link-timeout-s", type=float, default=d.link_timeout_s, help="state silence = link lost")
+    f.add_argument("--keepalive-s", type=float, default=d.keepalive_s, help="keep-alive period in flight")
     add_zenoh_args(parser)
     return parser
+
+
+def config_from_args(args: argparse.Namespace) -> EdgeConfig:
+    fs = FailsafeConfig(
+        rc_max=args.rc_max,
+        pilot_hover_s=args.pilot_hover_s,
+        pilot_land_s=args.pilot_land_s,
+        battery_land_pct=args.battery_land_pct,
+        preflight_battery_pct=args.preflight_battery_pct,
+        preflight_max_temp_c=args.preflight_max_temp_c,
+        require_video=not args.no_video,
+        max_height_cm=args.max_height_cm,
+        max_flight_s=args.max_flight_s,
+        collision_accel_mg=args.collision_accel_mg,
+        collision_tilt_deg=args.collision_tilt_deg,
+        link_timeout_s=args.link_timeout_s,
+        keepalive_s=args.keepalive_s,
+    )
+    tello = TelloConfig(
+        ip=args.tello_ip,
+        cmd_port=args.tello_cmd_port,
+        state_port=args.tello_state_port,
+        video_port=args.tello_video_port,
+        local_cmd_port=args.tello_local_port,
+    )
+    return EdgeConfig(
+        tello=tello,
+        failsafe=fs,
+        video=not args.no_video,
+        jpeg_quality=args.jpeg_quality,
+        bind_ip=args.bind_ip,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    return 2
+    cfg = config_from_args(args)
+    stop = threading.Event()
+
+    def _quit(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _quit)
+    signal.signal(signal.SIGINT, _quit)
+    with open_session(ZenohOptions.from_args(args)) as session:
+        edge = Edge(session, keyspace_from_args(args), cfg).start()
+        try:
+            edge.run(stop)
+        finally:
+            edge.close()
+    return 0
 
 
 if __name__ == "__main__":

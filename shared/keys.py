@@ -64,6 +64,10 @@ class Keyspace:
     def heartbeat(self) -> str:
         return f"{self.base}/heartbeat"
 
+    def truth_depth(self) -> str:
+        """Simulator only: ground-truth metric depth for the ``sim-truth`` diagnosis backend."""
+        return f"{self.base}/sim/depth"
+
     def alive(self, role: Role) -> str:
         if role not in ROLES:
             raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")

@@ -279,9 +279,11 @@ def decode(data: bytes | bytearray | memoryview | str, type_: type[T]) -> T:
     """Decode and validate one message of a known type; raises :class:`MessageError`."""
     raw = _as_bytes(data)
     if len(raw) > MAX_MESSAGE_BYTES:
-        raise MessageError("too_large", f"{len(raw)} bytes is over the {MAX_MESSAGE_BYTES}-byte message limit")
+        raise MessageError(
+            "too_large", f"{len(raw)} bytes is over the {MAX_MESSAGE_BYTES}-byte message limit"
+        )
     try:
-        return _decoder(type_).decode(raw)  # type: ignore[no-any-return]
+        return _decoder(type_).decode(raw)  # type: ignore[no-any-return,unused-ignore]
     except msgspec.ValidationError as e:
         raise MessageError(_classify(e), f"invalid {getattr(type_, '__name__', 'command')}: {e}") from None
     except msgspec.DecodeError as e:
@@ -294,7 +296,7 @@ def decode_command(data: bytes | bytearray | memoryview | str) -> AnyCommand:
 
 
 def to_dict(msg: Message) -> dict[str, Any]:
-    return msgspec.to_builtins(msg)  # type: ignore[no-any-return]
+    return msgspec.to_builtins(msg)  # type: ignore[no-any-return,unused-ignore]
 
 
 class Sequencer:
@@ -332,7 +334,9 @@ class DropCounter:
             self.counts[kind] += 1
             first = self.counts[kind] == 1
         if first:
-            self._log.warning("%s: dropped %s (%s); further ones are counted silently", self.name, kind, reason)
+            self._log.warning(
+                "%s: dropped %s (%s); further ones are counted silently", self.name, kind, reason
+            )
 
     @property
     def total(self) -> int:

@@ -32,7 +32,9 @@ class FreeSpace:
     distance_px: float | None
 
 
-def free_mask_metric(depth_m: np.ndarray, free_m: float = DEFAULT_FREE_M, size: int = VIEW_SIZE) -> np.ndarray:
+def free_mask_metric(
+    depth_m: np.ndarray, free_m: float = DEFAULT_FREE_M, size: int = VIEW_SIZE
+) -> np.ndarray:
     """Free pixels of a metric depth image, on the size x size view (non-finite = far = free)."""
     d = np.nan_to_num(np.asarray(depth_m, dtype=np.float32), nan=np.inf, posinf=np.inf)
     d = np.minimum(d, 1e4)  # cv2.resize needs finite values

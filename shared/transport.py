@@ -28,7 +28,7 @@ _log_ready = False
 _log_lock = threading.Lock()
 
 
-class PeerTimeout(RuntimeError):
+class PeerTimeout(RuntimeError):  # noqa: N818 - a timeout, named as users read it
     """No peer or router appeared before the deadline (wrong endpoint, failed auth, no process)."""
 
 
@@ -76,12 +76,36 @@ class ZenohOptions:
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """The common flags of every mavnav program."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="listen endpoint, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    g.add_argument("--connect", action="append", metavar="ENDPOINT", help="connect endpoint, e.g. tcp/10.0.0.2:7447 (repeatable)")
-    g.add_argument("--no-multicast", action="store_true", help="turn multicast scouting off (use explicit endpoints)")
-    g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file (flags are applied on top)")
-    g.add_argument("--zenoh-mode", default="peer", choices=["peer", "client", "router"], help="Zenoh mode (default: peer)")
-    g.add_argument("--vehicle", default=DEFAULT_VEHICLE, metavar="ID", help=f"vehicle id in the keyspace (default: {DEFAULT_VEHICLE})")
+    g.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="listen endpoint, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="connect endpoint, e.g. tcp/10.0.0.2:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--no-multicast", action="store_true", help="turn multicast scouting off (use explicit endpoints)"
+    )
+    g.add_argument(
+        "--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file (flags are applied on top)"
+    )
+    g.add_argument(
+        "--zenoh-mode",
+        default="peer",
+        choices=["peer", "client", "router"],
+        help="Zenoh mode (default: peer)",
+    )
+    g.add_argument(
+        "--vehicle",
+        default=DEFAULT_VEHICLE,
+        metavar="ID",
+        help=f"vehicle id in the keyspace (default: {DEFAULT_VEHICLE})",
+    )
     g.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"keyspace prefix (default: {DEFAULT_PREFIX})")
 
 
@@ -131,7 +155,9 @@ def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     """Wait until a subscriber matches ``publisher`` (early puts are lost while routes form)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if publisher.matching_status.matching:
+        # The stubs call this a bool; the 1.x runtime returns a MatchingStatus. Accept both.
+        status: Any = publisher.matching_status
+        if getattr(status, "matching", status):
             return True
         time.sleep(0.01)
     return False
@@ -255,3 +281,46 @@ def session_scope(opts: ZenohOptions | None = None) -> Iterator[zenoh.Session]:
         yield s
     finally:
         s.close()
+
+
+class MessageInbox:
+    """Subscribes to a key, decodes and validates every sample, counts and drops bad ones.
+
+    ``decoder`` turns payload bytes into a message (e.g. ``decode_command`` or
+    ``functools.partial(decode, type_=State)``) and raises :class:`shared.messages.MessageError`;
+    ``handler(msg, sample)`` runs on a Zenoh thread for each valid one (keep it short). A handler
+    that raises is logged and counted, never allowed to kill the subscription.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        decoder: Callable[[bytes], Any],
+        handler: Callable[[Any, zenoh.Sample], None],
+        drops: Any | None = None,
+    ) -> None:
+        from shared.messages import DropCounter, MessageError
+
+        self._error_type = MessageError
+        self.drops = drops if drops is not None else DropCounter(f"inbox {key}")
+        self.accepted = 0
+        self._decoder = decoder
+        self._handler = handler
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = self._decoder(sample.payload.to_bytes())
+        except self._error_type as e:
+            self.drops.drop(e.kind, e.reason)
+            return
+        self.accepted += 1
+        try:
+            self._handler(msg, sample)
+        except Exception as e:  # a bug in one handler must not kill the subscription
+            self.drops.drop("handler_error", repr(e))
+            log.exception("handler for %s failed", self._sub.key_expr)
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -1,19 +1,214 @@
-"""`python -m gcs` subcommand (work in progress: see the issues)."""
+"""``python -m gcs depth-train``: train the embedded student on simulator RGB / metric-depth pairs.
+
+Collects frames from the ``meta`` arenas (random layouts, tints and lights), trains the student
+with the scale-and-shift-invariant loss, evaluates it on the held-out arenas (hallway, testbed,
+warehouse, and unseen meta layouts) against a constant-prior baseline, fits the simulator's
+estimator-error model from the student's errors, and writes the weights, the error model, a JSON
+report and the model card.
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
-
-from shared.transport import add_zenoh_args
+import shlex
+import sys
+import time
+from pathlib import Path
 
 log = logging.getLogger(__name__)
 
+REPO = Path(__file__).resolve().parents[2]
+STUDENT_DIR = REPO / "models" / "student"
+HELD_OUT = ("hallway", "testbed", "warehouse")
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_zenoh_args(parser)
+    parser.add_argument(
+        "--frames", type=int, default=6000, help="training frames from meta arenas (default: 6000)"
+    )
+    parser.add_argument(
+        "--eval-frames", type=int, default=300, help="frames per held-out arena (default: 300)"
+    )
+    parser.add_argument("--steps", type=int, default=3600, help="optimiser steps (default: 3600)")
+    parser.add_argument("--batch", type=int, default=32, help="frames per step (default: 32)")
+    parser.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default: 2e-3)")
+    parser.add_argument(
+        "--train-budget-s", type=float, default=780.0, help="stop training after this (default: 780 s)"
+    )
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default: 2)")
+    parser.add_argument("--seed", type=int, default=0, help="seed for data, init and batches (default: 0)")
+    parser.add_argument(
+        "--layout-every", type=int, default=2, help="new meta layout every N episodes (default: 2)"
+    )
+    parser.add_argument(
+        "--render", default="320x240", help="simulator render size WxH (default: 320x240, the stream's)"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=STUDENT_DIR / "student.safetensors", help="weights to write"
+    )
+    parser.add_argument(
+        "--card", type=Path, default=STUDENT_DIR / "MODEL_CARD.md", help="model card to write"
+    )
+    parser.add_argument(
+        "--error-model",
+        type=Path,
+        default=STUDENT_DIR / "error_model.json",
+        help="estimator-error model to write",
+    )
+    parser.add_argument(
+        "--report", type=Path, default=STUDENT_DIR / "train_report.json", help="JSON report to write"
+    )
+    parser.add_argument("--cache", type=Path, help="directory to keep/reuse collected frames (.npz)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _collect(
+    arena: str, frames: int, seed: int, args: argparse.Namespace, env_kwargs: dict[str, object]
+) -> object:
+    from tqdm import tqdm
+
+    from gcs.depth.data import FrameSet, collect_sim
+
+    w, h = (int(v) for v in args.render.lower().split("x"))
+    cache = None if args.cache is None else args.cache / f"{arena}-{frames}-{seed}-{w}x{h}.npz"
+    if cache is not None and cache.is_file():
+        log.info("reusing %s", cache)
+        return FrameSet.load(str(cache))
+    with tqdm(total=frames, desc=f"frames {arena}", unit="frame", disable=args.no_progress) as bar:
+        fs = collect_sim(arena, frames, seed, render_wh=(w, h), env_kwargs=env_kwargs, progress=bar.update)
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        fs.save(str(cache))
+    return fs
 
 
 def run(args: argparse.Namespace) -> int:
-    log.error("this subcommand is not built yet")
-    return 2
+    import json
+
+    import numpy as np
+    import torch
+
+    from gcs.depth.card import machine, write_card
+    from gcs.depth.data import FrameSet
+    from gcs.depth.error_model import fit_error_model
+    from gcs.depth.student import StudentBackend, StudentMeta, StudentNet, save_student
+    from gcs.depth.train import TrainConfig, constant_prior, evaluate, predict, span_min_for, train_student
+    from shared.view import METRIC_SPAN_MIN
+
+    torch.set_num_threads(args.threads)
+    t_start = time.monotonic()
+    # --- data
+    train_kw: dict[str, object] = {
+        "randomisation": {"appearance": True, "lighting": True},
+        "layout_every": args.layout_every,
+        "seed": args.seed,
+    }
+    train = _collect("meta", args.frames, args.seed, args, train_kw)
+    assert isinstance(train, FrameSet)
+    evals: dict[str, FrameSet] = {}
+    for k, arena in enumerate((*HELD_OUT, "meta")):
+        # Unseen meta layouts: another seed range than training's.
+        kw: dict[str, object] = {"seed": 10_000 + k} if arena == "meta" else {"seed": k}
+        fs = _collect(arena, args.eval_frames, 10_000 + k, args, kw)
+        assert isinstance(fs, FrameSet)
+        evals["meta (unseen layouts)" if arena == "meta" else arena] = fs
+    t_data = time.monotonic()
+    log.info(
+        "collected %d training and %d held-out frames in %.0f s",
+        len(train),
+        sum(map(len, evals.values())),
+        t_data - t_start,
+    )
+
+    # --- training
+    tc = TrainConfig(
+        steps=args.steps, batch=args.batch, lr=args.lr, time_budget_s=args.train_budget_s, seed=args.seed
+    )
+    net, history = train_student(
+        train.rgb, train.inv, train.mask, tc, StudentNet(), progress=not args.no_progress
+    )
+    t_train = time.monotonic()
+
+    # --- evaluation against the constant prior
+    prior = constant_prior(train.inv, train.mask)
+    results: dict[str, dict[str, dict[str, float]]] = {}
+    held_preds, held_depth = [], []
+    for name, fs in evals.items():
+        preds = predict(net, fs.rgb)
+        s = evaluate(preds, fs.depth)
+        b = evaluate(np.repeat(prior[None], len(fs), axis=0), fs.depth)
+        results[name] = {"student": vars(s), "prior": vars(b)}
+        log.info(
+            "%-22s student AbsRel %.3f d1 %.3f | prior AbsRel %.3f d1 %.3f",
+            name,
+            s.abs_rel,
+            s.delta1,
+            b.abs_rel,
+            b.delta1,
+        )
+        if name in HELD_OUT:
+            held_preds.append(preds)
+            held_depth.append(fs.depth)
+    sub = slice(0, min(len(train), 600))
+    span_min = span_min_for(predict(net, train.rgb[sub]), train.depth[sub], METRIC_SPAN_MIN)
+    em = fit_error_model(np.concatenate(held_preds), np.concatenate(held_depth), seed=args.seed)
+    t_eval = time.monotonic()
+
+    # --- save
+    command = "python -m gcs depth-train " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    provenance = {
+        "trained_on": "simulator meta arenas only",
+        "command": command,
+        "train_steps": len(history),
+        "final_loss": float(np.mean([h["loss"] for h in history[-50:]])),
+        "eval": results,
+    }
+    meta = StudentMeta(config=net.config, span_min=span_min, provenance=provenance)
+    save_student(args.out, net, meta)
+    args.error_model.parent.mkdir(parents=True, exist_ok=True)
+    em.save(args.error_model, source=f"student {args.out.name}, held-out {', '.join(HELD_OUT)}")
+
+    # Latency as the pilot will see it (a 320x240 frame, preprocessing included).
+    backend = StudentBackend(args.out)
+    frame = np.ascontiguousarray(np.repeat(np.repeat(evals["hallway"].rgb[0], 2, 0), 2, 1)[:240, :320])
+    frame = np.ascontiguousarray(
+        np.pad(frame, ((0, max(0, 240 - frame.shape[0])), (0, max(0, 320 - frame.shape[1])), (0, 0)))
+    )
+    times = []
+    for i in range(120):
+        t0 = time.perf_counter()
+        backend.estimate(frame)
+        if i >= 20:
+            times.append(1e3 * (time.perf_counter() - t0))
+    report = {
+        "command": command,
+        "machine": machine(),
+        "threads": args.threads,
+        "params": int(sum(p.numel() for p in net.parameters())),
+        "file_kb": args.out.stat().st_size / 1024,
+        "input_hw": list(net.config.input_hw),
+        "span_min": span_min,
+        "latency_ms": {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99))},
+        "data": {
+            "train_frames": len(train),
+            "eval_frames": args.eval_frames,
+            "layout_every": args.layout_every,
+            "render_wh": [int(v) for v in args.render.lower().split("x")],
+        },
+        "train": tc.to_dict(),
+        "train_steps": len(history),
+        "loss_first_last": [history[0]["loss"], provenance["final_loss"]],
+        "eval": results,
+        "error_model": em.to_json("student"),
+        "wall_s": {
+            "data": t_data - t_start,
+            "train": t_train - t_data,
+            "eval": t_eval - t_train,
+            "total": time.monotonic() - t_start,
+        },
+    }
+    args.report.write_text(json.dumps(report, indent=2) + "\n")
+    write_card(args.card, report)
+    log.info("wrote %s, %s, %s and %s", args.out, args.error_model, args.report, args.card)
+    return 0

@@ -1,9 +1,26 @@
-"""`python -m gcs` subcommand (work in progress: see the issues)."""
+"""``python -m gcs fly``: fly a vehicle (simulator or drone) closed-loop, depth -> policy -> commands.
+
+Examples::
+
+    python -m gcs fly --takeoff --duration 60 --out runs/fly1            # heuristic, student depth
+    python -m gcs fly --policy models/policy.pt --mode rc --takeoff
+    python -m gcs fly --depth sim-truth --takeoff   # with `python -m sim --publish-depth`
+
+On exit (``--duration``, Ctrl-C, SIGTERM) it lands the vehicle and writes ``flight_summary.json``
+and ``flight_path.png`` (when the vehicle reports its pose) into ``--out``.
+Exit status: 0 flew as asked; 1 the flight failed (no vehicle, take-off failed, error);
+2 bad configuration (policy or depth model missing, contract mismatch).
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
+import threading
+from pathlib import Path
+from types import FrameType
 
 from shared.transport import add_zenoh_args
 
@@ -11,9 +28,124 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from gcs.depth import add_depth_args
+
+    parser.add_argument(
+        "--policy",
+        default="heuristic",
+        metavar="PATH|heuristic",
+        help="a policy file (.pt from export_sb3/save_policy, or a stamped SB3 .zip), or 'heuristic' "
+        "(steer to the free-space centre; the default until a trained policy ships)",
+    )
+    parser.add_argument("--mode", choices=["step", "rc"], default="step", help="command mode (default: step)")
+    parser.add_argument(
+        "--rc-period", type=float, default=0.5, metavar="S", help="rc mode control period (s)"
+    )
+    parser.add_argument(
+        "--takeoff", action="store_true", help="take off first (else wait for the vehicle to fly)"
+    )
+    parser.add_argument(
+        "--duration", type=float, metavar="S", help="flight time after take-off (s); default: until Ctrl-C"
+    )
+    parser.add_argument(
+        "--out", type=Path, metavar="DIR", help="write flight_summary.json and flight_path.png here"
+    )
+    parser.add_argument("--end-on-collision", action="store_true", help="land at the first collision")
+    parser.add_argument(
+        "--vehicle-wait", type=float, default=30.0, metavar="S", help="wait this long for the vehicle"
+    )
+    parser.add_argument(
+        "--sample", type=int, metavar="SEED", help="sample actions (seeded) instead of the most likely"
+    )
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads for depth and policy (default 1)"
+    )
+    parser.add_argument(
+        "--bf16", action="store_true", help="policy trunk under bf16 autocast (logits stay fp32)"
+    )
+    add_depth_args(parser)
     add_zenoh_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    log.error("this subcommand is not built yet")
-    return 2
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    import torch
+
+    from gcs.depth import DepthModelError, backend_from_args
+    from gcs.pilot.heuristic import HeuristicPolicy
+    from gcs.pilot.loop import Pilot, PilotConfig
+    from gcs.policy.files import ContractMismatchError, PolicyFileError, load_policy, make_contract
+    from shared.grid import ActionGrid, RcCalibration
+    from shared.transport import ZenohOptions, keyspace_from_args, open_session
+
+    torch.set_num_threads(max(1, args.threads))
+    grid = ActionGrid()
+    calib = RcCalibration()
+    if args.mode == "rc":
+        try:
+            for a in range(grid.n_actions):
+                grid.rc_command(a, args.rc_period, calib)
+        except ValueError as e:
+            log.error("--rc-period %s: %s", args.rc_period, e)
+            return 2
+    try:
+        if args.policy == "heuristic":
+            actor = HeuristicPolicy(grid)
+        else:
+            contract = make_contract(
+                grid=grid,
+                motion=args.mode,
+                rc_period_s=args.rc_period if args.mode == "rc" else None,
+                rc_calibration=calib,
+            )
+            actor = load_policy(args.policy, contract, bf16=args.bf16)  # type: ignore[assignment]
+        depth = backend_from_args(args, **({"threads": args.threads} if args.depth == "student" else {}))
+    except (FileNotFoundError, DepthModelError, ContractMismatchError, PolicyFileError) as e:
+        log.error("%s", e)
+        return 2
+    if getattr(depth, "diagnosis_only", False):
+        log.warning("depth %s is for diagnosis only: never fly a real vehicle with it", depth.name)
+
+    cfg = PilotConfig(
+        mode=args.mode,
+        takeoff=args.takeoff,
+        duration_s=args.duration,
+        out_dir=args.out,
+        rc_period_s=args.rc_period,
+        rc_calibration=calib,
+        end_on_collision=args.end_on_collision,
+        vehicle_wait_s=args.vehicle_wait,
+    )
+    stop = threading.Event()
+    keys = keyspace_from_args(args)
+    pilot: Pilot | None = None
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("%s: landing and writing the summary", signal.Signals(signum).name)
+        if pilot is not None and not pilot.exit_reason:
+            pilot.exit_reason = "signal"
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with open_session(ZenohOptions.from_args(args)) as session:
+            attach = getattr(depth, "attach", None)
+            if callable(attach):
+                attach(session, keys.truth_depth())
+            pilot = Pilot(session, keys, depth, actor, cfg, grid, stop)
+            if args.sample is not None:
+                import numpy as np
+
+                pilot.pipeline.rng = np.random.default_rng(args.sample)
+            try:
+                rc = pilot.run()
+                pilot.write_outputs()
+            finally:
+                pilot.close()
+                close = getattr(depth, "close", None)
+                if callable(close):
+                    close()
+        return rc
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -1,9 +1,20 @@
-"""`python -m gcs` subcommand (work in progress: see the issues)."""
+"""``python -m gcs train``: PPO on the paper's network over local or remote simulator workers.
+
+Examples::
+
+    python -m gcs train --config configs/train/meta.yaml --out runs/dppo-meta
+    python -m gcs train --config configs/train/meta.yaml --out runs/dppo-meta --resume
+    python -m sim worker --pool lab &  python -m sim worker --pool lab &
+    python -m gcs train --remote-workers 2 --pool lab --out runs/remote
+    python -m gcs train --init models/dppo.pt --train-layers last2 --out runs/finetune
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+from pathlib import Path
 
 from shared.transport import add_zenoh_args
 
@@ -11,9 +22,98 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", help="training config (YAML or JSON; flags override it)")
+    parser.add_argument("--out", metavar="DIR", required=True, help="run directory (checkpoints, tb/, episodes.csv)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--total-steps", type=int, help="env steps to train for, all workers together")
+    parser.add_argument("--workers", type=int, help="local simulator processes (spawn, one torch thread each)")
+    parser.add_argument("--remote-workers", type=int, help="use N remote `python -m sim worker` envs instead")
+    parser.add_argument("--pool", help="remote worker pool name")
+    parser.add_argument("--worker-timeout", type=float, dest="worker_timeout_s", help="s before a silent worker counts as lost")
+    parser.add_argument("--obs", choices=["depth", "rgb"], help="policy input")
+    parser.add_argument("--seed", type=int, help="base seed (env i gets seed + i)")
+    parser.add_argument("--init", metavar="PATH", help="start from these weights (policy .pt or SB3 .zip)")
+    parser.add_argument("--train-layers", help="all | heads | lastK | comma list of layer names (rest frozen)")
+    parser.add_argument("--checkpoint-every", type=int, help="env steps between checkpoints")
+    parser.add_argument("--n-steps", type=int, help="steps per env per rollout")
+    parser.add_argument("--batch-size", type=int, help="PPO minibatch size")
+    parser.add_argument("--n-epochs", type=int, help="PPO epochs per rollout")
+    parser.add_argument("--arena", help="env arena (sets env_kwargs.arena)")
+    parser.add_argument("--density", help="env obstacle density (sets env_kwargs.density)")
+    parser.add_argument("--mode", choices=["step", "rc"], help="motion mode (sets env_kwargs.mode)")
+    parser.add_argument("--env-id", help="Gymnasium env id (default sim:MavNav-v0)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="any config field, e.g. --set bf16=false")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_zenoh_args(parser)
 
 
+def build_config(args: argparse.Namespace) -> object:
+    from gcs.train.config import TrainConfig
+
+    cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if not key or not _:
+            raise ValueError(f"--set {item!r}: expected KEY=JSON")
+        data = cfg.to_dict()
+        try:
+            data[key] = json.loads(value)
+        except json.JSONDecodeError:
+            data[key] = value
+        cfg = TrainConfig.from_dict(data)
+    env_kwargs = dict(cfg.env_kwargs)
+    for name in ("arena", "density", "mode"):
+        v = getattr(args, name, None)
+        if v is not None:
+            env_kwargs[name] = v
+    return cfg.replace(
+        env_kwargs=env_kwargs,
+        env_id=args.env_id,
+        total_steps=args.total_steps,
+        workers=args.workers,
+        remote_workers=args.remote_workers,
+        pool=args.pool,
+        worker_timeout_s=args.worker_timeout_s,
+        obs=args.obs,
+        seed=args.seed,
+        init=args.init,
+        train_layers=args.train_layers,
+        checkpoint_every=args.checkpoint_every,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        n_epochs=args.n_epochs,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
-    log.error("this subcommand is not built yet")
-    return 2
+    from gcs.train.config import TrainConfig
+    from gcs.train.remote import WorkerError, WorkerLost
+    from gcs.train.trainer import TrainError, train
+    from shared.transport import ZenohOptions
+
+    try:
+        cfg = build_config(args)
+    except (ValueError, FileNotFoundError, TypeError) as e:
+        log.error("bad training configuration: %s", e)
+        return 2
+    assert isinstance(cfg, TrainConfig)
+    try:
+        res = train(
+            cfg, Path(args.out), resume=args.resume, zenoh_opts=ZenohOptions.from_args(args), progress=not args.no_progress
+        )
+    except (TrainError, WorkerLost, WorkerError) as e:
+        log.error("%s", e)
+        return 3
+    except KeyboardInterrupt:
+        log.error("interrupted: the last checkpoint is in %s/checkpoints (continue with --resume)", args.out)
+        return 130
+    log.info(
+        "done: %d steps, %d episodes, %.0f s, %.1f steps/s; checkpoint %s; policy %s",
+        res.steps,
+        res.episodes,
+        res.wall_s,
+        res.sps,
+        res.checkpoint,
+        res.policy,
+    )
+    return 0

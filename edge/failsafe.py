@@ -1,0 +1,290 @@
+"""The edge's safety rules as plain logic on the edge's own monotonic clock (no I/O here).
+
+The relay feeds observations in (state datagrams, pilot heartbeats and liveliness, the link's
+silence) and carries out the actions that come back (hover, land), announcing each with an event.
+Keeping the rules free of sockets lets every one of them be tested exhaustively and quickly; the
+integration tests then show the same rules acting on real processes.
+
+Every rule is configurable and can be switched off with a zero (or a negative) threshold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+
+@dataclass
+class FailsafeConfig:
+    """Thresholds (0 or less switches a rule off). Units in the names."""
+
+    #: Largest |stick| relayed; bigger rc vectors are scaled down as a whole (same direction).
+    rc_max: int = 100
+    #: No pilot heartbeat, or no pilot liveliness, for this long while flying: hover.
+    pilot_hover_s: float = 1.0
+    #: ... and for this long (from the same moment): land.
+    pilot_land_s: float = 5.0
+    #: Battery at or below this while flying: land.
+    battery_land_pct: float = 15.0
+    #: Pre-flight: battery must be above this to take off.
+    preflight_battery_pct: float = 25.0
+    #: Pre-flight: the hotter of the Tello's two temperatures must be below this (deg C).
+    preflight_max_temp_c: float = 85.0
+    #: Pre-flight: state must be this fresh (s); video too unless require_video is off.
+    preflight_state_age_s: float = 1.0
+    preflight_video_age_s: float = 2.0
+    require_video: bool = True
+    #: Height envelope from h (barometric/vision height, cm): above it, hover and refuse climbs.
+    max_height_cm: float = 300.0
+    #: Longest flight (s): then land.
+    max_flight_s: float = 600.0
+    #: Collision: |acceleration| departing from 1 g by more than this (milli-g) ...
+    collision_accel_mg: float = 900.0
+    #: ... or a tilt beyond this (deg); the Tello reports no collision of its own.
+    collision_tilt_deg: float = 40.0
+    #: No state datagram for this long: the drone link is silent (s).
+    link_timeout_s: float = 1.0
+    #: Send a keep-alive when nothing was sent for this long while flying (the Tello lands at 15 s).
+    keepalive_s: float = 5.0
+
+
+class Action(Enum):
+    HOVER = "hover"
+    LAND = "land"
+
+
+@dataclass
+class Verdict:
+    """What to do now (at most one action) and the events to announce."""
+
+    action: Action | None = None
+    events: list[tuple[str, str]] = field(default_factory=list)
+
+    def add(self, kind: str, reason: str) -> None:
+        self.events.append((kind, reason))
+
+    def escalate(self, action: Action) -> None:
+        # Landing outranks hovering.
+        if self.action is None or action is Action.LAND:
+            self.action = action
+
+
+@dataclass
+class PilotWatch:
+    """The pilot's pulse: heartbeat arrivals and its liveliness token (times on our clock)."""
+
+    last_heartbeat: float | None = None
+    alive: bool = False
+    lost_alive_at: float | None = None
+
+    def heartbeat(self, now: float) -> None:
+        self.last_heartbeat = now
+
+    def set_alive(self, alive: bool, now: float) -> None:
+        if self.alive and not alive:
+            self.lost_alive_at = now
+        if alive:
+            self.lost_alive_at = None
+        self.alive = alive
+
+    def silent_for(self, now: float, since: float) -> tuple[float, str]:
+        """How long the pilot has been missing (0 when present), measured from no earlier than ``since``.
+
+        Missing = no heartbeat OR no liveliness; the longer of the two counts.
+        """
+        hb_ref = self.last_heartbeat if self.last_heartbeat is not None else since
+        hb_gap = now - max(hb_ref, since)
+        if self.alive:
+            alive_gap = 0.0
+        else:
+            ref = self.lost_alive_at if self.lost_alive_at is not None else since
+            alive_gap = now - max(ref, since)
+        if alive_gap >= hb_gap:
+            return alive_gap, "no pilot liveliness"
+        return hb_gap, "no pilot heartbeat"
+
+
+class Stage(Enum):
+    OK = 0
+    HOVERED = 1
+    LANDING = 2
+
+
+class Failsafes:
+    """The in-flight rules. Call :meth:`takeoff`/:meth:`landed` on those transitions."""
+
+    def __init__(self, config: FailsafeConfig | None = None) -> None:
+        self.config = config or FailsafeConfig()
+        self.pilot = PilotWatch()
+        self.flying = False
+        self.takeoff_at = 0.0
+        self._pilot_stage = Stage.OK
+        self._battery_fired = False
+        self._time_fired = False
+        self._above_ceiling = False
+        self._last_collision = -math.inf
+        self.link_silent = False
+
+    # ------------------------------------------------------------ transitions
+
+    def takeoff(self, now: float) -> None:
+        self.flying = True
+        self.takeoff_at = now
+        self._pilot_stage = Stage.OK
+        self._battery_fired = False
+        self._time_fired = False
+        self._above_ceiling = False
+
+    def landed(self) -> None:
+        self.flying = False
+
+    @property
+    def above_ceiling(self) -> bool:
+        return self._above_ceiling
+
+    # ------------------------------------------------------------ periodic rules
+
+    def tick(self, now: float, pilot_in_command: bool, state_age_s: float) -> Verdict:
+        """Pilot presence, flight time and link silence; ``pilot_in_command`` is false while an
+        operator holds the latch (then the pilot's absence is not a reason to stop the operator)."""
+        c = self.config
+        v = Verdict()
+        # Link silence is reported whether flying or not: it is the first thing an operator needs.
+        if c.link_timeout_s > 0:
+            silent = state_age_s > c.link_timeout_s
+            if silent and not self.link_silent:
+                v.add("error", f"drone link silent: no state for {state_age_s:.1f} s; still trying")
+            elif not silent and self.link_silent:
+                v.add("info", "drone link back: state arriving again")
+            self.link_silent = silent
+        if not self.flying:
+            return v
+        if pilot_in_command and (c.pilot_hover_s > 0 or c.pilot_land_s > 0):
+            gap, why = self.pilot.silent_for(now, self.takeoff_at)
+            if c.pilot_land_s > 0 and gap >= c.pilot_land_s and self._pilot_stage is not Stage.LANDING:
+                self._pilot_stage = Stage.LANDING
+                v.escalate(Action.LAND)
+                v.add("failsafe", f"{why} for {gap:.1f} s -> land")
+            elif c.pilot_hover_s > 0 and gap >= c.pilot_hover_s and self._pilot_stage is Stage.OK:
+                self._pilot_stage = Stage.HOVERED
+                v.escalate(Action.HOVER)
+                v.add("failsafe", f"{why} for {gap:.1f} s -> hover")
+            elif gap == 0.0 and self._pilot_stage is Stage.HOVERED:
+                self._pilot_stage = Stage.OK
+                v.add("info", "pilot back: heartbeat and liveliness present")
+        if c.max_flight_s > 0 and not self._time_fired and now - self.takeoff_at >= c.max_flight_s:
+            self._time_fired = True
+            v.escalate(Action.LAND)
+            v.add("failsafe", f"maximum flight time {c.max_flight_s:.0f} s reached -> land")
+        return v
+
+    def pilot_missing(self, now: float) -> bool:
+        """True when the pilot is past the hover threshold (the relay refuses nothing for it)."""
+        gap, _ = self.pilot.silent_for(now, self.takeoff_at if self.flying else now)
+        return gap >= self.config.pilot_hover_s > 0
+
+    # ------------------------------------------------------------ per-state rules
+
+    def on_state(
+        self,
+        now: float,
+        battery_pct: float,
+        height_cm: float,
+        pitch_deg: float,
+        roll_deg: float,
+        accel_mg: tuple[float, float, float] | None,
+    ) -> Verdict:
+        c = self.config
+        v = Verdict()
+        if not self.flying:
+            return v
+        if c.battery_land_pct > 0 and battery_pct <= c.battery_land_pct and not self._battery_fired:
+            self._battery_fired = True
+            v.escalate(Action.LAND)
+            v.add("failsafe", f"battery {battery_pct:.0f} % <= {c.battery_land_pct:.0f} % -> land")
+        if c.max_height_cm > 0:
+            above = height_cm > c.max_height_cm
+            if above and not self._above_ceiling:
+                v.escalate(Action.HOVER)
+                v.add(
+                    "failsafe",
+                    f"height {height_cm:.0f} cm above the {c.max_height_cm:.0f} cm envelope -> hover",
+                )
+            self._above_ceiling = above
+        hit = self._collision(pitch_deg, roll_deg, accel_mg)
+        if hit and now - self._last_collision > 1.0:
+            self._last_collision = now
+            v.escalate(Action.HOVER)
+            v.add("collision", f"{hit} -> hover")
+        return v
+
+    def _collision(
+        self, pitch_deg: float, roll_deg: float, accel_mg: tuple[float, float, float] | None
+    ) -> str | None:
+        c = self.config
+        if c.collision_tilt_deg > 0:
+            tilt = max(abs(pitch_deg), abs(roll_deg))
+            if tilt > c.collision_tilt_deg:
+                return f"suspected collision: tilt {tilt:.0f} deg > {c.collision_tilt_deg:.0f} deg"
+        if c.collision_accel_mg > 0 and accel_mg is not None:
+            mag = math.sqrt(sum(a * a for a in accel_mg))
+            dev = abs(mag - 1000.0)
+            if dev > c.collision_accel_mg:
+                return f"suspected collision: acceleration {mag:.0f} mg departs from 1 g by {dev:.0f} mg"
+        return None
+
+    # ------------------------------------------------------------ before takeoff
+
+    def preflight(
+        self,
+        battery_pct: float | None,
+        temp_high_c: float | None,
+        state_age_s: float,
+        video_age_s: float,
+    ) -> list[str]:
+        """Reasons not to take off (empty: go)."""
+        c = self.config
+        why: list[str] = []
+        if state_age_s > c.preflight_state_age_s:
+            why.append(f"no state from the drone for {state_age_s:.1f} s")
+        if battery_pct is None:
+            why.append("battery unknown")
+        elif battery_pct <= c.preflight_battery_pct:
+            why.append(f"battery {battery_pct:.0f} % <= floor {c.preflight_battery_pct:.0f} %")
+        if temp_high_c is not None and c.preflight_max_temp_c > 0 and temp_high_c >= c.preflight_max_temp_c:
+            why.append(f"temperature {temp_high_c:.0f} C >= {c.preflight_max_temp_c:.0f} C")
+        if c.require_video and video_age_s > c.preflight_video_age_s:
+            why.append(f"no video frame for {video_age_s:.1f} s")
+        return why
+
+
+def bound_rc(lr: int, fb: int, ud: int, yaw: int, rc_max: int) -> tuple[tuple[int, int, int, int], bool]:
+    """Scale an rc vector so no stick exceeds ``rc_max``, keeping its direction (not a different
+    manoeuvre, only a slower one). Returns the sticks and whether they were scaled."""
+    sticks = (lr, fb, ud, yaw)
+    peak = max(abs(s) for s in sticks)
+    if rc_max <= 0 or peak <= rc_max:
+        return sticks, False
+    k = rc_max / peak
+    scaled = tuple(int(math.copysign(math.floor(abs(s) * k + 1e-9), s)) for s in sticks)
+    return (scaled[0], scaled[1], scaled[2], scaled[3]), True
+
+
+@dataclass
+class DistanceEstimate:
+    """Distance flown on the real drone, which reports no pose: an *estimate* from integrated
+    horizontal velocity (state) and, separately, the sum of acknowledged moves."""
+
+    integrated_m: float = 0.0
+    acknowledged_m: float = 0.0
+    _last_t: float | None = None
+
+    def on_velocity(self, now: float, vx_cm_s: float, vy_cm_s: float, flying: bool) -> None:
+        if self._last_t is not None and flying:
+            dt = min(now - self._last_t, 0.5)  # a gap in the state stream is not flown at full speed
+            self.integrated_m += math.hypot(vx_cm_s, vy_cm_s) / 100.0 * max(dt, 0.0)
+        self._last_t = now
+
+    def on_move(self, horizontal_cm: float) -> None:
+        self.acknowledged_m += abs(horizontal_cm) / 100.0

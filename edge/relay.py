@@ -1,0 +1,636 @@
+"""The edge relay: Zenoh ``cmd`` -> validated Tello commands; Tello state/video -> Zenoh; failsafes.
+
+Threads (none blocks a Zenoh callback):
+- Zenoh callbacks decode and validate commands, then send ``rc`` and ``emergency`` at once and hand
+  everything else to one of two workers: *urgent* (land, stop, failsafe actions: they take over the
+  reply slot of a move in flight) and *normal* (takeoff, moves, go: one at a time, newest pending
+  wins, no backlog of stale moves);
+- the state receiver parses each datagram, publishes ``state`` and runs the per-state rules;
+- the video receiver decodes and publishes JPEG (see :mod:`edge.video`);
+- the link keeper enters SDK mode (``command``, ``streamon``) and re-enters it when the link returns;
+- :meth:`Edge.run` ticks the periodic rules at 20 Hz (pilot presence, rc ttl, keep-alive, flight time).
+
+All safety timing uses this host's monotonic clock (time since arrival), never a remote wall clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from edge.failsafe import Action, DistanceEstimate, FailsafeConfig, Failsafes, Verdict, bound_rc
+from edge.tello import (
+    StateParseError,
+    StateReceiver,
+    SupersededError,
+    TelloClient,
+    TelloConfig,
+    TelloError,
+    TelloTimeoutError,
+    state_from_fields,
+)
+from edge.video import AccessUnit, VideoReceiver
+from shared.camera import encode_jpeg
+from shared.keys import Keyspace
+from shared.messages import (
+    AnyCommand,
+    CameraHeader,
+    Command,
+    DropCounter,
+    EmergencyCmd,
+    Event,
+    EventKind,
+    Freshness,
+    GoCmd,
+    Heartbeat,
+    LandCmd,
+    MessageError,
+    MoveCmd,
+    RcCmd,
+    ReleaseCmd,
+    Sequencer,
+    StopCmd,
+    TakeoffCmd,
+    decode,
+    decode_command,
+    encode,
+)
+from shared.transport import declare_alive, sample_sent_ns
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EdgeConfig:
+    tello: TelloConfig = field(default_factory=TelloConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    #: Ask the drone for video (``streamon``) and relay it.
+    video: bool = True
+    jpeg_quality: int = 85
+    #: Address to bind the state and video sockets on.
+    bind_ip: str = "0.0.0.0"
+    #: Longest wait for takeoff/land acknowledgements (s).
+    takeoff_timeout_s: float = 20.0
+    #: At most this many rejection events per second (a malformed flood must not flood events).
+    max_reject_events_hz: float = 5.0
+
+
+def move_timeout_s(cmd: MoveCmd | GoCmd) -> float:
+    """How long a move may take before we stop waiting (it is never re-sent after that)."""
+    if isinstance(cmd, GoCmd):
+        dist = (cmd.x**2 + cmd.y**2 + cmd.z**2) ** 0.5
+        return 5.0 + dist / cmd.speed * 1.5
+    if cmd.deg is not None:
+        return 5.0 + cmd.deg / 60.0
+    return 5.0 + (cmd.cm or 0) / 30.0
+
+
+def _climb_cm(cmd: AnyCommand) -> float:
+    if isinstance(cmd, MoveCmd) and cmd.op == "up":
+        return float(cmd.cm or 0)
+    if isinstance(cmd, GoCmd):
+        return float(cmd.z)
+    if isinstance(cmd, RcCmd):
+        return float(cmd.ud)
+    return 0.0
+
+
+JobHandler = Callable[[AnyCommand], None]
+
+
+class _Worker:
+    """One thread running one job at a time; a new job replaces a pending one (newest wins)."""
+
+    def __init__(self, name: str, on_replaced: JobHandler | None = None) -> None:
+        self._cond = threading.Condition()
+        self._job: AnyCommand | None = None
+        self._stop = False
+        self.on_replaced = on_replaced
+        self.handler: JobHandler | None = None
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def submit(self, job: AnyCommand) -> None:
+        with self._cond:
+            old = self._job
+            self._job = job
+            self._cond.notify()
+        if old is not None and self.on_replaced is not None:
+            self.on_replaced(old)
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(2.0)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while self._job is None and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                job, self._job = self._job, None
+            assert self.handler is not None and job is not None
+            try:
+                self.handler(job)
+            except Exception:
+                log.exception("command worker failed on %s", job)
+
+
+class Edge:
+    """The relay for one vehicle. ``start()``, then ``run(stop)`` until ``stop`` is set, then ``close()``."""
+
+    def __init__(self, session: zenoh.Session, keys: Keyspace, config: EdgeConfig | None = None) -> None:
+        self.session = session
+        self.keys = keys
+        self.config = config or EdgeConfig()
+        self.client = TelloClient(self.config.tello)
+        self.rules = Failsafes(self.config.failsafe)
+        self.distance = DistanceEstimate()
+        self.drops = DropCounter("edge cmd", log)
+        self.freshness = Freshness()
+        self._seq_state = Sequencer()
+        self._seq_event = Sequencer()
+        self._lock = threading.RLock()
+        self._operator_latched = False
+        self._rc_deadline: float | None = None
+        self._rc_nonzero = False
+        self._flying = False
+        self._sdk_ready = threading.Event()
+        self._stop = threading.Event()
+        self._reject_times: list[float] = []
+        self._ground_since: float | None = None
+        self._rc_sticks: tuple[int, int, int, int] = (0, 0, 0, 0)
+        self.state_rx = StateReceiver(self.config.tello.state_port, self.config.bind_ip)
+        self.video_rx: VideoReceiver | None = None
+        self.frames_published = 0
+        self._urgent = _Worker("edge-urgent")
+        self._normal = _Worker("edge-normal", on_replaced=self._replaced)
+        self._urgent.handler = self._do_command
+        self._normal.handler = self._do_command
+        self._subs: list[zenoh.Subscriber] = []
+        self._token: zenoh.LivelinessToken | None = None
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> Edge:
+        s = self.session
+        self._pub_state = s.declare_publisher(self.keys.state())
+        # Events are rare and matter: block rather than drop them under congestion.
+        self._pub_event = s.declare_publisher(
+            self.keys.event(), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._pub_camera = s.declare_publisher(self.keys.camera(), express=True)
+        self.client.open()
+        self.state_rx.callbacks.append(self._on_state)
+        self.state_rx.start()
+        if self.config.video:
+            self.video_rx = VideoReceiver(
+                self.config.tello.video_port, self.config.bind_ip, sink=self._publish_frame
+            )
+            self.video_rx.start()
+        self._urgent.start()
+        self._normal.start()
+        self._subs.append(s.declare_subscriber(self.keys.cmd(), self._on_cmd))
+        self._subs.append(s.declare_subscriber(self.keys.heartbeat(), self._on_heartbeat))
+        self._subs.append(
+            s.liveliness().declare_subscriber(self.keys.alive_any(), self._on_alive, history=True)
+        )
+        self._token = declare_alive(s, self.keys, "edge")
+        self._keeper = threading.Thread(target=self._keep_link, name="edge-link", daemon=True)
+        self._keeper.start()
+        log.info(
+            "edge up: Tello %s:%d, state :%d, video :%s, keys %s/**",
+            self.config.tello.ip,
+            self.config.tello.cmd_port,
+            self.config.tello.state_port,
+            self.config.tello.video_port if self.config.video else "off",
+            self.keys.base,
+        )
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._flying:
+            # Leaving while flying: land rather than let the drone drift until its 15 s auto-land.
+            self._event("failsafe", "edge shutting down while flying -> land")
+            try:
+                self.client.command("land", 5.0, urgent=True)
+            except (TelloError, TelloTimeoutError, SupersededError, OSError) as e:
+                log.warning("land on shutdown: %s", e)
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        self._urgent.stop()
+        self._normal.stop()
+        if self.video_rx is not None:
+            self.video_rx.stop()
+        self.state_rx.stop()
+        self.client.close()
+
+    def run(self, stop: threading.Event, period_s: float = 0.05) -> None:
+        """The periodic rules until ``stop`` is set."""
+        while not stop.wait(period_s):
+            self.tick()
+
+    @property
+    def flying(self) -> bool:
+        return self._flying
+
+    # ------------------------------------------------------------ events
+
+    def _event(self, kind: EventKind, reason: str) -> None:
+        ev = self._seq_event.stamp(Event(kind=kind, reason=reason, origin="edge"))
+        lvl = logging.WARNING if kind in ("failsafe", "error", "collision") else logging.INFO
+        log.log(lvl, "event %s: %s", kind, reason)
+        try:
+            self._pub_event.put(encode(ev))
+        except zenoh.ZError as e:  # the session may be closing
+            log.debug("event not published: %s", e)
+
+    def _reject(self, kind: str, reason: str) -> None:
+        self.drops.drop(kind, reason)
+        now = time.monotonic()
+        with self._lock:
+            self._reject_times = [t for t in self._reject_times if now - t < 1.0]
+            if len(self._reject_times) >= self.config.max_reject_events_hz:
+                return
+            self._reject_times.append(now)
+        self._event("rejected", reason)
+
+    def _replaced(self, old: AnyCommand) -> None:
+        self._reject("superseded", f"{old.KIND} dropped: a newer command arrived before it was sent")
+
+    # ------------------------------------------------------------ Zenoh inputs
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            role = self.keys.role_of(key)
+        except ValueError:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        now = time.monotonic()
+        if role in ("pilot", "operator") and alive:
+            # A (re)started process counts seq from 1 again.
+            with self._lock:
+                self.freshness.forget(role)
+        if role == "pilot":
+            with self._lock:
+                self.rules.pilot.set_alive(alive, now)
+            log.info("pilot liveliness %s", "up" if alive else "gone")
+
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        try:
+            decode(sample.payload.to_bytes(), Heartbeat)
+        except MessageError as e:
+            self.drops.drop(f"heartbeat_{e.kind}", e.reason)
+            return
+        with self._lock:
+            self.rules.pilot.heartbeat(time.monotonic())
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        arrival = time.time_ns()
+        try:
+            cmd = decode_command(sample.payload.to_bytes())
+        except MessageError as e:
+            self._reject(e.kind, f"invalid command: {e.reason}")
+            return
+        except Exception as e:  # never let a payload kill the callback thread
+            self._reject("invalid", f"undecodable command: {e}")
+            return
+        self.handle(cmd, arrival, sample_sent_ns(sample))
+
+    def handle(self, cmd: AnyCommand, arrival_ns: int, sent_ns: int | None = None) -> None:
+        """Validate, arbitrate and dispatch one decoded command."""
+        with self._lock:
+            why = self.freshness.check(cmd, arrival_ns, sent_ns)
+        if why is not None:
+            self._reject("stale", f"{cmd.KIND} from {cmd.source} dropped: {why}")
+            return
+        if isinstance(cmd, EmergencyCmd):
+            # Any source, ahead of everything: motors off now.
+            self.client.emergency()
+            self._set_flying(False)
+            self._event("info", f"emergency from {cmd.source}: motors stopped")
+            return
+        if not self._arbitrate(cmd):
+            return
+        if isinstance(cmd, ReleaseCmd):
+            return
+        if not self._sdk_ready.is_set() and not isinstance(cmd, LandCmd):
+            self._reject("link_down", f"{cmd.KIND} refused: the drone link is down")
+            return
+        if self.rules.above_ceiling and _climb_cm(cmd) > 0:
+            self._reject("envelope", f"{cmd.KIND} refused: above the height envelope, climbing not allowed")
+            return
+        ceiling = self.config.failsafe.max_height_cm
+        if ceiling > 0 and isinstance(cmd, MoveCmd | GoCmd) and _climb_cm(cmd) > 0:
+            h = self._height_cm()
+            if h is not None and h + _climb_cm(cmd) > ceiling:
+                to = h + _climb_cm(cmd)
+                why = f"{cmd.KIND} refused: would climb to {to:.0f} cm, envelope {ceiling:.0f} cm"
+                self._reject("envelope", why)
+                return
+        if isinstance(cmd, RcCmd):
+            self._send_rc(cmd)
+        elif isinstance(cmd, LandCmd | StopCmd):
+            self._urgent.submit(cmd)
+        elif isinstance(cmd, TakeoffCmd):
+            reasons = self.preflight()
+            if reasons:
+                self._event("preflight", "takeoff refused: " + "; ".join(reasons))
+                return
+            self._normal.submit(cmd)
+        else:
+            if not self._flying:
+                self._reject("not_flying", f"{cmd.KIND} refused: not flying")
+                return
+            self._normal.submit(cmd)
+
+    def _arbitrate(self, cmd: Command) -> bool:
+        """Operator commands pre-empt and latch out the pilot until the operator's ``release``."""
+        with self._lock:
+            if cmd.source == "operator":
+                if isinstance(cmd, ReleaseCmd):
+                    was = self._operator_latched
+                    self._operator_latched = False
+                    # The pilot takes over from now: its silence before this does not count.
+                    if self.rules.pilot.alive:
+                        self.rules.pilot.heartbeat(time.monotonic())
+                    if was:
+                        self._event("info", "operator released control to the pilot")
+                    return True
+                if not self._operator_latched:
+                    self._operator_latched = True
+                    why = f"operator took control ({cmd.KIND}); pilot latched out until release"
+                    self._event("info", why)
+                return True
+            if isinstance(cmd, ReleaseCmd):
+                self._reject("release", "release is an operator command; ignored from the pilot")
+                return False
+            if self._operator_latched:
+                self._reject("latched", f"pilot {cmd.KIND} refused: the operator has control")
+                return False
+            return True
+
+    @property
+    def operator_latched(self) -> bool:
+        return self._operator_latched
+
+    # ------------------------------------------------------------ commands to the drone
+
+    def _send_rc(self, cmd: RcCmd) -> None:
+        (lr, fb, ud, yaw), scaled = bound_rc(cmd.lr, cmd.fb, cmd.ud, cmd.yaw, self.config.failsafe.rc_max)
+        if scaled:
+            self.drops.drop("rc_scaled", f"rc scaled to at most {self.config.failsafe.rc_max}")
+        try:
+            self.client.rc(lr, fb, ud, yaw)
+        except OSError as e:
+            self._reject("send", f"rc not sent: {e}")
+            return
+        with self._lock:
+            self._rc_nonzero = any((lr, fb, ud, yaw))
+            self._rc_deadline = time.monotonic() + (cmd.ttl_ms or 500) / 1000.0
+            self._rc_sticks = (lr, fb, ud, yaw)
+
+    def hover(self, reason: str) -> None:
+        """Stop commanded motion now: ``rc 0 0 0 0`` (no reply to wait for)."""
+        with self._lock:
+            self._rc_nonzero = False
+            self._rc_deadline = None
+            self._rc_sticks = (0, 0, 0, 0)
+        try:
+            self.client.rc(0, 0, 0, 0)
+        except OSError as e:
+            log.warning("hover not sent: %s", e)
+        self._event("hover", reason)
+
+    def land(self, reason: str) -> None:
+        self._urgent.submit(LandCmd(source="operator"))
+        log.warning("landing: %s", reason)
+
+    def _set_flying(self, flying: bool) -> None:
+        now = time.monotonic()
+        with self._lock:
+            was = self._flying
+            self._flying = flying
+            if flying and not was:
+                self.rules.takeoff(now)
+                self._ground_since = None
+            elif not flying and was:
+                self.rules.landed()
+                self._rc_deadline = None
+                self._rc_nonzero = False
+
+    def _do_command(self, cmd: AnyCommand) -> None:
+        text: str
+        timeout: float
+        urgent = False
+        if isinstance(cmd, TakeoffCmd):
+            text, timeout = "takeoff", self.config.takeoff_timeout_s
+        elif isinstance(cmd, LandCmd):
+            text, timeout, urgent = "land", self.config.takeoff_timeout_s, True
+        elif isinstance(cmd, StopCmd):
+            text, timeout, urgent = "stop", 3.0, True
+            with self._lock:
+                self._rc_nonzero = False
+                self._rc_deadline = None
+        elif isinstance(cmd, MoveCmd | GoCmd):
+            text, timeout = cmd.sdk(), move_timeout_s(cmd)
+        else:
+            return
+        t0 = time.monotonic()
+        try:
+            self.client.command(text, timeout, urgent=urgent)
+        except TelloError as e:
+            self._event("error", f"{text!r} refused by the drone: {e.reply}")
+            return
+        except TelloTimeoutError:
+            self._event("error", f"no reply to {text!r} in {timeout:.0f} s (not re-sent)")
+            if isinstance(cmd, TakeoffCmd):
+                h = self._height_cm()
+                if h is not None and h > 20:
+                    self._set_flying(True)
+            return
+        except SupersededError:
+            self._event("info", f"{text!r} interrupted by an urgent command")
+            return
+        except OSError as e:
+            self._event("error", f"{text!r} not sent: {e}")
+            return
+        dt = time.monotonic() - t0
+        if isinstance(cmd, TakeoffCmd):
+            self._set_flying(True)
+            self._event("takeoff", f"took off ({dt:.1f} s)")
+        elif isinstance(cmd, LandCmd):
+            self._set_flying(False)
+            self._event(
+                "landed",
+                f"landed; estimated distance {self.distance.integrated_m:.1f} m (integrated velocity), "
+                f"{self.distance.acknowledged_m:.1f} m (acknowledged moves): estimates",
+            )
+        elif isinstance(cmd, MoveCmd) and cmd.op in ("forward", "back", "left", "right"):
+            self.distance.on_move(float(cmd.cm or 0))
+        elif isinstance(cmd, GoCmd):
+            self.distance.on_move((cmd.x**2 + cmd.y**2) ** 0.5)
+
+    def preflight(self) -> list[str]:
+        fields = self.state_rx.newest()
+        bat = temp = None
+        if fields is not None:
+            try:
+                bat = float(fields.get("bat", "nan"))
+                temp = float(fields["temph"]) if "temph" in fields else None
+            except ValueError:
+                bat = None
+        video_age = self.video_rx.frame_age_s() if self.video_rx is not None else float("inf")
+        cfg = self.rules.config
+        if not self.config.video:
+            cfg.require_video = False
+        return self.rules.preflight(bat, temp, self.state_rx.age_s(), video_age)
+
+    def _height_cm(self) -> float | None:
+        fields = self.state_rx.newest()
+        if fields is None:
+            return None
+        try:
+            return float(fields["h"])
+        except (KeyError, ValueError):
+            return None
+
+    # ------------------------------------------------------------ drone inputs
+
+    def _on_state(self, fields: dict[str, str], now: float) -> None:
+        try:
+            st = state_from_fields(fields, self._flying)
+        except StateParseError as e:
+            self.drops.drop("state", str(e))
+            return
+        self.distance.on_velocity(now, st.vel_cm_s[0], st.vel_cm_s[1], self._flying)
+        extra = st.extra or {}
+        extra["est_distance_m"] = round(self.distance.integrated_m, 3)
+        extra["est_moves_m"] = round(self.distance.acknowledged_m, 3)
+        if self._flying:
+            extra["flight_s"] = round(now - self.rules.takeoff_at, 2)
+        st.extra = extra
+        self._seq_state.stamp(st)
+        try:
+            self._pub_state.put(encode(st))
+        except zenoh.ZError as e:
+            log.debug("state not published: %s", e)
+        accel = None
+        if all(k in extra for k in ("agx", "agy", "agz")):
+            accel = (extra["agx"], extra["agy"], extra["agz"])
+        with self._lock:
+            verdict = self.rules.on_state(now, st.battery_pct, st.height_cm, st.pitch_deg, st.roll_deg, accel)
+            self._track_ground(now, st.height_cm, st.tof_cm)
+        self._apply(verdict)
+
+    def _track_ground(self, now: float, h: float, tof: float) -> None:
+        """A drone on the floor for 2 s while we think it flies has landed by itself (auto-land,
+        a landing we never got the ``ok`` of, a restarted drone)."""
+        if not self._flying or now - self.rules.takeoff_at < 3.0:
+            # Just after takeoff the height may still read 0: that is not a landing.
+            self._ground_since = None
+            return
+        on_ground = h <= 0 and tof <= 20
+        if not on_ground:
+            self._ground_since = None
+            return
+        if self._ground_since is None:
+            self._ground_since = now
+        elif now - self._ground_since > 2.0:
+            self._ground_since = None
+            self._set_flying(False)
+            self._event("landed", "the drone is on the ground (landed by itself or restarted)")
+
+    def _apply(self, verdict: Verdict) -> None:
+        for kind, reason in verdict.events:
+            self._event(kind, reason)  # type: ignore[arg-type]
+        if verdict.action is Action.HOVER:
+            self.hover("failsafe hover: " + "; ".join(r for _, r in verdict.events))
+        elif verdict.action is Action.LAND:
+            with self._lock:
+                self._rc_nonzero = False
+                self._rc_deadline = None
+            with contextlib.suppress(OSError):
+                self.client.rc(0, 0, 0, 0)
+            self.land("; ".join(r for _, r in verdict.events))
+
+    # ------------------------------------------------------------ periodic
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            deadline, nonzero = self._rc_deadline, self._rc_nonzero
+            if deadline is not None and now >= deadline:
+                self._rc_deadline = None
+        if deadline is not None and now >= deadline and nonzero:
+            self._event("failsafe", "rc ttl expired -> hover")
+            self.hover("rc ttl expired: rc 0 0 0 0")
+        with self._lock:
+            verdict = self.rules.tick(now, not self._operator_latched, self.state_rx.age_s())
+        self._apply(verdict)
+        if verdict.events and any("link silent" in r for _, r in verdict.events):
+            self._sdk_ready.clear()
+        # Keep-alive: the Tello lands by itself 15 s after the last command.
+        ka = self.config.failsafe.keepalive_s
+        if (
+            self._flying
+            and ka > 0
+            and self._sdk_ready.is_set()
+            and not self.client.busy
+            and now - self.client.last_sent_monotonic > ka
+        ):
+            with self._lock:
+                sticks = self._rc_sticks if self._rc_deadline else (0, 0, 0, 0)
+            try:
+                self.client.rc(*sticks)
+            except OSError as e:
+                log.debug("keep-alive not sent: %s", e)
+
+    def _keep_link(self) -> None:
+        """Enter SDK mode and start video; again whenever the link went silent and came back."""
+        announced = False
+        while not self._stop.is_set():
+            if self._sdk_ready.is_set():
+                self._stop.wait(0.2)
+                continue
+            try:
+                self.client.command("command", 1.0)
+                if self.config.video:
+                    self.client.command("streamon", 2.0)
+            except (TelloError, TelloTimeoutError, SupersededError, OSError) as e:
+                if not announced:
+                    where = f"{self.config.tello.ip}:{self.config.tello.cmd_port}"
+                    self._event("error", f"drone not answering at {where} ({e}); retrying")
+                    announced = True
+                self._stop.wait(1.0)
+                continue
+            self._sdk_ready.set()
+            announced = False
+            self._event("info", "drone link up: SDK mode" + (", video on" if self.config.video else ""))
+
+    # ------------------------------------------------------------ video out
+
+    def _publish_frame(self, rgb: np.ndarray, au: AccessUnit) -> None:
+        jpeg = encode_jpeg(rgb, self.config.jpeg_quality)
+        h, w = rgb.shape[:2]
+        header = CameraHeader(width=w, height=h, seq=au.index, stamp_ns=au.last_rx_wall_ns)
+        self._pub_camera.put(jpeg, encoding=zenoh.Encoding.IMAGE_JPEG, attachment=encode(header))
+        self.frames_published += 1

@@ -1,0 +1,102 @@
+"""The student's model card, written by depth-train / depth-distill from what they measured."""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+from typing import Any
+
+
+def machine() -> str:
+    import os
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
+
+
+def write_card(path: Path, r: dict[str, Any]) -> None:
+    """Markdown model card from a training report (see ``gcs.commands.depth_train``)."""
+    rows = "\n".join(
+        f"| {name} | {s['student']['abs_rel']:.3f} | {s['student']['delta1']:.3f} | "
+        f"{s['prior']['abs_rel']:.3f} | {s['prior']['delta1']:.3f} | {s['student']['frames']} |"
+        for name, s in r["eval"].items()
+    )
+    em = r.get("error_model", {})
+    fit = em.get("fit", {})
+    est = em.get("estimator", {})
+    lat, data, tr, wall = r["latency_ms"], r["data"], r["train"], r["wall_s"]
+    rw, rh = data["render_wh"]
+    nan = float("nan")
+    noise, corr = fit.get("noise_std", nan), fit.get("noise_corr_px", nan)
+    shift_mean, lg_mean = fit.get("shift_mean", nan), fit.get("log_gamma_mean", nan)
+    text = f"""# Student depth network (`models/student/student.safetensors`)
+
+**It knows only the simulator.** It was trained on pybullet/TinyRenderer frames of the `meta`
+arenas and has never seen a real image: real flight wants Depth Anything (`--depth depth-anything`)
+or a student distilled from it on your own frames (`python -m gcs depth-distill`). Use this file
+for simulator work, CI and as a CPU-fast starting point for distillation.
+
+## What it is
+- A small CNN (encoder of 5 stride-2 stages, U-Net decoder), {r["params"]:,} parameters,
+  {r["file_kb"]:.0f} KB. Input: the camera frame squashed to {r["input_hw"][1]}x{r["input_hw"][0]}
+  (area resize, ImageNet mean/std); output: relative inverse depth (near = large, positive,
+  arbitrary scale and shift) at {r["input_hw"][1] // 2}x{r["input_hw"][0] // 2}.
+- For the view contract: `kind = "inverse"`, `span_min = {r["span_min"]:.4g}` (the metric
+  minimum span of 0.05 1/m carried into the output's units by the median alignment scale).
+- Latency (this machine, 2 threads, 320x240 frame, preprocessing included): p50 {lat["p50"]:.2f} ms,
+  p99 {lat["p99"]:.2f} ms (`python bench/depth.py` for the full table).
+
+## Data
+- Training: {r["data"]["train_frames"]} frames from the simulator's `meta` arenas (procedural rooms,
+  doors, clutter; a new layout every {r["data"]["layout_every"]} episodes; random tints, materials and
+  lights), reached through `gymnasium.make("sim:MavNav-v0", arena="meta", ...)` and
+  `env.unwrapped.render_rgbd({rw}, {rh})`: random start poses, then
+  random grid actions (so near walls and collisions are represented). Each frame passes the
+  camera pipeline's JPEG round trip (quality 85) and is squashed to the network input.
+- Targets: metric z-depth -> inverse depth (1/m), area-averaged to the output resolution;
+  depth beyond 30 m is masked out.
+- Augmentation: horizontal flips; gain, contrast, colour, gamma, grey, noise, blur.
+- Held-out evaluation: {r["data"]["eval_frames"]} frames from each of the `hallway`, `testbed` and `warehouse`
+  arenas (never trained on) and from unseen `meta` layouts, in their default appearance.
+
+## Training
+- Command: `{r["command"]}`
+- Loss: scale-and-shift-invariant L1 in inverse depth (MiDaS normalisation: median and mean
+  absolute deviation per frame) + {r["train"]["grad_weight"]} x multi-scale gradient matching.
+- AdamW, one-cycle cosine, peak lr {tr["lr"]}, batch {tr["batch"]},
+  {r["train_steps"]} steps, seed {tr["seed"]}.
+- Wall time: {wall["total"] / 60:.1f} min in all (data {wall["data"] / 60:.1f} min,
+  training {wall["train"] / 60:.1f} min, evaluation {wall["eval"] / 60:.1f} min) on {r["machine"]},
+  {r["threads"]} torch threads, shared with other work at the time.
+
+## Accuracy (held-out arenas, standard protocol)
+Per frame: least-squares scale and shift of the prediction to the true inverse depth, back to
+depth (clamped to 0.1-30 m), then AbsRel (lower is better) and delta<1.25 (higher is better),
+averaged over frames. Baseline "prior": one constant map, the mean of the normalised training
+targets (it knows the floor is near at the bottom and the middle is far), aligned the same way.
+
+| arena | student AbsRel | student delta1 | prior AbsRel | prior delta1 | frames |
+|---|---|---|---|---|---|
+{rows}
+
+## Estimator-error model for the simulator (`models/student/error_model.json`)
+Fitted from this student's errors on the held-out frames ({fit.get("frames", 0)} frames, at the env's render
+size): `{est}`. Also measured, not yet modelled by the env: per-pixel residual
+noise_std {noise:.3f} (of the frame's median inverse depth), correlation length {corr:.1f} px;
+mean shift {shift_mean:+.3f}, mean log gamma {lg_mean:+.3f}.
+
+## Limits
+- Simulator only (see the top). Textures, lights and geometry are TinyRenderer's and the
+  arenas' boxes: no reflections, no real sensor noise, no motion blur, no people.
+- Relative depth only: the scale and shift of each frame are unknown (the view contract
+  normalises them away).
+"""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)

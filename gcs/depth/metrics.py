@@ -1,0 +1,80 @@
+"""The standard relative-depth protocol: scale-and-shift alignment in inverse depth, then AbsRel, delta.
+
+For a prediction ``p`` (relative inverse depth) and metric truth ``d`` (m): solve
+``min_{s,t} sum (s p + t - 1/d)^2`` over valid pixels, turn the aligned inverse depth back into
+depth (clamped to the truth's range, as MiDaS and Depth Anything evaluations do), then
+``AbsRel = mean |d_hat - d| / d`` and ``delta1 = mean(max(d_hat/d, d/d_hat) < 1.25)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+#: Truth depth outside this band (m) is not scored (the simulator's near/far planes).
+MIN_DEPTH_M = 0.1
+MAX_DEPTH_M = 30.0
+
+
+def align_scale_shift(
+    pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None
+) -> tuple[float, float]:
+    """Least-squares (s, t) with ``s * pred + t ~ target`` over ``mask``."""
+    p = pred[mask] if mask is not None else pred.ravel()
+    q = target[mask] if mask is not None else target.ravel()
+    p = p.astype(np.float64)
+    q = q.astype(np.float64)
+    a = np.stack([p, np.ones_like(p)], axis=1)
+    (s, t), *_ = np.linalg.lstsq(a, q, rcond=None)
+    return float(s), float(t)
+
+
+@dataclass
+class FrameScore:
+    abs_rel: float
+    delta1: float
+    scale: float
+    shift: float
+
+
+def score_frame(pred_inv: np.ndarray, depth_m: np.ndarray) -> FrameScore:
+    """Score one prediction (any resolution; resized to the truth's) against metric truth."""
+    h, w = depth_m.shape
+    if pred_inv.shape != (h, w):
+        pred_inv = cv2.resize(pred_inv.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    valid = np.isfinite(depth_m) & (depth_m > MIN_DEPTH_M) & (depth_m < MAX_DEPTH_M)
+    if valid.sum() < 16:
+        return FrameScore(float("nan"), float("nan"), float("nan"), float("nan"))
+    inv_t = np.zeros_like(depth_m, dtype=np.float64)
+    inv_t[valid] = 1.0 / depth_m[valid]
+    s, t = align_scale_shift(pred_inv, inv_t, valid)
+    inv_hat = s * pred_inv[valid].astype(np.float64) + t
+    inv_hat = np.clip(inv_hat, 1.0 / MAX_DEPTH_M, 1.0 / MIN_DEPTH_M)
+    d_hat = 1.0 / inv_hat
+    d = depth_m[valid].astype(np.float64)
+    abs_rel = float(np.mean(np.abs(d_hat - d) / d))
+    delta1 = float(np.mean(np.maximum(d_hat / d, d / d_hat) < 1.25))
+    return FrameScore(abs_rel, delta1, s, t)
+
+
+@dataclass
+class Score:
+    abs_rel: float
+    delta1: float
+    frames: int
+
+    def row(self) -> str:
+        return f"{self.abs_rel:.3f} | {self.delta1:.3f} | {self.frames}"
+
+
+def score_many(preds: list[np.ndarray], depths: list[np.ndarray]) -> Score:
+    """Mean of per-frame scores (frames with too few valid pixels are skipped)."""
+    scores = [score_frame(p, d) for p, d in zip(preds, depths, strict=True)]
+    good = [s for s in scores if np.isfinite(s.abs_rel)]
+    if not good:
+        return Score(float("nan"), float("nan"), 0)
+    return Score(
+        float(np.mean([s.abs_rel for s in good])), float(np.mean([s.delta1 for s in good])), len(good)
+    )

@@ -1,0 +1,577 @@
+"""The fly loop: newest frame -> decision -> commands, with the hover rules and the exit routine.
+
+Safe by construction: the pilot commands motion only while every hold condition is clear, and
+the moment one appears it sends a ``stop`` (and, in ``rc`` mode, a zero ``rc``) and announces it
+in an ``event`` (kind ``hover``) with the reason; it resumes when all clear (event kind ``info``).
+Hold conditions, all judged on this machine's monotonic clock:
+
+- ``no_frame``: no camera sample arrived for ``frame_timeout_s`` (0.5 s);
+- ``bad_frames``: samples arrive but none was usable (corrupt, wrong size, no depth) for 0.5 s;
+- ``collision``: the vehicle reports ``collided`` (state) or a ``collision`` event, until it has
+  reported no collision for ``collision_clear_s``;
+- ``vehicle_gone``: neither the ``sim`` nor the ``edge`` liveliness token is alive;
+- ``operator``: an operator command was seen on ``cmd``; until the operator's ``release``. The
+  pilot sends nothing then (the operator is flying; the vehicle ignores the pilot anyway).
+
+``step`` mode: ``cw``/``ccw`` then ``go``, each waiting for completion (see
+:mod:`gcs.pilot.vehicle`); the next decision uses a frame that arrived after the last move
+finished. ``rc`` mode: every ``rc_period_s`` one ``rc`` with ``ttl_ms = 1.5 x period`` decided on
+the next frame to arrive, so a stalled pilot hovers the vehicle by the dead-man rule.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import zenoh
+
+from gcs.pilot.pipeline import Actor, Decided, Depth, FrameSlot, Pipeline, encode_view_png
+from gcs.pilot.summary import PLOT_NAME, percentiles, plot_path, write_summary
+from gcs.pilot.vehicle import MoveTracker, VehicleWatch
+from shared.grid import ActionGrid, RcCalibration
+from shared.keys import Keyspace
+from shared.messages import (
+    Command,
+    Decision,
+    DropCounter,
+    Event,
+    EventKind,
+    GoCmd,
+    Heartbeat,
+    LandCmd,
+    RcCmd,
+    Sequencer,
+    StopCmd,
+    TakeoffCmd,
+    encode,
+)
+from shared.transport import declare_alive
+
+log = logging.getLogger(__name__)
+
+Motion = Literal["step", "rc"]
+#: A command older than this on arrival is dropped by the vehicle (no flying a stale burst).
+MOVE_TTL_MS = 1000
+
+
+@dataclass
+class PilotConfig:
+    """How the pilot flies. Times in seconds."""
+
+    mode: Motion = "step"
+    #: Take off first (if the vehicle is not flying); otherwise wait for someone else to.
+    takeoff: bool = False
+    #: Flight time after take-off; None = until Ctrl-C / SIGTERM.
+    duration_s: float | None = None
+    #: Where the summary JSON and the path plot go; None = nowhere.
+    out_dir: Path | None = None
+    #: rc mode: one decision held for this long (>= 0.4 s with the default grid and calibration).
+    rc_period_s: float = 0.5
+    rc_calibration: RcCalibration = field(default_factory=RcCalibration)
+    frame_timeout_s: float = 0.5
+    heartbeat_hz: float = 10.0
+    #: The heartbeat is withheld when the loop has not ticked for this long (a hung pilot).
+    loop_stall_s: float = 2.0
+    vehicle_wait_s: float = 30.0
+    takeoff_timeout_s: float = 20.0
+    move_timeout_s: float = 10.0
+    land_timeout_s: float = 15.0
+    collision_clear_s: float = 1.0
+    #: End the flight at the first collision (evaluation-style) instead of holding and resuming.
+    end_on_collision: bool = False
+    status_period_s: float = 1.0
+    #: Repeat a stop this often while holding in the air (the Tello lands after 15 s of silence).
+    keepalive_s: float = 5.0
+
+
+@dataclass
+class Hold:
+    reason: str
+    text: str
+    since: float
+    cleared: float | None = None
+
+
+class Pilot:
+    """One flight. ``run()`` returns a process exit code (0 = flew and landed as asked)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keyspace,
+        depth: Depth,
+        actor: Actor,
+        config: PilotConfig | None = None,
+        grid: ActionGrid | None = None,
+        stop: threading.Event | None = None,
+    ) -> None:
+        self.cfg = config or PilotConfig()
+        self.session = session
+        self.keys = keys
+        self.depth = depth
+        self.actor = actor
+        self.grid = grid or ActionGrid()
+        self.stop = stop or threading.Event()
+        self.exit_reason = ""
+        self.seq = Sequencer()
+        self.frame_drops = DropCounter("pilot frames", log)
+        self.pipeline = Pipeline(depth, actor, self.frame_drops)
+        self._pub_cmd = session.declare_publisher(keys.cmd())
+        self._pub_event = session.declare_publisher(keys.event())
+        self._pub_depth = session.declare_publisher(keys.depth())
+        self._pub_decision = session.declare_publisher(keys.decision())
+        self._pub_hb = session.declare_publisher(keys.heartbeat())
+        self.slot = FrameSlot(session, keys.camera())
+        self.watch = VehicleWatch(session, keys)
+        #: Declared once no other pilot is seen (our own token would show in our own Presence).
+        self._token: zenoh.LivelinessToken | None = None
+        self._tick = time.monotonic()
+        self._hb_thread: threading.Thread | None = None
+        self._hb_stop = threading.Event()
+        self.heartbeats = 0
+        self._holds: dict[str, Hold] = {}
+        self.hold_log: list[Hold] = []
+        self._last_keepalive = 0.0
+        self._last_good = time.monotonic()
+        self._after_index = 0
+        self._waiting_to_fly = False
+        self.decisions = 0
+        self.commands = 0
+        self.latency: dict[str, deque[float]] = {}
+        self.estimate_m = 0.0
+        self.took_off = False
+        self.landed = False
+        self.t_start = time.monotonic()
+        self.t_fly: float | None = None
+        self._status_at = 0.0
+        self._status_marks = (time.monotonic(), 0, 0)
+        self.started_utc = datetime.now(UTC).isoformat(timespec="seconds")
+
+    # ------------------------------------------------------------------ publishing
+
+    def _send(self, cmd: Command) -> None:
+        cmd.source = "pilot"
+        self._pub_cmd.put(encode(self.seq.stamp(cmd)))
+        self.commands += 1
+
+    def _event(self, kind: EventKind, reason: str) -> None:
+        self._pub_event.put(encode(self.seq.stamp(Event(kind=kind, reason=reason, origin="pilot"))))
+        log.info("event %s: %s", kind, reason)
+
+    def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.cfg.heartbeat_hz
+        withheld = False
+        while not self._hb_stop.wait(period):
+            if time.monotonic() - self._tick > self.cfg.loop_stall_s:
+                if not withheld:
+                    log.error(
+                        "pilot loop stalled for %.1f s: withholding the heartbeat", self.cfg.loop_stall_s
+                    )
+                withheld = True
+                continue
+            withheld = False
+            self._pub_hb.put(encode(self.seq.stamp(Heartbeat())))
+            self.heartbeats += 1
+
+    def _tock(self) -> None:
+        self._tick = time.monotonic()
+        if self._tick - self._status_at >= self.cfg.status_period_s:
+            self._status()
+
+    # ------------------------------------------------------------------ holds
+
+    def _current_holds(self, now: float) -> dict[str, str]:
+        cfg = self.cfg
+        out: dict[str, str] = {}
+        latest = self.slot.latest()
+        age = math.inf if latest is None else now - latest.arrival_ns / 1e9
+        if age > cfg.frame_timeout_s:
+            out["no_frame"] = (
+                "no camera frame yet"
+                if latest is None
+                else f"no camera frame for {age:.2f} s (limit {cfg.frame_timeout_s} s)"
+            )
+        elif now - self._last_good > cfg.frame_timeout_s:
+            out["bad_frames"] = (
+                f"no usable camera frame for {now - self._last_good:.2f} s "
+                f"({self.frame_drops.total} dropped so far: {dict(self.frame_drops.counts)})"
+            )
+        if self.watch.in_collision(now, cfg.collision_clear_s):
+            out["collision"] = "the vehicle reports a collision"
+        if not self.watch.vehicle_alive():
+            out["vehicle_gone"] = "vehicle liveliness (sim or edge) is gone"
+        if self.watch.operator_latched:
+            out["operator"] = f"{self.watch.operator_reason}: the operator has control until release"
+        return out
+
+    def _update_holds(self) -> bool:
+        """Refresh hold conditions, announce changes, stop the vehicle on a new one; True = holding."""
+        now = time.monotonic()
+        current = self._current_holds(now)
+        new = [r for r in current if r not in self._holds]
+        for r in new:
+            h = Hold(r, current[r], now - self.t_start)
+            self._holds[r] = h
+            self.hold_log.append(h)
+            self._event("hover", f"{r}: {current[r]}")
+        cleared = [r for r in self._holds if r not in current]
+        for r in cleared:
+            self._holds.pop(r).cleared = now - self.t_start
+        if cleared and not current:
+            self._event("info", f"resuming: {', '.join(cleared)} cleared")
+            self._last_good = now  # frames were not decoded while holding: don't count that as bad
+        motion_holds = [r for r in current if r != "operator"]
+        if motion_holds and self.watch.flying():
+            fresh = any(r != "operator" for r in new)
+            if fresh or now - self._last_keepalive > self.cfg.keepalive_s:
+                self._hover()
+        if "collision" in new and self.cfg.end_on_collision:
+            self._finish("collision")
+        return bool(current)
+
+    def _hover(self) -> None:
+        self._last_keepalive = time.monotonic()
+        if self.cfg.mode == "rc":
+            self._send(RcCmd(ttl_ms=500))
+        self._send(StopCmd(ttl_ms=MOVE_TTL_MS))
+
+    def _finish(self, reason: str) -> None:
+        if not self.exit_reason:
+            self.exit_reason = reason
+        self.stop.set()
+
+    def _time_up(self) -> bool:
+        t_fly, limit = self.t_fly, self.cfg.duration_s
+        if limit is not None and t_fly is not None and time.monotonic() - t_fly >= limit:
+            self._finish("duration")
+        return self.stop.is_set()
+
+    # ------------------------------------------------------------------ phases
+
+    def _wait_vehicle(self) -> bool:
+        log.info("waiting up to %.0f s for the vehicle (%s)", self.cfg.vehicle_wait_s, self.keys.base)
+        deadline = time.monotonic() + self.cfg.vehicle_wait_s
+        while not self.stop.is_set():
+            self._tock()
+            if self.watch.vehicle_alive() and self.watch.latest() is not None:
+                break
+            if time.monotonic() > deadline:
+                log.error(
+                    "no vehicle after %.0f s: no sim/edge liveliness or no state on %s "
+                    "(check the Zenoh endpoints)",
+                    self.cfg.vehicle_wait_s,
+                    self.keys.state(),
+                )
+                self._finish("no_vehicle")
+                return False
+            time.sleep(0.02)
+        if self.watch.other_pilot():
+            log.error("another pilot is alive on %s: refusing to fly the same vehicle", self.keys.base)
+            self._finish("other_pilot")
+            return False
+        self._token = declare_alive(self.session, self.keys, "pilot")
+        return not self.stop.is_set()
+
+    def _wait_settled(self, timeout_s: float, pred_flying: bool) -> bool:
+        """Wait for ``flying == pred_flying`` and then two still states."""
+        t0 = time.monotonic()
+        tracker: MoveTracker | None = None
+        while time.monotonic() - t0 < timeout_s:
+            self._tock()
+            if self.stop.is_set() and pred_flying:
+                return False
+            rec = self.watch.latest()
+            if rec is not None and rec.state.flying == pred_flying:
+                if not pred_flying:
+                    return True
+                if tracker is None:
+                    tracker = MoveTracker(time.monotonic(), rec.index, no_motion_s=0.0)
+                if tracker.feed(self.watch.states_after(tracker.after_index), time.monotonic()):
+                    return True
+            if not self.watch.vehicle_alive():
+                return False
+            time.sleep(0.02)
+        return False
+
+    def _takeoff(self) -> bool:
+        if self.watch.flying():
+            log.info("the vehicle is already flying: no take-off")
+            return True
+        self._event("info", "take-off")
+        self._send(TakeoffCmd(ttl_ms=3000))
+        if not self._wait_settled(self.cfg.takeoff_timeout_s, True):
+            if not self.stop.is_set():
+                log.error("take-off did not complete within %.0f s", self.cfg.takeoff_timeout_s)
+                self._finish("takeoff_failed")
+            return False
+        self.took_off = True
+        return True
+
+    def _land(self) -> None:
+        if not self.watch.flying() or not self.watch.vehicle_alive():
+            return
+        if self.watch.operator_latched:
+            log.warning("the operator has control: landing is theirs to do")
+            return
+        self._send(StopCmd(ttl_ms=MOVE_TTL_MS))
+        self._send(LandCmd())
+        self.landed = self._wait_settled(self.cfg.land_timeout_s, False)
+        if self.landed:
+            log.info("landed")
+        else:
+            log.error("the vehicle did not report landing within %.0f s", self.cfg.land_timeout_s)
+
+    # ------------------------------------------------------------------ deciding
+
+    def _record(self, d: Decided) -> None:
+        for k, v in d.latency_ms.items():
+            self.latency.setdefault(k, deque(maxlen=100_000)).append(v)
+
+    def _publish_decision(self, d: Decided) -> None:
+        self.decisions += 1
+        self._record(d)
+        msg = Decision(
+            action=d.action,
+            probs=[round(float(p), 5) for p in d.probs],
+            latency_ms={k: round(v, 3) for k, v in d.latency_ms.items()},
+            mode=self.cfg.mode,
+            frame_seq=d.frame_seq,
+            policy=self.actor.name,
+        )
+        self._pub_decision.put(encode(self.seq.stamp(msg)))
+        att = (
+            f'{{"v":1,"width":{d.view_u8.shape[1]},"height":{d.view_u8.shape[0]},"frame_seq":{d.frame_seq}}}'
+        )
+        self._pub_depth.put(encode_view_png(d.view_u8), encoding=zenoh.Encoding.IMAGE_PNG, attachment=att)
+
+    def _next_decision(self, wait_fresh: bool) -> Decided | None:
+        """Decide on the next usable frame newer than the last one used (None: hold or stop)."""
+        if wait_fresh:
+            latest = self.slot.latest()
+            self._after_index = max(self._after_index, latest.index if latest else 0)
+        while not self._time_up():
+            self._tock()
+            if self._update_holds():
+                time.sleep(0.01)
+                continue
+            if not self.watch.flying():
+                # On the ground (not taken off yet, or landed by someone else): nothing to command.
+                if not self._waiting_to_fly:
+                    log.info("the vehicle is not flying: waiting (use --takeoff to take off)")
+                self._waiting_to_fly = True
+                time.sleep(0.02)
+                continue
+            self._waiting_to_fly = False
+            frame = self.slot.take_newer(self._after_index, 0.05)
+            if frame is None:
+                continue
+            self._after_index = frame.index
+            d = self.pipeline.decide(frame)
+            if d is not None:
+                self._last_good = time.monotonic()
+                return d
+        return None
+
+    def _stamp_publish(self, d: Decided) -> None:
+        now = time.monotonic_ns()
+        d.latency_ms["publish"] = (now - d.frame.arrival_ns) / 1e6 - sum(d.latency_ms.values())
+        d.latency_ms["total"] = (now - d.frame.arrival_ns) / 1e6
+
+    # ------------------------------------------------------------------ the two modes
+
+    def _wait_move(self, cmd: Command) -> bool:
+        """Wait for the move's completion; False if interrupted (hold, stop) or timed out."""
+        sent = time.monotonic()
+        tracker = MoveTracker(sent, self.watch.state_index)
+        while time.monotonic() - sent < self.cfg.move_timeout_s:
+            self._tock()
+            if self._time_up():
+                return False
+            if self._update_holds():
+                return False
+            if tracker.feed(self.watch.states_after(tracker.after_index), time.monotonic()):
+                return True
+            why = self.watch.rejected_since(sent)
+            if why is not None:
+                log.warning("vehicle rejected %s: %s", cmd.KIND, why)
+                return False
+            time.sleep(0.01)
+        log.warning("move %s did not complete within %.1f s: stopping", cmd.KIND, self.cfg.move_timeout_s)
+        self._hover()
+        return False
+
+    def _fly_step(self) -> None:
+        while not self._time_up():
+            d = self._next_decision(wait_fresh=True)
+            if d is None:
+                break
+            rec = self.watch.latest()
+            height = rec.state.height_cm if rec is not None else None
+            cmds = self.grid.step_commands(d.action, height)
+            self._send(cmds[0])
+            self._stamp_publish(d)
+            self._publish_decision(d)
+            for i, cmd in enumerate(cmds):
+                if i > 0:
+                    self._send(cmd)
+                if not self._wait_move(cmd):
+                    break
+                if isinstance(cmd, GoCmd):
+                    self.estimate_m += math.hypot(cmd.x, cmd.y) / 100.0
+            # The next decision must see the world after this move: skip frames taken during it.
+            self.slot.skip_all()
+
+    def _fly_rc(self) -> None:
+        period = self.cfg.rc_period_s
+        while not self._time_up():
+            d = self._next_decision(wait_fresh=True)
+            if d is None:
+                break
+            rc = self.grid.rc_command(d.action, period, self.cfg.rc_calibration)
+            self._send(rc)
+            sent = time.monotonic()
+            self._stamp_publish(d)
+            self._publish_decision(d)
+            m = self.grid.decode(d.action)
+            self.estimate_m += m.forward_cm / 100.0
+            # Hold the command for one period, still watching for holds.
+            while time.monotonic() - sent < period and not self._time_up():
+                self._tock()
+                if self._update_holds():
+                    break
+                time.sleep(0.01)
+
+    # ------------------------------------------------------------------ status and summary
+
+    def _status(self) -> None:
+        now = time.monotonic()
+        t0, dec0, fr0 = self._status_marks
+        dt = max(now - t0, 1e-6)
+        fps = (self.slot.received - fr0) / dt
+        dps = (self.decisions - dec0) / dt
+        self._status_marks = (now, self.decisions, self.slot.received)
+        self._status_at = now
+        tot = list(self.latency.get("total", ()))[-50:]
+        p = percentiles(tot)
+        rec = self.watch.latest()
+        st = "no state" if rec is None else ("flying" if rec.state.flying else "on ground")
+        holds = ",".join(self._holds) or "-"
+        lat = "-" if p["p50"] is None else f"{p['p50']:.0f}/{p['p99']:.0f} ms"
+        log.info(
+            "status: t=%.0fs camera %.1f fps, %.2f decisions/s, latency p50/p99 %s, distance %.2f m, "
+            "progress %.2f m, collisions %d, dropped %d, %s, hold %s",
+            now - self.t_start,
+            fps,
+            dps,
+            lat,
+            self.watch.total_m if rec is not None and rec.state.pose_m is not None else self.estimate_m,
+            self.watch.account.max_reach_m,
+            self.watch.collisions,
+            self.frame_drops.total,
+            st,
+            holds,
+        )
+
+    def summary(self) -> dict[str, Any]:
+        acc = self.watch.account
+        has_pose = bool(acc.path)
+        lat = {k: percentiles(v) for k, v in self.latency.items()}
+        return {
+            "v": 1,
+            "vehicle": self.keys.vehicle,
+            "started_utc": self.started_utc,
+            "policy": self.actor.name,
+            "depth": self.depth.name,
+            "mode": self.cfg.mode,
+            "exit_reason": self.exit_reason or "stopped",
+            "duration_s": round(time.monotonic() - self.t_start, 2),
+            "flight_s": None if self.t_fly is None else round(time.monotonic() - self.t_fly, 2),
+            "took_off": self.took_off,
+            "landed": self.landed,
+            "distance_m": round(self.watch.total_m, 3) if has_pose else None,
+            "safe_flight_m": round(acc.safe_flight_m, 3) if has_pose else None,
+            "progress_m": round(acc.max_reach_m, 3) if has_pose else None,
+            "area_m2": round(acc.area_m2, 2) if has_pose else None,
+            "distance_estimate_m": round(self.estimate_m, 3),
+            "distance_estimate_note": "sum of commanded forward steps that completed (no pose needed)",
+            "collisions": self.watch.collisions,
+            "collision_xy": [[round(x, 3), round(y, 3)] for x, y in self.watch.collision_xy],
+            "decisions": self.decisions,
+            "commands": self.commands,
+            "heartbeats": self.heartbeats,
+            "frames": {
+                "received": self.slot.received,
+                "processed": self.pipeline.processed,
+                "dropped_bad": self.frame_drops.total,
+                "dropped_by_kind": dict(self.frame_drops.counts),
+                "skipped_stale": self.slot.overwritten,
+            },
+            "latency_ms": lat,
+            "holds": [
+                {"reason": h.reason, "text": h.text, "at_s": round(h.since, 2), "cleared_s": h.cleared}
+                for h in self.hold_log
+            ],
+            "plot": None,
+        }
+
+    def write_outputs(self) -> dict[str, Any]:
+        s = self.summary()
+        if self.cfg.out_dir is not None:
+            acc = self.watch.account
+            png = plot_path(
+                acc.path,
+                self.watch.collision_xy,
+                self.cfg.out_dir / PLOT_NAME,
+                title=f"{self.keys.vehicle}: {self.actor.name} + {self.depth.name}, {self.cfg.mode} mode",
+            )
+            s["plot"] = None if png is None else str(png)
+            path = write_summary(self.cfg.out_dir, s)
+            log.info("summary: %s%s", path, f", plot: {png}" if png else " (no pose: no plot)")
+        return s
+
+    # ------------------------------------------------------------------ entry point
+
+    def run(self) -> int:
+        self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="pilot-heartbeat", daemon=True)
+        self._hb_thread.start()
+        try:
+            if self._wait_vehicle():
+                if self.cfg.takeoff:
+                    self._takeoff()
+                if not self.stop.is_set():
+                    self.t_fly = time.monotonic()
+                    log.info(
+                        "flying: %s policy, %s depth, %s mode",
+                        self.actor.name,
+                        self.depth.name,
+                        self.cfg.mode,
+                    )
+                    if self.cfg.mode == "step":
+                        self._fly_step()
+                    else:
+                        self._fly_rc()
+        except Exception:
+            log.exception("pilot failed")
+            self.exit_reason = self.exit_reason or "error"
+        finally:
+            self._land()
+            self._status()
+            self._event("info", f"pilot exiting: {self.exit_reason or 'stopped'}")
+            self._hb_stop.set()
+            self._hb_thread.join(2.0)
+        return 0 if self.exit_reason in ("duration", "signal", "stopped", "", "collision") else 1
+
+    def close(self) -> None:
+        self._hb_stop.set()
+        self.slot.close()
+        self.watch.close()
+        if self._token is not None:
+            self._token.undeclare()

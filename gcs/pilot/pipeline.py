@@ -1,0 +1,189 @@
+"""One decision: camera sample -> RGB -> depth -> 128x128 view -> action, with per-stage timing.
+
+:class:`FrameSlot` keeps only the newest camera sample (a ring of one, like
+:class:`shared.transport.Newest`) but is fed by a Zenoh callback so it also knows each sample's
+arrival time on this machine's clock (for the frame-received-to-command latency and for the 0.5 s
+staleness rule) and exactly how many samples were overwritten unread, and a waiter wakes on
+arrival instead of polling.
+
+:class:`Pipeline` turns a :class:`Frame` into a :class:`Decided`; anything wrong with the input
+(corrupt JPEG, wrong size, bad header, a depth backend that cannot answer) is dropped and counted
+in a :class:`shared.messages.DropCounter`, never raised: the flight goes on with the next frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+import zenoh
+
+from shared.camera import decode_jpeg
+from shared.messages import CameraHeader, DropCounter, MessageError, decode
+from shared.view import depth_to_view, view_to_uint8
+
+log = logging.getLogger(__name__)
+
+
+class Actor(Protocol):
+    """What the pilot needs from a policy: the learnt one or the heuristic."""
+
+    name: str
+
+    def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
+        """(action 0..48, the 49 probabilities) for one (128, 128) uint8 view."""
+        ...
+
+
+class Depth(Protocol):
+    """The depth backend interface of :mod:`gcs.depth` (``make_backend``)."""
+
+    name: str
+    kind: Any
+    span_min: float
+
+    def estimate(self, rgb: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass
+class Frame:
+    """One camera sample as it arrived."""
+
+    payload: bytes
+    attachment: bytes | None
+    #: time.monotonic_ns() at arrival on this machine.
+    arrival_ns: int
+    #: Arrival count (1, 2, ...), for "is this a newer frame than the one I used".
+    index: int
+
+
+class FrameSlot:
+    """Newest camera sample only; ``wait_newer`` blocks until one newer than a given index arrives."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._cond = threading.Condition()
+        self._frame: Frame | None = None
+        self._taken_index = 0
+        self.received = 0
+        #: Samples replaced before anyone took them (stale frames dropped, never queued).
+        self.overwritten = 0
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        # Runs on a Zenoh thread: copy out and return, never block.
+        arrival = time.monotonic_ns()
+        att = sample.attachment
+        payload = sample.payload.to_bytes()
+        with self._cond:
+            self.received += 1
+            if self._frame is not None and self._frame.index > self._taken_index:
+                self.overwritten += 1
+            self._frame = Frame(payload, None if att is None else att.to_bytes(), arrival, self.received)
+            self._cond.notify_all()
+
+    def latest(self) -> Frame | None:
+        with self._cond:
+            return self._frame
+
+    def take_newer(self, after_index: int, timeout_s: float) -> Frame | None:
+        """The newest frame with ``index > after_index``, waiting up to ``timeout_s``; None if none."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._frame is None or self._frame.index <= after_index:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            self._taken_index = max(self._taken_index, self._frame.index)
+            return self._frame
+
+    def skip_all(self) -> None:
+        """Count whatever is waiting as taken (e.g. frames captured during a move)."""
+        with self._cond:
+            if self._frame is not None and self._frame.index > self._taken_index:
+                self.overwritten += 1
+                self._taken_index = self._frame.index
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+@dataclass
+class Decided:
+    """A decision and where its time went (ms)."""
+
+    action: int
+    probs: np.ndarray
+    view_u8: np.ndarray
+    frame_seq: int
+    frame: Frame
+    latency_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _ms(t0: int, t1: int) -> float:
+    return (t1 - t0) / 1e6
+
+
+class Pipeline:
+    """decode -> depth -> view -> policy, dropping bad input (counted) instead of failing."""
+
+    def __init__(self, depth: Depth, actor: Actor, drops: DropCounter | None = None) -> None:
+        self.depth = depth
+        self.actor = actor
+        self.drops = drops or DropCounter("pilot frames", log)
+        self.processed = 0
+        #: Set to sample actions (seeded) instead of taking the most likely one.
+        self.rng: np.random.Generator | None = None
+
+    def decide(self, frame: Frame) -> Decided | None:
+        t_start = time.monotonic_ns()
+        header: CameraHeader | None = None
+        if frame.attachment is not None:
+            try:
+                header = decode(frame.attachment, CameraHeader)
+            except MessageError as e:
+                self.drops.drop(f"header_{e.kind}", e.reason)
+                return None
+        try:
+            rgb = decode_jpeg(frame.payload, header)
+        except MessageError as e:
+            self.drops.drop(e.kind, e.reason)
+            return None
+        t_dec = time.monotonic_ns()
+        try:
+            depth = self.depth.estimate(rgb)
+        except Exception as e:  # any backend failure drops this frame, never the flight
+            kind = "depth_unavailable" if "Unavailable" in type(e).__name__ else "depth_error"
+            self.drops.drop(kind, f"{type(e).__name__}: {e}")
+            return None
+        t_depth = time.monotonic_ns()
+        try:
+            view = view_to_uint8(depth_to_view(depth, self.depth.kind, self.depth.span_min))
+        except ValueError as e:
+            self.drops.drop("view_error", str(e))
+            return None
+        t_view = time.monotonic_ns()
+        action, probs = self.actor.act(view, self.rng)
+        t_pol = time.monotonic_ns()
+        self.processed += 1
+        lat = {
+            "wait": _ms(frame.arrival_ns, t_start),
+            "decode": _ms(t_start, t_dec),
+            "depth": _ms(t_dec, t_depth),
+            "view": _ms(t_depth, t_view),
+            "policy": _ms(t_view, t_pol),
+        }
+        return Decided(action, probs, view, header.seq if header else 0, frame, lat)
+
+
+def encode_view_png(view_u8: np.ndarray) -> bytes:
+    """The ``depth`` key's payload: the 128x128 uint8 view as a grayscale PNG (255 = nearest)."""
+    ok, buf = cv2.imencode(".png", view_u8)
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return bytes(buf.tobytes())

@@ -1,0 +1,60 @@
+"""Local simulator workers: one spawned process per env, envs made through the Gymnasium registry."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import gymnasium as gym
+
+log = logging.getLogger(__name__)
+
+
+class EnvFactory:
+    """A picklable env constructor for spawned workers (a lambda would not survive ``spawn``)."""
+
+    def __init__(self, env_id: str, kwargs: dict[str, Any]) -> None:
+        self.env_id = env_id
+        self.kwargs = dict(kwargs)
+
+    def __call__(self) -> gym.Env[Any, Any]:
+        # One thread per worker: the box has 2 cores and the trainer needs one of them.
+        try:
+            import torch
+
+            torch.set_num_threads(1)
+        except ImportError:  # pragma: no cover - torch is a dependency
+            pass
+        return gym.make(self.env_id, **self.kwargs)
+
+
+@contextmanager
+def _single_thread_children() -> Iterator[None]:
+    """Spawned children read OMP/MKL thread counts from the environment at start."""
+    names = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    old = {n: os.environ.get(n) for n in names}
+    try:
+        for n in names:
+            os.environ[n] = "1"
+        yield
+    finally:
+        for n, v in old.items():
+            if v is None:
+                os.environ.pop(n, None)
+            else:
+                os.environ[n] = v
+
+
+def make_local_vec_env(env_id: str, kwargs: dict[str, Any], n: int, in_process: bool = False) -> Any:
+    """``n`` local envs as an SB3 VecEnv: SubprocVecEnv (spawn) or, with ``in_process``, DummyVecEnv."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    fns: list[Callable[[], gym.Env[Any, Any]]] = [EnvFactory(env_id, kwargs) for _ in range(n)]
+    if in_process:
+        return DummyVecEnv(fns)
+    with _single_thread_children():
+        # spawn, never fork: each worker opens its own resources (pybullet, Zenoh) from scratch.
+        return SubprocVecEnv(fns, start_method="spawn")

@@ -1,0 +1,289 @@
+"""Remote training envs: ``python -m sim worker --pool NAME`` processes reached over Zenoh.
+
+Wire protocol (version 1; the worker side is ``sim/worker.py``, which must agree byte for byte):
+
+- ``TrainKeys(pool).info(n)``: query payload ``{}``; reply payload JSON ``{"v", "env_id",
+  "env_kwargs", "observation_space": {"shape", "dtype", "low", "high"}, "n_actions", "pid",
+  "host", "client"}``.
+- ``reset(n)``: query payload JSON ``{"v", "seed": int|null, "options": {...}, "client": str}``;
+  reply payload = the observation's raw bytes (C order), attachment JSON ``{"v", "info"}``.
+- ``step(n)``: query payload JSON ``{"v", "action": int, "client"}``; reply payload = the next
+  observation's bytes, followed by the terminal observation's bytes when the episode ended (the
+  worker auto-resets, as SB3's SubprocVecEnv does); attachment JSON ``{"v", "reward",
+  "terminated", "truncated", "info", "reset_info"}``.
+- A worker announces itself with the liveliness token ``alive(n)``; errors come back as
+  ``reply_err`` with a UTF-8 message.
+
+A worker that stops answering (killed, hung, network gone) is noticed by the query timeout or
+by its liveliness token going away, whichever comes first; its env is replaced by a spare worker
+of the pool (the episode in flight ends as truncated) or, with no spare, :class:`WorkerLost` is
+raised with a message saying what to do. Nothing here waits without a deadline.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import time
+import uuid
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import zenoh
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvObs, VecEnvStepReturn
+
+from shared.keys import TrainKeys
+from shared.transport import Presence
+
+log = logging.getLogger(__name__)
+
+PROTOCOL_V = 1
+
+
+class WorkerLost(RuntimeError):
+    """A remote worker stopped answering and no spare worker of the pool could take its place."""
+
+
+class WorkerError(RuntimeError):
+    """A worker answered with an error (a bug or a bad request: not retried)."""
+
+
+class _NoReply(Exception):
+    pass
+
+
+def space_from_info(desc: dict[str, Any]) -> gym.spaces.Box:
+    dtype = np.dtype(desc["dtype"])
+    return gym.spaces.Box(
+        low=np.asarray(desc["low"], dtype=dtype).reshape(desc["shape"]) if isinstance(desc["low"], list) else desc["low"],
+        high=np.asarray(desc["high"], dtype=dtype).reshape(desc["shape"])
+        if isinstance(desc["high"], list)
+        else desc["high"],
+        shape=tuple(desc["shape"]),
+        dtype=dtype,  # type: ignore[arg-type]
+    )
+
+
+def _first_reply(handler: Any, what: str) -> tuple[bytes, dict[str, Any]]:
+    """The first reply of a query: (payload, attachment JSON); raises _NoReply or WorkerError."""
+    for reply in handler:
+        if reply.ok is not None:
+            s = reply.ok
+            att = json.loads(s.attachment.to_bytes()) if s.attachment is not None else {}
+            return s.payload.to_bytes(), att
+        err = reply.err
+        msg = err.payload.to_bytes().decode(errors="replace") if err is not None else "unknown error"
+        if msg.startswith("timeout") or "Timeout" in msg:
+            raise _NoReply(msg)
+        raise WorkerError(f"{what}: worker replied with an error: {msg}")
+    raise _NoReply(f"{what}: no reply")
+
+
+class ZenohVecEnv(VecEnv):
+    """An SB3 VecEnv whose envs are remote workers of one pool (one env per worker).
+
+    Workers are discovered by liveliness; the ``n`` lowest-numbered alive ones are used and the
+    rest are spares. Steps go out to all workers at once (``step_async``) and are collected with
+    a deadline (``step_wait``), so a slow or dead worker costs at most ``timeout_s``.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        pool: str,
+        n: int,
+        timeout_s: float = 10.0,
+        discover_timeout_s: float = 60.0,
+        client_id: str | None = None,
+    ) -> None:
+        self.session = session
+        self.keys = TrainKeys(pool)
+        self.pool = pool
+        self.timeout_s = float(timeout_s)
+        self.client_id = client_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        self.presence = Presence(session, self.keys.alive_any())
+        if not self.presence.wait_for(lambda s: len(s) >= n, discover_timeout_s):
+            have = len(self.presence.alive())
+            self.presence.close()
+            raise WorkerLost(
+                f"only {have} of {n} remote workers of pool {pool!r} appeared within {discover_timeout_s:.0f} s: "
+                f"start more with `python -m sim worker --pool {pool}` (same Zenoh endpoints) or ask for fewer"
+            )
+        alive = sorted(self.keys.worker_of(k) for k in self.presence.alive())
+        self.workers: list[int] = alive[:n]
+        self.dead: set[int] = set()
+        self.replaced = 0
+        payload, _ = self._query(self.keys.info(self.workers[0]), {"v": PROTOCOL_V}, "info")
+        desc = json.loads(payload)
+        if int(desc.get("v", -1)) != PROTOCOL_V:
+            raise WorkerError(f"worker speaks protocol v{desc.get('v')}, this trainer v{PROTOCOL_V}")
+        self.remote_info = desc
+        obs_space = space_from_info(desc["observation_space"])
+        act_space = gym.spaces.Discrete(int(desc["n_actions"]))
+        super().__init__(n, obs_space, act_space)
+        self._obs_dtype = np.dtype(obs_space.dtype)
+        self._obs_shape = tuple(obs_space.shape)
+        self._obs_nbytes = int(np.prod(self._obs_shape)) * self._obs_dtype.itemsize
+        self._pending: list[Any] = [None] * n
+        self._last_obs: list[np.ndarray | None] = [None] * n
+        self._actions: np.ndarray | None = None
+        self._base_seed: int | None = None
+        log.info("remote workers of pool %r: using %s (spares: %s)", pool, self.workers, alive[n:])
+
+    # -- plumbing -------------------------------------------------------------------------------
+    def _query(self, key: str, body: dict[str, Any], what: str) -> tuple[bytes, dict[str, Any]]:
+        h = self.session.get(key, payload=json.dumps(body).encode(), timeout=self.timeout_s)
+        return _first_reply(h, f"{what} {key}")
+
+    def _obs_from(self, payload: bytes, offset: int = 0) -> np.ndarray:
+        buf = payload[offset : offset + self._obs_nbytes]
+        if len(buf) != self._obs_nbytes:
+            raise WorkerError(f"observation of {len(buf)} bytes, expected {self._obs_nbytes}")
+        return np.frombuffer(buf, dtype=self._obs_dtype).reshape(self._obs_shape).copy()
+
+    def _reset_one(self, i: int, seed: int | None, options: dict[str, Any] | None) -> tuple[np.ndarray, dict[str, Any]]:
+        w = self.workers[i]
+        body = {"v": PROTOCOL_V, "seed": seed, "options": options or {}, "client": self.client_id}
+        payload, att = self._query(self.keys.reset(w), body, "reset")
+        obs = self._obs_from(payload)
+        self._last_obs[i] = obs
+        return obs, dict(att.get("info", {}))
+
+    def _spare(self) -> int | None:
+        in_use = set(self.workers)
+        alive = sorted(self.keys.worker_of(k) for k in self.presence.alive())
+        for w in alive:
+            if w not in in_use and w not in self.dead:
+                return w
+        return None
+
+    def _replace(self, i: int, reason: str) -> tuple[np.ndarray, dict[str, Any]]:
+        """Swap env ``i``'s lost worker for a spare; returns the spare's first observation."""
+        lost = self.workers[i]
+        self.dead.add(lost)
+        while True:
+            spare = self._spare()
+            if spare is None:
+                raise WorkerLost(
+                    f"remote worker {lost} of pool {self.pool!r} was lost ({reason}) and no spare worker is alive: "
+                    f"start another `python -m sim worker --pool {self.pool}` and resume with --resume"
+                )
+            log.warning("remote worker %d lost (%s): replacing it with spare worker %d", lost, reason, spare)
+            self.workers[i] = spare
+            self.replaced += 1
+            seed = None if self._base_seed is None else self._base_seed + 10_000 + self.replaced
+            try:
+                return self._reset_one(i, seed, None)
+            except _NoReply as e:
+                self.dead.add(spare)
+                reason = f"spare {spare} did not answer either: {e}"
+
+    # -- VecEnv ---------------------------------------------------------------------------------
+    def reset(self) -> VecEnvObs:
+        if self._seeds[0] is not None:
+            self._base_seed = self._seeds[0]
+        handles = []
+        for i, w in enumerate(self.workers):
+            body = {"v": PROTOCOL_V, "seed": self._seeds[i], "options": self._options[i], "client": self.client_id}
+            handles.append(self.session.get(self.keys.reset(w), payload=json.dumps(body).encode(), timeout=self.timeout_s))
+        obs = []
+        for i, h in enumerate(handles):
+            try:
+                payload, att = _first_reply(h, f"reset {self.keys.reset(self.workers[i])}")
+                o = self._obs_from(payload)
+                self._last_obs[i] = o
+                self.reset_infos[i] = dict(att.get("info", {}))
+            except _NoReply as e:
+                o, self.reset_infos[i] = self._replace(i, str(e))
+            obs.append(o)
+        self._reset_seeds()
+        self._reset_options()
+        return np.stack(obs)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions).reshape(self.num_envs)
+        for i, w in enumerate(self.workers):
+            if not self.presence.is_alive(self.keys.alive(w)):
+                self._pending[i] = None  # liveliness already gone: do not wait for a timeout
+                continue
+            body = {"v": PROTOCOL_V, "action": int(self._actions[i]), "client": self.client_id}
+            self._pending[i] = self.session.get(self.keys.step(w), payload=json.dumps(body).encode(), timeout=self.timeout_s)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs = []
+        rewards = np.zeros(self.num_envs, dtype=np.float32)
+        dones = np.zeros(self.num_envs, dtype=bool)
+        infos: list[dict[str, Any]] = []
+        for i in range(self.num_envs):
+            h = self._pending[i]
+            self._pending[i] = None
+            try:
+                if h is None:
+                    raise _NoReply("its liveliness token is gone")
+                payload, att = _first_reply(h, f"step {self.keys.step(self.workers[i])}")
+            except _NoReply as e:
+                last = self._last_obs[i]
+                o, _ = self._replace(i, str(e))
+                # The episode in flight is cut short: truncated, bootstrapped from its last observation.
+                info = {"TimeLimit.truncated": True, "terminal_observation": last, "worker_lost": True}
+                obs.append(o)
+                dones[i] = True
+                infos.append(info)
+                continue
+            terminated = bool(att["terminated"])
+            truncated = bool(att["truncated"])
+            info = dict(att.get("info", {}))
+            o = self._obs_from(payload)
+            if terminated or truncated:
+                info["terminal_observation"] = self._obs_from(payload, self._obs_nbytes)
+                info["TimeLimit.truncated"] = truncated and not terminated
+                self.reset_infos[i] = dict(att.get("reset_info", {}))
+            self._last_obs[i] = o
+            rewards[i] = float(att["reward"])
+            dones[i] = terminated or truncated
+            obs.append(o)
+            infos.append(info)
+        return np.stack(obs), rewards, dones, infos
+
+    def close(self) -> None:
+        self.presence.close()
+
+    # Remote envs have no local attributes to reach: the few SB3 calls that ask get None/False.
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        return [None for _ in self._idx(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        return None
+
+    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
+        return [None for _ in self._idx(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper[Any, Any, Any, Any]], indices: Any = None) -> list[bool]:
+        return [False for _ in self._idx(indices)]
+
+    def _idx(self, indices: Any) -> Sequence[int]:
+        if indices is None:
+            return range(self.num_envs)
+        if isinstance(indices, int):
+            return [indices]
+        return list(indices)
+
+
+def wait_for_workers(session: zenoh.Session, pool: str, n: int, timeout_s: float) -> list[int]:
+    """Indices of alive workers of ``pool`` once at least ``n`` are up (tests, bench); raises on timeout."""
+    keys = TrainKeys(pool)
+    pres = Presence(session, keys.alive_any())
+    try:
+        if not pres.wait_for(lambda s: len(s) >= n, timeout_s):
+            raise WorkerLost(f"only {len(pres.alive())} of {n} workers of pool {pool!r} after {timeout_s:.0f} s")
+        return sorted(keys.worker_of(k) for k in pres.alive())
+    finally:
+        pres.close()
+
+
+def monotonic_ms() -> float:
+    return time.monotonic() * 1e3

@@ -1,0 +1,306 @@
+"""The training run, top to bottom: config -> seeding -> envs -> PPO -> learn -> checkpoints.
+
+``train(cfg, out, resume=...)`` is what ``python -m gcs train`` calls; tests and the benchmark
+call it too. The run directory holds ``config.json``, ``run.json`` (git commit, host, torch),
+``tb/`` (TensorBoard events), ``episodes.csv``, ``checkpoints/`` and, at the end,
+``policy.pt`` (a policy file with its contract, for ``gcs fly`` and ``gcs eval``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import random
+import socket
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+from torch.utils.tensorboard import SummaryWriter
+
+from gcs.policy.files import export_sb3, load_policy, make_contract
+from gcs.train.checkpoint import latest_checkpoint, save_checkpoint
+from gcs.train.config import TrainConfig
+from gcs.train.envs import make_local_vec_env
+from gcs.train.policy import FastCnnPolicy, Float32RolloutBuffer, apply_train_layers, policy_kwargs
+from gcs.train.remote import WorkerLost, ZenohVecEnv
+from gcs.train.tblog import TrainCallback, hparams_markdown, make_logger
+from gcs.train.wrappers import ScaledRewardMonitor
+from shared.transport import ZenohOptions
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+class TrainError(RuntimeError):
+    """A run that cannot start or continue (bad resume, missing init weights, lost workers)."""
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    steps: int
+    episodes: int
+    wall_s: float
+    sps: float
+    checkpoint: Path | None
+    policy: Path | None
+
+
+def git_commit() -> dict[str, Any]:
+    """The commit this code runs from, and whether the tree had local changes (read-only git)."""
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = bool(
+            subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                timeout=10,
+                check=True,
+            ).stdout.strip()
+        )
+        return {"commit": sha, "dirty": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+
+
+def contract_for(cfg: TrainConfig) -> dict[str, Any]:
+    mode = str(cfg.env_kwargs.get("mode", "step"))
+    if mode == "rc":
+        c = make_contract(motion="rc", rc_period_s=float(cfg.env_kwargs.get("rc_period_s", 0.5)))
+    else:
+        c = make_contract(motion="step")
+    if cfg.obs == "rgb":
+        c["obs"] = "rgb-u8"  # an RGB policy must never be flown on the depth view
+    return c
+
+
+def seed_everything(seed: int) -> None:
+    # ---- seeding: python, numpy, torch (env seeds: seed + worker index, at the first reset) ----
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def make_vec_env(cfg: TrainConfig, zenoh_opts: ZenohOptions | None, in_process: bool = False) -> tuple[VecEnv, Any]:
+    """The workers as one VecEnv: remote (a Zenoh session is returned too, to close) or local."""
+    if cfg.remote_workers > 0:
+        from shared.transport import open_session
+
+        session = open_session(zenoh_opts or ZenohOptions())
+        try:
+            venv = ZenohVecEnv(
+                session,
+                cfg.pool,
+                cfg.remote_workers,
+                timeout_s=cfg.worker_timeout_s,
+                discover_timeout_s=cfg.discover_timeout_s,
+            )
+        except Exception:
+            session.close()
+            raise
+        return venv, session
+    return make_local_vec_env(cfg.env_id, cfg.env_make_kwargs(), cfg.workers, in_process=in_process), None
+
+
+def _lr(cfg: TrainConfig) -> Any:
+    if cfg.lr_schedule == "linear":
+        lr0 = cfg.learning_rate
+
+        def schedule(progress_remaining: float) -> float:
+            return lr0 * progress_remaining
+
+        return schedule
+    return cfg.learning_rate
+
+
+def build_model(cfg: TrainConfig, venv: VecEnv, writer_dir: Path | None = None) -> PPO:
+    buffer_cls: type[RolloutBuffer] = RolloutBuffer if cfg.uint8_buffer else Float32RolloutBuffer
+    return PPO(
+        FastCnnPolicy,
+        venv,
+        learning_rate=_lr(cfg),
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        n_epochs=cfg.n_epochs,
+        gamma=cfg.gamma,
+        gae_lambda=cfg.gae_lambda,
+        clip_range=cfg.clip_range,
+        ent_coef=cfg.ent_coef,
+        vf_coef=cfg.vf_coef,
+        max_grad_norm=cfg.max_grad_norm,
+        target_kl=cfg.target_kl,
+        rollout_buffer_class=buffer_cls,
+        policy_kwargs=policy_kwargs(cfg.bf16, cfg.channels_last),
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+    )
+
+
+def load_init_weights(model: PPO, path: str) -> None:
+    """Start from another run's weights (policy file or SB3 zip): trunk and heads, strictly."""
+    p = Path(path)
+    if not p.is_file():
+        raise TrainError(f"--init {p}: no such file (a policy .pt or an SB3 checkpoint .zip)")
+    pol = load_policy(p, expected_contract=None)
+    sd = {"features_extractor.trunk." + k[len("trunk.") :] if k.startswith("trunk.") else k: v for k, v in pol.net.state_dict().items()}
+    own = model.policy.state_dict()
+    missing = [k for k in own if k.startswith(("features_extractor.", "action_net.", "value_net.")) and k not in sd]
+    bad = [k for k, v in sd.items() if k in own and own[k].shape != v.shape]
+    if missing or bad:
+        raise TrainError(f"--init {p}: weights do not fit (missing {missing[:3]}, shape mismatch {bad[:3]})")
+    model.policy.load_state_dict({**own, **{k: v for k, v in sd.items() if k in own}}, strict=True)
+    log.info("initial weights from %s", p)
+
+
+def _trim_episodes(path: Path, max_step: int) -> None:
+    """Drop episode rows logged after the checkpoint being resumed (a kill -9 leaves some)."""
+    if not path.is_file():
+        return
+    import csv
+
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+        fields = rows[0].keys() if rows else None
+    if fields is None:
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(fields))
+        w.writeheader()
+        w.writerows(r for r in rows if int(r["step"]) <= max_step)
+    tmp.replace(path)
+
+
+def train(
+    cfg: TrainConfig,
+    out: Path,
+    *,
+    resume: bool = False,
+    zenoh_opts: ZenohOptions | None = None,
+    progress: bool = True,
+    in_process: bool = False,
+) -> TrainResult:
+    """Train (or resume) a run in ``out``; returns what was done. Raises TrainError / WorkerLost."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.torch_threads)
+    ckpt = latest_checkpoint(out) if resume else None
+    if resume and ckpt is None:
+        raise TrainError(f"--resume: no checkpoint in {out / 'checkpoints'} (train without --resume first)")
+    if resume:
+        saved = json.loads((out / "config.json").read_text()) if (out / "config.json").is_file() else None
+        if saved is not None:
+            # Schedules and freezing must match the run being continued; a bigger budget is allowed.
+            base = TrainConfig.from_dict(saved)
+            cfg = base.replace(
+                total_steps=cfg.total_steps,
+                workers=cfg.workers,
+                remote_workers=cfg.remote_workers,
+                pool=cfg.pool,
+                checkpoint_every=cfg.checkpoint_every,
+            )
+    seed_everything(cfg.seed)
+    contract = contract_for(cfg)
+    git = git_commit()
+    venv, session = make_vec_env(cfg, zenoh_opts, in_process=in_process)
+    try:
+        monitor = ScaledRewardMonitor(venv, cfg.reward_scale)
+        if ckpt is not None:
+            # Loading with the env rebuilds the rollout buffer for this many workers and drops the
+            # stale last observation (the envs are reset at the start of learn()).
+            model = PPO.load(ckpt, env=monitor, device="cpu", force_reset=True)
+            meta_prev = getattr(model, "mavnav_train", {}) or {}
+            monitor.steps = int(model.num_timesteps)
+            monitor.episodes = int(meta_prev.get("episodes", 0))
+            # New episodes after a resume, not a replay of the first ones.
+            monitor.seed(cfg.seed + int(model.num_timesteps))
+            _trim_episodes(out / "episodes.csv", int(model.num_timesteps))
+            log.info("resuming %s at step %d (episode %d)", ckpt, model.num_timesteps, monitor.episodes)
+        else:
+            model = build_model(cfg, monitor)
+            if cfg.init:
+                load_init_weights(model, cfg.init)
+        apply_train_layers(model.policy, cfg.train_layers)
+        steps0 = int(model.num_timesteps)
+
+        writer = SummaryWriter(log_dir=str(out / "tb"), purge_step=steps0 + 1 if steps0 > 0 else None)
+        model.set_logger(make_logger(writer, out / "tb"))
+        run_info = {
+            **git,
+            "host": socket.gethostname(),
+            "platform": platform.platform(),
+            "torch": torch.__version__,
+            "n_envs": cfg.n_envs,
+            "started_at_step": steps0,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+        with open(out / "runs.jsonl", "a") as f:
+            f.write(json.dumps(run_info) + "\n")
+        writer.add_text("hyperparameters", hparams_markdown({**cfg.to_dict(), **run_info}), steps0)
+
+        def meta() -> dict[str, Any]:
+            return {
+                "config": cfg.to_dict(),
+                "episodes": monitor.episodes,
+                "contract": contract,
+                "git": git,
+                "summary": {"episodes": monitor.episodes, "git_commit": git["commit"], "obs": cfg.obs},
+            }
+
+        def save() -> None:
+            save_checkpoint(model, out, contract, meta())
+
+        cb = TrainCallback(
+            writer, monitor, out / "episodes.csv", cfg.total_steps, cfg.checkpoint_every, save, progress=progress
+        )
+        t0 = time.monotonic()
+        remaining = cfg.total_steps - steps0
+        last: Path | None = latest_checkpoint(out)
+        if remaining > 0:
+            try:
+                # Not resetting the counter keeps the step count, lr schedule and clip schedule running
+                # from where the checkpoint stopped (SB3 adds num_timesteps to the budget).
+                model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=steps0 == 0, progress_bar=False)
+            except (WorkerLost, EOFError, BrokenPipeError, ConnectionError) as e:
+                writer.flush()
+                at = latest_checkpoint(out)
+                raise WorkerLost(
+                    f"{e}\ntraining stopped at step {model.num_timesteps}; last checkpoint: "
+                    f"{at or 'none yet'} (continue with --resume --out {out})"
+                ) from e
+            save()
+            last = latest_checkpoint(out)
+        wall = time.monotonic() - t0
+        done = int(model.num_timesteps) - steps0
+        sps = done / wall if wall > 0 else 0.0
+        writer.flush()
+        writer.close()
+        policy_path: Path | None = None
+        if last is not None:
+            policy_path = export_sb3(
+                model,
+                out / "policy.pt",
+                contract,
+                {"steps": int(model.num_timesteps), "episodes": monitor.episodes, "git_commit": git["commit"], "obs": cfg.obs},
+            )
+        return TrainResult(out, int(model.num_timesteps), monitor.episodes, wall, sps, last, policy_path)
+    finally:
+        venv.close()
+        if session is not None:
+            session.close()

@@ -1,0 +1,389 @@
+"""``MavNav-v0``: the Gymnasium env the trainer and the evaluation use (through the registry).
+
+Observation: the policy view from the shared contract, uint8 (1, 128, 128): metric depth of a
+128x96 render -> ``depth_to_view(kind="metric")`` -> ``view_to_uint8``; or with ``obs="rgb"`` the
+render squashed to (3, 128, 128) uint8. Action: ``Discrete(49)``, the shared 7x7 grid. Reward:
+``shared.reward.reward_metric`` on the ground-truth metric depth of the frame after the action
+(never the noised observation). ``terminated`` on collision; ``truncated`` at ``max_steps`` or
+when the flown distance reaches ``cap_m``.
+
+Motion modes: ``step`` turns in place by the grid's yaw, then teleports one 0.4 m step (climb
+clipped to the height envelope) with the body swept along the segment; ``rc`` holds the grid's
+``rc`` command for ``rc_period_s`` and integrates the vehicle model with its lags.
+
+Domain randomisation is one :class:`Randomisation` (a dataclass, a dict of its fields, a preset
+name ``"none"``/``"train"``, or a JSON file path), all drawn from ``self.np_random``.
+
+``info`` keys: ``step_m``, ``distance_m``, ``safe_flight_m``, ``progress`` (``max_reach_m``,
+``area_m2``), ``pose`` (x, y, z m, yaw deg cw), ``free_centre`` (view pixels or None),
+``collided``, ``steps``, ``arena``.
+Extra public methods (reach them via ``env.unwrapped``): :meth:`render_rgbd`, :meth:`arena_map`,
+:meth:`start_pose`, and the attribute ``account`` (the flight's ``FlightAccount``, path included).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import deque
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from shared.grid import ActionGrid, GridMove, RcCalibration
+from shared.msf import FlightAccount
+from shared.reward import DEFAULT_FREE_M, reward_metric
+from shared.view import METRIC_SPAN_MIN, VIEW_SIZE, depth_to_view, resize_to_view, to_inverse, view_to_uint8
+from sim.arenas import ArenaMap, ArenaSpec, Pose, StartSampler, arena_map, build_arena
+from sim.vehicle import Vehicle, VehicleConfig
+from sim.world import Lighting, World
+
+ObsKind = Literal["depth", "rgb"]
+Mode = Literal["step", "rc"]
+
+
+@dataclass(frozen=True)
+class EstimatorError:
+    """A model of a depth estimator's error, applied to inverse depth before the view.
+
+    The view normalises each frame by its percentiles, so a pure per-frame scale and shift of
+    inverse depth changes the view only through clipping and the minimum span; ``gamma_std``
+    (inverse depth raised to a random power) is the part normalisation cannot undo. The depth
+    work fits these numbers from the student's real errors and saves them as JSON.
+    """
+
+    #: Gaussian blur sigma (pixels of the render).
+    blur_px: float = 0.0
+    #: Std of the log of a per-frame scale on inverse depth.
+    scale_std: float = 0.0
+    #: Std of a per-frame shift on inverse depth, in units of the frame's median inverse depth.
+    shift_std: float = 0.0
+    #: Std of a per-frame exponent around 1 (non-linear distortion).
+    gamma_std: float = 0.0
+
+    @property
+    def active(self) -> bool:
+        return any(v > 0 for v in (self.blur_px, self.scale_std, self.shift_std, self.gamma_std))
+
+
+@dataclass(frozen=True)
+class Randomisation:
+    """Domain randomisation settings (0 / False = off). All noise comes from ``env.np_random``."""
+
+    #: Camera pitch offset drawn per episode (deg, std).
+    camera_pitch_std_deg: float = 0.0
+    #: Per-frame camera jitter in yaw, pitch and roll (deg, std).
+    camera_jitter_deg: float = 0.0
+    #: Actions take effect this many steps late (the first ones repeat the straight action).
+    action_latency_steps: int = 0
+    #: Noise on the executed yaw and climb angles (deg, std), as PEDRA's teleport had.
+    angle_noise_deg: float = 0.0
+    #: Multiplicative Gaussian noise on metric depth (std, e.g. 0.02 = 2 %).
+    depth_noise_std: float = 0.0
+    #: Fraction of pixels dropped (set to "no return", which the view shows as far).
+    pixel_dropout: float = 0.0
+    estimator: EstimatorError = field(default_factory=EstimatorError)
+    #: New tints and materials per episode.
+    appearance: bool = False
+    #: New light direction, colour and shading per episode.
+    lighting: bool = False
+
+    @classmethod
+    def preset(cls, name: str) -> Randomisation:
+        if name == "none":
+            return cls()
+        if name == "train":
+            return cls(
+                camera_pitch_std_deg=2.0,
+                camera_jitter_deg=0.5,
+                angle_noise_deg=1.0,
+                depth_noise_std=0.02,
+                pixel_dropout=0.005,
+                estimator=EstimatorError(blur_px=0.7, scale_std=0.1, shift_std=0.05, gamma_std=0.1),
+                appearance=True,
+                lighting=True,
+            )
+        raise ValueError(f"unknown randomisation preset {name!r} (none, train) and no such file")
+
+    @classmethod
+    def coerce(cls, value: Randomisation | dict[str, Any] | str | None) -> Randomisation:
+        """Accept the dataclass, a dict of its fields, a preset name or a JSON file path."""
+        if value is None:
+            return cls()
+        if isinstance(value, Randomisation):
+            return value
+        if isinstance(value, str):
+            path = Path(value)
+            if path.suffix == ".json" and path.is_file():
+                return cls.coerce(json.loads(path.read_text()))
+            return cls.preset(value)
+        d = dict(value)
+        est = d.pop("estimator", None)
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown randomisation settings {sorted(unknown)}")
+        out = cls(**d)
+        if est is not None:
+            out = replace(out, estimator=est if isinstance(est, EstimatorError) else EstimatorError(**est))
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class MavNavEnv(gym.Env[np.ndarray, np.int64]):
+    """Collision-free indoor flight from a monocular view (see the module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 15}  # noqa: RUF012 - gymnasium's API
+
+    def __init__(
+        self,
+        arena: str = "meta",
+        density: str = "medium",
+        seed: int = 0,
+        obs: ObsKind = "depth",
+        mode: Mode = "step",
+        render_size: tuple[int, int] = (128, 96),
+        max_steps: int = 1000,
+        cap_m: float | None = None,
+        randomisation: Randomisation | dict[str, Any] | str | None = None,
+        layout_every: int = 1,
+        rc_period_s: float = 0.5,
+        rc_substep_s: float = 0.05,
+        step_m: float = 0.4,
+        free_m: float = DEFAULT_FREE_M,
+        start_clearance_m: float = 0.7,
+        render_mode: str | None = None,
+        vehicle: VehicleConfig | None = None,
+    ) -> None:
+        if obs not in ("depth", "rgb"):
+            raise ValueError(f"obs must be 'depth' or 'rgb', got {obs!r}")
+        if mode not in ("step", "rc"):
+            raise ValueError(f"mode must be 'step' or 'rc', got {mode!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"unsupported render_mode {render_mode!r}")
+        self.arena = arena
+        self.density = density
+        self.layout_seed = int(seed)
+        self.obs_kind: ObsKind = obs
+        self.mode: Mode = mode
+        self.render_size = (int(render_size[0]), int(render_size[1]))
+        self.max_steps = int(max_steps)
+        self.cap_m = cap_m
+        self.rand = Randomisation.coerce(randomisation)
+        self.layout_every = int(layout_every)
+        self.rc_period_s = float(rc_period_s)
+        self.rc_substep_s = float(rc_substep_s)
+        self.free_m = float(free_m)
+        self.render_mode = render_mode
+        self.grid = ActionGrid(step_m=step_m)
+        self._moves: list[GridMove] = [self.grid.decode(a) for a in range(self.grid.n_actions)]
+        # Battery and the 15 s rule are the node's business; an env episode must not end on them.
+        vcfg = vehicle or VehicleConfig()
+        self.vcfg = replace(vcfg, drain_flying_pct_s=0.0, drain_idle_pct_s=0.0, auto_land_s=math.inf)
+        self._rc_cmds = []
+        if mode == "rc":
+            calib: RcCalibration = self.vcfg.rc
+            self._rc_cmds = [
+                self.grid.rc_command(a, rc_period_s, calib, ttl_ms=round(rc_period_s * 1000 * 1.5))
+                for a in range(self.grid.n_actions)
+            ]
+        self.action_space = spaces.Discrete(self.grid.n_actions)
+        channels = 1 if obs == "depth" else 3
+        self.observation_space = spaces.Box(0, 255, (channels, VIEW_SIZE, VIEW_SIZE), dtype=np.uint8)
+
+        self.spec_arena: ArenaSpec = build_arena(arena, density, self.layout_seed)
+        self.world = World(self.spec_arena)
+        self.vehicle = Vehicle(self.world, self.vcfg)
+        self._sampler = StartSampler(self.spec_arena, clearance_m=start_clearance_m, height_m=1.0)
+        self._clearance = start_clearance_m
+        self._resets = 0
+        self._seeded = False
+        self._steps = 0
+        self._pending: deque[int] = deque()
+        self._pitch_offset = 0.0
+        self.account = FlightAccount(cap_m=cap_m)
+        self._last_depth = np.zeros((self.render_size[1], self.render_size[0]), np.float32)
+
+    # ------------------------------------------------------------ gymnasium API
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is None and not self._seeded:
+            # An env made with seed=k and reset without a seed is still reproducible.
+            seed = self.layout_seed
+        super().reset(seed=seed)
+        self._seeded = True
+        options = options or {}
+        rng = self.np_random
+        if self.arena == "meta":
+            new_layout = "layout_seed" in options or (
+                self.layout_every > 0 and self._resets % self.layout_every == 0
+            )
+            if new_layout:
+                ls = int(options.get("layout_seed", rng.integers(0, 2**31 - 1)))
+                self._rebuild(ls)
+        self._resets += 1
+        if self.rand.appearance or self.rand.lighting:
+            self.world.randomise_appearance(rng, colours=self.rand.appearance, lighting=self.rand.lighting)
+        if "pose" in options:
+            x, y, z, yaw = options["pose"]
+            pose = Pose(float(x), float(y), float(z), float(yaw))
+        elif "start_index" in options:
+            pose = self.start_pose(int(options["start_index"]))
+        else:
+            pose = self._sampler.sample(rng)
+        self.vehicle.reset((pose.x, pose.y, pose.z), pose.yaw_deg, flying=True)
+        self.account = FlightAccount(cap_m=self.cap_m)
+        self.account.add(pose.x, pose.y, pose.z)
+        self._steps = 0
+        self._pending = deque([self.grid.straight_action] * self.rand.action_latency_steps)
+        self._pitch_offset = (
+            float(rng.normal(0.0, self.rand.camera_pitch_std_deg))
+            if self.rand.camera_pitch_std_deg > 0
+            else 0.0
+        )
+        obs, depth = self._observe()
+        _, free = reward_metric(depth, False, self.free_m)
+        return obs, self._info(0.0, False, free.centre)
+
+    def step(self, action: np.int64 | int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        a = int(action)
+        if not 0 <= a < self.grid.n_actions:
+            raise ValueError(f"action {action} outside 0..{self.grid.n_actions - 1}")
+        if self.rand.action_latency_steps > 0:
+            self._pending.append(a)
+            a = self._pending.popleft()
+        v = self.vehicle
+        if self.mode == "step":
+            m = self._moves[a]
+            yaw, climb_deg = float(m.yaw_deg), float(m.climb_deg)
+            if self.rand.angle_noise_deg > 0:
+                yaw += float(self.np_random.normal(0.0, self.rand.angle_noise_deg))
+                climb_deg += float(self.np_random.normal(0.0, self.rand.angle_noise_deg))
+            fwd = m.forward_cm / 100.0
+            climb = fwd * math.tan(math.radians(climb_deg)) if climb_deg else 0.0
+            z = float(v.pos[2])
+            climb = min(max(climb, self.vcfg.min_height_m - z), self.vcfg.max_height_m - z)
+            _, hit = v.teleport_step(yaw, fwd, climb)
+        else:
+            before = v.collisions
+            v.apply(self._rc_cmds[a])
+            n = max(1, round(self.rc_period_s / self.rc_substep_s))
+            for _ in range(n):
+                v.step(self.rc_period_s / n)
+                if v.collisions != before:
+                    break
+            v.pop_events()
+            hit = v.collisions != before
+        self._steps += 1
+        step_m = self.account.add(float(v.pos[0]), float(v.pos[1]), float(v.pos[2]))
+        if hit:
+            self.account.collide()
+        obs, depth = self._observe()
+        reward, free = reward_metric(depth, hit, self.free_m)
+        terminated = bool(hit)
+        truncated = (not terminated) and (self._steps >= self.max_steps or self.account.capped)
+        return obs, float(reward), terminated, bool(truncated), self._info(step_m, hit, free.centre)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        rgb, _ = self.render_rgbd(320, 240)
+        return rgb
+
+    def close(self) -> None:
+        self.world.close()
+
+    # ------------------------------------------------------------ public extras
+
+    def render_rgbd(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """RGB uint8 (H, W, 3) and metric z-depth float32 (H, W, m) at the current pose (copies)."""
+        v = self.vehicle
+        rgb, depth = self.world.render_rgbd(
+            tuple(v.pos), v.yaw_deg, int(width), int(height), pitch_deg=self._pitch_offset
+        )
+        return np.ascontiguousarray(rgb), depth.copy()
+
+    def arena_map(self, cell_m: float = 0.1) -> ArenaMap:
+        """Top-down occupancy of the flight band and its extent (m) for plots."""
+        return arena_map(self.spec_arena, cell_m)
+
+    def start_pose(self, index: int) -> Pose:
+        """The ``index``-th fixed, seeded start pose of the current arena layout."""
+        return self._sampler.fixed(index, seed=self.layout_seed)
+
+    @property
+    def pose(self) -> tuple[float, float, float, float]:
+        v = self.vehicle
+        return (float(v.pos[0]), float(v.pos[1]), float(v.pos[2]), float(v.yaw_deg))
+
+    # ------------------------------------------------------------ internals
+
+    def _rebuild(self, layout_seed: int) -> None:
+        self.layout_seed = layout_seed
+        self.spec_arena = build_arena(self.arena, self.density, layout_seed)
+        self.world.build(self.spec_arena)
+        self.world.lighting = Lighting()
+        self._sampler = StartSampler(self.spec_arena, clearance_m=self._clearance, height_m=1.0)
+
+    def _observe(self) -> tuple[np.ndarray, np.ndarray]:
+        """The observation and the clean metric depth of the current frame."""
+        v = self.vehicle
+        r = self.rand
+        rng = self.np_random
+        yaw, pitch, roll = v.yaw_deg, self._pitch_offset, 0.0
+        if r.camera_jitter_deg > 0:
+            j = rng.normal(0.0, r.camera_jitter_deg, 3)
+            yaw, pitch, roll = yaw + float(j[0]), pitch + float(j[1]), float(j[2])
+        w, h = self.render_size
+        rgb, depth = self.world.render_rgbd(
+            tuple(v.pos), yaw, w, h, pitch, roll, need_rgb=self.obs_kind == "rgb"
+        )
+        if self.obs_kind == "rgb":
+            img = resize_to_view(rgb)
+            obs = np.ascontiguousarray(img.transpose(2, 0, 1))
+            return obs, depth
+        return view_to_uint8(self._depth_view(depth))[None], depth
+
+    def _depth_view(self, depth: np.ndarray) -> np.ndarray:
+        r = self.rand
+        rng = self.np_random
+        d = depth
+        if r.depth_noise_std > 0:
+            d = d * (1.0 + rng.normal(0.0, r.depth_noise_std, d.shape).astype(np.float32))
+        if r.pixel_dropout > 0:
+            d = np.where(rng.random(d.shape) < r.pixel_dropout, np.float32(0.0), d)
+        e = r.estimator
+        if not e.active:
+            return depth_to_view(d, kind="metric", span_min=METRIC_SPAN_MIN)
+        inv = to_inverse(d, "metric")
+        if e.blur_px > 0:
+            inv = cv2.GaussianBlur(inv, (0, 0), e.blur_px)
+        if e.gamma_std > 0:
+            inv = np.power(np.maximum(inv, 0.0), float(np.exp(rng.normal(0.0, e.gamma_std))))
+        med = float(np.median(inv))
+        scale = float(np.exp(rng.normal(0.0, e.scale_std))) if e.scale_std > 0 else 1.0
+        shift = float(rng.normal(0.0, e.shift_std)) * med if e.shift_std > 0 else 0.0
+        inv = np.maximum(inv * scale + shift, 0.0).astype(np.float32)
+        return depth_to_view(inv, kind="inverse", span_min=METRIC_SPAN_MIN * scale)
+
+    def _info(self, step_m: float, collided: bool, centre: tuple[float, float] | None) -> dict[str, Any]:
+        acc = self.account
+        return {
+            "step_m": float(step_m),
+            "distance_m": float(acc.distance_m),
+            "safe_flight_m": float(acc.safe_flight_m),
+            "progress": {"max_reach_m": float(acc.max_reach_m), "area_m2": float(acc.area_m2)},
+            "pose": self.pose,
+            "free_centre": centre,
+            "collided": bool(collided),
+            "steps": self._steps,
+            "arena": self.spec_arena.name,
+        }

@@ -1,0 +1,364 @@
+"""``python -m sim``: the simulator on the shared Zenoh keys, as the edge serves the real drone.
+
+Publishes (keys from ``shared.keys.Keyspace``):
+
+- ``camera``: JPEG bytes (encoding image/jpeg) at ``--rate`` fps and ``--camera-size`` (default
+  320x240 @ 15 fps); attachment: the JSON ``CameraHeader`` (``seq``, ``stamp_ns``, ``width``,
+  ``height``).
+- ``state``: the shared ``State`` as JSON at ``--state-rate`` Hz (default 20), with the
+  simulator's ``pose_m`` [x, y, z] (m, world, z up) and ``collided``.
+- ``event``: ``Event`` JSON (origin ``sim``): ``takeoff``, ``landed``, ``collision``, ``failsafe``
+  (auto-land, emergency, battery), ``hover`` (rc ttl expired), ``info`` with reason
+  ``ok <sdk command>`` when an SDK move/turn/go completes (the Tello's ``ok``), and ``rejected``
+  with the reason for every command not executed (malformed, out of range, stale, replayed,
+  pilot locked out by an operator, or refused by the vehicle: ``error Not flying``, ``error busy``).
+- with ``--publish-depth``, ``truth_depth()`` (``<prefix>/<vid>/sim/depth``): ground-truth metric
+  z-depth of the same render as each camera frame. Payload: raw little-endian float16 (or float32
+  with ``--depth-dtype float32``), row-major, ``height`` x ``width`` values in metres (encoding
+  application/octet-stream); attachment JSON
+  ``{"v": 1, "seq", "stamp_ns", "width", "height", "dtype": "float16"|"float32", "unit": "m"}``
+  where ``seq`` equals the camera frame's header ``seq``. Decode with
+  ``np.frombuffer(payload, "<f2").reshape(height, width)``.
+- liveliness token ``alive/sim``.
+
+Subscribes to ``cmd``: each payload is decoded with ``decode_command``; ``Freshness`` drops stale
+or replayed commands; an operator command latches the pilot out until ``release``. Rejected input
+is counted (``DropCounter``) and reported as events, rate-limited so a flood cannot flood back;
+nothing a sender does can crash the node. Commands are handed from Zenoh's callback thread to the
+simulation thread through a bounded queue (the vehicle and pybullet are touched by one thread).
+
+The vehicle starts landed at the arena's fixed start pose ``--start-index`` (``--airborne`` starts
+it hovering at 1 m). ``--no-realtime`` runs simulated time as fast as the CPU allows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from shared.camera import encode_jpeg
+from shared.keys import Keyspace
+from shared.messages import (
+    CameraHeader,
+    DropCounter,
+    Event,
+    Freshness,
+    MessageError,
+    ReleaseCmd,
+    Sequencer,
+    decode_command,
+    encode,
+)
+from shared.transport import (
+    ZenohOptions,
+    add_zenoh_args,
+    declare_alive,
+    keyspace_from_args,
+    open_session,
+    sample_sent_ns,
+)
+from sim.arenas import ARENAS, DENSITIES, StartSampler, build_arena
+from sim.vehicle import Vehicle, VehicleConfig
+from sim.world import World
+
+log = logging.getLogger(__name__)
+
+PHYSICS_DT_S = 0.02
+#: Rejection events per second at most; the rest are only counted.
+MAX_REJECT_EVENTS_S = 20.0
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x240, got {text!r}") from None
+    if not (8 <= w <= 4096 and 8 <= h <= 4096):
+        raise argparse.ArgumentTypeError(f"size {w}x{h} outside 8..4096")
+    return w, h
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The node's flags (the dispatcher in sim/__main__.py adds -v)."""
+    parser.add_argument("--arena", default="hallway", choices=ARENAS, help="arena (default: hallway)")
+    parser.add_argument("--density", default="medium", choices=DENSITIES, help="testbed obstacle density")
+    parser.add_argument("--seed", type=int, default=0, help="arena layout seed")
+    parser.add_argument("--start-index", type=int, default=0, help="which fixed start pose of the arena")
+    parser.add_argument("--airborne", action="store_true", help="start hovering at 1 m instead of landed")
+    parser.add_argument(
+        "--camera-size",
+        type=parse_size,
+        default=(320, 240),
+        metavar="WxH",
+        help="published frame size (default 320x240)",
+    )
+    parser.add_argument("--rate", type=float, default=15.0, help="camera frames per second (default 15)")
+    parser.add_argument(
+        "--state-rate", type=float, default=20.0, help="state messages per second (default 20)"
+    )
+    parser.add_argument(
+        "--realtime",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="pace simulated time to the wall clock (default on)",
+    )
+    parser.add_argument(
+        "--publish-depth",
+        action="store_true",
+        help="also publish ground-truth metric depth on the sim/depth key",
+    )
+    parser.add_argument(
+        "--depth-dtype",
+        default="float16",
+        choices=["float16", "float32"],
+        help="dtype of the published depth",
+    )
+    parser.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality 1..100")
+    parser.add_argument(
+        "--margin", type=float, default=0.05, help="collision margin around the 10x10x4 cm body (m)"
+    )
+    if "--connect" not in parser._option_string_actions:
+        add_zenoh_args(parser)
+
+
+@dataclass
+class _Inbox:
+    payload: bytes
+    arrival_ns: int
+    sent_ns: int | None
+
+
+class SimNode:
+    """The simulation loop and its Zenoh endpoints. ``run()`` until ``stop`` is set."""
+
+    def __init__(self, session: zenoh.Session, keys: Keyspace, args: argparse.Namespace) -> None:
+        self.session = session
+        self.keys = keys
+        self.args = args
+        spec = build_arena(args.arena, args.density, args.seed)
+        self.world = World(spec)
+        self.vehicle = Vehicle(self.world, VehicleConfig(margin_m=args.margin))
+        pose = StartSampler(spec).fixed(args.start_index, seed=args.seed)
+        self.vehicle.reset((pose.x, pose.y, pose.z), pose.yaw_deg, flying=bool(args.airborne))
+        self.stop = threading.Event()
+        self.inbox: queue.Queue[_Inbox] = queue.Queue(maxsize=256)
+        self.drops = DropCounter("sim cmd", log)
+        self.fresh = Freshness()
+        self.operator_latched = False
+        self.seq_state = Sequencer()
+        self.seq_event = Sequencer()
+        self.seq_frame = Sequencer()
+        self._reject_tokens = MAX_REJECT_EVENTS_S
+        self._reject_t = time.monotonic()
+        cc = zenoh.CongestionControl.DROP
+        self.pub_camera = session.declare_publisher(
+            keys.camera(), encoding=zenoh.Encoding.IMAGE_JPEG, congestion_control=cc
+        )
+        self.pub_state = session.declare_publisher(
+            keys.state(), encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=cc
+        )
+        # Events are rare and matter (collisions, refusals): never dropped on congestion.
+        self.pub_event = session.declare_publisher(
+            keys.event(),
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        self.pub_depth = (
+            session.declare_publisher(
+                keys.truth_depth(), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM, congestion_control=cc
+            )
+            if args.publish_depth
+            else None
+        )
+        self.sub_cmd = session.declare_subscriber(keys.cmd(), self._on_cmd)
+        self.token = declare_alive(session, keys, "sim")
+        self.frames = 0
+        self.states = 0
+
+    # ------------------------------------------------------------ input (Zenoh thread)
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        item = _Inbox(sample.payload.to_bytes(), time.time_ns(), sample_sent_ns(sample))
+        try:
+            self.inbox.put_nowait(item)
+        except queue.Full:
+            self.drops.drop("overflow", "command queue full (sender faster than the simulation)")
+
+    # ------------------------------------------------------------ output
+
+    def event(self, kind: str, reason: str) -> None:
+        msg = self.seq_event.stamp(Event(kind=kind, reason=reason, origin="sim"))  # type: ignore[arg-type]
+        if kind == "rejected":
+            now = time.monotonic()
+            self._reject_tokens = min(
+                MAX_REJECT_EVENTS_S, self._reject_tokens + (now - self._reject_t) * MAX_REJECT_EVENTS_S
+            )
+            self._reject_t = now
+            if self._reject_tokens < 1.0:
+                return
+            self._reject_tokens -= 1.0
+        else:
+            log.info("event %s: %s", kind, reason)
+        self.pub_event.put(encode(msg))
+
+    def publish_state(self) -> None:
+        self.pub_state.put(encode(self.seq_state.stamp(self.vehicle.state_msg())))
+        self.states += 1
+
+    def publish_frame(self) -> None:
+        w, h = self.args.camera_size
+        v = self.vehicle
+        rgb, depth = self.world.render_rgbd(v.pos, v.yaw_deg, w, h)
+        header = self.seq_frame.stamp(CameraHeader(width=w, height=h))
+        self.pub_camera.put(
+            encode_jpeg(np.ascontiguousarray(rgb), self.args.jpeg_quality), attachment=encode(header)
+        )
+        if self.pub_depth is not None:
+            dtype = "<f2" if self.args.depth_dtype == "float16" else "<f4"
+            meta = {
+                "v": 1,
+                "seq": header.seq,
+                "stamp_ns": header.stamp_ns,
+                "width": w,
+                "height": h,
+                "dtype": self.args.depth_dtype,
+                "unit": "m",
+            }
+            self.pub_depth.put(depth.astype(dtype).tobytes(), attachment=json.dumps(meta).encode())
+        self.frames += 1
+
+    # ------------------------------------------------------------ commands (simulation thread)
+
+    def handle(self, item: _Inbox) -> None:
+        try:
+            cmd = decode_command(item.payload)
+        except MessageError as e:
+            self.drops.drop(e.kind, e.reason)
+            self.event("rejected", f"{e.kind}: {e.reason}")
+            return
+        why = self.fresh.check(cmd, item.arrival_ns, item.sent_ns)
+        if why is not None:
+            self.drops.drop("stale", why)
+            self.event("rejected", f"{cmd.KIND}: {why}")
+            return
+        if isinstance(cmd, ReleaseCmd):
+            if cmd.source != "operator":
+                self.event("rejected", "release is an operator command")
+                return
+            if self.operator_latched:
+                self.operator_latched = False
+                self.event("info", "operator released control to the pilot")
+            return
+        if cmd.source == "operator":
+            if not self.operator_latched:
+                self.operator_latched = True
+                self.event("info", "operator has control: pilot commands are refused until release")
+        elif self.operator_latched:
+            self.drops.drop("locked_out", "pilot command while an operator holds control")
+            self.event(
+                "rejected", f"{cmd.KIND}: pilot locked out, operator has control (operator sends release)"
+            )
+            return
+        reason = self.vehicle.apply(cmd)
+        if reason is not None:
+            self.drops.drop("refused", reason)
+            self.event("rejected", f"{cmd.KIND}: {reason}")
+
+    # ------------------------------------------------------------ loop
+
+    def run(self) -> None:
+        a = self.args
+        dt = PHYSICS_DT_S
+        frame_dt = 1.0 / a.rate if a.rate > 0 else float("inf")
+        state_dt = 1.0 / a.state_rate if a.state_rate > 0 else float("inf")
+        sim_t = 0.0
+        next_frame = next_state = 0.0
+        wall0 = time.monotonic()
+        log.info(
+            "sim up: arena %s, %dx%d @ %.1f fps, state %.0f Hz, %s, keys %s/*",
+            self.world.spec.name,
+            a.camera_size[0],
+            a.camera_size[1],
+            a.rate,
+            a.state_rate,
+            "realtime" if a.realtime else "as fast as possible",
+            self.keys.base,
+        )
+        while not self.stop.is_set():
+            for _ in range(64):
+                try:
+                    item = self.inbox.get_nowait()
+                except queue.Empty:
+                    break
+                self.handle(item)
+            self.vehicle.step(dt)
+            sim_t += dt
+            for kind, reason in self.vehicle.pop_events():
+                self.event(kind, reason)
+            if sim_t >= next_state:
+                self.publish_state()
+                next_state += state_dt
+            if sim_t >= next_frame:
+                self.publish_frame()
+                next_frame += frame_dt
+                # Never try to catch up on missed frames in a burst.
+                next_frame = max(next_frame, sim_t)
+            if a.realtime:
+                lag = wall0 + sim_t - time.monotonic()
+                if lag > 0:
+                    self.stop.wait(lag)
+                elif lag < -0.5:
+                    # Far behind (a stalled machine): resync rather than run fast to catch up.
+                    wall0 = time.monotonic() - sim_t
+
+    def close(self) -> None:
+        for ent in (
+            self.sub_cmd,
+            self.token,
+            self.pub_camera,
+            self.pub_state,
+            self.pub_event,
+            self.pub_depth,
+        ):
+            if ent is None:
+                continue
+            try:
+                ent.undeclare()
+            except Exception:  # best effort at shutdown: the session closes anyway
+                log.debug("undeclare failed", exc_info=True)
+        self.world.close()
+        if self.drops.total:
+            log.info("dropped commands: %s", dict(self.drops.counts))
+
+
+def run(args: argparse.Namespace) -> int:
+    keys = keyspace_from_args(args)
+    session = open_session(ZenohOptions.from_args(args))
+    node: SimNode | None = None
+    try:
+        node = SimNode(session, keys, args)
+        stop = node.stop
+
+        def _on_signal(signum: int, _frame: Any) -> None:
+            log.info("signal %d: stopping", signum)
+            stop.set()
+
+        signal.signal(signal.SIGINT, _on_signal)
+        signal.signal(signal.SIGTERM, _on_signal)
+        node.run()
+        log.info("sim stopped after %d frames, %d states", node.frames, node.states)
+    finally:
+        if node is not None:
+            node.close()
+        session.close()
+    return 0

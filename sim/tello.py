@@ -1,0 +1,631 @@
+"""``python -m sim --tello``: the simulator as a Tello over UDP (SDK 2.0), software in the loop.
+
+It serves the drone's own protocol so that ``python -m edge --tello-ip 127.0.0.1 ...`` (or any
+standard Tello client pointed at this port) flies the simulator exactly as it flies the drone:
+
+- commands on ``--tello-cmd-port``; the reply goes to the sender's address and port; ``rc`` gets
+  no reply; nothing is answered before ``command`` (SDK mode), as on the drone;
+- an SDK move's ``ok`` comes when the manoeuvre ends (the vehicle is no longer ``busy``); the
+  vehicle's refusals are sent in the Tello's words (``error Not flying``); a new move while one
+  runs is refused (``error busy ...``); ``stop``, ``land``, ``emergency`` and ``rc`` take over;
+- state datagrams at 10 Hz in the SDK 2.0 format to the client's address, ``--tello-state-port``;
+  the Tello reports no collision, so a collision shows as an acceleration spike, like the drone's IMU;
+- after ``streamon``, real H.264 (libx264, ultrafast, zerolatency, a keyframe with SPS/PPS every
+  30 frames) of the simulator's camera to ``--tello-video-port``: rendered small (320x240: 960x720
+  costs about half a second per frame on a CPU) and upscaled to the Tello's 960x720, cut into
+  <= 1460-byte datagrams with the last one of each frame shorter (how a receiver finds frame ends);
+- the Tello's ranges (via the shared command validation), 15 s auto-land, battery drain, height
+  envelope: all from :class:`sim.vehicle.Vehicle`, the same model the Zenoh node and the env use.
+
+One thread owns the vehicle and the renderer (pybullet is not thread-safe): it waits on the command
+socket until the next physics, state or video deadline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import select
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any, Protocol
+
+import av
+import numpy as np
+
+from shared.messages import (
+    AnyCommand,
+    EmergencyCmd,
+    LandCmd,
+    MessageError,
+    RcCmd,
+    State,
+    StopCmd,
+    decode_command,
+)
+
+log = logging.getLogger(__name__)
+
+#: The SDK's video datagram size; the last datagram of a frame is always shorter.
+VIDEO_DATAGRAM = 1460
+#: rc has no ttl on the drone (it holds the sticks); the edge's own ttl rule sends the hover.
+RC_HOLD_MS = 60_000
+#: A collision's jolt as the IMU would show it (milli-g), for one state datagram.
+COLLISION_JOLT_MG = 2500.0
+
+
+class EmulatedVehicle(Protocol):
+    """What the emulator needs from a vehicle (:class:`sim.vehicle.Vehicle` has it)."""
+
+    t: float
+    last_cmd_s: float
+
+    def apply(self, cmd: Any) -> str | None: ...
+
+    def step(self, dt: float) -> None: ...
+
+    def state_msg(self) -> State: ...
+
+    def pop_events(self) -> list[tuple[str, str]]: ...
+
+    @property
+    def busy(self) -> bool: ...
+
+    @property
+    def flying(self) -> bool: ...
+
+
+#: Renders the vehicle's camera: RGB uint8 (H, W, 3) at the render size.
+Renderer = Callable[[], np.ndarray]
+
+
+@dataclass
+class EmulatorConfig:
+    cmd_port: int = 8889
+    state_port: int = 8890
+    video_port: int = 11111
+    bind_ip: str = "0.0.0.0"
+    #: Rendered camera size (the stream is upscaled from it) and the stream's size.
+    render_size: tuple[int, int] = (320, 240)
+    video_size: tuple[int, int] = (960, 720)
+    #: Stream frame rate; rendering may run slower (the newest render is re-encoded).
+    fps: float = 30.0
+    render_fps: float = 15.0
+    state_hz: float = 10.0
+    physics_hz: float = 50.0
+
+
+def format_state(st: State, motor_s: float, accel_mg: tuple[float, float, float], templ: float) -> bytes:
+    """An SDK 2.0 state datagram of a vehicle state.
+
+    Tello frames: ``vgx`` forward, ``vgy`` right, ``vgz`` down, in dm/s; ``h`` and ``tof`` in cm;
+    ``ag*`` in milli-g with ``agz`` about -1000 at rest; ``time`` is motor-on seconds.
+    """
+    vx, vy, vz = st.vel_cm_s
+    baro = 100.0 + st.height_cm / 100.0  # metres, an offset altitude like the drone's
+    return (
+        f"mid:-1;x:0;y:0;z:0;mpry:0,0,0;pitch:{round(st.pitch_deg)};roll:{round(st.roll_deg)};"
+        f"yaw:{round(st.yaw_deg)};vgx:{round(vx / 10)};vgy:{round(-vy / 10)};vgz:{round(-vz / 10)};"
+        f"templ:{round(templ)};temph:{round(templ + 3)};tof:{round(st.tof_cm)};h:{round(st.height_cm)};"
+        f"bat:{math.floor(st.battery_pct)};baro:{baro:.2f};time:{math.floor(motor_s)};"
+        f"agx:{accel_mg[0]:.2f};agy:{accel_mg[1]:.2f};agz:{accel_mg[2]:.2f};\r\n"
+    ).encode()
+
+
+def split_access_unit(au: bytes, size: int = VIDEO_DATAGRAM) -> list[bytes]:
+    """Datagrams of one access unit: full ``size`` ones, then a shorter one that ends the frame."""
+    parts = [au[i : i + size] for i in range(0, len(au), size)]
+    if parts and len(parts[-1]) == size:
+        # A frame of an exact multiple of the size would have no end marker: split the last one.
+        last = parts.pop()
+        parts += [last[:-1], last[-1:]]
+    return parts
+
+
+class H264Stream:
+    """libx264 encoder for the Tello-like stream (960x720 yuv420p, ultrafast, zerolatency)."""
+
+    def __init__(self, size: tuple[int, int], fps: float) -> None:
+        self.size = size
+        enc = av.CodecContext.create("libx264", "w")
+        enc.width, enc.height = size
+        enc.pix_fmt = "yuv420p"
+        rate = Fraction(round(fps * 1000), 1000)
+        enc.time_base = 1 / rate
+        enc.framerate = rate
+        enc.options = {
+            "preset": "ultrafast",
+            "tune": "zerolatency",
+            "x264-params": "keyint=30:min-keyint=30:repeat-headers=1:scenecut=0",
+        }
+        # One encoding thread: the machine is small and frame threads add latency.
+        enc.thread_count = 1
+        enc.open()
+        self._enc = enc
+        self._pts = 0
+
+    def encode(self, rgb: np.ndarray) -> list[bytes]:
+        """Annex-B access units of one frame (upscaled to the stream size by swscale)."""
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+        frame = frame.reformat(width=self.size[0], height=self.size[1], format="yuv420p")
+        frame.pts = self._pts
+        self._pts += 1
+        return [bytes(p) for p in self._enc.encode(frame)]
+
+
+def _parse_int(tok: str) -> int:
+    return int(tok)
+
+
+class TelloEmulator:
+    """The Tello SDK server around one vehicle and (optionally) its camera."""
+
+    def __init__(
+        self, vehicle: EmulatedVehicle, render: Renderer | None = None, config: EmulatorConfig | None = None
+    ) -> None:
+        self.vehicle = vehicle
+        self.render = render
+        self.config = config or EmulatorConfig()
+        self._sock: socket.socket | None = None
+        self._video_sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.sdk_mode = False
+        self.client_ip: str | None = None
+        self.streaming = False
+        self._stream: H264Stream | None = None
+        self._pending: tuple[tuple[str, int], str] | None = None
+        self._abort: str | None = None
+        self._last_rgb: np.ndarray | None = None
+        self._jolt = False
+        self._motor_s = 0.0
+        self._speed = 100
+        self.commands = 0
+        self.frames_sent = 0
+        self.states_sent = 0
+        self.encode_ms: list[float] = []
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> TelloEmulator:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind((self.config.bind_ip, self.config.cmd_port))
+        s.setblocking(False)
+        self._sock = s
+        self._video_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._video_sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
+        self._thread = threading.Thread(target=self._loop, name="tello-emulator", daemon=True)
+        self._thread.start()
+        log.info(
+            "Tello emulator: commands on %s:%d; state -> client:%d, video -> client:%d "
+            "(%dx%d upscaled from a %dx%d render)",
+            self.config.bind_ip,
+            self.port,
+            self.config.state_port,
+            self.config.video_port,
+            *self.config.video_size,
+            *self.config.render_size,
+        )
+        return self
+
+    @property
+    def port(self) -> int:
+        assert self._sock is not None
+        return int(self._sock.getsockname()[1])
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(3.0)
+        for s in (self._sock, self._video_sock):
+            if s is not None:
+                s.close()
+        self._sock = self._video_sock = None
+
+    def __enter__(self) -> TelloEmulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------ the loop
+
+    def _loop(self) -> None:
+        cfg = self.config
+        dt = 1.0 / cfg.physics_hz
+        now = time.monotonic()
+        next_phys, next_state, next_video, next_render = now, now, now, now
+        last_phys = now
+        while not self._stop.is_set():
+            now = time.monotonic()
+            wait = max(0.0, min(next_phys, next_state, next_video if self.streaming else math.inf) - now)
+            assert self._sock is not None
+            ready, _, _ = select.select([self._sock], [], [], min(wait, 0.1))
+            if ready:
+                self._drain_commands()
+            now = time.monotonic()
+            if now >= next_phys:
+                # Step in fixed increments of real time elapsed (capped: a stall does not teleport).
+                elapsed = min(now - last_phys, 0.25)
+                steps = max(1, round(elapsed / dt))
+                for _ in range(steps):
+                    self.vehicle.step(elapsed / steps)
+                last_phys = now
+                if self.vehicle.flying:
+                    self._motor_s += elapsed
+                self._after_step()
+                next_phys = now + dt
+            if now >= next_state:
+                self._send_state()
+                next_state += 1.0 / cfg.state_hz
+                if next_state < now:
+                    next_state = now + 1.0 / cfg.state_hz
+            if self.streaming and now >= next_video:
+                if self.render is not None and (self._last_rgb is None or now >= next_render):
+                    try:
+                        self._last_rgb = self.render()
+                    except Exception:
+                        log.exception("render failed")
+                    next_render = now + 1.0 / cfg.render_fps
+                self._send_video()
+                next_video += 1.0 / cfg.fps
+                if next_video < now:
+                    next_video = now + 1.0 / cfg.fps
+
+    def _drain_commands(self) -> None:
+        assert self._sock is not None
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(2048)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            try:
+                self._handle(data.decode("utf-8", errors="replace").strip(), addr)
+            except Exception:
+                log.exception("command %r failed", data[:64])
+
+    def _reply(self, addr: tuple[str, int], text: str) -> None:
+        assert self._sock is not None
+        try:
+            self._sock.sendto(text.encode(), addr)
+        except OSError as e:
+            log.debug("reply not sent: %s", e)
+
+    # ------------------------------------------------------------ commands
+
+    def _handle(self, text: str, addr: tuple[str, int]) -> None:
+        self.commands += 1
+        parts = text.split()
+        if not parts:
+            return
+        verb = parts[0].lower()
+        if verb == "command":
+            self.sdk_mode = True
+            self.client_ip = addr[0]
+            self._reply(addr, "ok")
+            return
+        if not self.sdk_mode:
+            return  # the drone ignores everything before SDK mode
+        self.client_ip = addr[0]
+        # Any command counts for the 15 s auto-land, queries included (as on the drone).
+        self.vehicle.last_cmd_s = self.vehicle.t
+        if verb.endswith("?"):
+            self._reply(addr, self._query(verb))
+            return
+        if verb == "streamon":
+            if self._stream is None:
+                self._stream = H264Stream(self.config.video_size, self.config.fps)
+            self.streaming = True
+            self._reply(addr, "ok")
+            return
+        if verb == "streamoff":
+            self.streaming = False
+            self._stream = None
+            self._reply(addr, "ok")
+            return
+        if verb == "speed":
+            try:
+                v = _parse_int(parts[1])
+            except (IndexError, ValueError):
+                self._reply(addr, "error")
+                return
+            if not 10 <= v <= 100:
+                self._reply(addr, "error out of range 10..100")
+                return
+            self._speed = v
+            self._reply(addr, "ok")
+            return
+        cmd, err = self._to_command(verb, parts[1:])
+        if cmd is None:
+            if verb != "rc":  # rc never gets a reply, not even an error
+                self._reply(addr, err or f"unknown command: {verb}")
+            return
+        urgent = isinstance(cmd, RcCmd | StopCmd | LandCmd | EmergencyCmd)
+        refusal = self.vehicle.apply(cmd)
+        if isinstance(cmd, RcCmd):
+            if refusal is None and self._pending is not None and not self.vehicle.busy:
+                self._pending = None  # the sticks took over from the move: no ok for it
+            return
+        if refusal is not None:
+            self._reply(addr, refusal if refusal.startswith("error") else f"error {refusal}")
+            return
+        if urgent:
+            self._pending = None  # a move interrupted by stop/land/emergency never gets its ok
+        if isinstance(cmd, EmergencyCmd | StopCmd) or not self.vehicle.busy:
+            self._reply(addr, "ok")
+            return
+        self._pending = (addr, verb)
+        self._abort = None
+
+    def _to_command(self, verb: str, args: list[str]) -> tuple[AnyCommand | None, str | None]:
+        """SDK text -> a validated shared command (the shared ranges are the Tello's)."""
+        body: dict[str, Any]
+        try:
+            if verb in ("takeoff", "land", "stop", "emergency"):
+                body = {"kind": verb}
+            elif verb in ("forward", "back", "left", "right", "up", "down"):
+                body = {"kind": "move", "op": verb, "cm": int(args[0])}
+            elif verb in ("cw", "ccw"):
+                body = {"kind": "move", "op": verb, "deg": int(args[0])}
+            elif verb == "go":
+                x, y, z, sp = (int(a) for a in args[:4])
+                # SDK go: x forward, y left, z up (cm) - the shared GoCmd's frame.
+                body = {"kind": "go", "x": x, "y": y, "z": z, "speed": sp}
+            elif verb == "rc":
+                a, b, c, d = (int(v) for v in args[:4])
+                body = {"kind": "rc", "lr": a, "fb": b, "ud": c, "yaw": d, "ttl_ms": RC_HOLD_MS}
+            elif verb in ("flip", "curve", "wifi", "mon", "moff", "mdirection", "ap"):
+                return None, f"error {verb} not supported by the emulator"
+            else:
+                return None, None
+        except (IndexError, ValueError):
+            return None, f"error bad arguments for {verb}"
+        try:
+            return decode_command(json.dumps(body)), None
+        except MessageError as e:
+            return None, f"error {e.reason}"
+
+    def _query(self, verb: str) -> str:
+        st = self.vehicle.state_msg()
+        templ = self._templ()
+        answers = {
+            "battery?": f"{math.floor(st.battery_pct)}",
+            "speed?": f"{float(self._speed):.1f}",
+            "time?": f"{math.floor(self._motor_s)}s",
+            "height?": f"{round(st.height_cm / 10)}dm",
+            "temp?": f"{round(templ)}~{round(templ + 3)}C",
+            "attitude?": f"pitch:{round(st.pitch_deg)};roll:{round(st.roll_deg)};yaw:{round(st.yaw_deg)};",
+            "baro?": f"{100.0 + st.height_cm / 100.0:.2f}",
+            "tof?": f"{round(st.tof_cm * 10)}mm",
+            "wifi?": "90",
+            "sdk?": "20",
+            "sn?": "0TQEMULATOR0001",
+        }
+        return answers.get(verb, f"unknown command: {verb}")
+
+    def _templ(self) -> float:
+        # Warms up while the motors run, like the drone (which refuses to fly when too hot).
+        return 40.0 + min(self._motor_s / 60.0, 20.0)
+
+    def _after_step(self) -> None:
+        for kind, reason in self.vehicle.pop_events():
+            if kind == "collision":
+                self._jolt = True
+            if kind == "rejected" and reason.startswith("error"):
+                self._abort = reason
+            log.debug("vehicle event %s: %s", kind, reason)
+        if self._pending is not None and not self.vehicle.busy:
+            addr, _ = self._pending
+            self._pending = None
+            self._reply(addr, self._abort or "ok")
+            self._abort = None
+
+    # ------------------------------------------------------------ streams
+
+    def _send_state(self) -> None:
+        if not self.sdk_mode or self.client_ip is None or self._sock is None:
+            return
+        st = self.vehicle.state_msg()
+        # Body-frame specific force in milli-g: gravity reads -1000 on z at rest (the Tello's sign).
+        ax, ay, az = (v * 1000.0 / 9.81 for v in self._accel_body())
+        accel = (ax, -ay, -1000.0 - az)
+        if self._jolt:
+            accel = (accel[0] - COLLISION_JOLT_MG, accel[1], accel[2])
+            self._jolt = False
+        try:
+            self._sock.sendto(
+                format_state(st, self._motor_s, accel, self._templ()),
+                (self.client_ip, self.config.state_port),
+            )
+            self.states_sent += 1
+        except OSError as e:
+            log.debug("state not sent: %s", e)
+
+    def _accel_body(self) -> tuple[float, float, float]:
+        acc = getattr(self.vehicle, "acc", None)
+        w2b = getattr(self.vehicle, "world_to_body", None)
+        if acc is None or w2b is None:
+            return (0.0, 0.0, 0.0)
+        b = w2b(np.asarray(acc, dtype=np.float64))
+        return (float(b[0]), float(b[1]), float(b[2]))
+
+    def _send_video(self) -> None:
+        if self._stream is None or self.client_ip is None or self._video_sock is None:
+            return
+        rgb = self._last_rgb
+        if rgb is None:
+            w, h = self.config.render_size
+            rgb = np.zeros((h, w, 3), np.uint8)
+        t0 = time.perf_counter()
+        units = self._stream.encode(rgb)
+        self.encode_ms.append((time.perf_counter() - t0) * 1000)
+        if len(self.encode_ms) > 1000:
+            del self.encode_ms[:500]
+        dest = (self.client_ip, self.config.video_port)
+        for au in units:
+            for part in split_access_unit(au):
+                try:
+                    self._video_sock.sendto(part, dest)
+                except OSError as e:
+                    log.debug("video datagram not sent: %s", e)
+                    return
+            self.frames_sent += 1
+
+
+# ---------------------------------------------------------------- the simulator behind it
+
+
+class OpenSpace:
+    """A world with nothing but the floor at z = 0 (protocol tests without pybullet)."""
+
+    def set_inflation(self, x: float, y: float, z: float) -> None:
+        pass
+
+    def sweep(self, p0: Any, p1: Any, ignore_floor: bool = False) -> float | None:
+        return None
+
+    def ground_below(self, x: float, y: float, z: float) -> float:
+        return 0.0
+
+
+def pattern_renderer(vehicle: Any, size: tuple[int, int]) -> Renderer:
+    """A cheap synthetic camera that changes with yaw and position (for protocol tests)."""
+    w, h = size
+    xs = np.arange(w, dtype=np.float32)[None, :]
+    ys = np.arange(h, dtype=np.float32)[:, None]
+
+    def render() -> np.ndarray:
+        yaw = float(getattr(vehicle, "yaw_deg", 0.0))
+        pos = getattr(vehicle, "pos", np.zeros(3))
+        shift = yaw * 4.0 + float(pos[0]) * 50.0
+        r = (np.sin((xs + shift) / 17.0) * 127 + 128) * np.ones_like(ys)
+        g = (np.cos((ys + float(pos[2]) * 80.0) / 11.0) * 127 + 128) * np.ones_like(xs)
+        b = ((xs + ys + shift) % 256) * np.ones((h, w), np.float32)
+        return np.stack([r, g, b], axis=-1).astype(np.uint8)
+
+    return render
+
+
+def build_vehicle(
+    arena: str, density: str, seed: int, render_size: tuple[int, int]
+) -> tuple[Any, Renderer, Any]:
+    """The simulator's own vehicle in its own world, with the world's camera, at start pose 0."""
+    from sim.arenas import StartSampler, build_arena
+    from sim.vehicle import Vehicle
+    from sim.world import World
+
+    spec = build_arena(arena, density=density, seed=seed)
+    world = World(spec, texture_seed=seed)
+    vehicle = Vehicle(world)
+    pose = StartSampler(spec).fixed(0, seed)
+    vehicle.reset((pose.x, pose.y, 0.0), pose.yaw_deg, flying=False)
+    w, h = render_size
+
+    def render() -> np.ndarray:
+        rgb, _ = world.render_rgbd(tuple(float(v) for v in vehicle.pos), float(vehicle.yaw_deg), w, h)  # type: ignore[arg-type]
+        return np.ascontiguousarray(rgb)
+
+    return vehicle, render, world
+
+
+# ---------------------------------------------------------------- CLI (dispatched by sim/__main__.py)
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, _, h = text.lower().partition("x")
+    return int(w), int(h)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The emulator's flags (the arena, seed and Zenoh flags belong to ``python -m sim``)."""
+    g = parser.add_argument_group("tello emulator (--tello)")
+    g.add_argument("--tello-cmd-port", type=int, default=8889, help="UDP port to listen for SDK commands on")
+    g.add_argument("--tello-state-port", type=int, default=8890, help="client's UDP port for state datagrams")
+    g.add_argument("--tello-video-port", type=int, default=11111, help="client's UDP port for H.264 video")
+    g.add_argument("--tello-bind", default="0.0.0.0", metavar="IP", help="address to listen on")
+    g.add_argument(
+        "--tello-render-size", type=_size, default=(320, 240), metavar="WxH", help="camera render size"
+    )
+    g.add_argument("--tello-fps", type=float, default=30.0, help="H.264 stream frame rate")
+    g.add_argument(
+        "--tello-render-fps", type=float, default=15.0, help="render rate (the stream repeats renders)"
+    )
+    g.add_argument(
+        "--tello-world",
+        choices=["arena", "open"],
+        default="arena",
+        help="arena: the simulator's pybullet arena and camera; open: an empty floor and a test pattern",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = EmulatorConfig(
+        cmd_port=args.tello_cmd_port,
+        state_port=args.tello_state_port,
+        video_port=args.tello_video_port,
+        bind_ip=args.tello_bind,
+        render_size=args.tello_render_size,
+        fps=args.tello_fps,
+        render_fps=args.tello_render_fps,
+    )
+    world: Any = None
+    if args.tello_world == "open":
+        from sim.vehicle import Vehicle
+
+        vehicle: Any = Vehicle(OpenSpace())
+        render = pattern_renderer(vehicle, cfg.render_size)
+    else:
+        vehicle, render, world = build_vehicle(
+            getattr(args, "arena", "hallway"),
+            getattr(args, "density", "medium"),
+            int(getattr(args, "seed", 0) or 0),
+            cfg.render_size,
+        )
+    stop = threading.Event()
+
+    def _quit(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping the emulator", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _quit)
+    signal.signal(signal.SIGINT, _quit)
+    emu = TelloEmulator(vehicle, render, cfg)
+    try:
+        emu.start()
+        while not stop.wait(0.5):
+            pass
+    finally:
+        emu.stop()
+        if world is not None:
+            world.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sim.tello``: the emulator alone (``python -m sim --tello`` is the usual door)."""
+    from shared.logs import setup_logging
+
+    parser = argparse.ArgumentParser(prog="python -m sim.tello", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    parser.add_argument("--arena", default="hallway")
+    parser.add_argument("--density", default="medium")
+    parser.add_argument("--seed", type=int, default=0)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    setup_logging(args.verbose)
+    return run(args)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -1,0 +1,102 @@
+"""Fixtures shared by every test: free ports, real Zenoh sessions on loopback, real processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from shared.transport import ZenohOptions, open_session, wait_for_peers
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port free on loopback right now (TCP by default, UDP with SOCK_DGRAM)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def zenoh_endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def zenoh_flags(endpoint: str, listen: bool) -> list[str]:
+    """CLI flags for a child process: scouting off, explicit endpoint."""
+    return ["--no-multicast", "--listen" if listen else "--connect", endpoint]
+
+
+@pytest.fixture
+def hub(zenoh_endpoint: str) -> Iterator[zenoh.Session]:
+    """A test session that listens on a free loopback port; child processes --connect to it."""
+    s = open_session(ZenohOptions(listen=[zenoh_endpoint], multicast=False))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def zenoh_pair(zenoh_endpoint: str) -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """Two real sessions on loopback with scouting off, connected by an explicit endpoint."""
+    a = open_session(ZenohOptions(listen=[zenoh_endpoint], multicast=False))
+    b = open_session(ZenohOptions(connect=[zenoh_endpoint], multicast=False))
+    try:
+        wait_for_peers(b, 5.0)
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+class Procs:
+    """Starts real child processes (``python -m ...``) and always cleans them up."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start(
+        self, *args: str, env: dict[str, str] | None = None, name: str = "proc"
+    ) -> subprocess.Popen[bytes]:
+        log = open(self.tmp / f"{name}-{len(self.procs)}.log", "wb")  # noqa: SIM115 - closed with the process
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **(env or {})}
+        p = subprocess.Popen(
+            [sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=full_env
+        )
+        p.log_path = log.name  # type: ignore[attr-defined]
+        self.procs.append(p)
+        return p
+
+    @staticmethod
+    def output(p: subprocess.Popen[bytes]) -> str:
+        return Path(p.log_path).read_text(errors="replace")  # type: ignore[attr-defined]
+
+    def stop_all(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    p.send_signal(signal.SIGCONT)
+                    p.terminate()
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    pr = Procs(tmp_path)
+    try:
+        yield pr
+    finally:
+        pr.stop_all()

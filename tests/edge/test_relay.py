@@ -1,0 +1,203 @@
+"""The edge relay on real sockets: Zenoh test pilot -> edge -> UDP -> Tello emulator -> vehicle."""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from shared.messages import (
+    EmergencyCmd,
+    LandCmd,
+    MoveCmd,
+    RcCmd,
+    ReleaseCmd,
+    StopCmd,
+    TakeoffCmd,
+    encode,
+    now_ns,
+)
+from shared.transport import wait_until
+from sim.tello import OpenSpace
+from sim.vehicle import Vehicle
+
+from .conftest import Rig
+
+
+def _moving(rig: Rig) -> bool:
+    return float(np.linalg.norm(rig.vehicle.vel)) > 0.05
+
+
+def _still(rig: Rig) -> bool:
+    return float(np.linalg.norm(rig.vehicle.vel)) < 0.02
+
+
+def test_takeoff_state_video_rc_ttl_and_land(rig_factory: Any) -> None:
+    rig: Rig = rig_factory()
+    p = rig.pilot
+    p.alive()
+    p.heartbeat()
+    rig.fly()
+    p.wait_event("takeoff")
+    # State flows with the flying flag, the extras and the labelled distance estimate.
+    assert wait_until(lambda: (s := p.newest_state()) is not None and s.flying and s.height_cm > 50, 5.0)
+    st = p.newest_state()
+    assert st is not None and st.extra is not None
+    assert {"templ", "temph", "baro", "agz", "est_distance_m"} <= set(st.extra)
+    # Video: JPEG frames from the H.264 stream.
+    assert wait_until(lambda: rig.edge.frames_published > 5, 5.0)
+    # rc moves the vehicle; its ttl expiring makes the edge hover (rc 0 0 0 0), announced.
+    t0 = now_ns()
+    p.send(RcCmd(fb=60, ttl_ms=400))
+    assert wait_until(lambda: _moving(rig), 2.0)
+    p.wait_event("failsafe", "rc ttl expired", 2.0, since_ns=t0)
+    assert wait_until(lambda: _still(rig), 3.0)
+    # A move is acknowledged when done; distance estimates grow.
+    p.send(MoveCmd(op="forward", cm=30))
+    assert wait_until(lambda: rig.edge.distance.acknowledged_m >= 0.3, 6.0)
+    p.send(LandCmd())
+    p.wait_event("landed", "estimate", 10.0)
+    assert not rig.vehicle.flying
+
+
+def test_refusals_preflight_envelope_and_stale(rig_factory: Any) -> None:
+    class NoImu(Vehicle):
+        refuse = True
+
+        def apply(self, cmd: Any) -> str | None:
+            if isinstance(cmd, TakeoffCmd) and self.refuse:
+                return "error No valid imu"
+            return super().apply(cmd)
+
+    veh = NoImu(OpenSpace())
+    rig: Rig = rig_factory(vehicle=veh, max_height_cm=150.0)
+    p = rig.pilot
+    p.alive()
+    p.heartbeat()
+    assert wait_until(lambda: rig.edge._sdk_ready.is_set() and not rig.edge.preflight(), 5.0)
+    # The drone's own refusal is reported with its words.
+    p.send(TakeoffCmd())
+    p.wait_event("error", "No valid imu")
+    # Pre-flight: a low battery keeps it on the ground.
+    veh.battery_pct = 20.0
+    assert wait_until(lambda: any("battery" in r for r in rig.edge.preflight()), 3.0)
+    p.send(TakeoffCmd())
+    p.wait_event("preflight", "battery")
+    veh.battery_pct = 90.0
+    veh.refuse = False
+    rig.fly()
+    # Moves on the ground would be refused; in the air the height envelope refuses climbing above it.
+    p.send(MoveCmd(op="up", cm=100))
+    p.wait_event("rejected", "envelope")
+    # Stale (older than its ttl on arrival) and replayed commands are dropped.
+    old = RcCmd(fb=50, ttl_ms=100, seq=10_000, stamp_ns=now_ns() - 2_000_000_000)
+    p.put_raw(encode(old))
+    p.wait_event("rejected", "stale")
+    p.send(RcCmd(fb=0, ttl_ms=200, seq=0))
+    replay = RcCmd(fb=50, ttl_ms=500, seq=1, stamp_ns=now_ns())
+    p.put_raw(encode(replay))
+    p.wait_event("rejected", "replayed")
+    assert _still(rig)
+
+
+def test_operator_latch_release_and_emergency(rig_factory: Any) -> None:
+    rig: Rig = rig_factory()
+    p = rig.pilot
+    p.alive()
+    p.heartbeat()
+    rig.fly()
+    p.send(StopCmd(source="operator"))
+    p.wait_event("info", "operator took control")
+    t0 = now_ns()
+    p.send(RcCmd(fb=50, ttl_ms=500))
+    p.wait_event("rejected", "operator has control", since_ns=t0)
+    assert _still(rig)
+    p.send(ReleaseCmd(source="operator"))
+    p.wait_event("info", "released")
+    p.send(RcCmd(fb=50, ttl_ms=800))
+    assert wait_until(lambda: _moving(rig), 2.0)
+    # Emergency goes through at once, from any source, even past the pilot's queue.
+    p.send(MoveCmd(op="forward", cm=200))
+    t1 = time.monotonic()
+    p.send(EmergencyCmd())
+    assert wait_until(lambda: not rig.vehicle.flying, 3.0)
+    assert time.monotonic() - t1 < 3.0
+
+
+def test_malformed_flood_valid_ones_still_get_through(rig_factory: Any) -> None:
+    rig: Rig = rig_factory()
+    p = rig.pilot
+    p.alive()
+    p.heartbeat()
+    rig.fly()
+    junk = [
+        b"",
+        b"\xff\xfe\x00",
+        b"{",
+        b"[]",
+        json.dumps({"kind": "rc", "lr": 500, "fb": 0, "ud": 0, "yaw": 0, "ttl_ms": 100}).encode(),
+        json.dumps({"kind": "warp", "x": 1}).encode(),
+        json.dumps({"kind": "move", "op": "forward", "cm": 5}).encode(),
+        json.dumps({"kind": "go", "x": 1, "y": 1, "z": 1, "speed": 50}).encode(),
+        json.dumps({"v": 99, "kind": "land"}).encode(),
+        b"x" * 300_000,
+    ]
+    for i in range(400):
+        p.put_raw(junk[i % len(junk)])
+        if i == 200:
+            p.send(RcCmd(yaw=60, ttl_ms=1500))
+    assert wait_until(lambda: abs(rig.vehicle.yaw_rate) > 5, 3.0), "valid rc lost in the flood"
+    assert rig.edge.drops.total >= 390
+    # Rejections are announced, but rate-limited (no event flood).
+    rejected = [e for e in p.events if e.kind == "rejected"]
+    assert 1 <= len(rejected) < 60
+
+
+def test_pilot_silence_hovers_then_lands(rig_factory: Any) -> None:
+    rig: Rig = rig_factory(pilot_hover_s=0.5, pilot_land_s=1.5)
+    p = rig.pilot
+    p.alive()
+    p.heartbeat()
+    rig.fly()
+    # Heartbeat stops but liveliness stays (a hung pilot): hover, then land.
+    p.send(RcCmd(fb=40, ttl_ms=5000))
+    assert wait_until(lambda: _moving(rig), 2.0)
+    t0 = now_ns()
+    p.heartbeat(False)
+    p.wait_event("failsafe", "no pilot heartbeat", 2.0, since_ns=t0)
+    assert wait_until(lambda: _still(rig), 2.0)
+    p.wait_event("failsafe", "-> land", 3.0, since_ns=t0)
+    assert wait_until(lambda: not rig.vehicle.flying, 6.0)
+
+
+def test_pilot_liveliness_loss_and_battery_land(rig_factory: Any) -> None:
+    rig: Rig = rig_factory(pilot_hover_s=0.5, pilot_land_s=30.0)
+    p = rig.pilot
+    p.alive()
+    p.heartbeat()
+    rig.fly()
+    t0 = now_ns()
+    p.alive(False)
+    p.wait_event("failsafe", "no pilot liveliness", 2.0, since_ns=t0)
+    p.alive(True)
+    p.wait_event("info", "pilot back", 2.0, since_ns=t0)
+    # Battery at 15 %: land.
+    rig.vehicle.battery_pct = 15.0
+    p.wait_event("failsafe", "battery", 3.0, since_ns=t0)
+    assert wait_until(lambda: not rig.vehicle.flying, 6.0)
+
+
+def test_drone_link_cut_and_restored(rig_factory: Any) -> None:
+    rig: Rig = rig_factory(link_timeout_s=0.5)
+    p = rig.pilot
+    assert wait_until(lambda: rig.edge._sdk_ready.is_set(), 5.0)
+    t0 = now_ns()
+    rig.emu.stop()
+    p.wait_event("error", "drone link silent", 3.0, since_ns=t0)
+    rig.restart_emulator()
+    p.wait_event("info", "drone link back", 5.0, since_ns=t0)
+    p.wait_event("info", "drone link up", 5.0, since_ns=t0)
+    n = rig.edge.frames_published
+    assert wait_until(lambda: rig.edge.frames_published > n + 3, 5.0), "video did not resume"
