@@ -124,7 +124,9 @@ class Failsafes:
         self._time_fired = False
         self._above_ceiling = False
         self._last_collision = -math.inf
-        self.link_silent = False
+        # Unknown until the first datagram: the link is "up" from its first state, not before.
+        self.link_silent = True
+        self._link_seen = False
 
     # ------------------------------------------------------------ transitions
 
@@ -153,10 +155,11 @@ class Failsafes:
         # Link silence is reported whether flying or not: it is the first thing an operator needs.
         if c.link_timeout_s > 0:
             silent = state_age_s > c.link_timeout_s
-            if silent and not self.link_silent:
+            if silent and not self.link_silent and self._link_seen:
                 v.add("error", f"drone link silent: no state for {state_age_s:.1f} s; still trying")
             elif not silent and self.link_silent:
-                v.add("info", "drone link back: state arriving again")
+                v.add("info", "drone link back: state arriving again" if self._link_seen else "drone state arriving")
+                self._link_seen = True
             self.link_silent = silent
         if not self.flying:
             return v
@@ -170,7 +173,7 @@ class Failsafes:
                 self._pilot_stage = Stage.HOVERED
                 v.escalate(Action.HOVER)
                 v.add("failsafe", f"{why} for {gap:.1f} s -> hover")
-            elif gap == 0.0 and self._pilot_stage is Stage.HOVERED:
+            elif gap < max(c.pilot_hover_s, 0.2) / 2 and self._pilot_stage is Stage.HOVERED:
                 self._pilot_stage = Stage.OK
                 v.add("info", "pilot back: heartbeat and liveliness present")
         if c.max_flight_s > 0 and not self._time_fired and now - self.takeoff_at >= c.max_flight_s:

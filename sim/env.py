@@ -143,7 +143,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
 
     def __init__(
         self,
-        arena: str = "meta",
+        arena: str | ArenaSpec = "meta",
         density: str = "medium",
         seed: int = 0,
         obs: ObsKind = "depth",
@@ -167,7 +167,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
             raise ValueError(f"mode must be 'step' or 'rc', got {mode!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unsupported render_mode {render_mode!r}")
-        self.arena = arena
+        self.arena = arena if isinstance(arena, str) else arena.name
         self.density = density
         self.layout_seed = int(seed)
         self.obs_kind: ObsKind = obs
@@ -197,7 +197,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         channels = 1 if obs == "depth" else 3
         self.observation_space = spaces.Box(0, 255, (channels, VIEW_SIZE, VIEW_SIZE), dtype=np.uint8)
 
-        self.spec_arena: ArenaSpec = build_arena(arena, density, self.layout_seed)
+        self.spec_arena: ArenaSpec = self._load_arena(arena, density, self.layout_seed)
         self.world = World(self.spec_arena)
         self.vehicle = Vehicle(self.world, self.vcfg)
         self._sampler = StartSampler(self.spec_arena, clearance_m=start_clearance_m, height_m=1.0)
@@ -325,6 +325,15 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         return (float(v.pos[0]), float(v.pos[1]), float(v.pos[2]), float(v.yaw_deg))
 
     # ------------------------------------------------------------ internals
+
+    @staticmethod
+    def _load_arena(arena: str | ArenaSpec, density: str, seed: int) -> ArenaSpec:
+        """A named arena, a spec, or a JSON file written by ``ArenaSpec.to_json``."""
+        if isinstance(arena, ArenaSpec):
+            return arena
+        if arena.endswith(".json"):
+            return ArenaSpec.from_json(Path(arena).read_text())
+        return build_arena(arena, density, seed)
 
     def _rebuild(self, layout_seed: int) -> None:
         self.layout_seed = layout_seed

@@ -78,6 +78,8 @@ class VehicleConfig:
     tau_pos_s: float = 0.35
     move_speed_cm_s: float = 100.0
     yaw_speed_deg_s: float = 90.0
+    #: Deceleration at the end of an SDK turn (deg/s^2).
+    yaw_brake_deg_s2: float = 240.0
     takeoff_m: float = 1.0
     climb_speed_m_s: float = 0.8
     land_speed_m_s: float = 0.5
@@ -394,11 +396,12 @@ class Vehicle:
         t = self.task
         if t is not None and t.yaw_target is not None:
             err = t.yaw_target - self.yaw_deg
-            rate = math.copysign(min(t.speed_m_s, abs(err) / self.cfg.tau_pos_s), err)
-            step = rate * dt
-            if abs(step) >= abs(err):
-                step = err
-            self.yaw_rate = rate
+            # Spin up with the yaw lag, brake at a constant rate so the turn stops on target.
+            want = math.copysign(min(t.speed_m_s, math.sqrt(2.0 * self.cfg.yaw_brake_deg_s2 * abs(err))), err)
+            self.yaw_rate += (want - self.yaw_rate) * (1.0 - math.exp(-dt / self.cfg.tau_yaw_s))
+            step = self.yaw_rate * dt
+            if abs(step) >= abs(err) or step * err < 0:
+                step = err if abs(err) < 0.5 else step
             self.yaw_deg += step
             if abs(t.yaw_target - self.yaw_deg) < 0.05:
                 self.yaw_deg = t.yaw_target

@@ -205,8 +205,12 @@ class Worker:
             if item is None:
                 break
             kind, query = item
-            self.handle(kind, query)
-            del query  # dropping the query finalises it on the trainer's side
+            item = None
+            try:
+                self.handle(kind, query)
+            finally:
+                # Finalise now: the trainer's get() completes at once instead of at its timeout.
+                query.drop()
 
 
 def pick_index(session: zenoh.Session, keys: TrainKeys, timeout_s: float = 1.0) -> int:

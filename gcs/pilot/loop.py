@@ -143,6 +143,7 @@ class Pilot:
         self._last_good = time.monotonic()
         self._after_index = 0
         self._waiting_to_fly = False
+        self._deciding = False
         self.decisions = 0
         self.commands = 0
         self.latency: dict[str, deque[float]] = {}
@@ -199,7 +200,7 @@ class Pilot:
                 if latest is None
                 else f"no camera frame for {age:.2f} s (limit {cfg.frame_timeout_s} s)"
             )
-        elif now - self._last_good > cfg.frame_timeout_s:
+        elif self._deciding and now - self._last_good > cfg.frame_timeout_s:
             out["bad_frames"] = (
                 f"no usable camera frame for {now - self._last_good:.2f} s "
                 f"({self.frame_drops.total} dropped so far: {dict(self.frame_drops.counts)})"
@@ -212,11 +213,16 @@ class Pilot:
             out["operator"] = f"{self.watch.operator_reason}: the operator has control until release"
         return out
 
-    def _update_holds(self) -> bool:
-        """Refresh hold conditions, announce changes, stop the vehicle on a new one; True = holding."""
+    def _update_holds(self) -> set[str]:
+        """Refresh hold conditions, announce changes, stop the vehicle on a new one; returns them."""
         now = time.monotonic()
         current = self._current_holds(now)
         new = [r for r in current if r not in self._holds]
+        # Stop first, announce second: the vehicle hears the stop as early as possible.
+        if self.watch.flying() and any(r != "operator" for r in current):
+            fresh = any(r != "operator" for r in new)
+            if fresh or now - self._last_keepalive > self.cfg.keepalive_s:
+                self._hover()
         for r in new:
             h = Hold(r, current[r], now - self.t_start)
             self._holds[r] = h
@@ -228,14 +234,9 @@ class Pilot:
         if cleared and not current:
             self._event("info", f"resuming: {', '.join(cleared)} cleared")
             self._last_good = now  # frames were not decoded while holding: don't count that as bad
-        motion_holds = [r for r in current if r != "operator"]
-        if motion_holds and self.watch.flying():
-            fresh = any(r != "operator" for r in new)
-            if fresh or now - self._last_keepalive > self.cfg.keepalive_s:
-                self._hover()
         if "collision" in new and self.cfg.end_on_collision:
             self._finish("collision")
-        return bool(current)
+        return set(current)
 
     def _hover(self) -> None:
         self._last_keepalive = time.monotonic()
@@ -357,9 +358,18 @@ class Pilot:
         if wait_fresh:
             latest = self.slot.latest()
             self._after_index = max(self._after_index, latest.index if latest else 0)
+        self._deciding = True
+        self._last_good = time.monotonic()
+        try:
+            return self._decide_loop()
+        finally:
+            self._deciding = False
+
+    def _decide_loop(self) -> Decided | None:
         while not self._time_up():
             self._tock()
-            if self._update_holds():
+            # bad_frames holds motion but not decoding: only a usable frame can clear it.
+            if self._update_holds() - {"bad_frames"}:
                 time.sleep(0.01)
                 continue
             if not self.watch.flying():
@@ -377,6 +387,10 @@ class Pilot:
             d = self.pipeline.decide(frame)
             if d is not None:
                 self._last_good = time.monotonic()
+                if self._holds.keys() - {"bad_frames"}:
+                    continue  # a hold began while this frame was decoded
+                if "bad_frames" in self._holds:
+                    self._update_holds()  # announces the resume before the next command
                 return d
         return None
 

@@ -26,7 +26,6 @@ import json
 import logging
 import os
 import socket
-import time
 import uuid
 from collections.abc import Sequence
 from typing import Any
@@ -42,6 +41,7 @@ from shared.transport import Presence
 log = logging.getLogger(__name__)
 
 PROTOCOL_V = 1
+_NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
 
 
 class WorkerLost(RuntimeError):
@@ -135,9 +135,14 @@ class ZenohVecEnv(VecEnv):
         log.info("remote workers of pool %r: using %s (spares: %s)", pool, self.workers, alive[n:])
 
     # -- plumbing -------------------------------------------------------------------------------
+    def _get(self, key: str, body: dict[str, Any]) -> Any:
+        # No consolidation: a reply is delivered as it arrives, not held until the query ends.
+        return self.session.get(
+            key, payload=json.dumps(body).encode(), timeout=self.timeout_s, consolidation=_NO_CONSOLIDATION
+        )
+
     def _query(self, key: str, body: dict[str, Any], what: str) -> tuple[bytes, dict[str, Any]]:
-        h = self.session.get(key, payload=json.dumps(body).encode(), timeout=self.timeout_s)
-        return _first_reply(h, f"{what} {key}")
+        return _first_reply(self._get(key, body), f"{what} {key}")
 
     def _obs_from(self, payload: bytes, offset: int = 0) -> np.ndarray:
         buf = payload[offset : offset + self._obs_nbytes]
@@ -189,7 +194,7 @@ class ZenohVecEnv(VecEnv):
         handles = []
         for i, w in enumerate(self.workers):
             body = {"v": PROTOCOL_V, "seed": self._seeds[i], "options": self._options[i], "client": self.client_id}
-            handles.append(self.session.get(self.keys.reset(w), payload=json.dumps(body).encode(), timeout=self.timeout_s))
+            handles.append(self._get(self.keys.reset(w), body))
         obs = []
         for i, h in enumerate(handles):
             try:
@@ -211,7 +216,7 @@ class ZenohVecEnv(VecEnv):
                 self._pending[i] = None  # liveliness already gone: do not wait for a timeout
                 continue
             body = {"v": PROTOCOL_V, "action": int(self._actions[i]), "client": self.client_id}
-            self._pending[i] = self.session.get(self.keys.step(w), payload=json.dumps(body).encode(), timeout=self.timeout_s)
+            self._pending[i] = self._get(self.keys.step(w), body)
 
     def step_wait(self) -> VecEnvStepReturn:
         obs = []
@@ -284,6 +289,3 @@ def wait_for_workers(session: zenoh.Session, pool: str, n: int, timeout_s: float
     finally:
         pres.close()
 
-
-def monotonic_ms() -> float:
-    return time.monotonic() * 1e3

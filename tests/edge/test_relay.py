@@ -91,9 +91,10 @@ def test_refusals_preflight_envelope_and_stale(rig_factory: Any) -> None:
     # Moves on the ground would be refused; in the air the height envelope refuses climbing above it.
     p.send(MoveCmd(op="up", cm=100))
     p.wait_event("rejected", "envelope")
-    # Stale (older than its ttl on arrival) and replayed commands are dropped.
+    # Stale (older than its ttl on arrival) and replayed commands are dropped. Over Zenoh the age
+    # comes from the sample's HLC timestamp; a command queued for 2 s is handed in as it would arrive.
     old = RcCmd(fb=50, ttl_ms=100, seq=10_000, stamp_ns=now_ns() - 2_000_000_000)
-    p.put_raw(encode(old))
+    rig.edge.handle(old, now_ns(), sent_ns=old.stamp_ns)
     p.wait_event("rejected", "stale")
     p.send(RcCmd(fb=0, ttl_ms=200, seq=0))
     replay = RcCmd(fb=50, ttl_ms=500, seq=1, stamp_ns=now_ns())

@@ -335,7 +335,7 @@ def test_hover_when_frames_stop(flight: Flight) -> None:
     f.vehicle.frames_on = False
     try:
         assert wait_until(lambda: f.rec.hover_event("no_frame", t) is not None, 5), Procs.output(f.pilot)[-2000:]
-        assert f.rec.stop_after(t)
+        assert wait_until(lambda: f.rec.stop_after(t), 2)
         t_hold = time.monotonic()
         # While frames are off, nothing moves the vehicle.
         assert wait_until(lambda: time.monotonic() - t_hold > 1.0, 2)

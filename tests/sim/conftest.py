@@ -16,7 +16,7 @@ PANEL_X = 4.0
 PANEL_T = 0.05
 
 
-def test_room() -> ArenaSpec:
+def room_spec() -> ArenaSpec:
     boxes = _shell(0.0, 10.0, 0.0, 10.0, 3.0, 0, (0.8, 0.8, 0.8))
     boxes.append(box_from_bounds((WALL_X, 0.0, 0.0), (WALL_X + 0.3, 10.0, 3.0), "wall"))
     boxes.append(box_from_bounds((PANEL_X, 0.0, 0.0), (PANEL_X + PANEL_T, 5.0, 3.0), "panel"))
@@ -24,12 +24,11 @@ def test_room() -> ArenaSpec:
     return ArenaSpec("room", (0.0, 10.0, 0.0, 10.0), 3.0, boxes)
 
 
-test_room.__test__ = False  # type: ignore[attr-defined]
 
 
 @pytest.fixture(scope="module")
 def room_world() -> Iterator[World]:
-    w = World(test_room())
+    w = World(room_spec())
     try:
         yield w
     finally:
