@@ -8,11 +8,20 @@ import signal
 import sys
 import threading
 
+import zenoh
+
 from edge.failsafe import FailsafeConfig
 from edge.relay import Edge, EdgeConfig
 from edge.tello import TelloConfig
 from shared.logs import setup_logging
-from shared.transport import ZenohOptions, add_zenoh_args, keyspace_from_args, open_session
+from shared.transport import (
+    PeerTimeout,
+    ZenohOptions,
+    add_zenoh_args,
+    keyspace_from_args,
+    open_session,
+    wait_for_peers,
+)
 
 log = logging.getLogger("edge")
 
@@ -83,6 +92,15 @@ def config_from_args(args: argparse.Namespace) -> EdgeConfig:
     )
 
 
+def _warn_without_peers(session: zenoh.Session, timeout_s: float = 10.0) -> None:
+    """The edge keeps its failsafes running without a GCS, but an unreachable or refusing
+    router (Zenoh opens a peer session with zero peers when authentication fails) is said loudly."""
+    try:
+        wait_for_peers(session, timeout_s, "the router or the GCS")
+    except PeerTimeout as e:
+        log.error("%s", e)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
@@ -95,7 +113,16 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, _quit)
     signal.signal(signal.SIGINT, _quit)
-    with open_session(ZenohOptions.from_args(args)) as session:
+    opts = ZenohOptions.from_args(args)
+    try:
+        session = open_session(opts)
+    except zenoh.ZError as e:
+        # Client mode fails here when the router refuses us (a wrong certificate, say): say so.
+        log.error("cannot open the Zenoh session (%s): check --connect, the router, and TLS certificates", e)
+        return 1
+    with session:
+        if opts.connect:
+            threading.Thread(target=_warn_without_peers, args=(session,), daemon=True).start()
         edge = Edge(session, keyspace_from_args(args), cfg).start()
         try:
             edge.run(stop)

@@ -158,7 +158,10 @@ class Failsafes:
             if silent and not self.link_silent and self._link_seen:
                 v.add("error", f"drone link silent: no state for {state_age_s:.1f} s; still trying")
             elif not silent and self.link_silent:
-                v.add("info", "drone link back: state arriving again" if self._link_seen else "drone state arriving")
+                v.add(
+                    "info",
+                    "drone link back: state arriving again" if self._link_seen else "drone state arriving",
+                )
                 self._link_seen = True
             self.link_silent = silent
         if not self.flying:

@@ -98,6 +98,7 @@ class TelloClient:
     def __init__(self, config: TelloConfig | None = None) -> None:
         self.config = config or TelloConfig()
         self._sock: socket.socket | None = None
+        self._ip = self.config.ip
         self._lock = threading.Lock()  # guards the slot, generation and counters
         self._turn = threading.Lock()  # one non-urgent command in flight at a time
         self._slot: _Slot | None = None
@@ -116,7 +117,7 @@ class TelloClient:
 
     @property
     def address(self) -> tuple[str, int]:
-        return (self.config.ip, self.config.cmd_port)
+        return (self._ip, self.config.cmd_port)
 
     @property
     def is_connected(self) -> bool:
@@ -125,6 +126,8 @@ class TelloClient:
     def open(self) -> TelloClient:
         if self._sock is not None:
             return self
+        # A host name (a compose service) is resolved once: replies are matched by source address.
+        self._ip = socket.gethostbyname(self.config.ip)
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind((self.config.local_ip, self.config.local_cmd_port))
         s.settimeout(0.2)
@@ -181,7 +184,7 @@ class TelloClient:
                 if self._closing.is_set():
                     return
                 continue
-            if addr[0] != self.config.ip and self.config.ip not in ("0.0.0.0", ""):
+            if addr[0] != self._ip:
                 # A datagram from anyone but the drone is not a reply (spoofing or a stray host).
                 with self._lock:
                     self.stray_replies += 1
@@ -287,8 +290,15 @@ class TelloClient:
 
     def emergency(self) -> None:
         """Motors off at once. Not queued behind anything; the drone often does not answer it."""
+        with self._lock:
+            # A move in flight is over (the motors are off), and the emergency's possible "ok" must
+            # answer neither that move nor the next command.
+            old = self._slot
+            if old is not None:
+                old.superseded = True
+                old.event.set()
+                self._slot = None
         self._send("emergency")
-        # Its possible "ok" must not answer the next command.
         self._tainted = True
 
 

@@ -121,12 +121,11 @@ def format_state(st: State, motor_s: float, accel_mg: tuple[float, float, float]
 
 def split_access_unit(au: bytes, size: int = VIDEO_DATAGRAM) -> list[bytes]:
     """Datagrams of one access unit: full ``size`` ones, then a shorter one that ends the frame."""
-    parts = [au[i : i + size] for i in range(0, len(au), size)]
-    if parts and len(parts[-1]) == size:
-        # A frame of an exact multiple of the size would have no end marker: split the last one.
-        last = parts.pop()
-        parts += [last[:-1], last[-1:]]
-    return parts
+    if len(au) % size == 0:
+        # A frame of an exact multiple of the size would have no end marker: append one zero byte
+        # (Annex-B allows trailing zero bytes after a NAL unit; decoders skip them).
+        au += b"\x00"
+    return [au[i : i + size] for i in range(0, len(au), size)]
 
 
 class H264Stream:
@@ -515,10 +514,8 @@ def pattern_renderer(vehicle: Any, size: tuple[int, int]) -> Renderer:
     return render
 
 
-def build_vehicle(
-    arena: str, density: str, seed: int, render_size: tuple[int, int]
-) -> tuple[Any, Renderer, Any]:
-    """The simulator's own vehicle in its own world, with the world's camera, at start pose 0."""
+def build_vehicle(arena: str, density: str, seed: int, start_index: int = 0) -> tuple[Any, Any]:
+    """The simulator's own vehicle in its own world, landed at the arena's fixed start pose."""
     from sim.arenas import StartSampler, build_arena
     from sim.vehicle import Vehicle
     from sim.world import World
@@ -526,15 +523,31 @@ def build_vehicle(
     spec = build_arena(arena, density=density, seed=seed)
     world = World(spec, texture_seed=seed)
     vehicle = Vehicle(world)
-    pose = StartSampler(spec).fixed(0, seed)
+    pose = StartSampler(spec).fixed(start_index, seed)
     vehicle.reset((pose.x, pose.y, 0.0), pose.yaw_deg, flying=False)
-    w, h = render_size
+    return vehicle, world
+
+
+DepthSink = Callable[[np.ndarray, int], None]
+
+
+def world_renderer(
+    world: Any, vehicle: Any, size: tuple[int, int], depth_sink: DepthSink | None = None
+) -> Renderer:
+    """The world's camera at the vehicle's pose; ``depth_sink`` gets each render's metric depth."""
+    w, h = size
+    count = 0
 
     def render() -> np.ndarray:
-        rgb, _ = world.render_rgbd(tuple(float(v) for v in vehicle.pos), float(vehicle.yaw_deg), w, h)  # type: ignore[arg-type]
+        nonlocal count
+        x, y, z = (float(v) for v in vehicle.pos)
+        rgb, depth = world.render_rgbd((x, y, z), float(vehicle.yaw_deg), w, h, need_rgb=True)
+        count += 1
+        if depth_sink is not None:
+            depth_sink(depth, count)
         return np.ascontiguousarray(rgb)
 
-    return vehicle, render, world
+    return render
 
 
 # ---------------------------------------------------------------- CLI (dispatched by sim/__main__.py)
@@ -578,18 +591,23 @@ def run(args: argparse.Namespace) -> int:
         render_fps=args.tello_render_fps,
     )
     world: Any = None
+    session: Any = None
     if args.tello_world == "open":
         from sim.vehicle import Vehicle
 
         vehicle: Any = Vehicle(OpenSpace())
         render = pattern_renderer(vehicle, cfg.render_size)
     else:
-        vehicle, render, world = build_vehicle(
+        vehicle, world = build_vehicle(
             getattr(args, "arena", "hallway"),
             getattr(args, "density", "medium"),
             int(getattr(args, "seed", 0) or 0),
-            cfg.render_size,
+            int(getattr(args, "start_index", 0) or 0),
         )
+        sink = None
+        if getattr(args, "publish_depth", False):
+            session, sink = _truth_depth_publisher(args)
+        render = world_renderer(world, vehicle, cfg.render_size, sink)
     stop = threading.Event()
 
     def _quit(signum: int, _frame: object) -> None:
@@ -607,7 +625,41 @@ def run(args: argparse.Namespace) -> int:
         emu.stop()
         if world is not None:
             world.close()
+        if session is not None:
+            session.close()
     return 0
+
+
+def _truth_depth_publisher(args: argparse.Namespace) -> tuple[Any, DepthSink]:
+    """Ground-truth depth on Zenoh beside the UDP protocol (diagnosis only: a Tello has none), so
+    ``gcs fly --depth sim-truth`` can fly the emulator through the edge. Same format as the node's."""
+    import zenoh
+
+    from shared.transport import ZenohOptions, keyspace_from_args, open_session
+
+    session = open_session(ZenohOptions.from_args(args))
+    keys = keyspace_from_args(args)
+    pub = session.declare_publisher(keys.truth_depth(), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+    dtype = getattr(args, "depth_dtype", "float16")
+
+    def sink(depth: np.ndarray, seq: int) -> None:
+        h, w = depth.shape
+        meta = {
+            "v": 1,
+            "seq": seq,
+            "stamp_ns": time.time_ns(),
+            "width": w,
+            "height": h,
+            "dtype": dtype,
+            "unit": "m",
+        }
+        pub.put(
+            depth.astype("<f2" if dtype == "float16" else "<f4").tobytes(),
+            attachment=json.dumps(meta).encode(),
+        )
+
+    log.info("publishing ground-truth depth on %s (diagnosis only)", keys.truth_depth())
+    return session, sink
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,7 +17,8 @@ Model (constants in :class:`VehicleConfig`):
 - 15 s without any command: auto-land (event ``failsafe``); battery drains (faster in flight);
   at ``battery_land_pct`` it lands by itself;
 - collision: the body (10 x 10 x 4 cm plus ``margin_m``) is swept along every motion segment; on
-  contact it stops just short, hovers, sets ``collided`` and raises event ``collision``.
+  contact it stops just short, hovers, sets ``collided`` (latched until the next take-off or
+  reset) and raises event ``collision``.
 
 The vehicle never touches the network or the renderer: :meth:`apply`, :meth:`step`,
 :meth:`teleport_step` and :meth:`state_msg` are the whole interface (the Zenoh node, the Tello

@@ -40,9 +40,14 @@ DEFAULT_ENV_ID = "sim:MavNav-v0"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pool", default="default", help="worker pool name (train/<pool>/... keys)")
     parser.add_argument(
-        "--index", type=int, default=None, help="worker number in the pool (default: lowest number not alive now)"
+        "--index",
+        type=int,
+        default=None,
+        help="worker number in the pool (default: lowest number not alive now)",
     )
-    parser.add_argument("--env-id", default=DEFAULT_ENV_ID, help=f"Gymnasium env id (default: {DEFAULT_ENV_ID})")
+    parser.add_argument(
+        "--env-id", default=DEFAULT_ENV_ID, help=f"Gymnasium env id (default: {DEFAULT_ENV_ID})"
+    )
     parser.add_argument("--arena", default=None, help="arena name (env kwarg)")
     parser.add_argument("--density", default=None, help="obstacle density (env kwarg)")
     parser.add_argument("--obs", default=None, choices=["depth", "rgb"], help="observation kind (env kwarg)")
@@ -96,7 +101,9 @@ def _space_desc(space: gym.spaces.Box) -> dict[str, Any]:
 class Worker:
     """One env behind three queryables. ``serve()`` runs until ``stop()``."""
 
-    def __init__(self, session: zenoh.Session, pool: str, index: int, env: gym.Env[Any, Any], env_desc: dict[str, Any]):
+    def __init__(
+        self, session: zenoh.Session, pool: str, index: int, env: gym.Env[Any, Any], env_desc: dict[str, Any]
+    ):
         self.session = session
         self.keys = TrainKeys(pool)
         self.index = index
@@ -134,7 +141,9 @@ class Worker:
     def _obs_bytes(self, obs: Any) -> bytes:
         arr = np.ascontiguousarray(obs, dtype=self.obs_space.dtype)
         if arr.shape != self.obs_space.shape:
-            raise ValueError(f"env returned observation of shape {arr.shape}, space says {self.obs_space.shape}")
+            raise ValueError(
+                f"env returned observation of shape {arr.shape}, space says {self.obs_space.shape}"
+            )
         return arr.tobytes()
 
     @staticmethod
@@ -171,8 +180,8 @@ class Worker:
                 options = body.get("options") or None
                 obs, info = self.env.reset(seed=None if seed is None else int(seed), options=options)
                 self.needs_reset = False
-                att = {"v": PROTOCOL_V, "info": jsonable(info)}
-                query.reply(query.key_expr, self._obs_bytes(obs), attachment=json.dumps(att).encode())
+                head = {"v": PROTOCOL_V, "info": jsonable(info)}
+                query.reply(query.key_expr, self._obs_bytes(obs), attachment=json.dumps(head).encode())
             elif kind == "step":
                 if self.needs_reset:
                     raise RuntimeError("step before reset")
@@ -214,7 +223,10 @@ class Worker:
 
 
 def pick_index(session: zenoh.Session, keys: TrainKeys, timeout_s: float = 1.0) -> int:
-    """The lowest worker number with no liveliness token now (two workers racing may collide: pass --index)."""
+    """The lowest worker number with no liveliness token now.
+
+    Two workers starting at the same instant may pick the same number: pass ``--index`` then.
+    """
     taken = set()
     for reply in session.liveliness().get(keys.alive_any(), timeout=timeout_s):
         if reply.ok is not None:
@@ -231,7 +243,9 @@ def run(args: argparse.Namespace) -> int:
     keys = TrainKeys(args.pool)
     with open_session(ZenohOptions.from_args(args)) as session:
         index = args.index if args.index is not None else pick_index(session, keys)
-        worker = Worker(session, args.pool, index, env, {"env_id": args.env_id, "env_kwargs": jsonable(kwargs)})
+        worker = Worker(
+            session, args.pool, index, env, {"env_id": args.env_id, "env_kwargs": jsonable(kwargs)}
+        )
 
         def _on_signal(signum: int, _frame: Any) -> None:
             log.info("worker %d: signal %d, stopping", index, signum)

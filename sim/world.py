@@ -50,10 +50,41 @@ class Lighting:
         )
 
 
+Faces = tuple[bool, bool, bool, bool, bool, bool]
+
+
+def visible_faces(b: Box, spec: ArenaSpec) -> Faces:
+    """Which faces (+x, -x, +y, -y, +z, -z) can ever be seen from inside the arena.
+
+    TinyRenderer scans every triangle's screen bounding box, so a face spanning the view costs
+    about 0.1 ms at 128x96 even when hidden: the floor box alone cost 1.2 ms. Faces flush with the
+    floor, the ceiling or the outer boundary (and every face of the floor and ceiling slabs but
+    the inner one) are left out of the mesh.
+    """
+    if b.kind == "floor":
+        return (False, False, False, False, True, False)
+    if b.kind == "ceiling":
+        return (False, False, False, False, False, True)
+    x0, x1, y0, y1 = spec.extent
+    lo, hi = b.lo, b.hi
+    e = 1e-6
+    return (
+        hi[0] < x1 - e,
+        lo[0] > x0 + e,
+        hi[1] < y1 - e,
+        lo[1] > y0 + e,
+        hi[2] < spec.height_m - e,
+        lo[2] > e,
+    )
+
+
 def _box_mesh(
-    half: tuple[float, float, float], tile_m: float
+    half: tuple[float, float, float],
+    tile_m: float,
+    keep: Faces = (True,) * 6,
 ) -> tuple[list[list[float]], list[int], list[list[float]], list[list[float]]]:
-    """A box as 24 vertices with UVs in metres / tile_m, so textures tile at a fixed world scale."""
+    """A box as 4 vertices per kept face with UVs in metres / tile_m (textures tile at a fixed
+    world scale)."""
     hx, hy, hz = half
     faces = (
         ((1, 0, 0), (0, 1, 0), (0, 0, 1), hx, hy, hz),
@@ -67,7 +98,9 @@ def _box_mesh(
     uvs: list[list[float]] = []
     normals: list[list[float]] = []
     idx: list[int] = []
-    for n, u, v, d, su, sv in faces:
+    for (n, u, v, d, su, sv), k in zip(faces, keep, strict=True):
+        if not k:
+            continue
         base = len(verts)
         for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
             verts.append([n[k] * d + u[k] * a * su + v[k] * b * sv for k in range(3)])
@@ -106,18 +139,27 @@ class World:
             for f in textures.texture_files(self._texture_seed)
         ]
         self.spec = spec
-        meshes: dict[tuple[float, float, float], int] = {}
-        for b in spec.boxes:
-            key = (round(b.half[0], 4), round(b.half[1], 4), round(b.half[2], 4))
+        meshes: dict[tuple[float, float, float, Faces], int] = {}
+        # TinyRenderer depth-tests before shading, so what is drawn first should be what is
+        # usually nearest: obstacles, then the outer walls, floor and ceiling last (-20 % time).
+        rank = {"floor": 3, "ceiling": 2, "outer": 1}
+        order = sorted(range(len(spec.boxes)), key=lambda i: rank.get(spec.boxes[i].kind, 0))
+        bodies = [0] * len(spec.boxes)
+        for idx in order:
+            b = spec.boxes[idx]
+            keep = visible_faces(b, spec)
+            if not any(keep):
+                keep = (True,) * 6  # pybullet wants a non-empty mesh
+            key = (round(b.half[0], 4), round(b.half[1], 4), round(b.half[2], 4), keep)
             vis = meshes.get(key)
             if vis is None:
-                v, i, uv, n = _box_mesh(b.half, textures.TILE_M)
+                v, i, uv, n = _box_mesh(b.half, textures.TILE_M, keep)
                 vis = p.createVisualShape(
                     p.GEOM_MESH, vertices=v, indices=i, uvs=uv, normals=n, physicsClientId=self.cid
                 )
                 meshes[key] = vis
-            body = p.createMultiBody(0, -1, vis, basePosition=list(b.centre), physicsClientId=self.cid)
-            self.bodies.append(body)
+            bodies[idx] = p.createMultiBody(0, -1, vis, basePosition=list(b.centre), physicsClientId=self.cid)
+        self.bodies = bodies
         self.apply_colours([b.colour for b in spec.boxes], [b.material for b in spec.boxes])
         self._lo = np.array([b.lo for b in spec.boxes], dtype=np.float64)
         self._hi = np.array([b.hi for b in spec.boxes], dtype=np.float64)
@@ -224,7 +266,8 @@ class World:
         eye = (
             pos[0] + ox * math.cos(psi) - oy * math.sin(psi),
             pos[1] + ox * math.sin(psi) + oy * math.cos(psi),
-            pos[2] + oz,
+            # On the ground the lens is a few cm above the floor, not in its plane.
+            max(float(pos[2]) + oz, 0.04),
         )
         size = (width, height)
         proj = self._proj.get(size)

@@ -30,13 +30,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--eval-frames", type=int, default=300, help="frames per held-out arena (default: 300)"
     )
-    parser.add_argument("--steps", type=int, default=3600, help="optimiser steps (default: 3600)")
+    parser.add_argument("--steps", type=int, default=4000, help="optimiser steps (default: 4000)")
     parser.add_argument("--batch", type=int, default=32, help="frames per step (default: 32)")
     parser.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default: 2e-3)")
     parser.add_argument(
         "--train-budget-s", type=float, default=780.0, help="stop training after this (default: 780 s)"
     )
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (default: 2)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default: 1: on a shared 2-core box 2 threads ran 8x slower)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed for data, init and batches (default: 0)")
     parser.add_argument(
         "--layout-every", type=int, default=2, help="new meta layout every N episodes (default: 2)"

@@ -74,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     from gcs.depth import DepthModelError, backend_from_args
     from gcs.pilot.heuristic import HeuristicPolicy
     from gcs.pilot.loop import Pilot, PilotConfig
+    from gcs.pilot.pipeline import Actor
     from gcs.policy.files import ContractMismatchError, PolicyFileError, load_policy, make_contract
     from shared.grid import ActionGrid, RcCalibration
     from shared.transport import ZenohOptions, keyspace_from_args, open_session
@@ -88,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as e:
             log.error("--rc-period %s: %s", args.rc_period, e)
             return 2
+    actor: Actor
     try:
         if args.policy == "heuristic":
             actor = HeuristicPolicy(grid)
@@ -98,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
                 rc_period_s=args.rc_period if args.mode == "rc" else None,
                 rc_calibration=calib,
             )
-            actor = load_policy(args.policy, contract, bf16=args.bf16)  # type: ignore[assignment]
+            actor = load_policy(args.policy, contract, bf16=args.bf16, channels_last=True)
         depth = backend_from_args(args, **({"threads": args.threads} if args.depth == "student" else {}))
     except (FileNotFoundError, DepthModelError, ContractMismatchError, PolicyFileError) as e:
         log.error("%s", e)

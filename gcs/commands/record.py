@@ -1,9 +1,18 @@
-"""`python -m gcs` subcommand (work in progress: see the issues)."""
+"""``python -m gcs record --out FILE``: record every message of a vehicle (``<prefix>/<vid>/**``) to MCAP.
+
+Stops at ``--duration``, at the ``--max-mb`` size cap, or on SIGINT/SIGTERM, and then writes the
+file's summary and footer. Chunks are flushed every ``--flush-s``, so even SIGKILL leaves a
+readable file (``python -m gcs replay`` and :func:`gcs.recording.read_recording` read it).
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
+import threading
+import time
+from pathlib import Path
 
 from shared.transport import add_zenoh_args
 
@@ -11,9 +20,104 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, type=Path, metavar="FILE", help="the .mcap file to write")
+    parser.add_argument(
+        "--duration", type=float, metavar="S", help="stop after this many seconds (default: until Ctrl-C)"
+    )
+    parser.add_argument(
+        "--max-mb", type=float, default=2048.0, help="stop when the file reaches this size (default: 2048 MB)"
+    )
+    parser.add_argument(
+        "--flush-s", type=float, default=0.5, help="close and flush a chunk this often (default: 0.5 s)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_zenoh_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    log.error("this subcommand is not built yet")
-    return 2
+    import json
+    import queue
+
+    import zenoh
+    from tqdm import tqdm
+
+    from gcs.recording import Recorder
+    from shared.transport import ZenohOptions, declare_alive, keyspace_from_args, open_session, sample_sent_ns
+
+    keys = keyspace_from_args(args)
+    stop = threading.Event()
+    reason = ["interrupted"]
+
+    def on_signal(signum: int, _frame: object) -> None:
+        reason[0] = signal.Signals(signum).name
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+    # The Zenoh callback only queues: writing (and compressing) happens on this thread.
+    q: queue.SimpleQueue[tuple[str, bytes, str, bytes | None, int, int | None]] = queue.SimpleQueue()
+
+    def on_sample(s: zenoh.Sample) -> None:
+        att = s.attachment
+        q.put(
+            (
+                str(s.key_expr),
+                s.payload.to_bytes(),
+                str(s.encoding),
+                None if att is None else att.to_bytes(),
+                time.time_ns(),
+                sample_sent_ns(s),
+            )
+        )
+
+    meta = {
+        "keyspace": json.dumps({"base": keys.base, "prefix": keys.prefix, "vehicle": keys.vehicle}),
+        "recorder": "python -m gcs record",
+        "started_ns": str(time.time_ns()),
+    }
+    cap = int(args.max_mb * 1024 * 1024)
+    with (
+        open_session(ZenohOptions.from_args(args)) as session,
+        Recorder(args.out, meta, flush_s=args.flush_s) as rec,
+    ):
+        token = declare_alive(session, keys, "gcs")
+        sub = session.declare_subscriber(keys.all(), on_sample)
+        log.info("recording %s to %s", keys.all(), args.out)
+        t0 = time.monotonic()
+        bar = tqdm(desc="record", unit="msg", disable=args.no_progress, dynamic_ncols=True)
+        try:
+            while not stop.is_set():
+                if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                    reason[0] = "duration"
+                    break
+                if rec.bytes_written >= cap:
+                    reason[0] = f"size cap of {args.max_mb:g} MB"
+                    break
+                try:
+                    item = q.get(timeout=0.05)
+                except queue.Empty:
+                    rec.maybe_flush()
+                    continue
+                rec.add(*item)
+                bar.update(1)
+                if rec.count % 50 == 0:
+                    bar.set_postfix(MB=f"{rec.bytes_written / 1e6:.1f}")
+        finally:
+            sub.undeclare()
+            # What arrived before the subscription closed is still written.
+            while True:
+                try:
+                    rec.add(*q.get_nowait())
+                except queue.Empty:
+                    break
+            bar.close()
+            token.undeclare()
+    log.info(
+        "stopped (%s): %d messages, %.1f MB in %s",
+        reason[0],
+        rec.count,
+        args.out.stat().st_size / 1e6,
+        args.out,
+    )
+    return 0

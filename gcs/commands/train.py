@@ -14,8 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import time
 from pathlib import Path
 
+from gcs.train.config import TrainConfig  # light: a dataclass, no torch
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
@@ -23,17 +25,32 @@ log = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="training config (YAML or JSON; flags override it)")
-    parser.add_argument("--out", metavar="DIR", required=True, help="run directory (checkpoints, tb/, episodes.csv)")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    parser.add_argument(
+        "--out",
+        metavar="DIR",
+        help="run directory (checkpoints, tb/, episodes.csv); default runs/{env}__{exp}__{seed}__{time}",
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the run in --out from its latest checkpoint"
+    )
     parser.add_argument("--total-steps", type=int, help="env steps to train for, all workers together")
-    parser.add_argument("--workers", type=int, help="local simulator processes (spawn, one torch thread each)")
+    parser.add_argument(
+        "--workers", type=int, help="local simulator processes (spawn, one torch thread each)"
+    )
     parser.add_argument("--remote-workers", type=int, help="use N remote `python -m sim worker` envs instead")
     parser.add_argument("--pool", help="remote worker pool name")
-    parser.add_argument("--worker-timeout", type=float, dest="worker_timeout_s", help="s before a silent worker counts as lost")
+    parser.add_argument(
+        "--worker-timeout",
+        type=float,
+        dest="worker_timeout_s",
+        help="s before a silent worker counts as lost",
+    )
     parser.add_argument("--obs", choices=["depth", "rgb"], help="policy input")
     parser.add_argument("--seed", type=int, help="base seed (env i gets seed + i)")
     parser.add_argument("--init", metavar="PATH", help="start from these weights (policy .pt or SB3 .zip)")
-    parser.add_argument("--train-layers", help="all | heads | lastK | comma list of layer names (rest frozen)")
+    parser.add_argument(
+        "--train-layers", help="all | heads | lastK | comma list of layer names (rest frozen)"
+    )
     parser.add_argument("--checkpoint-every", type=int, help="env steps between checkpoints")
     parser.add_argument("--n-steps", type=int, help="steps per env per rollout")
     parser.add_argument("--batch-size", type=int, help="PPO minibatch size")
@@ -42,15 +59,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--density", help="env obstacle density (sets env_kwargs.density)")
     parser.add_argument("--mode", choices=["step", "rc"], help="motion mode (sets env_kwargs.mode)")
     parser.add_argument("--env-id", help="Gymnasium env id (default sim:MavNav-v0)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="any config field, e.g. --set bf16=false")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="any config field, e.g. --set bf16=false",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_zenoh_args(parser)
 
 
-def build_config(args: argparse.Namespace) -> object:
-    from gcs.train.config import TrainConfig
-
-    cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
+def build_config(args: argparse.Namespace) -> TrainConfig:
+    saved = Path(args.out or ".") / "config.json"
+    if args.config:
+        cfg = TrainConfig.from_file(args.config)
+    elif args.resume and saved.is_file():
+        # Resuming without --config continues the run's own settings (its budget included).
+        cfg = TrainConfig.from_file(saved)
+    else:
+        cfg = TrainConfig()
     for item in args.set:
         key, _, value = item.partition("=")
         if not key or not _:
@@ -86,8 +114,7 @@ def build_config(args: argparse.Namespace) -> object:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs.train.config import TrainConfig
-    from gcs.train.remote import WorkerError, WorkerLost
+    from gcs.train.remote import WorkerError, WorkerLostError
     from gcs.train.trainer import TrainError, train
     from shared.transport import ZenohOptions
 
@@ -96,12 +123,22 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError, TypeError) as e:
         log.error("bad training configuration: %s", e)
         return 2
-    assert isinstance(cfg, TrainConfig)
+    if args.out is None:
+        if args.resume:
+            log.error("--resume needs --out: the run directory to continue")
+            return 2
+        env = cfg.env_id.split(":")[-1]
+        args.out = f"runs/{env}__{cfg.exp_name}__{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+        log.info("run directory: %s", args.out)
     try:
         res = train(
-            cfg, Path(args.out), resume=args.resume, zenoh_opts=ZenohOptions.from_args(args), progress=not args.no_progress
+            cfg,
+            Path(args.out),
+            resume=args.resume,
+            zenoh_opts=ZenohOptions.from_args(args),
+            progress=not args.no_progress,
         )
-    except (TrainError, WorkerLost, WorkerError) as e:
+    except (TrainError, WorkerLostError, WorkerError) as e:
         log.error("%s", e)
         return 3
     except KeyboardInterrupt:

@@ -78,9 +78,13 @@ def _from_pretrained(directory: Path) -> Any:
     from transformers.utils import logging as hf_logging
 
     hf_logging.disable_progress_bar()
-    loaded: Any = DepthAnythingForDepthEstimation.from_pretrained(
-        str(directory), local_files_only=True, output_loading_info=True
-    )
+    try:
+        loaded: Any = DepthAnythingForDepthEstimation.from_pretrained(
+            str(directory), local_files_only=True, output_loading_info=True
+        )
+    except (RuntimeError, ValueError) as e:
+        # transformers raises by itself on shape mismatches; same meaning as our checks below.
+        raise StrictLoadError(f"checkpoint does not match the architecture: {str(e)[:500]}") from e
     model, info = loaded
     bad = {k: sorted(info.get(k) or []) for k in ("missing_keys", "unexpected_keys", "mismatched_keys")}
     errors = info.get("error_msgs") or []
@@ -185,3 +189,27 @@ class DepthAnythingBackend:
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             out = self.model(pixel_values=x).predicted_depth
         return out[0].float().numpy()
+
+
+def random_model(config: dict[str, Any], seed: int = 0) -> Any:
+    """A randomly initialised Depth Anything of ``config`` (tests, benchmarks: same compute as trained)."""
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
+
+    torch.manual_seed(seed)
+    cfg = DepthAnythingConfig(**{k: v for k, v in config.items() if k not in ("model_type", "architectures")})
+    return DepthAnythingForDepthEstimation(cfg).eval()
+
+
+def save_random_model(
+    directory: Path, config: dict[str, Any], seed: int = 0, preprocessor: dict[str, Any] | None = None
+) -> Any:
+    """Write a random-init model as a Hugging Face directory (config.json, model.safetensors)."""
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.disable_progress_bar()
+    model = random_model(config, seed)
+    directory.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(str(directory))
+    if preprocessor is not None:
+        (directory / "preprocessor_config.json").write_text(json.dumps(preprocessor))
+    return model

@@ -233,3 +233,30 @@ def v2_small_config_dict() -> dict[str, Any]:
         "head_hidden_size": 32,
         "depth_estimation_type": "relative",
     }
+
+
+def tiny_config_dict() -> dict[str, Any]:
+    """A tiny Depth Anything (hidden 32, 4 layers, 2 heads): real code paths in tests, ~20 ms a frame."""
+    return {
+        "model_type": "depth_anything",
+        "architectures": ["DepthAnythingForDepthEstimation"],
+        "backbone_config": {
+            "model_type": "dinov2",
+            "hidden_size": 32,
+            "num_hidden_layers": 4,
+            "num_attention_heads": 2,
+            "intermediate_size": 128,
+            "mlp_ratio": 4,
+            "patch_size": 14,
+            "image_size": 518,
+            "out_indices": [1, 2, 3, 4],
+            "apply_layernorm": True,
+            "reshape_hidden_states": False,
+        },
+        "patch_size": 14,
+        "reassemble_hidden_size": 32,
+        "neck_hidden_sizes": [8, 16, 32, 64],
+        "fusion_hidden_size": 16,
+        "head_hidden_size": 8,
+        "depth_estimation_type": "relative",
+    }

@@ -117,6 +117,14 @@ def augment(rgb: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return x.clamp(0, 1)
 
 
+def _lr_at(frac: float, peak: float, warmup: float = 0.05, floor: float = 0.02) -> float:
+    """Linear warm-up, then cosine decay to ``floor * peak``, over training progress ``frac`` in [0, 1]."""
+    if frac < warmup:
+        return peak * max(frac / warmup, 0.01)
+    c = 0.5 * (1.0 + math.cos(math.pi * min(1.0, (frac - warmup) / (1.0 - warmup))))
+    return peak * (floor + (1.0 - floor) * c)
+
+
 def train_student(
     rgb: np.ndarray,
     target: np.ndarray,
@@ -138,7 +146,6 @@ def train_student(
     cfg = net.config
     net.train()
     opt = torch.optim.AdamW(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=tc.steps, pct_start=0.1)
     rgb_t = torch.from_numpy(rgb)
     tgt_t = torch.from_numpy(target.astype(np.float32))
     msk_t = torch.from_numpy(mask.astype(bool))
@@ -149,6 +156,17 @@ def train_student(
     ema = math.nan
     try:
         for step in range(tc.steps):
+            # The schedule follows whichever runs out first, steps or the time budget: on a shared
+            # machine the step rate varies a lot, and a run cut short must still end annealed.
+            frac = step / tc.steps
+            if tc.time_budget_s:
+                frac = max(frac, (time.monotonic() - t0) / tc.time_budget_s)
+            if frac >= 1.0:
+                log.info("time budget of %.0f s spent after %d of %d steps", tc.time_budget_s, step, tc.steps)
+                break
+            lr = _lr_at(frac, tc.lr)
+            for group in opt.param_groups:
+                group["lr"] = lr
             idx = torch.from_numpy(rng.integers(0, n, tc.batch))
             x = rgb_t[idx].permute(0, 3, 1, 2).float() / 255.0
             y, m = tgt_t[idx], msk_t[idx]
@@ -169,12 +187,11 @@ def train_student(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
-            sched.step()
             rec = {
                 "step": float(step),
                 "loss": float(loss.detach()),
                 **parts,
-                "lr": float(sched.get_last_lr()[0]),
+                "lr": lr,
             }
             history.append(rec)
             ema = rec["loss"] if math.isnan(ema) else 0.98 * ema + 0.02 * rec["loss"]
@@ -182,11 +199,6 @@ def train_student(
             bar.set_postfix(loss=f"{ema:.4f}")
             if on_step is not None:
                 on_step(step, rec)
-            if tc.time_budget_s and time.monotonic() - t0 > tc.time_budget_s:
-                log.warning(
-                    "time budget of %.0f s spent after %d of %d steps", tc.time_budget_s, step + 1, tc.steps
-                )
-                break
     finally:
         bar.close()
     net.eval()

@@ -7,8 +7,9 @@ Hold conditions, all judged on this machine's monotonic clock:
 
 - ``no_frame``: no camera sample arrived for ``frame_timeout_s`` (0.5 s);
 - ``bad_frames``: samples arrive but none was usable (corrupt, wrong size, no depth) for 0.5 s;
-- ``collision``: the vehicle reports ``collided`` (state) or a ``collision`` event, until it has
-  reported no collision for ``collision_clear_s``;
+- ``collision``: the vehicle reports a collision (the rising edge of the state's ``collided``, or
+  a ``collision`` event), for ``collision_clear_s`` after the latest report, then the policy
+  steers away (``--end-on-collision`` lands instead);
 - ``vehicle_gone``: neither the ``sim`` nor the ``edge`` liveliness token is alive;
 - ``operator``: an operator command was seen on ``cmd``; until the operator's ``release``. The
   pilot sends nothing then (the operator is flying; the vehicle ignores the pilot anyway).
@@ -84,7 +85,8 @@ class PilotConfig:
     takeoff_timeout_s: float = 20.0
     move_timeout_s: float = 10.0
     land_timeout_s: float = 15.0
-    collision_clear_s: float = 1.0
+    #: Hold this long after the latest collision report, then resume (the policy steers away).
+    collision_clear_s: float = 2.0
     #: End the flight at the first collision (evaluation-style) instead of holding and resuming.
     end_on_collision: bool = False
     status_period_s: float = 1.0
@@ -121,7 +123,8 @@ class Pilot:
         self.grid = grid or ActionGrid()
         self.stop = stop or threading.Event()
         self.exit_reason = ""
-        self.seq = Sequencer()
+        # Seq from the wall clock (us): a restarted pilot is never taken for a replay of the old one.
+        self.seq = Sequencer(start=time.time_ns() // 1_000)
         self.frame_drops = DropCounter("pilot frames", log)
         self.pipeline = Pipeline(depth, actor, self.frame_drops)
         self._pub_cmd = session.declare_publisher(keys.cmd())
@@ -370,6 +373,11 @@ class Pilot:
             self._tock()
             # bad_frames holds motion but not decoding: only a usable frame can clear it.
             if self._update_holds() - {"bad_frames"}:
+                # Not decoding while held: the bad-frame clock must not run, and the decision
+                # after the hold must use a frame that arrived after it ended.
+                self._last_good = time.monotonic()
+                latest = self.slot.latest()
+                self._after_index = max(self._after_index, latest.index if latest else 0)
                 time.sleep(0.01)
                 continue
             if not self.watch.flying():
@@ -413,10 +421,12 @@ class Pilot:
                 return False
             if tracker.feed(self.watch.states_after(tracker.after_index), time.monotonic()):
                 return True
-            why = self.watch.rejected_since(sent)
-            if why is not None:
-                log.warning("vehicle rejected %s: %s", cmd.KIND, why)
-                return False
+            outcome = self.watch.outcome_since(sent)
+            if outcome is not None:
+                ok, why = outcome
+                if not ok:
+                    log.warning("vehicle refused %s: %s", cmd.KIND, why)
+                return ok
             time.sleep(0.01)
         log.warning("move %s did not complete within %.1f s: stopping", cmd.KIND, self.cfg.move_timeout_s)
         self._hover()
@@ -496,7 +506,7 @@ class Pilot:
 
     def summary(self) -> dict[str, Any]:
         acc = self.watch.account
-        has_pose = bool(acc.path)
+        has_pose = bool(self.watch.path)
         lat = {k: percentiles(v) for k, v in self.latency.items()}
         return {
             "v": 1,
@@ -530,7 +540,12 @@ class Pilot:
             },
             "latency_ms": lat,
             "holds": [
-                {"reason": h.reason, "text": h.text, "at_s": round(h.since, 2), "cleared_s": h.cleared}
+                {
+                    "reason": h.reason,
+                    "text": h.text,
+                    "at_s": round(h.since, 2),
+                    "cleared_s": None if h.cleared is None else round(h.cleared, 2),
+                }
                 for h in self.hold_log
             ],
             "plot": None,
@@ -539,9 +554,8 @@ class Pilot:
     def write_outputs(self) -> dict[str, Any]:
         s = self.summary()
         if self.cfg.out_dir is not None:
-            acc = self.watch.account
             png = plot_path(
-                acc.path,
+                self.watch.path,
                 self.watch.collision_xy,
                 self.cfg.out_dir / PLOT_NAME,
                 title=f"{self.keys.vehicle}: {self.actor.name} + {self.depth.name}, {self.cfg.mode} mode",

@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 class Actor(Protocol):
     """What the pilot needs from a policy: the learnt one or the heuristic."""
 
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
         """(action 0..48, the 49 probabilities) for one (128, 128) uint8 view."""

@@ -3,14 +3,21 @@
 Everything here is fed by Zenoh callbacks and read by the fly loop under one lock. Staleness and
 hold decisions use this machine's monotonic clock (time since arrival), never the sender's.
 
-Move completion (``step`` mode), from the state stream alone, so the same rule works for the
-simulator and for the real Tello through the edge (whose ``ok`` to a move is not on the keys):
-a move is done when, among the states that arrived after the command was sent, the vehicle was
-seen moving (any body velocity above ``still_cm_s``, a yaw change above ``still_deg``, or a pose
-change above 1 cm between two states) and then ``still_states`` consecutive states show it still;
-or, if it never seemed to move, once ``no_motion_s`` has passed with it still (a refused or
-clipped move); or when the vehicle publishes a ``rejected`` event after the command; or at the
-move's timeout. See :class:`MoveTracker`.
+Move completion (``step`` mode), first signal wins:
+
+1. the vehicle's acknowledgement: an ``info`` event whose reason starts with ``ok `` (the
+   simulator publishes the Tello's ``ok <command>`` when a move, turn or go ends); an ``error``
+   or ``rejected`` event after the command ends the move as failed;
+2. the state stream, so the rule also works where no acknowledgement is published (the edge
+   relays the Tello's ``ok`` only as the absence of an error): among the states that arrived
+   after the command was sent, the vehicle was seen moving (any body velocity above
+   ``still_cm_s``, a yaw change above ``still_deg``, or a pose change above 1 cm between two
+   states) and then ``still_states`` consecutive states show it still; or, if it never seemed to
+   move, ``no_motion_s`` passed with it still (a refused or clipped move);
+3. the move's timeout (the pilot then sends ``stop``).
+
+Collisions: the simulator's ``collided`` flag is sticky (set until the next take-off), so a
+collision is its rising edge or a ``collision`` event; the hold lasts ``clear_s`` after the latest.
 """
 
 from __future__ import annotations
@@ -56,6 +63,8 @@ class VehicleWatch:
         self._state_index = 0
         self.account = FlightAccount()
         self.total_m = 0.0
+        #: The whole flown path (flying poses, world m), past collisions too; the account stops there.
+        self.path: list[tuple[float, float, float]] = []
         self._last_xy: tuple[float, float] | None = None
         self.collisions = 0
         self.collision_xy: list[tuple[float, float]] = []
@@ -63,7 +72,8 @@ class VehicleWatch:
         self._last_collision_at: float | None = None
         self.operator_latched = False
         self.operator_reason = ""
-        self._rejected: deque[tuple[float, str]] = deque(maxlen=32)
+        #: Move acknowledgements and refusals: (arrival, ok, reason).
+        self._outcomes: deque[tuple[float, bool, str]] = deque(maxlen=64)
         self._subs = [
             self.session.declare_subscriber(self.keys.state(), self._on_state),
             self.session.declare_subscriber(self.keys.event(), self._on_event),
@@ -84,9 +94,8 @@ class VehicleWatch:
         with self._lock:
             self._state_index += 1
             self._states.append(StateRecord(self._state_index, now, st))
-            if st.collided:
-                if not self._collided_now:
-                    self._register_collision(now, st)
+            if st.collided and not self._collided_now:
+                self._register_collision(now, st)
                 self._last_collision_at = now
             self._collided_now = bool(st.collided)
             if st.pose_m is not None and st.flying:
@@ -94,6 +103,8 @@ class VehicleWatch:
                 if self._last_xy is not None:
                     self.total_m += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
                 self._last_xy = (x, y)
+                if not self.path or math.dist(self.path[-1], (x, y, z)) > 0.01:
+                    self.path.append((x, y, z))
                 self.account.add(x, y, z)
 
     def _register_collision(self, now: float, st: State | None) -> None:
@@ -121,8 +132,10 @@ class VehicleWatch:
             if ev.kind == "collision":
                 self._register_collision(now, None)
                 self._last_collision_at = now
-            elif ev.kind == "rejected":
-                self._rejected.append((now, ev.reason))
+            elif ev.kind in ("rejected", "error") or (ev.kind == "info" and ev.reason.startswith("error ")):
+                self._outcomes.append((now, False, ev.reason))
+            elif ev.kind == "info" and ev.reason.startswith("ok "):
+                self._outcomes.append((now, True, ev.reason))
         if ev.kind in ("rejected", "failsafe", "error"):
             log.warning("vehicle %s: %s (%s)", ev.kind, ev.reason, ev.origin or "?")
 
@@ -156,18 +169,17 @@ class VehicleWatch:
         with self._lock:
             return self._state_index
 
-    def rejected_since(self, t: float) -> str | None:
+    def outcome_since(self, t: float) -> tuple[bool, str] | None:
+        """The first acknowledgement (True, reason) or refusal (False, reason) arrived after ``t``."""
         with self._lock:
-            for at, reason in self._rejected:
+            for at, ok, reason in self._outcomes:
                 if at >= t:
-                    return reason
+                    return ok, reason
         return None
 
     def in_collision(self, now: float, clear_s: float) -> bool:
-        """Colliding now, or a collision reported less than ``clear_s`` ago."""
+        """A collision (rising edge of ``collided`` or a ``collision`` event) less than ``clear_s`` ago."""
         with self._lock:
-            if self._collided_now:
-                return True
             return self._last_collision_at is not None and now - self._last_collision_at < clear_s
 
     def vehicle_alive(self) -> bool:

@@ -78,7 +78,9 @@ class Recorder:
     def _att_channel(self, key: str) -> int:
         cid = self._att_channels.get(key)
         if cid is None:
-            cid = self._w.register_channel(key + ATTACHMENT_SUFFIX, "application/octet-stream", 0, {"attachment_of": key})
+            cid = self._w.register_channel(
+                key + ATTACHMENT_SUFFIX, "application/octet-stream", 0, {"attachment_of": key}
+            )
             self._att_channels[key] = cid
         return cid
 
@@ -144,10 +146,17 @@ def _records(path: Path) -> Iterator[Any]:
                 return
             except (McapError, EOFError, ValueError, OSError, IndexError, KeyError) as e:
                 # A recorder killed mid-chunk leaves a partial record: everything before it stands.
-                log.info("%s: stopped at a truncated or damaged tail after %d records (%s)", path, n, type(e).__name__)
+                log.info(
+                    "%s: stopped at a truncated or damaged tail after %d records (%s)",
+                    path,
+                    n,
+                    type(e).__name__,
+                )
                 return
             except Exception as e:  # zstd and struct errors from inside a half-written chunk
-                log.info("%s: stopped at a damaged tail after %d records (%s: %s)", path, n, type(e).__name__, e)
+                log.info(
+                    "%s: stopped at a damaged tail after %d records (%s: %s)", path, n, type(e).__name__, e
+                )
                 return
             n += 1
             yield rec
@@ -170,7 +179,11 @@ def read_recording(path: str | Path) -> Iterator[Recorded]:
         if ch is None:
             continue
         if "attachment_of" in ch.metadata:
-            if pending is not None and pending.key == ch.metadata["attachment_of"] and pending.index == rec.sequence:
+            if (
+                pending is not None
+                and pending.key == ch.metadata["attachment_of"]
+                and pending.index == rec.sequence
+            ):
                 pending = Recorded(
                     pending.key,
                     pending.payload,
@@ -215,7 +228,13 @@ def recording_info(path: str | Path) -> dict[str, Any]:
         first = r.log_time_ns if first is None else first
         last = r.log_time_ns
     span = 0.0 if first is None or last is None else (last - first) / 1e9
-    return {"metadata": meta, "counts": counts, "messages": sum(counts.values()), "span_s": span, "complete": complete}
+    return {
+        "metadata": meta,
+        "counts": counts,
+        "messages": sum(counts.values()),
+        "span_s": span,
+        "complete": complete,
+    }
 
 
 def keyspace_of(info: dict[str, Any]) -> str | None:

@@ -38,7 +38,9 @@ def latest_checkpoint(out: Path) -> Path | None:
     return p if p.is_file() else None
 
 
-def save_checkpoint(model: Any, out: Path, contract: dict[str, Any], meta: dict[str, Any], keep: int = 3) -> Path:
+def save_checkpoint(
+    model: Any, out: Path, contract: dict[str, Any], meta: dict[str, Any], keep: int = 3
+) -> Path:
     """Write ``latest.zip`` atomically (and a numbered copy); returns the path of latest.zip."""
     d = checkpoint_dir(out)
     d.mkdir(parents=True, exist_ok=True)

@@ -102,7 +102,9 @@ def trainable_names(policy: ActorCriticPolicy, spec: str) -> list[str]:
     known = dict(policy.named_modules())
     bad = [n for n in names if n not in known]
     if bad:
-        raise ValueError(f"--train-layers: unknown layers {bad}; trunk layers: {[n for n, _ in layers]} + {HEADS}")
+        raise ValueError(
+            f"--train-layers: unknown layers {bad}; trunk layers: {[n for n, _ in layers]} + {HEADS}"
+        )
     return names
 
 

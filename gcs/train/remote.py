@@ -16,7 +16,7 @@ Wire protocol (version 1; the worker side is ``sim/worker.py``, which must agree
 
 A worker that stops answering (killed, hung, network gone) is noticed by the query timeout or
 by its liveliness token going away, whichever comes first; its env is replaced by a spare worker
-of the pool (the episode in flight ends as truncated) or, with no spare, :class:`WorkerLost` is
+of the pool (the episode in flight ends as truncated) or, with no spare, :class:`WorkerLostError` is
 raised with a message saying what to do. Nothing here waits without a deadline.
 """
 
@@ -44,7 +44,7 @@ PROTOCOL_V = 1
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
 
 
-class WorkerLost(RuntimeError):
+class WorkerLostError(RuntimeError):
     """A remote worker stopped answering and no spare worker of the pool could take its place."""
 
 
@@ -52,24 +52,26 @@ class WorkerError(RuntimeError):
     """A worker answered with an error (a bug or a bad request: not retried)."""
 
 
-class _NoReply(Exception):
+class _NoReplyError(Exception):
     pass
 
 
 def space_from_info(desc: dict[str, Any]) -> gym.spaces.Box:
     dtype = np.dtype(desc["dtype"])
     return gym.spaces.Box(
-        low=np.asarray(desc["low"], dtype=dtype).reshape(desc["shape"]) if isinstance(desc["low"], list) else desc["low"],
+        low=np.asarray(desc["low"], dtype=dtype).reshape(desc["shape"])
+        if isinstance(desc["low"], list)
+        else desc["low"],
         high=np.asarray(desc["high"], dtype=dtype).reshape(desc["shape"])
         if isinstance(desc["high"], list)
         else desc["high"],
         shape=tuple(desc["shape"]),
-        dtype=dtype,  # type: ignore[arg-type]
+        dtype=dtype,
     )
 
 
 def _first_reply(handler: Any, what: str) -> tuple[bytes, dict[str, Any]]:
-    """The first reply of a query: (payload, attachment JSON); raises _NoReply or WorkerError."""
+    """The first reply of a query: (payload, attachment JSON); raises _NoReplyError or WorkerError."""
     for reply in handler:
         if reply.ok is not None:
             s = reply.ok
@@ -78,9 +80,9 @@ def _first_reply(handler: Any, what: str) -> tuple[bytes, dict[str, Any]]:
         err = reply.err
         msg = err.payload.to_bytes().decode(errors="replace") if err is not None else "unknown error"
         if msg.startswith("timeout") or "Timeout" in msg:
-            raise _NoReply(msg)
+            raise _NoReplyError(msg)
         raise WorkerError(f"{what}: worker replied with an error: {msg}")
-    raise _NoReply(f"{what}: no reply")
+    raise _NoReplyError(f"{what}: no reply")
 
 
 class ZenohVecEnv(VecEnv):
@@ -109,15 +111,22 @@ class ZenohVecEnv(VecEnv):
         if not self.presence.wait_for(lambda s: len(s) >= n, discover_timeout_s):
             have = len(self.presence.alive())
             self.presence.close()
-            raise WorkerLost(
-                f"only {have} of {n} remote workers of pool {pool!r} appeared within {discover_timeout_s:.0f} s: "
-                f"start more with `python -m sim worker --pool {pool}` (same Zenoh endpoints) or ask for fewer"
+            raise WorkerLostError(
+                f"only {have} of {n} remote workers of pool {pool!r} appeared within "
+                f"{discover_timeout_s:.0f} s: start more with `python -m sim worker --pool {pool}` "
+                "(same Zenoh endpoints) or ask for fewer"
             )
         alive = sorted(self.keys.worker_of(k) for k in self.presence.alive())
         self.workers: list[int] = alive[:n]
         self.dead: set[int] = set()
         self.replaced = 0
-        payload, _ = self._query(self.keys.info(self.workers[0]), {"v": PROTOCOL_V}, "info")
+        try:
+            payload, _ = self._query(self.keys.info(self.workers[0]), {"v": PROTOCOL_V}, "info")
+        except _NoReplyError as e:
+            self.presence.close()
+            raise WorkerLostError(
+                f"remote worker {self.workers[0]} of pool {pool!r} did not answer: {e}"
+            ) from e
         desc = json.loads(payload)
         if int(desc.get("v", -1)) != PROTOCOL_V:
             raise WorkerError(f"worker speaks protocol v{desc.get('v')}, this trainer v{PROTOCOL_V}")
@@ -150,7 +159,9 @@ class ZenohVecEnv(VecEnv):
             raise WorkerError(f"observation of {len(buf)} bytes, expected {self._obs_nbytes}")
         return np.frombuffer(buf, dtype=self._obs_dtype).reshape(self._obs_shape).copy()
 
-    def _reset_one(self, i: int, seed: int | None, options: dict[str, Any] | None) -> tuple[np.ndarray, dict[str, Any]]:
+    def _reset_one(
+        self, i: int, seed: int | None, options: dict[str, Any] | None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         w = self.workers[i]
         body = {"v": PROTOCOL_V, "seed": seed, "options": options or {}, "client": self.client_id}
         payload, att = self._query(self.keys.reset(w), body, "reset")
@@ -173,9 +184,10 @@ class ZenohVecEnv(VecEnv):
         while True:
             spare = self._spare()
             if spare is None:
-                raise WorkerLost(
-                    f"remote worker {lost} of pool {self.pool!r} was lost ({reason}) and no spare worker is alive: "
-                    f"start another `python -m sim worker --pool {self.pool}` and resume with --resume"
+                raise WorkerLostError(
+                    f"remote worker {lost} of pool {self.pool!r} was lost ({reason}) and no spare worker "
+                    f"is alive: start another `python -m sim worker --pool {self.pool}` "
+                    "and resume with --resume"
                 )
             log.warning("remote worker %d lost (%s): replacing it with spare worker %d", lost, reason, spare)
             self.workers[i] = spare
@@ -183,7 +195,7 @@ class ZenohVecEnv(VecEnv):
             seed = None if self._base_seed is None else self._base_seed + 10_000 + self.replaced
             try:
                 return self._reset_one(i, seed, None)
-            except _NoReply as e:
+            except _NoReplyError as e:
                 self.dead.add(spare)
                 reason = f"spare {spare} did not answer either: {e}"
 
@@ -193,7 +205,12 @@ class ZenohVecEnv(VecEnv):
             self._base_seed = self._seeds[0]
         handles = []
         for i, w in enumerate(self.workers):
-            body = {"v": PROTOCOL_V, "seed": self._seeds[i], "options": self._options[i], "client": self.client_id}
+            body = {
+                "v": PROTOCOL_V,
+                "seed": self._seeds[i],
+                "options": self._options[i],
+                "client": self.client_id,
+            }
             handles.append(self._get(self.keys.reset(w), body))
         obs = []
         for i, h in enumerate(handles):
@@ -202,7 +219,7 @@ class ZenohVecEnv(VecEnv):
                 o = self._obs_from(payload)
                 self._last_obs[i] = o
                 self.reset_infos[i] = dict(att.get("info", {}))
-            except _NoReply as e:
+            except _NoReplyError as e:
                 o, self.reset_infos[i] = self._replace(i, str(e))
             obs.append(o)
         self._reset_seeds()
@@ -228,9 +245,9 @@ class ZenohVecEnv(VecEnv):
             self._pending[i] = None
             try:
                 if h is None:
-                    raise _NoReply("its liveliness token is gone")
+                    raise _NoReplyError("its liveliness token is gone")
                 payload, att = _first_reply(h, f"step {self.keys.step(self.workers[i])}")
-            except _NoReply as e:
+            except _NoReplyError as e:
                 last = self._last_obs[i]
                 o, _ = self._replace(i, str(e))
                 # The episode in flight is cut short: truncated, bootstrapped from its last observation.
@@ -264,10 +281,14 @@ class ZenohVecEnv(VecEnv):
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
         return None
 
-    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any
+    ) -> list[Any]:
         return [None for _ in self._idx(indices)]
 
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper[Any, Any, Any, Any]], indices: Any = None) -> list[bool]:
+    def env_is_wrapped(
+        self, wrapper_class: type[gym.Wrapper[Any, Any, Any, Any]], indices: Any = None
+    ) -> list[bool]:
         return [False for _ in self._idx(indices)]
 
     def _idx(self, indices: Any) -> Sequence[int]:
@@ -284,8 +305,9 @@ def wait_for_workers(session: zenoh.Session, pool: str, n: int, timeout_s: float
     pres = Presence(session, keys.alive_any())
     try:
         if not pres.wait_for(lambda s: len(s) >= n, timeout_s):
-            raise WorkerLost(f"only {len(pres.alive())} of {n} workers of pool {pool!r} after {timeout_s:.0f} s")
+            raise WorkerLostError(
+                f"only {len(pres.alive())} of {n} workers of pool {pool!r} after {timeout_s:.0f} s"
+            )
         return sorted(keys.worker_of(k) for k in pres.alive())
     finally:
         pres.close()
-

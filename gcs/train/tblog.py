@@ -4,7 +4,8 @@ Scalar names (stable: plots and docs depend on them):
 
 - ``charts/episodic_return`` (raw), ``charts/episodic_return_scaled`` (what PPO learned from),
   ``charts/episodic_length`` (steps), ``charts/safe_flight_m`` (per-episode MSF, m),
-  ``charts/progress``, ``charts/collided`` (0/1), all against the global env step;
+  ``charts/progress`` (farthest reach from the start, m), ``charts/area_m2``, ``charts/collided``,
+  all against the global env step;
 - ``charts/SPS`` (env steps per second over the last rollout+update), ``charts/learning_rate``;
 - ``losses/value_loss``, ``losses/policy_loss``, ``losses/entropy``, ``losses/approx_kl``,
   ``losses/clipfrac``, ``losses/explained_variance``, ``losses/loss``, ``losses/n_updates``
@@ -114,11 +115,16 @@ class TrainCallback(BaseCallback):
         self.last_saved = start
         self._steps_rollout = start
         if self.progress:
-            self.bar = tqdm(total=self.total_steps, initial=start, unit="step", dynamic_ncols=True, smoothing=0.05)
+            self.bar = tqdm(
+                total=self.total_steps, initial=start, unit="step", dynamic_ncols=True, smoothing=0.05
+            )
 
     def _on_rollout_start(self) -> None:
         # SB3 calls this after train(): the boundary where a checkpoint is consistent.
         steps = int(self.model.num_timesteps)
+        # Write this update's losses now, at the step they belong to (SB3 itself would write them
+        # one rollout later, and never the last update's).
+        self.model.logger.dump(step=steps)
         now = time.monotonic()
         if steps > self._steps_rollout:
             sps = (steps - self._steps_rollout) / max(now - self._t_rollout, 1e-9)
@@ -139,11 +145,14 @@ class TrainCallback(BaseCallback):
             self.writer.add_scalar("charts/episodic_return_scaled", ep.return_scaled, s)
             self.writer.add_scalar("charts/episodic_length", ep.length, s)
             self.writer.add_scalar("charts/safe_flight_m", ep.safe_flight_m, s)
-            self.writer.add_scalar("charts/progress", ep.progress, s)
+            self.writer.add_scalar("charts/progress", ep.progress_m, s)
+            self.writer.add_scalar("charts/area_m2", ep.area_m2, s)
             self.writer.add_scalar("charts/collided", float(ep.collided), s)
             self._csv.writerow(ep.to_dict())
             if self.bar is not None:
-                self.bar.set_postfix(ep=ep.episode, ret=f"{ep.return_raw:.0f}", msf=f"{ep.safe_flight_m:.1f}m")
+                self.bar.set_postfix(
+                    ep=ep.episode, ret=f"{ep.return_raw:.0f}", msf=f"{ep.safe_flight_m:.1f}m"
+                )
         if self._csv_file is not None:
             self._csv_file.flush()
         return True

@@ -31,7 +31,7 @@ from gcs.train.checkpoint import latest_checkpoint, save_checkpoint
 from gcs.train.config import TrainConfig
 from gcs.train.envs import make_local_vec_env
 from gcs.train.policy import FastCnnPolicy, Float32RolloutBuffer, apply_train_layers, policy_kwargs
-from gcs.train.remote import WorkerLost, ZenohVecEnv
+from gcs.train.remote import WorkerLostError, ZenohVecEnv
 from gcs.train.tblog import TrainCallback, hparams_markdown, make_logger
 from gcs.train.wrappers import ScaledRewardMonitor
 from shared.transport import ZenohOptions
@@ -95,7 +95,9 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def make_vec_env(cfg: TrainConfig, zenoh_opts: ZenohOptions | None, in_process: bool = False) -> tuple[VecEnv, Any]:
+def make_vec_env(
+    cfg: TrainConfig, zenoh_opts: ZenohOptions | None, in_process: bool = False
+) -> tuple[VecEnv, Any]:
     """The workers as one VecEnv: remote (a Zenoh session is returned too, to close) or local."""
     if cfg.remote_workers > 0:
         from shared.transport import open_session
@@ -112,6 +114,12 @@ def make_vec_env(cfg: TrainConfig, zenoh_opts: ZenohOptions | None, in_process: 
         except Exception:
             session.close()
             raise
+        theirs = venv.remote_info.get("env_kwargs")
+        if theirs != cfg.env_make_kwargs():
+            # Workers are started with their own flags: say so when they differ from this config.
+            log.warning(
+                "remote workers run env kwargs %s; this config says %s", theirs, cfg.env_make_kwargs()
+            )
         return venv, session
     return make_local_vec_env(cfg.env_id, cfg.env_make_kwargs(), cfg.workers, in_process=in_process), None
 
@@ -157,9 +165,14 @@ def load_init_weights(model: PPO, path: str) -> None:
     if not p.is_file():
         raise TrainError(f"--init {p}: no such file (a policy .pt or an SB3 checkpoint .zip)")
     pol = load_policy(p, expected_contract=None)
-    sd = {"features_extractor.trunk." + k[len("trunk.") :] if k.startswith("trunk.") else k: v for k, v in pol.net.state_dict().items()}
+    sd = {
+        "features_extractor.trunk." + k[len("trunk.") :] if k.startswith("trunk.") else k: v
+        for k, v in pol.net.state_dict().items()
+    }
     own = model.policy.state_dict()
-    missing = [k for k in own if k.startswith(("features_extractor.", "action_net.", "value_net.")) and k not in sd]
+    missing = [
+        k for k in own if k.startswith(("features_extractor.", "action_net.", "value_net.")) and k not in sd
+    ]
     bad = [k for k, v in sd.items() if k in own and own[k].shape != v.shape]
     if missing or bad:
         raise TrainError(f"--init {p}: weights do not fit (missing {missing[:3]}, shape mismatch {bad[:3]})")
@@ -195,7 +208,7 @@ def train(
     progress: bool = True,
     in_process: bool = False,
 ) -> TrainResult:
-    """Train (or resume) a run in ``out``; returns what was done. Raises TrainError / WorkerLost."""
+    """Train (or resume) a run in ``out``; returns what was done. Raises TrainError / WorkerLostError."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
@@ -267,7 +280,13 @@ def train(
             save_checkpoint(model, out, contract, meta())
 
         cb = TrainCallback(
-            writer, monitor, out / "episodes.csv", cfg.total_steps, cfg.checkpoint_every, save, progress=progress
+            writer,
+            monitor,
+            out / "episodes.csv",
+            cfg.total_steps,
+            cfg.checkpoint_every,
+            save,
+            progress=progress,
         )
         t0 = time.monotonic()
         remaining = cfg.total_steps - steps0
@@ -276,14 +295,20 @@ def train(
             try:
                 # Not resetting the counter keeps the step count, lr schedule and clip schedule running
                 # from where the checkpoint stopped (SB3 adds num_timesteps to the budget).
-                model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=steps0 == 0, progress_bar=False)
-            except (WorkerLost, EOFError, BrokenPipeError, ConnectionError) as e:
+                model.learn(
+                    total_timesteps=remaining,
+                    callback=cb,
+                    reset_num_timesteps=steps0 == 0,
+                    progress_bar=False,
+                )
+            except (WorkerLostError, EOFError, BrokenPipeError, ConnectionError) as e:
                 writer.flush()
                 at = latest_checkpoint(out)
-                raise WorkerLost(
+                raise WorkerLostError(
                     f"{e}\ntraining stopped at step {model.num_timesteps}; last checkpoint: "
                     f"{at or 'none yet'} (continue with --resume --out {out})"
                 ) from e
+            model.logger.dump(step=int(model.num_timesteps))  # the last update's losses
             save()
             last = latest_checkpoint(out)
         wall = time.monotonic() - t0
@@ -292,12 +317,22 @@ def train(
         writer.flush()
         writer.close()
         policy_path: Path | None = None
-        if last is not None:
+        if last is not None and cfg.obs == "rgb":
+            # DPPONet (the flying network) takes the 1-channel depth view: an RGB policy stays a checkpoint.
+            log.info(
+                "obs=rgb: no policy.pt export (gcs fly and gcs eval fly depth policies); checkpoint %s", last
+            )
+        elif last is not None:
             policy_path = export_sb3(
                 model,
                 out / "policy.pt",
                 contract,
-                {"steps": int(model.num_timesteps), "episodes": monitor.episodes, "git_commit": git["commit"], "obs": cfg.obs},
+                {
+                    "steps": int(model.num_timesteps),
+                    "episodes": monitor.episodes,
+                    "git_commit": git["commit"],
+                    "obs": cfg.obs,
+                },
             )
         return TrainResult(out, int(model.num_timesteps), monitor.episodes, wall, sps, last, policy_path)
     finally:

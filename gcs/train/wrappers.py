@@ -2,9 +2,9 @@
 
 PPO learns from ``reward * scale`` (the paper's rewards reach 100 per step: value targets that
 large slow the critic down); what gets logged and reported is the raw reward. Episode records
-carry the raw and scaled return, the length, the safe flight (the env's ``distance_m`` at the
-end, the per-episode MSF) and ``progress``. Done by the trainer, not the env, so local and
-remote workers give the same statistics.
+carry the raw and scaled return, the length, the safe flight (the env's ``safe_flight_m`` at
+the end, the per-episode MSF) and net progress (``progress.max_reach_m``, ``progress.area_m2``).
+Done by the trainer, not the env, so local and remote workers give the same statistics.
 """
 
 from __future__ import annotations
@@ -28,7 +28,9 @@ class EpisodeRecord:
     return_scaled: float
     length: int
     safe_flight_m: float
-    progress: float
+    #: Net progress: farthest horizontal distance from the start (m) and distinct area visited (m^2).
+    progress_m: float
+    area_m2: float
     collided: bool
     truncated: bool
 
@@ -36,8 +38,10 @@ class EpisodeRecord:
         return asdict(self)
 
 
-def _num(info: dict[str, Any], key: str) -> float:
+def _num(info: dict[str, Any], key: str, sub: str | None = None) -> float:
     v = info.get(key)
+    if isinstance(v, dict):
+        v = v.get(sub) if sub else None
     try:
         return float(v) if v is not None else float("nan")
     except (TypeError, ValueError):
@@ -52,7 +56,9 @@ class ScaledRewardMonitor(VecEnvWrapper):
     for the logger to drain. Episodes cut short by a lost remote worker are not recorded.
     """
 
-    def __init__(self, venv: VecEnv, scale: float = 1.0, step_offset: int = 0, episode_offset: int = 0) -> None:
+    def __init__(
+        self, venv: VecEnv, scale: float = 1.0, step_offset: int = 0, episode_offset: int = 0
+    ) -> None:
         super().__init__(venv)
         self.scale = float(scale)
         self.raw_returns = np.zeros(self.num_envs, dtype=np.float64)
@@ -80,7 +86,11 @@ class ScaledRewardMonitor(VecEnvWrapper):
             if not info.get("worker_lost"):
                 self.episodes += 1
                 ret = float(self.raw_returns[i])
-                info["episode"] = {"r": ret, "l": int(self.lengths[i]), "t": round(time.monotonic() - self.t0, 3)}
+                info["episode"] = {
+                    "r": ret,
+                    "l": int(self.lengths[i]),
+                    "t": round(time.monotonic() - self.t0, 3),
+                }
                 self.pending.append(
                     EpisodeRecord(
                         episode=self.episodes,
@@ -89,8 +99,11 @@ class ScaledRewardMonitor(VecEnvWrapper):
                         return_raw=ret,
                         return_scaled=ret * self.scale,
                         length=int(self.lengths[i]),
-                        safe_flight_m=_num(info, "distance_m"),
-                        progress=_num(info, "progress"),
+                        safe_flight_m=_num(
+                            info, "safe_flight_m" if "safe_flight_m" in info else "distance_m"
+                        ),
+                        progress_m=_num(info, "progress", "max_reach_m"),
+                        area_m2=_num(info, "progress", "area_m2"),
                         collided=bool(info.get("collided", False)),
                         truncated=bool(info.get("TimeLimit.truncated", False)),
                     )

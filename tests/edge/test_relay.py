@@ -193,7 +193,7 @@ def test_pilot_liveliness_loss_and_battery_land(rig_factory: Any) -> None:
 def test_drone_link_cut_and_restored(rig_factory: Any) -> None:
     rig: Rig = rig_factory(link_timeout_s=0.5)
     p = rig.pilot
-    assert wait_until(lambda: rig.edge._sdk_ready.is_set(), 5.0)
+    assert wait_until(lambda: rig.edge._sdk_ready.is_set() and not rig.edge.rules.link_silent, 5.0)
     t0 = now_ns()
     rig.emu.stop()
     p.wait_event("error", "drone link silent", 3.0, since_ns=t0)

@@ -28,7 +28,6 @@ import zenoh
 from shared.camera import encode_jpeg
 from shared.keys import Keyspace
 from shared.messages import (
-    CameraHeader,
     Decision,
     Event,
     GoCmd,
@@ -88,7 +87,9 @@ class FakeVehicle:
         buf = io.BytesIO()
         np.save(buf, d)
         self.truth = buf.getvalue()
-        self.threads = [threading.Thread(target=f, daemon=True) for f in (self._physics, self._camera, self._state)]
+        self.threads = [
+            threading.Thread(target=f, daemon=True) for f in (self._physics, self._camera, self._state)
+        ]
         for t in self.threads:
             t.start()
 
@@ -158,7 +159,13 @@ class FakeVehicle:
             if not self.frames_on:
                 continue
             seq = self.seq.next()
-            head: dict[str, Any] = {"v": 1, "seq": seq, "stamp_ns": time.time_ns(), "width": 128, "height": 96}
+            head: dict[str, Any] = {
+                "v": 1,
+                "seq": seq,
+                "stamp_ns": time.time_ns(),
+                "width": 128,
+                "height": 96,
+            }
             payload = self.jpeg
             if self.bad_frames == "corrupt":
                 payload = b"\xff\xd8 not a jpeg at all"
@@ -231,7 +238,8 @@ class Recorder:
         return [
             s.declare_subscriber(keys.cmd(), on_cmd),
             s.declare_subscriber(
-                keys.event(), lambda x: self.events.append((time.monotonic(), decode(x.payload.to_bytes(), Event)))
+                keys.event(),
+                lambda x: self.events.append((time.monotonic(), decode(x.payload.to_bytes(), Event))),
             ),
             s.declare_subscriber(
                 keys.decision(),
@@ -239,13 +247,19 @@ class Recorder:
             ),
             s.declare_subscriber(
                 keys.heartbeat(),
-                lambda x: (decode(x.payload.to_bytes(), Heartbeat), self.beats.append(time.monotonic())),
+                self._on_beat,
             ),
             s.declare_subscriber(keys.depth(), lambda x: self.depth.append(x.payload.to_bytes())),
         ]
 
+    def _on_beat(self, x: zenoh.Sample) -> None:
+        decode(x.payload.to_bytes(), Heartbeat)  # each beat must be a valid Heartbeat
+        self.beats.append(time.monotonic())
+
     def motion_after(self, t: float) -> list[Any]:
-        return [c for at, c in list(self.cmds) if at > t and c.KIND in ("go", "move", "rc") and not _zero_rc(c)]
+        return [
+            c for at, c in list(self.cmds) if at > t and c.KIND in ("go", "move", "rc") and not _zero_rc(c)
+        ]
 
     def hover_event(self, reason: str, after: float) -> Event | None:
         for at, e in list(self.events):
@@ -254,7 +268,9 @@ class Recorder:
         return None
 
     def resumed_after(self, t: float) -> bool:
-        return any(at > t and e.kind == "info" and e.reason.startswith("resuming") for at, e in list(self.events))
+        return any(
+            at > t and e.kind == "info" and e.reason.startswith("resuming") for at, e in list(self.events)
+        )
 
     def stop_after(self, t: float) -> bool:
         return any(at > t and c.KIND == "stop" for at, c in list(self.cmds))
@@ -334,7 +350,9 @@ def test_hover_when_frames_stop(flight: Flight) -> None:
     t = time.monotonic()
     f.vehicle.frames_on = False
     try:
-        assert wait_until(lambda: f.rec.hover_event("no_frame", t) is not None, 5), Procs.output(f.pilot)[-2000:]
+        assert wait_until(lambda: f.rec.hover_event("no_frame", t) is not None, 5), Procs.output(f.pilot)[
+            -2000:
+        ]
         assert wait_until(lambda: f.rec.stop_after(t), 2)
         t_hold = time.monotonic()
         # While frames are off, nothing moves the vehicle.
@@ -364,7 +382,9 @@ def test_hover_when_vehicle_gone(flight: Flight) -> None:
     t = time.monotonic()
     f.vehicle.go_away()
     try:
-        assert wait_until(lambda: f.rec.hover_event("vehicle_gone", t) is not None, 5), Procs.output(f.pilot)[-2000:]
+        assert wait_until(lambda: f.rec.hover_event("vehicle_gone", t) is not None, 5), Procs.output(f.pilot)[
+            -2000:
+        ]
         t_hold = time.monotonic()
         assert wait_until(lambda: time.monotonic() - t_hold > 0.8, 2)
         assert f.rec.motion_after(t_hold + 0.1) == []
@@ -400,9 +420,9 @@ def test_bad_frames_are_dropped_and_flight_continues(flight: Flight, kind: str) 
             assert wait_until(lambda: len(f.rec.decisions) > n0 + 1, 10)
         else:
             # Nothing usable for 0.5 s: the pilot holds and says why; it is still alive.
-            assert wait_until(lambda: f.rec.hover_event("bad_frames", t) is not None, 5), Procs.output(f.pilot)[
-                -2000:
-            ]
+            assert wait_until(lambda: f.rec.hover_event("bad_frames", t) is not None, 5), Procs.output(
+                f.pilot
+            )[-2000:]
             assert f.pilot.poll() is None
     finally:
         f.vehicle.bad_frames = None

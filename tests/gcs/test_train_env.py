@@ -68,12 +68,15 @@ class ToyNav(gym.Env[np.ndarray, np.int64]):
     def _info(self, collided: bool = False) -> dict[str, Any]:
         return {
             "distance_m": self.distance_m,
-            "progress": float(np.linalg.norm(self.pos - self.start)),
+            "safe_flight_m": self.distance_m,
+            "progress": {"max_reach_m": float(np.linalg.norm(self.pos - self.start)), "area_m2": 1.0},
             "pose": [float(self.pos[0]), float(self.pos[1]), 1.0, math.degrees(self.yaw)],
             "collided": collided,
         }
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         if options and "start_index" in options:
             r = np.random.default_rng(int(options["start_index"]))
@@ -110,7 +113,7 @@ class ToyNav(gym.Env[np.ndarray, np.int64]):
 
 
 if "ToyNav-v0" not in gym.registry:
-    gym.register("ToyNav-v0", entry_point=ToyNav)
+    gym.register("ToyNav-v0", entry_point="tests.gcs.test_train_env:ToyNav")
 
 
 def test_toy_env_meets_the_env_contract() -> None:

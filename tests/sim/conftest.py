@@ -24,8 +24,6 @@ def room_spec() -> ArenaSpec:
     return ArenaSpec("room", (0.0, 10.0, 0.0, 10.0), 3.0, boxes)
 
 
-
-
 @pytest.fixture(scope="module")
 def room_world() -> Iterator[World]:
     w = World(room_spec())

@@ -51,8 +51,8 @@ def test_climbing_into_the_ceiling_and_onto_a_box(room_world: World) -> None:
     v.reset((5.0, 7.0, 2.8), 0.0, flying=True)
     _, hit = v.teleport_step(0.0, 0.2, 0.3)
     assert hit and v.pos[2] < 3.0 - v.cfg.grow_m[2]
-    v.reset((1.5, 7.6, 0.6), 90.0, flying=True)  # above y = 7.6, the box (y 8..9, top 0.5) is south? no: north
-    v.reset((1.5, 7.6, 0.55), -90.0, flying=True)  # facing north (+y), skimming the box top
+    # Facing north (+y, yaw -90 since yaw is clockwise), skimming the top of the box (y 8..9, 0.5 m high).
+    v.reset((1.5, 7.6, 0.55), -90.0, flying=True)
     _, hit = v.teleport_step(0.0, 0.4, 0.0)
     assert hit
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ from tests.sim.conftest import WALL_X
 DT = 0.02
 
 
-def run_until(v: Vehicle, pred, limit_s: float = 30.0) -> float:  # type: ignore[no-untyped-def]
+def run_until(v: Vehicle, pred: Callable[[Vehicle], bool], limit_s: float = 30.0) -> float:
     """Step the model until ``pred(v)`` holds; returns the simulated seconds it took."""
     t0 = v.t
     while not pred(v):
@@ -77,7 +78,13 @@ def test_forward_move_is_exact_and_acknowledged(vehicle: Vehicle) -> None:
 
 @pytest.mark.parametrize(
     ("op", "delta"),
-    [("back", (-0.5, 0, 0)), ("left", (0, 0.5, 0)), ("right", (0, -0.5, 0)), ("up", (0, 0, 0.5)), ("down", (0, 0, -0.5))],
+    [
+        ("back", (-0.5, 0, 0)),
+        ("left", (0, 0.5, 0)),
+        ("right", (0, -0.5, 0)),
+        ("up", (0, 0, 0.5)),
+        ("down", (0, 0, -0.5)),
+    ],
 )
 def test_linear_moves_in_body_frame(vehicle: Vehicle, op: str, delta: tuple[float, float, float]) -> None:
     airborne(vehicle)

@@ -1,0 +1,285 @@
+"""The pilot's latency: frame received -> command published, and the policy forward alone.
+
+Part 1, end to end: a real second process publishes 320x240 JPEG frames (the simulator's default
+stream; with truth depth beside them for ``sim-truth``) at 15 and 30 fps over Zenoh (loopback,
+explicit endpoint). This process runs the pilot's own pieces (``FrameSlot`` -> ``Pipeline``:
+decode, depth, view, D-PPO policy -> ``rc`` command published on ``cmd``) deciding on every
+newest frame as fast as it can: its capacity, with the pilot's thread settings (one torch
+thread). Latency is from the frame's arrival in this process to the command's ``put``; frames
+dropped are the ones a newer frame replaced before the pilot got to them (never queued).
+
+Part 2: the policy network's forward pass alone, batch 1: fp32 vs bf16 autocast (logits in fp32),
+contiguous vs channels_last.
+
+Targets (issue 5) on the 2-core CPU: ``student`` + policy p50 <= 20 ms, p99 <= 50 ms. When the
+student's trained weights are not shipped, an untrained student of the same architecture is used
+(same compute) and the table says so.
+
+    .venv/bin/python bench/pilot.py [--seconds 10] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np
+
+from shared.keys import Keyspace
+
+KEYS = Keyspace(vehicle="benchpilot")
+W, H = 320, 240
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def synthetic_frame(i: int) -> tuple[bytes, np.ndarray]:
+    """A hallway-like RGB frame (texture + perspective shading) and its metric depth (m)."""
+    import cv2
+
+    xx = np.mgrid[0:H, 0:W][1].astype(np.float32)
+    cx = W / 2 + 20 * np.sin(i / 10)
+    dist = np.clip(1.0 + 8.0 * (1.0 - np.abs(xx - cx) / (W / 2)) ** 2, 0.5, 9.0)
+    rng = np.random.default_rng(i)
+    small = rng.integers(0, 60, (H // 8, W // 8, 3), dtype=np.uint8)
+    tex = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
+    base = (200 - 18 * dist)[..., None] + tex.astype(np.float32)
+    rgb = np.clip(base, 0, 255).astype(np.uint8)
+    from shared.camera import encode_jpeg
+
+    return encode_jpeg(rgb), dist.astype(np.float16)
+
+
+def publisher(endpoint: str, fps: float, seconds: float, truth: bool) -> None:
+    """The frame source (run in its own process): camera at ``fps`` (+ truth depth)."""
+    import zenoh
+
+    from shared.messages import CameraHeader, Sequencer, encode
+    from shared.transport import ZenohOptions, open_session, wait_for_peers, wait_matching
+
+    frames = [synthetic_frame(i) for i in range(30)]
+    with open_session(ZenohOptions(connect=[endpoint], multicast=False)) as s:
+        wait_for_peers(s, 10)
+        cam = s.declare_publisher(KEYS.camera(), congestion_control=zenoh.CongestionControl.DROP)
+        dep = s.declare_publisher(KEYS.truth_depth(), congestion_control=zenoh.CongestionControl.DROP)
+        wait_matching(cam, 10)
+        if truth:
+            wait_matching(dep, 10)
+        seq = Sequencer()
+        period = 1.0 / fps
+        t0 = time.monotonic()
+        n = 0
+        while time.monotonic() - t0 < seconds:
+            jpeg, depth = frames[n % len(frames)]
+            head = seq.stamp(CameraHeader(width=W, height=H))
+            if truth:
+                meta = {"v": 1, "seq": head.seq, "width": W, "height": H, "dtype": "float16", "unit": "m"}
+                dep.put(depth.tobytes(), attachment=json.dumps(meta))
+            cam.put(jpeg, encoding=zenoh.Encoding.IMAGE_JPEG, attachment=encode(head))
+            n += 1
+            time.sleep(max(0.0, t0 + n * period - time.monotonic()))
+        print(f"published {n}", flush=True)
+
+
+def make_depth(name: str, tmp: Path) -> tuple[Any, str]:
+    from gcs.depth import DepthModelError, make_backend
+
+    if name != "student":
+        return make_backend(name), ""
+    try:
+        return make_backend("student", threads=1), ""
+    except DepthModelError:
+        from gcs.depth.student import StudentMeta, StudentNet, save_student
+
+        path = tmp / "student_untrained.safetensors"
+        save_student(path, StudentNet(), StudentMeta())
+        return make_backend("student", path, threads=1), "untrained weights (same compute)"
+
+
+def run_pipeline(depth_name: str, fps: float, seconds: float, tmp: Path) -> dict[str, Any]:
+    import torch
+
+    from gcs.pilot.pipeline import FrameSlot, Pipeline
+    from gcs.policy.files import Policy, make_contract
+    from gcs.policy.net import DPPONet
+    from shared.grid import ActionGrid
+    from shared.messages import Sequencer, encode
+    from shared.transport import ZenohOptions, open_session
+
+    torch.set_num_threads(1)
+    depth, note = make_depth(depth_name, tmp)
+    policy = Policy(DPPONet(channels_last=True).eval(), make_contract(), path="dppo-untrained")
+    grid = ActionGrid()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    lat: list[float] = []
+    stages: dict[str, list[float]] = {}
+    with open_session(ZenohOptions(listen=[endpoint], multicast=False)) as s:
+        if hasattr(depth, "attach"):
+            depth.attach(s, KEYS.truth_depth())
+        slot = FrameSlot(s, KEYS.camera())
+        pipe = Pipeline(depth, policy)
+        cmd = s.declare_publisher(KEYS.cmd())
+        seq = Sequencer()
+        pub = subprocess.Popen(
+            [sys.executable, __file__, "--publisher", endpoint, str(fps), str(seconds + 1.0),
+             str(int(depth_name == "sim-truth"))],
+            stdout=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        # Warm-up: the first frames pay one-off costs (allocator, oneDNN kernels); not measured.
+        idx, warm, t_end = 0, 0, None
+        while pub.poll() is None or slot.latest() is not None:
+            f = slot.take_newer(idx, 1.5)
+            if f is None:
+                break
+            idx = f.index
+            d = pipe.decide(f)
+            if d is None:
+                continue
+            rc = grid.rc_command(d.action, 0.5)
+            cmd.put(encode(seq.stamp(rc)))
+            now = time.monotonic_ns()
+            warm += 1
+            if warm == 10:
+                base_overwritten = slot.overwritten
+                base_received = slot.received
+                t_end = time.monotonic() + seconds
+            if warm <= 10:
+                continue
+            lat.append((now - f.arrival_ns) / 1e6)
+            for k, v in d.latency_ms.items():
+                stages.setdefault(k, []).append(v)
+            if t_end is not None and time.monotonic() > t_end:
+                break
+        received = slot.received - base_received
+        dropped = slot.overwritten - base_overwritten
+        pub.wait(20)
+        slot.close()
+        if hasattr(depth, "close"):
+            depth.close()
+    arr = np.asarray(lat)
+    return {
+        "depth": depth_name,
+        "fps_in": fps,
+        "decisions": len(arr),
+        "frames": received,
+        "dropped": dropped,
+        "bad": pipe.drops.total,
+        "p50_ms": float(np.percentile(arr, 50)),
+        "p99_ms": float(np.percentile(arr, 99)),
+        "stages_p50_ms": {k: round(float(np.percentile(v, 50)), 2) for k, v in stages.items()},
+        "note": note,
+    }
+
+
+def forward_bench(iters: int) -> list[dict[str, Any]]:
+    import torch
+
+    from gcs.policy.net import DPPONet
+
+    torch.set_num_threads(1)
+    x = torch.randint(0, 256, (1, 1, 128, 128), dtype=torch.uint8)
+    rows = []
+    for bf16 in (False, True):
+        for cl in (False, True):
+            net = DPPONet(channels_last=cl, bf16=bf16).eval()
+            with torch.inference_mode():
+                for _ in range(20):
+                    net(x)
+                ts = []
+                for _ in range(iters):
+                    t0 = time.perf_counter_ns()
+                    logits, _ = net(x)
+                    ts.append((time.perf_counter_ns() - t0) / 1e6)
+            assert logits.dtype == torch.float32
+            rows.append(
+                {
+                    "precision": "bf16 autocast" if bf16 else "fp32",
+                    "layout": "channels_last" if cl else "contiguous",
+                    "p50_ms": float(np.percentile(ts, 50)),
+                    "p99_ms": float(np.percentile(ts, 99)),
+                }
+            )
+    return rows
+
+
+def cpu_flags() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "?"
+    flags = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+    have = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f" {f}" in flags]
+    model = next(
+        (ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), "?"
+    )
+    return f"{model} ({', '.join(have) or 'no avx2'})"
+
+
+def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--publisher":
+        publisher(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == "1")
+        return 0
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per configuration")
+    ap.add_argument("--iters", type=int, default=300, help="policy forward passes per variant")
+    ap.add_argument("--depth", nargs="+", default=["student", "sim-truth"])
+    ap.add_argument("--fps", nargs="+", type=float, default=[15.0, 30.0])
+    ap.add_argument("--json", type=Path, help="also write the results here")
+    args = ap.parse_args()
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    load0 = os.getloadavg()
+    print(f"# bench/pilot.py  commit {commit or '?'}  cpus {os.cpu_count()}  {cpu_flags()}")
+    print(f"# load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} (the machine is shared)")
+    results: dict[str, Any] = {"commit": commit, "load_before": load0, "pipeline": [], "forward": []}
+    with tempfile.TemporaryDirectory() as td:
+        for depth in args.depth:
+            for fps in args.fps:
+                r = run_pipeline(depth, fps, args.seconds, Path(td))
+                results["pipeline"].append(r)
+    print("\n## frame received -> command published (decode + depth + view + policy + put), 1 torch thread")
+    cols = (
+        "depth | fps in | decisions | frames | dropped (stale) | bad | p50 ms | p99 ms | stage p50 ms | note"
+    )
+    print(f"| {cols} |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in results["pipeline"]:
+        st = ", ".join(f"{k} {v}" for k, v in r["stages_p50_ms"].items() if k != "wait")
+        print(
+            f"| {r['depth']} | {r['fps_in']:.0f} | {r['decisions']} | {r['frames']} | {r['dropped']} "
+            f"| {r['bad']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {st} | {r['note']} |"
+        )
+    results["forward"] = forward_bench(args.iters)
+    print("\n## D-PPO policy forward alone, batch 1, 1 torch thread (logits fp32 in every case)")
+    print("| precision | layout | p50 ms | p99 ms |")
+    print("|---|---|---|---|")
+    for r in results["forward"]:
+        print(f"| {r['precision']} | {r['layout']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} |")
+    load1 = os.getloadavg()
+    results["load_after"] = load1
+    print(f"\n# load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
+    print("# targets: student + policy p50 <= 20 ms, p99 <= 50 ms")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,238 @@
+"""Training benchmark: end-to-end PPO env steps/s on the real simulator, and what each CPU choice buys.
+
+    .venv/bin/python bench/train.py                  # the full table (about 10 minutes here)
+    .venv/bin/python bench/train.py --steps 1024     # quicker, noisier
+    .venv/bin/python bench/train.py --json out.json  # also write the figures as JSON
+
+Settings: 1 local worker, 2 local workers (spawned SubprocVecEnv), and 2 remote workers
+(``python -m sim worker``) over Zenoh on loopback. "ours" is the shipped configuration: bf16
+autocast trunk, channels-last convs, uint8 rollout buffer, 4 epochs of 256-sample minibatches,
+KL early stop at 0.03. Each optimisation is switched off alone (2 local workers), and all together
+("SB3 defaults": fp32, NCHW, float32 buffer, 10 epochs of 64, no KL stop) in every setting.
+Steps/s counts env steps over the whole ``learn`` (rollouts + updates) after start-up.
+
+Also measured in isolation: one PPO epoch over a 512-sample rollout (forward + backward +
+Adam) for bf16 / channels-last on and off, and the rollout buffer's observation memory.
+The machine is shared: the load average is printed with the figures.
+Target (issue 6): >= 40 env steps/s end to end on this 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+OURS: dict[str, Any] = dict(
+    bf16=True, channels_last=True, uint8_buffer=True, n_epochs=4, batch_size=256, target_kl=0.03
+)
+SB3_DEFAULTS: dict[str, Any] = dict(
+    bf16=False, channels_last=False, uint8_buffer=False, n_epochs=10, batch_size=64, target_kl=None
+)
+ABLATIONS: list[tuple[str, dict[str, Any]]] = [
+    ("ours", {}),
+    ("bf16 off", {"bf16": False}),
+    ("channels_last off", {"channels_last": False}),
+    ("uint8 buffer off", {"uint8_buffer": False}),
+    ("10 epochs x 64 (SB3 default)", {"n_epochs": 10, "batch_size": 64}),
+    ("KL early stop off", {"target_kl": None}),
+]
+
+
+def load() -> str:
+    a, b, c = os.getloadavg()
+    return f"{a:.2f} {b:.2f} {c:.2f}"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run_train(setting: str, opts: dict[str, Any], steps: int, arena: str, seed: int) -> dict[str, Any]:
+    from gcs.train.config import TrainConfig
+    from gcs.train.trainer import train
+    from shared.transport import ZenohOptions
+
+    n_envs = 1 if setting == "1 local" else 2
+    base: dict[str, Any] = dict(
+        env_kwargs={"arena": arena, "mode": "step"},
+        total_steps=steps,
+        n_steps=512 // n_envs,
+        seed=seed,
+        checkpoint_every=10**9,
+        lr_schedule="constant",
+        **{**OURS, **opts},
+    )
+    workers: list[subprocess.Popen[bytes]] = []
+    zopts = None
+    if setting == "2 remote":
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        pool = f"bench{os.getpid()}"
+        zopts = ZenohOptions(listen=[ep], multicast=False)
+        for i in range(2):
+            workers.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "sim", "worker", "--pool", pool, "--index", str(i),
+                     "--arena", arena, "--no-multicast", "--connect", ep],
+                    cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                )
+            )  # fmt: skip
+        base.update(workers=0, remote_workers=2, pool=pool, discover_timeout_s=120.0)
+    else:
+        base.update(workers=n_envs)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.monotonic()
+            res = train(TrainConfig(**base), Path(tmp), progress=False, zenoh_opts=zopts)
+            total = time.monotonic() - t0
+    finally:
+        for w in workers:
+            w.terminate()
+        for w in workers:
+            try:
+                w.wait(10)
+            except subprocess.TimeoutExpired:
+                w.kill()
+    return {"setting": setting, "sps": res.sps, "learn_s": res.wall_s, "total_s": total, "steps": res.steps}
+
+
+def micro_update(samples: int = 512, reps: int = 3) -> list[dict[str, Any]]:
+    """One PPO epoch (minibatches of 256) over ``samples`` uint8 views: forward, backward, Adam step."""
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    from gcs.train.policy import FastCnnPolicy, policy_kwargs
+
+    torch.set_num_threads(1)
+    obs_space = gym.spaces.Box(0, 255, (1, 128, 128), np.uint8)
+    rng = np.random.default_rng(0)
+    obs = torch.from_numpy(rng.integers(0, 256, (samples, 1, 128, 128), dtype=np.uint8))
+    acts = torch.from_numpy(rng.integers(0, 49, samples))
+    rows = []
+    for bf16 in (False, True):
+        for cl in (False, True):
+            pol = FastCnnPolicy(obs_space, gym.spaces.Discrete(49), lambda _: 3e-4, **policy_kwargs(bf16, cl))
+            best = float("inf")
+            for _ in range(reps + 1):
+                t0 = time.perf_counter()
+                for i in range(0, samples, 256):
+                    values, logp, ent = pol.evaluate_actions(obs[i : i + 256], acts[i : i + 256])
+                    loss = -(logp.mean()) + values.pow(2).mean() - 0.01 * ent.mean()  # type: ignore[union-attr]
+                    pol.optimizer.zero_grad()
+                    loss.backward()
+                    pol.optimizer.step()
+                best = min(best, time.perf_counter() - t0)
+            with torch.no_grad():
+                t0 = time.perf_counter()
+                for _ in range(50):
+                    pol(obs[:2])
+                fwd = (time.perf_counter() - t0) / 50
+            rows.append({"bf16": bf16, "channels_last": cl, "epoch_s": best, "rollout_forward_ms": fwd * 1e3})
+    return rows
+
+
+def buffer_memory(n_steps: int = 256, n_envs: int = 2) -> dict[str, float]:
+    import gymnasium as gym
+    import numpy as np
+    from stable_baselines3.common.buffers import RolloutBuffer
+
+    from gcs.train.policy import Float32RolloutBuffer
+
+    space = gym.spaces.Box(0, 255, (1, 128, 128), np.uint8)
+    out = {}
+    for name, cls in (("uint8", RolloutBuffer), ("float32", Float32RolloutBuffer)):
+        b = cls(n_steps, space, gym.spaces.Discrete(49), n_envs=n_envs)
+        out[name] = b.observations.nbytes / 2**20
+    return out
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
+        ).stdout.strip()
+    except OSError:
+        return "?"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=2048, help="env steps per measurement")
+    ap.add_argument("--arena", default="meta")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="only ours vs SB3 defaults, 2 local workers")
+    ap.add_argument("--json", type=Path, help="also write the results here")
+    args = ap.parse_args()
+    import logging
+
+    logging.basicConfig(level=logging.WARNING)
+    import torch
+
+    print(
+        f"# bench/train.py  commit {git_commit()}  {platform.node()}  "
+        f"{platform.processor() or platform.machine()}"
+    )
+    print(
+        f"# torch {torch.__version__}, {os.cpu_count()} CPUs, load average at start {load()}, "
+        f"{args.steps} steps each"
+    )
+    results: dict[str, Any] = {"commit": git_commit(), "load_start": load(), "steps": args.steps, "runs": []}
+
+    mem = buffer_memory()
+    print(
+        f"\nRollout buffer observations (256 steps x 2 envs): uint8 {mem['uint8']:.0f} MiB, "
+        f"float32 {mem['float32']:.0f} MiB"
+    )
+    results["buffer_mib"] = mem
+    if not args.quick:
+        print(
+            "\nOne PPO epoch over 512 samples (minibatch 256, 1 thread), and the rollout forward (2 views):"
+        )
+        print("| bf16 | channels_last | epoch (s) | rollout forward (ms) |\n|---|---|---|---|")
+        for r in micro_update():
+            print(
+                f"| {r['bf16']} | {r['channels_last']} | {r['epoch_s']:.3f} | {r['rollout_forward_ms']:.2f} |"
+            )
+            results.setdefault("micro", []).append(r)
+
+    plan: list[tuple[str, str, dict[str, Any]]] = []
+    if args.quick:
+        plan = [("2 local", "ours", {}), ("2 local", "SB3 defaults", SB3_DEFAULTS)]
+    else:
+        plan += [("2 local", name, opts) for name, opts in ABLATIONS]
+        plan += [("2 local", "SB3 defaults", SB3_DEFAULTS)]
+        for setting in ("1 local", "2 remote"):
+            plan += [(setting, "ours", {}), (setting, "SB3 defaults", SB3_DEFAULTS)]
+    print(f"\nEnd-to-end training (real MavNav-v0, arena {args.arena}):")
+    print("| workers | configuration | env steps/s | learn (s) | load avg |\n|---|---|---|---|---|")
+    for setting, name, opts in plan:
+        r = run_train(setting, opts, args.steps, args.arena, args.seed)
+        r.update(config=name, load=load())
+        results["runs"].append(r)
+        print(f"| {setting} | {name} | {r['sps']:.1f} | {r['learn_s']:.1f} | {r['load']} |", flush=True)
+    results["load_end"] = load()
+    print(f"\n# load average at end {load()}; target >= 40 env steps/s")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

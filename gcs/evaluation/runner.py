@@ -1,0 +1,288 @@
+"""Fly a policy for N seeded runs per arena, from fixed start poses, until the first collision or the cap.
+
+Run ``i`` of an arena resets the env with ``seed = base_seed + i`` and ``options={"start_index": i}``,
+so every policy (learnt or baseline) starts from the same poses. Safe flight is accounted with
+:class:`shared.msf.FlightAccount` from the env's reported pose (horizontal path length until the
+first collision or the cap), the paper's MSF definition, with net progress beside it.
+
+The policy sees what the pilot would see: with ``depth="sim-truth"`` the env's own observation
+(metric depth -> the view contract); with any other backend, the rendered RGB frame at the
+current pose goes through ``gcs.depth.make_backend(name).estimate`` and
+:func:`shared.view.depth_to_view`, exactly as in ``gcs fly``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from shared.grid import ActionGrid
+from shared.msf import FlightAccount
+from shared.view import depth_to_view, view_to_uint8
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENV_ID = "sim:MavNav-v0"
+BASELINES = ("random", "straight", "heuristic")
+
+
+class Actor(Protocol):
+    """One view in, one action out (the pilot's interface: ``gcs.policy.files.Policy`` fits)."""
+
+    def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]: ...
+
+
+class RandomActor:
+    """Uniform over the 49 actions, from its own seeded generator."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0, n_actions: int = 49) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.n = n_actions
+
+    def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
+        return int(self.rng.integers(self.n)), np.full(self.n, 1.0 / self.n, np.float32)
+
+
+class StraightActor:
+    """Always the centre cell: fly straight ahead."""
+
+    name = "straight"
+
+    def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
+        p = np.zeros(49, np.float32)
+        a = ActionGrid().straight_action
+        p[a] = 1.0
+        return a, p
+
+
+def make_actor(spec: str, contract: dict[str, Any] | None, seed: int) -> tuple[str, Actor]:
+    """``random`` | ``straight`` | ``heuristic`` | a policy path -> (label, actor)."""
+    if spec == "random":
+        return "random", RandomActor(seed)
+    if spec == "straight":
+        return "straight", StraightActor()
+    if spec == "heuristic":
+        # The pilot's own baseline, so eval and flight share one free-space heuristic.
+        from gcs.pilot.heuristic import HeuristicPolicy
+
+        return "heuristic", HeuristicPolicy()
+    from pathlib import Path
+
+    from gcs.policy.files import ContractMismatchError, contract_diff, load_policy
+
+    pol = load_policy(spec, expected_contract=None)
+    if contract is not None:
+        diffs = contract_diff(contract, pol.contract)
+        # A step-trained policy may be flown in rc mode on purpose (issue 7 measures that transfer);
+        # any other difference (view, grid, input) would make the numbers meaningless.
+        motion = [d for d in diffs if d.startswith(("motion", "rc."))]
+        other = [d for d in diffs if d not in motion]
+        if other:
+            raise ContractMismatchError(spec, other)
+        if motion:
+            log.warning(
+                "%s: flown under another motion mode than it was trained in: %s", spec, "; ".join(motion)
+            )
+    p = Path(spec)
+    # A run's policy.pt is named after its run directory (runs/dppo-meta/policy.pt -> dppo-meta).
+    return (p.parent.name if p.stem == "policy" and p.parent.name else p.stem), pol
+
+
+@dataclass
+class RunRecord:
+    """One flight. Distances in metres, positions in the arena's world frame (x, y)."""
+
+    arena: str
+    density: str
+    policy: str
+    depth: str
+    mode: str
+    run: int
+    seed: int
+    start_index: int
+    safe_flight_m: float
+    collided: bool
+    capped: bool
+    steps: int
+    max_reach_m: float
+    area_m2: float
+    env_safe_flight_m: float
+    wall_s: float
+    path: list[tuple[float, float]] = field(default_factory=list)
+    collision_xy: tuple[float, float] | None = None
+
+    def to_dict(self, with_path: bool = True) -> dict[str, Any]:
+        d = asdict(self)
+        if not with_path:
+            d.pop("path")
+        return d
+
+
+ViewFn = Callable[[Any, np.ndarray], np.ndarray]
+
+
+def sim_truth_view(env: Any, obs: np.ndarray) -> np.ndarray:
+    return np.asarray(obs)[0]
+
+
+def backend_view(backend: Any, frame_size: tuple[int, int]) -> ViewFn:
+    """A view function that renders RGB at the current pose and runs ``backend`` on it."""
+
+    def view(env: Any, obs: np.ndarray) -> np.ndarray:
+        rgb, _ = env.unwrapped.render_rgbd(frame_size[0], frame_size[1])
+        depth = backend.estimate(rgb)
+        return view_to_uint8(depth_to_view(depth, kind=backend.kind, span_min=backend.span_min))
+
+    return view
+
+
+def fly(
+    env: Any,
+    actor: Actor,
+    view_fn: ViewFn,
+    *,
+    seed: int,
+    start_index: int,
+    cap_m: float,
+    max_steps: int,
+    label: dict[str, Any],
+) -> RunRecord:
+    """One run from start pose ``start_index`` until the first collision, the cap or ``max_steps``."""
+    t0 = time.monotonic()
+    obs, info = env.reset(seed=seed, options={"start_index": start_index})
+    acc = FlightAccount(cap_m=cap_m)
+    x, y = float(info["pose"][0]), float(info["pose"][1])
+    acc.add(x, y)
+    env_sf = 0.0
+    steps = 0
+    collision: tuple[float, float] | None = None
+    while steps < max_steps and not acc.done:
+        action, _ = actor.act(view_fn(env, obs))
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        x, y = float(info["pose"][0]), float(info["pose"][1])
+        acc.add(x, y)
+        env_sf = float(info.get("safe_flight_m", info.get("distance_m", math.nan)))
+        if terminated:
+            acc.collide()
+            collision = (x, y)
+            break
+        if truncated:
+            break
+    return RunRecord(
+        **label,
+        seed=seed,
+        start_index=start_index,
+        safe_flight_m=acc.safe_flight_m,
+        collided=acc.collided,
+        capped=acc.capped,
+        steps=steps,
+        max_reach_m=acc.max_reach_m,
+        area_m2=acc.area_m2,
+        env_safe_flight_m=env_sf,
+        wall_s=time.monotonic() - t0,
+        path=[(round(p[0], 3), round(p[1], 3)) for p in acc.path],
+        collision_xy=collision,
+    )
+
+
+@dataclass
+class EvalSpec:
+    """What to evaluate: arenas x policies, N runs each from the same seeded start poses."""
+
+    arenas: list[tuple[str, str]]
+    policies: list[str]
+    runs: int = 10
+    seed: int = 0
+    cap_m: float = 5000.0
+    mode: str = "step"
+    depth: str = "sim-truth"
+    frame_size: tuple[int, int] = (320, 240)
+    env_id: str = DEFAULT_ENV_ID
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    max_steps: int | None = None
+    step_m: float = 0.4
+
+    def steps_limit(self) -> int:
+        # Every action flies one step_m horizontally: the cap is reached in cap/step_m steps (+ margin).
+        return self.max_steps or math.ceil(self.cap_m / self.step_m * 1.2) + 10
+
+
+def eval_contract(spec: EvalSpec) -> dict[str, Any]:
+    """The contract a policy must have been trained under to be flown in this evaluation."""
+    from gcs.policy.files import make_contract
+
+    if spec.mode == "rc":
+        return make_contract(motion="rc", rc_period_s=float(spec.env_kwargs.get("rc_period_s", 0.5)))
+    return make_contract(motion="step", grid=ActionGrid(step_m=spec.step_m))
+
+
+def evaluate(
+    spec: EvalSpec, backend: Any | None = None, progress: Callable[[RunRecord], None] | None = None
+) -> tuple[list[RunRecord], dict[str, Any]]:
+    """Fly every (arena, policy, run); returns the records and an arena map per arena (for plots).
+
+    ``backend`` (a ``gcs.depth`` backend) turns rendered RGB into the view; None or
+    ``spec.depth == "sim-truth"`` uses the env's own observation.
+    """
+    contract = eval_contract(spec)
+    actors = [make_actor(p, contract, spec.seed) for p in spec.policies]
+    if backend is None or spec.depth == "sim-truth":
+        view_fn: ViewFn = sim_truth_view
+    else:
+        view_fn = backend_view(backend, spec.frame_size)
+    records: list[RunRecord] = []
+    maps: dict[str, Any] = {}
+    limit = spec.steps_limit()
+    for arena, density in spec.arenas:
+        env = gym.make(
+            spec.env_id,
+            arena=arena,
+            density=density,
+            seed=spec.seed,
+            obs="depth",
+            mode=spec.mode,
+            max_steps=limit,
+            cap_m=spec.cap_m,
+            **spec.env_kwargs,
+        )
+        try:
+            key = f"{arena}:{density}"
+            for label, actor in actors:
+                if isinstance(actor, RandomActor):
+                    actor.rng = np.random.default_rng(spec.seed)  # same draws in every arena
+                for i in range(spec.runs):
+                    rec = fly(
+                        env,
+                        actor,
+                        view_fn,
+                        seed=spec.seed + i,
+                        start_index=i,
+                        cap_m=spec.cap_m,
+                        max_steps=limit,
+                        label={
+                            "arena": arena,
+                            "density": density,
+                            "policy": label,
+                            "depth": spec.depth,
+                            "mode": spec.mode,
+                            "run": i,
+                        },
+                    )
+                    records.append(rec)
+                    if progress is not None:
+                        progress(rec)
+            um = getattr(env.unwrapped, "arena_map", None)
+            maps[key] = um() if callable(um) else None
+        finally:
+            env.close()
+    return records, maps

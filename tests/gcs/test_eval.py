@@ -1,0 +1,84 @@
+"""``python -m gcs eval``: MSF on the real simulator with a tiny cap; table, JSON and plots written."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from gcs.__main__ import main
+from gcs.evaluation.report import moving_average, plot_return_curve, read_returns
+from gcs.evaluation.runner import EvalSpec, evaluate
+from gcs.policy.files import make_contract, save_policy
+from gcs.policy.net import DPPONet
+from gcs.train.tblog import EPISODE_FIELDS
+
+
+def test_eval_tiny_cap_writes_table_json_and_plots(tmp_path: Path) -> None:
+    pol = save_policy(tmp_path / "net.pt", DPPONet(), make_contract(motion="step"), {"steps": 0})
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    with open(run_dir / "episodes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=EPISODE_FIELDS)
+        w.writeheader()
+        for i in range(30):
+            w.writerow({k: 0 for k in EPISODE_FIELDS} | {"episode": i + 1, "step": 10 * i, "return_raw": float(i)})
+    out = tmp_path / "eval"
+    rc = main(
+        ["eval", "--policy", str(pol), "--policy", "random", "--policy", "straight", "--policy", "heuristic",
+         "--arena", "hallway", "--runs", "2", "--cap-m", "3", "--seed", "5", "--out", str(out),
+         "--training-log", str(run_dir), "--window", "10"]
+    )  # fmt: skip
+    assert rc == 0
+    data = json.loads((out / "msf.json").read_text())
+    assert {r["policy"] for r in data["summary"]} == {"net", "random", "straight", "heuristic"}
+    for row in data["summary"]:
+        assert row["runs"] == 2 and 0.0 <= row["mean_m"] <= 3.0 + 1e-9 and row["max_m"] >= row["mean_m"]
+    runs = data["runs"]
+    # Every policy starts run i from the same seeded pose.
+    for i in range(2):
+        starts = {tuple(r["path"][0]) for r in runs if r["run"] == i}
+        assert len(starts) == 1
+    for r in runs:
+        assert r["capped"] or r["collided"] or r["steps"] > 0
+        # Our MSF account agrees with the env's own (both: horizontal path until collision or cap).
+        assert abs(r["safe_flight_m"] - min(r["env_safe_flight_m"], 3.0)) < 1e-6
+    table = (out / "msf.md").read_text()
+    assert "| hallway | heuristic | sim-truth | step | 2 |" in table
+    for name in ("net", "random", "straight", "heuristic"):
+        assert (out / f"paths_hallway-medium_{name}.png").stat().st_size > 5000
+    assert (out / "return_curve.png").stat().st_size > 5000
+
+
+class FakeBackend:
+    """A depth backend registered like the real ones: RGB in, 'inverse depth' (brightness) out."""
+
+    name = "fake"
+    kind = "inverse"
+    span_min = 0.05
+    diagnosis_only = True
+
+    def __init__(self) -> None:
+        self.frames: list[tuple[int, int]] = []
+
+    def estimate(self, rgb: np.ndarray) -> np.ndarray:
+        self.frames.append(rgb.shape[:2])
+        return rgb.mean(axis=2).astype(np.float32) / 255.0
+
+
+def test_eval_feeds_rendered_rgb_through_the_depth_backend() -> None:
+    fake = FakeBackend()
+    spec = EvalSpec(arenas=[("hallway", "medium")], policies=["heuristic"], runs=1, cap_m=2.0, depth="fake", frame_size=(160, 120))
+    records, maps = evaluate(spec, backend=fake)
+    assert fake.frames and set(fake.frames) == {(120, 160)}
+    assert records[0].depth == "fake" and len(fake.frames) == records[0].steps
+    assert maps["hallway:medium"] is not None
+
+
+def test_return_curve_reads_csv_and_averages(tmp_path: Path) -> None:
+    assert np.allclose(moving_average(np.array([0.0, 2.0, 4.0, 6.0]), 2), [0.0, 1.0, 3.0, 5.0])
+    (tmp_path / "episodes.csv").write_text("episode,return_raw\n2,5\n1,3\n")
+    assert list(read_returns(tmp_path)) == [3.0, 5.0]
+    assert plot_return_curve(tmp_path, tmp_path / "c.png", window=2).is_file()

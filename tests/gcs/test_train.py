@@ -1,0 +1,206 @@
+"""``python -m gcs train``: short real runs on spawned local workers and remote Zenoh workers.
+
+The env is the registered toy env (tests/gcs/test_train_env.py) so a run of a few hundred steps
+takes seconds; the worker-protocol tests against the real simulator are in tests/sim/test_worker.py.
+"""
+
+from __future__ import annotations
+
+import csv
+import threading
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import zenoh
+from stable_baselines3 import PPO
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from gcs.policy.files import CONTRACT_MEMBER, load_policy, make_contract
+from gcs.train.config import TrainConfig
+from gcs.train.policy import trainable_names
+from gcs.train.remote import wait_for_workers
+from gcs.train.trainer import TrainResult, train
+from shared.transport import ZenohOptions, wait_until
+from tests.conftest import Procs, zenoh_flags
+from tests.gcs.test_train_env import ENV_ID
+
+CFG = dict(
+    env_id=ENV_ID,
+    env_kwargs={"max_steps": 40},
+    workers=2,
+    n_steps=64,
+    batch_size=128,
+    n_epochs=2,
+    total_steps=512,
+    checkpoint_every=128,
+    target_kl=None,
+)
+TAGS = {
+    "charts/episodic_return",
+    "charts/episodic_return_scaled",
+    "charts/episodic_length",
+    "charts/safe_flight_m",
+    "charts/progress",
+    "charts/SPS",
+    "charts/learning_rate",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/approx_kl",
+    "losses/clipfrac",
+}
+
+
+def scalars(out: Path) -> EventAccumulator:
+    ea = EventAccumulator(str(out / "tb"), size_guidance={"scalars": 0})
+    ea.Reload()
+    return ea
+
+
+def adam_steps(ckpt: Path) -> int:
+    """Adam's step count of the first parameter in an SB3 checkpoint (how many updates it has seen)."""
+    with zipfile.ZipFile(ckpt) as zf, zf.open("policy.optimizer.pth") as f:
+        state = torch.load(f, map_location="cpu", weights_only=True)["state"]
+    return int(state[min(state)]["step"])
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> TrainResult:
+    return train(TrainConfig(**CFG), tmp_path_factory.mktemp("short"), progress=False)  # type: ignore[arg-type]
+
+
+def test_short_run_writes_checkpoint_tensorboard_and_policy(short_run: TrainResult) -> None:
+    out = short_run.out
+    assert short_run.steps == 512 and short_run.episodes > 5
+    ckpt = out / "checkpoints" / "latest.zip"
+    assert ckpt == short_run.checkpoint and ckpt.is_file()
+    assert len(list((out / "checkpoints").glob("step_*.zip"))) >= 2
+    assert not list((out / "checkpoints").glob("*.tmp"))
+    model = PPO.load(ckpt, device="cpu")
+    assert model.num_timesteps == 512
+    assert model.mavnav_train["contract"] == make_contract(motion="step")
+    assert model.mavnav_train["config"]["n_steps"] == 64
+    with zipfile.ZipFile(ckpt) as zf:
+        assert CONTRACT_MEMBER in zf.namelist()
+    # Both the checkpoint and the exported policy file load with the contract check on.
+    load_policy(ckpt, expected_contract=make_contract(motion="step"))
+    pol = load_policy(out / "policy.pt", expected_contract=make_contract(motion="step"))
+    assert pol.meta["steps"] == 512
+    ea = scalars(out)
+    assert TAGS <= set(ea.Tags()["scalars"])
+    with open(out / "episodes.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == short_run.episodes
+    r = rows[0]
+    assert float(r["return_scaled"]) == pytest.approx(float(r["return_raw"]) * 0.01)
+    raw = [e.value for e in ea.Scalars("charts/episodic_return")]
+    assert raw[0] == pytest.approx(float(r["return_raw"]), rel=1e-5)  # raw, not scaled, is what is logged
+    assert "hyperparameters" in str(ea.Tags().get("tensors", [])) or (out / "runs.jsonl").is_file()
+    assert "commit" in (out / "runs.jsonl").read_text()
+
+
+def test_same_seed_same_result(short_run: TrainResult, tmp_path: Path) -> None:
+    again = train(TrainConfig(**CFG), tmp_path, progress=False)  # type: ignore[arg-type]
+    a = load_policy(short_run.out / "policy.pt").net.state_dict()
+    b = load_policy(again.out / "policy.pt").net.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (short_run.out / "episodes.csv").read_text() == (again.out / "episodes.csv").read_text()
+
+
+def test_kill_9_then_resume_continues_steps_optimiser_and_schedule(tmp_path: Path, procs: Procs) -> None:
+    out = tmp_path / "run"
+    total = 1024
+    args = [
+        "-m", "gcs", "train", "--out", str(out), "--env-id", ENV_ID, "--workers", "2",
+        "--total-steps", str(total), "--n-steps", "64", "--batch-size", "128", "--n-epochs", "2",
+        "--checkpoint-every", "128", "--set", "target_kl=null", "--set", 'env_kwargs={"max_steps": 40}',
+        "--no-progress",
+    ]  # fmt: skip
+    p = procs.start(*args, name="train")
+    latest = out / "checkpoints" / "latest.json"
+    assert wait_until(lambda: latest.is_file() or p.poll() is not None, 120.0, poll_s=0.05), Procs.output(p)
+    p.kill()
+    p.wait(10)
+    ckpt = out / "checkpoints" / "latest.zip"
+    m0 = PPO.load(ckpt, device="cpu")
+    s = int(m0.num_timesteps)
+    assert 0 < s < total, "the run finished before it could be killed"
+    adam0 = adam_steps(ckpt)
+    assert adam0 == 2 * s // 128  # 2 epochs x 1 minibatch per 128-step rollout
+
+    # Same actions for the same observations: the checkpoint, the SB3 loader and the policy file agree.
+    obs = np.random.default_rng(1).integers(0, 256, size=(6, 1, 128, 128), dtype=np.uint8)
+    sb3_actions, _ = m0.predict(obs, deterministic=True)
+    pol = load_policy(ckpt, expected_contract=make_contract(motion="step"))
+    assert [pol.act(o[0])[0] for o in obs] == [int(a) for a in sb3_actions]
+
+    p2 = procs.start(*args, "--resume", name="resume")
+    assert p2.wait(180) == 0, Procs.output(p2)
+    m1 = PPO.load(ckpt, device="cpu")
+    assert m1.num_timesteps == total
+    # Adam's moments and step count were loaded, not restarted.
+    assert adam_steps(ckpt) == adam0 + 2 * (total - s) // 128
+    # The linear lr schedule ran on from the checkpoint: lr(k) = lr0 * (1 - k / total) at every update.
+    lr0 = TrainConfig().learning_rate
+    lrs = scalars(out).Scalars("charts/learning_rate")
+    assert {e.step for e in lrs} >= set(range(s + 128, total + 1, 128))
+    for e in lrs:
+        assert e.value == pytest.approx(lr0 * (1 - e.step / total), rel=1e-4, abs=1e-9)
+
+
+def test_frozen_layers_stay_frozen(short_run: TrainResult, tmp_path: Path) -> None:
+    init = short_run.out / "policy.pt"
+    cfg = TrainConfig(**{**CFG, "workers": 1, "total_steps": 256, "init": str(init), "train_layers": "last2"})  # type: ignore[arg-type]
+    res = train(cfg, tmp_path, progress=False, in_process=True)
+    before = load_policy(init).net.state_dict()
+    after = load_policy(res.out / "policy.pt").net.state_dict()
+    trained = ("trunk.fc.2.", "trunk.fc.4.", "action_net.", "value_net.")
+    for k in before:
+        if k.startswith(trained):
+            assert not torch.equal(before[k], after[k]), f"{k} should have trained"
+        else:
+            assert torch.equal(before[k], after[k]), f"{k} should be frozen"
+
+
+def test_train_layer_specs_are_checked(short_run: TrainResult) -> None:
+    policy = PPO.load(short_run.out / "checkpoints" / "latest.zip", device="cpu").policy
+    assert trainable_names(policy, "heads") == ["action_net", "value_net"]
+    assert len(trainable_names(policy, "all")) == 7 + 2
+    with pytest.raises(ValueError, match="unknown layers"):
+        trainable_names(policy, "fc9")
+    with pytest.raises(ValueError, match="unknown training config keys"):
+        TrainConfig.from_dict({"train_layer": "last2"})  # a typo must not be silently ignored
+
+
+def test_remote_training_survives_a_lost_worker(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    pool = "trainpool"
+    ps = [
+        procs.start(
+            "-m", "sim", "worker", "--pool", pool, "--index", str(i), "--env-id", ENV_ID, "--max-steps", "40",
+            *zenoh_flags(zenoh_endpoint, False), name=f"w{i}",
+        )
+        for i in range(3)
+    ]  # fmt: skip
+    wait_for_workers(hub, pool, 3, timeout_s=60.0)
+    csv_path = tmp_path / "episodes.csv"
+
+    def kill_when_running() -> None:
+        if wait_until(lambda: csv_path.is_file() and csv_path.read_text().count("\n") > 3, 60.0, poll_s=0.02):
+            ps[0].kill()
+
+    killer = threading.Thread(target=kill_when_running, daemon=True)
+    killer.start()
+    cfg = TrainConfig(**{**CFG, "workers": 0, "remote_workers": 2, "pool": pool, "worker_timeout_s": 3.0})  # type: ignore[arg-type]
+    with caplog.at_level("WARNING", logger="gcs.train.remote"):
+        res = train(
+            cfg, tmp_path, progress=False, zenoh_opts=ZenohOptions(connect=[zenoh_endpoint], multicast=False)
+        )
+    killer.join(5)
+    assert ps[0].poll() is not None, "the worker was never killed"
+    assert res.steps == 512
+    assert "replacing it with spare worker 2" in caplog.text

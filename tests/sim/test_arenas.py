@@ -1,0 +1,64 @@
+"""Arenas as data: they build, round-trip through JSON, have free starts and stay connected."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from sim.arenas import ARENAS, ArenaSpec, StartSampler, arena_map, arena_stats, build_arena
+from sim.world import World
+
+
+@pytest.mark.parametrize(
+    ("name", "density"), [(a, "medium") for a in ARENAS] + [("testbed", "low"), ("testbed", "high")]
+)
+def test_arena_builds_with_free_starts(name: str, density: str) -> None:
+    spec = build_arena(name, density, seed=0)
+    assert ArenaSpec.from_json(spec.to_json()) == spec
+    stats = arena_stats(spec)
+    assert stats["obstacles"] > 5 and 0 < stats["free_m2"] < stats["floor_m2"]
+    sampler = StartSampler(spec)
+    w = World(spec)
+    try:
+        w.set_inflation(0.12, 0.12, 0.07)
+        for i in range(10):
+            pose = sampler.fixed(i)
+            assert not w.inside((pose.x, pose.y, pose.z))
+            assert sampler.fixed(i) == pose
+    finally:
+        w.close()
+
+
+def _components(spec: ArenaSpec, clearance: float) -> list[int]:
+    occ = arena_map(spec, 0.1, inflate_m=clearance).occupancy
+    _, _, stats, _ = cv2.connectedComponentsWithStats((~occ).astype(np.uint8), connectivity=4)
+    return sorted((int(a) for a in stats[1:, cv2.CC_STAT_AREA]), reverse=True)
+
+
+@pytest.mark.parametrize(
+    ("name", "density"), [("hallway", "medium"), ("testbed", "high"), ("warehouse", "medium")]
+)
+def test_held_out_arenas_are_one_connected_space(name: str, density: str) -> None:
+    # At the vehicle's clearance (0.12 m) plus a little, all free space is one region.
+    comps = _components(build_arena(name, density, 0), 0.2)
+    assert comps[0] > 0.98 * sum(comps)
+
+
+def test_testbed_densities_increase() -> None:
+    counts = [arena_stats(build_arena("testbed", d, 0))["obstacles"] for d in ("low", "medium", "high")]
+    assert counts[0] < counts[1] < counts[2]
+
+
+def test_meta_layouts_vary_and_stay_connected() -> None:
+    specs = [build_arena("meta", seed=s) for s in range(12)]
+    assert len({s.to_json() for s in specs}) == 12
+    for s in specs:
+        comps = _components(s, 0.2)
+        assert comps[0] > 0.95 * sum(comps), s.notes
+
+
+def test_hallway_corridors_are_loop_wide() -> None:
+    spec = build_arena("hallway")
+    assert 2.5 <= spec.notes["corridor_width_m"] <= 3.0 and spec.height_m == 3.0
+    assert spec.notes["loop_length_m"] > 100

@@ -1,0 +1,242 @@
+"""The Gymnasium env through the registry: both checkers, determinism, accounting, modes."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from shared.grid import STRAIGHT_ACTION
+from shared.reward import COLLISION_REWARD
+from sim.env import MavNavEnv, Randomisation
+from tests.sim.conftest import PANEL_X, WALL_X, room_spec
+
+
+def make(**kw: Any) -> MavNavEnv:
+    env = gym.make("sim:MavNav-v0", **kw)
+    return env.unwrapped  # type: ignore[return-value]
+
+
+@pytest.fixture
+def room_env() -> Any:
+    env = make(arena=room_spec(), max_steps=50)
+    try:
+        yield env
+    finally:
+        env.close()
+
+
+def test_gymnasium_check_env() -> None:
+    env = make(arena="meta", max_steps=20)
+    try:
+        check_env(env, skip_render_check=True)
+    finally:
+        env.close()
+
+
+def test_sb3_check_env() -> None:
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = make(arena="hallway", max_steps=20)
+    try:
+        sb3_check(env, warn=True)
+    finally:
+        env.close()
+
+
+def test_spaces_and_info() -> None:
+    env = make(arena="testbed", density="low")
+    try:
+        obs, info = env.reset(seed=1)
+        assert obs.shape == (1, 128, 128) and obs.dtype == np.uint8 and env.observation_space.contains(obs)
+        assert env.action_space == gym.spaces.Discrete(49)
+        for key in ("step_m", "distance_m", "progress", "pose", "free_centre", "collided"):
+            assert key in info
+        assert set(info["progress"]) == {"max_reach_m", "area_m2"}
+        assert len(info["pose"]) == 4
+        rgb, depth = env.render_rgbd(320, 240)
+        assert rgb.shape == (240, 320, 3) and rgb.dtype == np.uint8
+        assert (
+            depth.shape == (240, 320) and depth.dtype == np.float32 and 0.05 < depth.min() < depth.max() < 100
+        )
+        m = env.arena_map()
+        assert (
+            m.extent == (0.0, 30.0, 0.0, 30.0)
+            and m.image().shape == (300, 300)
+            and m.image().dtype == np.uint8
+        )
+    finally:
+        env.close()
+
+
+def rollout(env: MavNavEnv, seed: int, n: int) -> list[tuple[Any, ...]]:
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out: list[tuple[Any, ...]] = [(obs.tobytes(), info["pose"])]
+    for _ in range(n):
+        obs, r, term, trunc, info = env.step(int(rng.integers(49)))
+        out.append((obs.tobytes(), r, term, trunc, info["pose"], info["distance_m"]))
+        if term or trunc:
+            obs, info = env.reset()
+            out.append((obs.tobytes(), info["pose"]))
+    return out
+
+
+@pytest.mark.parametrize("arena", ["meta", "testbed"])
+def test_same_seed_same_rollout(arena: str) -> None:
+    kw = {"arena": arena, "max_steps": 25, "randomisation": "train"}
+    a, b = make(**kw), make(**kw)
+    try:
+        ra, rb = rollout(a, 7, 60), rollout(b, 7, 60)
+        assert ra == rb
+        assert rollout(a, 8, 10) != ra[:11]
+    finally:
+        a.close()
+        b.close()
+
+
+def test_meta_draws_new_layouts_and_fixed_starts_repeat() -> None:
+    env = make(arena="meta")
+    try:
+        env.reset(seed=1)
+        first = env.spec_arena.to_json()
+        env.reset()
+        assert env.spec_arena.to_json() != first
+        env.reset(seed=1)
+        assert env.spec_arena.to_json() == first
+        p3 = env.reset(seed=1, options={"start_index": 3})[1]["pose"]
+        assert env.reset(seed=5, options={"layout_seed": env.layout_seed, "start_index": 3})[1]["pose"] == p3
+        assert env.reset(seed=1, options={"start_index": 4})[1]["pose"] != p3
+    finally:
+        env.close()
+
+
+def test_held_out_arena_keeps_its_world_on_reset() -> None:
+    env = make(arena="hallway")
+    try:
+        env.reset(seed=0)
+        bodies = list(env.world.bodies)
+        poses = {env.reset(options={"start_index": i})[1]["pose"] for i in range(5)}
+        assert env.world.bodies == bodies  # moved the vehicle, did not rebuild
+        assert len(poses) == 5
+        assert (
+            env.reset(options={"start_index": 2})[1]["pose"]
+            == env.reset(options={"start_index": 2})[1]["pose"]
+        )
+    finally:
+        env.close()
+
+
+def test_distance_and_progress_accounting(room_env: MavNavEnv) -> None:
+    room_env.reset(seed=0, options={"pose": (1.05, 7.0, 1.0, 0.0)})
+    for k in range(1, 6):
+        _, r, term, trunc, info = room_env.step(STRAIGHT_ACTION)
+        assert not term and not trunc and r >= 0
+        assert info["step_m"] == pytest.approx(0.4)
+        assert info["distance_m"] == pytest.approx(0.4 * k)
+    assert info["progress"]["max_reach_m"] == pytest.approx(2.0)
+    assert info["pose"][0] == pytest.approx(3.05) and info["pose"][1] == pytest.approx(7.0)
+    assert info["progress"]["area_m2"] == 3.0  # cells x = 1, 2, 3 at y = 7
+    # Turning in place adds no distance; the turn is clockwise for a column right of centre.
+    _, _, _, _, info = room_env.step(3 * 7 + 6)  # middle row, rightmost column: turn right, level
+    assert info["pose"][3] == pytest.approx(round(3 * 70 / 10.5), abs=1e-6)
+    assert info["step_m"] == pytest.approx(0.4)
+
+
+def test_collision_terminates_with_the_penalty(room_env: MavNavEnv) -> None:
+    room_env.reset(seed=0, options={"pose": (WALL_X - 0.55, 7.0, 1.0, 0.0)})
+    _, r, term, trunc, info = room_env.step(STRAIGHT_ACTION)
+    assert not term
+    _, r, term, trunc, info = room_env.step(STRAIGHT_ACTION)
+    assert term and not trunc and r == COLLISION_REWARD and info["collided"]
+    assert info["distance_m"] < 0.8 and room_env.account.collided
+
+
+def test_thin_panel_at_full_step_terminates(room_env: MavNavEnv) -> None:
+    grow = room_env.vcfg.grow_m[0]
+    room_env.reset(seed=0, options={"pose": (PANEL_X - grow - 0.02, 2.0, 1.0, 0.0)})
+    _, r, term, _, info = room_env.step(STRAIGHT_ACTION)
+    assert term and r == COLLISION_REWARD and info["pose"][0] < PANEL_X
+
+
+def test_step_and_distance_caps_truncate() -> None:
+    env = make(arena=room_spec(), max_steps=3)
+    try:
+        env.reset(seed=0, options={"pose": (1.0, 7.0, 1.0, 0.0)})
+        flags = [env.step(STRAIGHT_ACTION)[2:4] for _ in range(3)]
+        assert flags == [(False, False), (False, False), (False, True)]
+    finally:
+        env.close()
+    env = make(arena=room_spec(), cap_m=1.0)
+    try:
+        env.reset(seed=0, options={"pose": (1.0, 7.0, 1.0, 0.0)})
+        flags = [env.step(STRAIGHT_ACTION)[2:4] for _ in range(3)]
+        assert flags == [(False, False), (False, False), (False, True)]
+    finally:
+        env.close()
+
+
+def test_climb_is_clipped_to_the_height_envelope(room_env: MavNavEnv) -> None:
+    room_env.reset(seed=0, options={"pose": (1.0, 7.0, 2.75, 0.0)})
+    _, _, term, _, info = room_env.step(3)  # top row: climb
+    assert not term and info["pose"][2] == pytest.approx(room_env.vcfg.max_height_m)
+
+
+def test_rc_mode_moves_with_lags(room_env: MavNavEnv) -> None:
+    env = make(arena=room_spec(), mode="rc")
+    try:
+        env.reset(seed=0, options={"pose": (1.0, 7.0, 1.0, 0.0)})
+        _, _, _, _, info = env.step(STRAIGHT_ACTION)
+        first = info["step_m"]
+        _, _, _, _, info = env.step(STRAIGHT_ACTION)
+        # The lag makes the first period short of a full step; the second comes closer.
+        assert 0.1 < first < info["step_m"] <= 0.4 + 1e-6
+    finally:
+        env.close()
+
+
+def test_rgb_observation() -> None:
+    env = make(arena="warehouse", obs="rgb")
+    try:
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (3, 128, 128) and obs.dtype == np.uint8 and obs.std() > 5
+    finally:
+        env.close()
+
+
+def test_reward_uses_clean_depth_not_the_noised_view() -> None:
+    noisy = Randomisation.coerce(
+        {"depth_noise_std": 0.2, "pixel_dropout": 0.1, "estimator": {"blur_px": 1.0, "gamma_std": 0.3}}
+    )
+    a = make(arena="testbed", randomisation=noisy)
+    b = make(arena="testbed")
+    try:
+        oa, _ = a.reset(seed=3)
+        ob, _ = b.reset(seed=3)
+        assert not np.array_equal(oa, ob)
+        for act in (24, 10, 30, 24):
+            ra, rb = a.step(act)[1], b.step(act)[1]
+            assert ra == rb
+    finally:
+        a.close()
+        b.close()
+
+
+def test_randomisation_settings_coerce() -> None:
+    assert Randomisation.coerce(None) == Randomisation()
+    assert Randomisation.coerce("train").appearance
+    with pytest.raises(ValueError, match="unknown randomisation settings"):
+        Randomisation.coerce({"depth_noise": 0.1})
+    r = Randomisation.coerce({"action_latency_steps": 1})
+    env = make(arena=room_spec(), randomisation=r)
+    try:
+        env.reset(seed=0, options={"pose": (1.0, 7.0, 1.0, 0.0)})
+        # The first action executed is the queued straight one, not the requested turn.
+        info = env.step(3 * 7 + 6)[4]
+        assert info["pose"][3] == pytest.approx(0.0) and math.isclose(info["step_m"], 0.4)
+    finally:
+        env.close()
