@@ -22,7 +22,7 @@ x-mavnav: &mavnav
 
 services:
   router:
-    image: eclipse/zenoh:1.10.0
+    image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes: ["./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro"]
     ports: ["7447:7447"]

@@ -41,8 +41,8 @@ def free_port(kind: int) -> int:
         return int(s.getsockname()[1])
 
 
-def render_frames(n: int) -> list[np.ndarray]:
-    """Simulator renders along a straight flight down the hallway (320x240, upscaled later)."""
+def render_frames(n: int, size: tuple[int, int]) -> list[np.ndarray]:
+    """Simulator renders along a straight flight down the hallway (upscaled to 960x720 later)."""
     from sim.arenas import StartSampler, build_arena
     from sim.world import World
 
@@ -57,7 +57,7 @@ def render_frames(n: int) -> list[np.ndarray]:
         yaw = pose.yaw_deg + 10 * math.sin(i / 20)
         psi = math.radians(-pose.yaw_deg)
         pos = (pose.x + d * math.cos(psi), pose.y + d * math.sin(psi), 1.0)
-        rgb, _ = world.render_rgbd(pos, yaw, 320, 240)
+        rgb, _ = world.render_rgbd(pos, yaw, *size)
         out.append(np.ascontiguousarray(rgb))
     world.close()
     return out
@@ -75,14 +75,20 @@ def main() -> int:
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--jpeg-quality", type=int, default=85)
     ap.add_argument(
-        "--unique-frames", type=int, default=150, help="distinct renders, looped (a multiple of 30)"
+        "--unique-frames", type=int, default=150, help="distinct renders, looped (multiple of 30)"
+    )
+    ap.add_argument(
+        "--render-size",
+        default="320x240",
+        help="render size before the upscale to 960x720 (960x720: full detail, ~0.5 s per render)",
     )
     args = ap.parse_args()
 
     print(f"encoding {args.unique_frames} frames at 960x720 ...", flush=True)
     enc = H264Stream((960, 720), args.fps)
     aus: list[bytes] = []
-    for img in render_frames(args.unique_frames):
+    rw, _, rh = args.render_size.partition("x")
+    for img in render_frames(args.unique_frames, (int(rw), int(rh))):
         aus += enc.encode(img)
     sizes = np.array([len(a) for a in aus])
 
@@ -135,8 +141,9 @@ def main() -> int:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     edge = subprocess.Popen(
         [sys.executable, "-m", "edge", "--tello-ip", "127.0.0.1", "--tello-cmd-port", str(cmd_port),
-         "--tello-state-port", str(state_port), "--tello-video-port", str(video_port), "--bind-ip", "127.0.0.1",
-         "--vehicle", "bench", "--jpeg-quality", str(args.jpeg_quality), "--no-multicast", "--connect", ep],
+         "--tello-state-port", str(state_port), "--tello-video-port", str(video_port),
+         "--bind-ip", "127.0.0.1", "--vehicle", "bench", "--jpeg-quality", str(args.jpeg_quality),
+         "--no-multicast", "--connect", ep],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
     )  # fmt: skip
     try:
@@ -182,13 +189,14 @@ def main() -> int:
             "  p90 / p99 / max",
             f"{np.percentile(lat, 90):.1f} / {np.percentile(lat, 99):.1f} / {lat.max():.1f} ms",
         ),
-        ("  of which inside the edge (arrival stamp -> receipt), p50", f"{np.percentile(inside, 50):.1f} ms"),
+        ("  inside the edge (its arrival stamp -> receipt), p50", f"{np.percentile(inside, 50):.1f} ms"),
         ("edge CPU (one core = 100 %)", f"{cpu_pct:.0f} %"),
         ("load average 1/5/15 min (shared machine)", f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}"),
         ("cores", f"{os.cpu_count()}"),
     ]
     print(
-        f"\nedge video at 960x720, {args.fps:.0f} fps, JPEG quality {args.jpeg_quality}, {args.seconds:.0f} s"
+        f"\nedge video at 960x720 (from {args.render_size} renders), {args.fps:.0f} fps, "
+        f"JPEG quality {args.jpeg_quality}, {args.seconds:.0f} s"
     )
     w = max(len(k) for k, _ in rows)
     for k, v in rows:

@@ -224,11 +224,21 @@ def main() -> int:
         rows.append((part, f"{ms:.3f}" if "us" not in part else f"{ms:.1f}"))
 
     one, one_cpu = parallel_rates(args.arena, args.steps, 1)[0]
-    two = [r for r, _ in parallel_rates(args.arena, args.steps, 2)]
+    both = parallel_rates(args.arena, args.steps, 2)
+    two = [r for r, _ in both]
     rows.append((f"env steps/s, 1 process ({args.arena}, step mode)", f"{one:.0f}   (target >= 150)"))
     rows.append(("  the same per CPU-second (load-independent)", f"{one_cpu:.0f}"))
     rows.append(("env steps/s, 2 processes side by side", f"{two[0]:.0f} + {two[1]:.0f} = {sum(two):.0f}"))
     rows.append(("speed-up with 2 processes", f"{sum(two) / one:.2f}x   (target >= 1.8x)"))
+    # Per CPU-second each: if the two do not slow each other down (cache, memory bandwidth), two
+    # free cores give 2x; a lower wall-clock speed-up then only means the cores were not free.
+    cpu2 = [c for _, c in both]
+    rows.append(
+        (
+            "  2 processes per CPU-second each",
+            f"{cpu2[0]:.0f}, {cpu2[1]:.0f}  (= {sum(cpu2) / (2 * one_cpu):.2f} of the single one's)",
+        )
+    )
     hall, hall_cpu = parallel_rates("hallway", max(500, args.steps // 2), 1)[0]
     rows.append(("env steps/s, 1 process (hallway)", f"{hall:.0f}   ({hall_cpu:.0f} per CPU-second)"))
 

@@ -172,7 +172,10 @@ class Edge:
         self._reject_times: list[float] = []
         self._ground_since: float | None = None
         self._rc_sticks: tuple[int, int, int, int] = (0, 0, 0, 0)
-        self.state_rx = StateReceiver(self.config.tello.state_port, self.config.bind_ip)
+        self._air_since: float | None = None
+        self._taking_off = False
+        self._scaled_said = -1e9
+        self.state_rx = StateReceiver(self.config.tello.state_port, self.config.bind_ip, self.config.tello.ip)
         self.video_rx: VideoReceiver | None = None
         self.frames_published = 0
         self._urgent = _Worker("edge-urgent")
@@ -197,7 +200,10 @@ class Edge:
         self.state_rx.start()
         if self.config.video:
             self.video_rx = VideoReceiver(
-                self.config.tello.video_port, self.config.bind_ip, sink=self._publish_frame
+                self.config.tello.video_port,
+                self.config.bind_ip,
+                sink=self._publish_frame,
+                source_ip=self.config.tello.ip,
             )
             self.video_rx.start()
         self._urgent.start()
@@ -237,6 +243,8 @@ class Edge:
             self._token = None
         self._urgent.stop()
         self._normal.stop()
+        if getattr(self, "_keeper", None) is not None:
+            self._keeper.join(2.0)
         if self.video_rx is not None:
             self.video_rx.stop()
         self.state_rx.stop()
@@ -397,7 +405,12 @@ class Edge:
     def _send_rc(self, cmd: RcCmd) -> None:
         (lr, fb, ud, yaw), scaled = bound_rc(cmd.lr, cmd.fb, cmd.ud, cmd.yaw, self.config.failsafe.rc_max)
         if scaled:
-            self.drops.drop("rc_scaled", f"rc scaled to at most {self.config.failsafe.rc_max}")
+            # Not a different manoeuvre (same direction, slower), but never silent: said every 5 s.
+            now = time.monotonic()
+            if now - self._scaled_said > 5.0:
+                self._scaled_said = now
+                lim = self.config.failsafe.rc_max
+                self._event("info", f"rc ({cmd.lr}, {cmd.fb}, {cmd.ud}, {cmd.yaw}) scaled to |stick| <={lim}")
         try:
             self.client.rc(lr, fb, ud, yaw)
         except OSError as e:
@@ -418,6 +431,9 @@ class Edge:
             self.client.rc(0, 0, 0, 0)
         except OSError as e:
             log.warning("hover not sent: %s", e)
+        if self.client.busy:
+            # Sticks may not interrupt an SDK move on the drone; "stop" does ("works at any time").
+            self._urgent.submit(StopCmd(source="operator"))
         self._event("hover", reason)
 
     def land(self, reason: str) -> None:
@@ -455,6 +471,8 @@ class Edge:
         else:
             return
         t0 = time.monotonic()
+        if isinstance(cmd, TakeoffCmd):
+            self._taking_off = True
         try:
             self.client.command(text, timeout, urgent=urgent)
         except TelloError as e:
@@ -473,6 +491,9 @@ class Edge:
         except OSError as e:
             self._event("error", f"{text!r} not sent: {e}")
             return
+        finally:
+            if isinstance(cmd, TakeoffCmd):
+                self._taking_off = False
         dt = time.monotonic() - t0
         if isinstance(cmd, TakeoffCmd):
             self._set_flying(True)
@@ -499,9 +520,8 @@ class Edge:
             except ValueError:
                 bat = None
         video_age = self.video_rx.frame_age_s() if self.video_rx is not None else float("inf")
-        cfg = self.rules.config
         if not self.config.video:
-            cfg.require_video = False
+            video_age = 0.0  # no video asked for: nothing to check
         return self.rules.preflight(bat, temp, self.state_rx.age_s(), video_age)
 
     def _height_cm(self) -> float | None:
@@ -542,9 +562,24 @@ class Edge:
         self._apply(verdict)
 
     def _track_ground(self, now: float, h: float, tof: float) -> None:
-        """A drone on the floor for 2 s while we think it flies has landed by itself (auto-land,
-        a landing we never got the ``ok`` of, a restarted drone)."""
-        if not self._flying or now - self.rules.takeoff_at < 3.0:
+        """Keep ``flying`` true to the drone: on the floor for 2 s while we think it flies, it has
+        landed by itself (auto-land, a landing whose ``ok`` we missed, a restarted drone); in the
+        air for 1 s while we think it is landed (the edge restarted mid-flight), it flies, and the
+        in-flight failsafes must arm at once."""
+        if not self._flying:
+            airborne = h > 20 and tof > 30 and not self._taking_off
+            if not airborne:
+                self._air_since = None
+            elif self._air_since is None:
+                self._air_since = now
+            elif now - self._air_since > 1.0:
+                self._air_since = None
+                self._set_flying(True)
+                self._event(
+                    "info", f"the drone is airborne ({h:.0f} cm) without our takeoff: failsafes armed"
+                )
+            return
+        if now - self.rules.takeoff_at < 3.0:
             # Just after takeoff the height may still read 0: that is not a landing.
             self._ground_since = None
             return
@@ -615,7 +650,9 @@ class Edge:
                 self.client.command("command", 1.0)
                 if self.config.video:
                     self.client.command("streamon", 2.0)
-            except (TelloError, TelloTimeoutError, SupersededError, OSError) as e:
+            except (TelloError, TelloTimeoutError, SupersededError, OSError, RuntimeError) as e:
+                if self._stop.is_set():
+                    return
                 if not announced:
                     where = f"{self.config.tello.ip}:{self.config.tello.cmd_port}"
                     self._event("error", f"drone not answering at {where} ({e}); retrying")

@@ -69,7 +69,7 @@ class TelloConfig:
     #: Default wait for a reply (s); moves get their own longer timeouts from the caller.
     timeout_s: float = 7.0
     #: After a timeout, the socket must be quiet this long before the next command (s).
-    settle_s: float = 0.3
+    settle_s: float = 0.5
     #: ...but never wait longer than this for quiet (a chatty link must not block a land) (s).
     settle_max_s: float = 2.0
 
@@ -236,6 +236,12 @@ class TelloClient:
         if urgent:
             return self._exchange(text, query, timeout)
         with self._turn:
+            # An urgent command (a land, say) may hold the slot outside the turn: never take it over.
+            deadline = time.monotonic() + timeout
+            while self._slot is not None:
+                if time.monotonic() >= deadline:
+                    raise TelloTimeoutError(f"{text!r} not sent: an urgent command is still in flight")
+                time.sleep(0.005)
             self._settle()
             return self._exchange(text, query, timeout)
 
@@ -377,34 +383,6 @@ def parse_state(datagram: bytes | str, flying: bool) -> State:
     return state_from_fields(parse_state_fields(datagram), flying)
 
 
-def format_state(
-    *,
-    pitch: float,
-    roll: float,
-    yaw: float,
-    vgx: float,
-    vgy: float,
-    vgz: float,
-    templ: float,
-    temph: float,
-    tof: float,
-    h: float,
-    bat: float,
-    baro: float,
-    time_s: float,
-    agx: float,
-    agy: float,
-    agz: float,
-) -> bytes:
-    """An SDK 2.0 state datagram (used by the emulator and tests; the format is the drone's)."""
-    return (
-        f"mid:-1;x:0;y:0;z:0;mpry:0,0,0;pitch:{round(pitch)};roll:{round(roll)};yaw:{round(yaw)};"
-        f"vgx:{round(vgx)};vgy:{round(vgy)};vgz:{round(vgz)};templ:{round(templ)};temph:{round(temph)};"
-        f"tof:{round(tof)};h:{round(h)};bat:{round(bat)};baro:{baro:.2f};time:{round(time_s)};"
-        f"agx:{agx:.2f};agy:{agy:.2f};agz:{agz:.2f};\r\n"
-    ).encode()
-
-
 #: Called by StateReceiver with (fields, arrival time.monotonic()) on its thread.
 StateCallback = Callable[[dict[str, str], float], None]
 
@@ -428,6 +406,9 @@ class StateReceiver:
         self.callbacks: list[StateCallback] = []
 
     def start(self) -> StateReceiver:
+        if self.drone_ip:
+            # Only the drone's datagrams count (anyone on the Wi-Fi could send a fake "bat:100").
+            self.drone_ip = socket.gethostbyname(self.drone_ip)
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind((self.bind_ip, self.port))

@@ -102,9 +102,13 @@ class VideoReceiver:
     set, is called on a separate publisher thread with the newest frame only (newest wins).
     """
 
-    def __init__(self, port: int, bind_ip: str = "0.0.0.0", sink: FrameSink | None = None) -> None:
+    def __init__(
+        self, port: int, bind_ip: str = "0.0.0.0", sink: FrameSink | None = None, source_ip: str | None = None
+    ) -> None:
         self.port = port
         self.bind_ip = bind_ip
+        #: Only datagrams from this address are video (the drone's); None: any.
+        self.source_ip = source_ip
         self.sink = sink
         self._sock: socket.socket | None = None
         self._stop = threading.Event()
@@ -115,6 +119,7 @@ class VideoReceiver:
         self.reassembler = Reassembler()
         self.decoder = H264Decoder()
         self.datagrams = 0
+        self.foreign = 0
         self.skipped = 0
         self.last_frame_monotonic = 0.0
 
@@ -126,6 +131,8 @@ class VideoReceiver:
         s.bind((self.bind_ip, self.port))
         s.settimeout(0.2)
         self._sock = s
+        if self.source_ip:
+            self.source_ip = socket.gethostbyname(self.source_ip)
         self._threads = [threading.Thread(target=self._recv_loop, name="video-recv", daemon=True)]
         if self.sink is not None:
             self._threads.append(threading.Thread(target=self._sink_loop, name="video-publish", daemon=True))
@@ -156,11 +163,14 @@ class VideoReceiver:
         assert self._sock is not None
         while not self._stop.is_set():
             try:
-                data = self._sock.recv(65536)
+                data, addr = self._sock.recvfrom(65536)
             except TimeoutError:
                 continue
             except OSError:
                 return
+            if self.source_ip and addr[0] != self.source_ip:
+                self.foreign += 1
+                continue
             self.datagrams += 1
             au = self.reassembler.push(data)
             if au is None:

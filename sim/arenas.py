@@ -73,6 +73,8 @@ class ArenaSpec:
     notes: dict[str, float] = field(default_factory=dict)
     #: Flight band used for maps and start poses (m above the floor).
     band_m: tuple[float, float] = (0.3, 2.8)
+    #: Sizes are quantised (meta): the renderer splits boxes into a fixed catalogue of meshes.
+    tiled: bool = False
 
     @property
     def obstacles(self) -> list[Box]:
@@ -385,29 +387,61 @@ def build_warehouse(cfg: WarehouseConfig = WarehouseConfig(), seed: int = 0) -> 
 
 @dataclass(frozen=True)
 class MetaConfig:
-    """Ranges the procedural generator draws from (the training distribution)."""
+    """What the procedural generator draws from (the training distribution).
+
+    Every length is a multiple of ``QUANTUM_M`` and heights and clutter sizes come from short
+    lists, so the renderer needs only a few hundred distinct meshes for all layouts (pybullet
+    never frees a mesh: see sim.world.World).
+    """
 
     rooms_x: tuple[int, int] = (2, 4)
     rooms_y: tuple[int, int] = (2, 3)
     room_m: tuple[float, float] = (5.0, 9.0)
-    height_m: tuple[float, float] = (2.8, 4.5)
-    door_m: tuple[float, float] = (1.8, 3.2)
+    heights_m: tuple[float, ...] = (3.0, 3.5, 4.0, 4.5)
+    door_m: tuple[float, float] = (1.75, 3.25)
     #: Chance an interior wall segment is left out entirely (open plan).
     open_p: float = 0.25
     clutter_per_room: tuple[int, int] = (0, 5)
+    #: Clutter: box half sizes, box heights, pillar half sizes, panel half lengths and bottoms (m).
+    box_half_m: tuple[float, ...] = (0.25, 0.5, 0.75)
+    box_height_m: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5)
+    pillar_half_m: tuple[float, ...] = (0.15, 0.25, 0.35)
+    panel_half_m: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25)
+    panel_bottom_m: tuple[float, ...] = (1.5, 2.0)
+
+
+QUANTUM_M = 0.25
+
+
+def _q(v: float) -> float:
+    return round(v / QUANTUM_M) * QUANTUM_M
 
 
 def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
     rng = np.random.default_rng(seed)
+
+    def pick(options: tuple[float, ...]) -> float:
+        return float(options[int(rng.integers(len(options)))])
+
     nx = int(rng.integers(cfg.rooms_x[0], cfg.rooms_x[1] + 1))
     ny = int(rng.integers(cfg.rooms_y[0], cfg.rooms_y[1] + 1))
-    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(*cfg.room_m, nx))])
-    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(*cfg.room_m, ny))])
-    h = float(rng.uniform(*cfg.height_m))
+    xs = np.concatenate([[0.0], np.cumsum([_q(v) for v in rng.uniform(*cfg.room_m, nx)])])
+    ys = np.concatenate([[0.0], np.cumsum([_q(v) for v in rng.uniform(*cfg.room_m, ny)])])
+    h = pick(cfg.heights_m)
     lx, wy = float(xs[-1]), float(ys[-1])
     wall_mat = int(rng.integers(0, 8))
-    boxes = _shell(0.0, lx, 0.0, wy, h, wall_mat, _colour(rng, 0.5, 0.95))
-    t = WALL_T / 2
+    wall_col = _colour(rng, 0.5, 0.95)
+    t = WALL_T
+    o = QUANTUM_M  # outer walls overhang the corners by one quantum, so their lengths stay on the grid
+    boxes = [
+        box_from_bounds((-t, -t, -t), (lx + t, wy + t, 0.0), "floor", MAT_TILES, (0.75, 0.72, 0.65)),
+        box_from_bounds((-t, -t, h), (lx + t, wy + t, h + t), "ceiling", MAT_PANELS, (0.9, 0.9, 0.92)),
+        box_from_bounds((-o, -t, 0.0), (lx + o, 0.0, h), "outer", wall_mat, wall_col),
+        box_from_bounds((-o, wy, 0.0), (lx + o, wy + t, h), "outer", wall_mat, wall_col),
+        box_from_bounds((-t, -o, 0.0), (0.0, wy + o, h), "outer", wall_mat, wall_col),
+        box_from_bounds((lx, -o, 0.0), (lx + t, wy + o, h), "outer", wall_mat, wall_col),
+    ]
+    half_t = WALL_T / 2
     doors: list[tuple[float, float]] = []
 
     def wall(x0: float, x1: float, y0: float, y1: float, along_x: bool) -> None:
@@ -417,15 +451,15 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
         mat = int(rng.integers(0, 8))
         col = _colour(rng, 0.4, 0.95)
         a0, a1 = (x0, x1) if along_x else (y0, y1)
-        dw = min(float(rng.uniform(*cfg.door_m)), (a1 - a0) - 0.4)
-        d0 = float(rng.uniform(a0 + 0.2, a1 - 0.2 - dw))
+        dw = min(_q(float(rng.uniform(*cfg.door_m))), (a1 - a0) - 2 * QUANTUM_M)
+        d0 = _q(float(rng.uniform(a0 + QUANTUM_M, a1 - QUANTUM_M - dw)))
         for s0, s1 in ((a0, d0), (d0 + dw, a1)):
-            if s1 - s0 < 0.05:
+            if s1 - s0 < QUANTUM_M - 1e-6:
                 continue
             if along_x:
-                boxes.append(box_from_bounds((s0, y0 - t, 0.0), (s1, y0 + t, h), "wall", mat, col))
+                boxes.append(box_from_bounds((s0, y0 - half_t, 0.0), (s1, y0 + half_t, h), "wall", mat, col))
             else:
-                boxes.append(box_from_bounds((x0 - t, s0, 0.0), (x0 + t, s1, h), "wall", mat, col))
+                boxes.append(box_from_bounds((x0 - half_t, s0, 0.0), (x0 + half_t, s1, h), "wall", mat, col))
         mid = d0 + dw / 2
         doors.append((mid, y0) if along_x else (x0, mid))
 
@@ -445,18 +479,15 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
                     break
                 kind = ("box", "pillar", "panel")[int(rng.choice(3, p=[0.5, 0.3, 0.2]))]
                 if kind == "box":
-                    hx, hy = rng.uniform(0.25, 0.9, 2)
-                    z0, z1 = 0.0, float(rng.uniform(0.5, min(h, 2.6)))
+                    hx, hy = pick(cfg.box_half_m), pick(cfg.box_half_m)
+                    z0, z1 = 0.0, min(pick(cfg.box_height_m), h - 0.5)
                 elif kind == "pillar":
-                    hx = hy = float(rng.uniform(0.15, 0.4))
+                    hx = hy = pick(cfg.pillar_half_m)
                     z0, z1 = 0.0, h
                 else:
-                    hx, hy = (
-                        (float(rng.uniform(0.4, 1.2)), 0.025)
-                        if rng.random() < 0.5
-                        else (0.025, float(rng.uniform(0.4, 1.2)))
-                    )
-                    z0, z1 = float(rng.uniform(1.1, min(2.2, h - 0.3))), h
+                    length = pick(cfg.panel_half_m)
+                    hx, hy = (length, 0.025) if rng.random() < 0.5 else (0.025, length)
+                    z0, z1 = min(pick(cfg.panel_bottom_m), h - 0.5), h
                 x = (
                     float(rng.uniform(xs[i] + 1.2 + hx, xs[i + 1] - 1.2 - hx))
                     if xs[i + 1] - xs[i] > 2.4 + 2 * hx
@@ -479,9 +510,9 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
                     continue
                 placed.append(fp)
                 mat = int(rng.integers(0, 8))
-                boxes.append(box_from_bounds((fp[0], fp[2], z0), (fp[1], fp[3], z1), kind, mat, _colour(rng)))
+                boxes.append(Box((x, y, (z0 + z1) / 2), (hx, hy, (z1 - z0) / 2), kind, mat, _colour(rng)))
     notes = {"rooms": nx * ny, "height_m": h, "doorways": len(doors)}
-    return ArenaSpec("meta", (0.0, lx, 0.0, wy), h, boxes, notes, (0.3, min(2.8, h - 0.3)))
+    return ArenaSpec("meta", (0.0, lx, 0.0, wy), h, boxes, notes, (0.3, min(2.8, h - 0.3)), tiled=True)
 
 
 # ---------------------------------------------------------------- registry, maps, start poses

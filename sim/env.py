@@ -208,7 +208,6 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         self._pending: deque[int] = deque()
         self._pitch_offset = 0.0
         self.account = FlightAccount(cap_m=cap_m)
-        self._last_depth = np.zeros((self.render_size[1], self.render_size[0]), np.float32)
 
     # ------------------------------------------------------------ gymnasium API
 

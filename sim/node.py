@@ -141,7 +141,13 @@ class _Inbox:
 class SimNode:
     """The simulation loop and its Zenoh endpoints. ``run()`` until ``stop`` is set."""
 
-    def __init__(self, session: zenoh.Session, keys: Keyspace, args: argparse.Namespace) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keyspace,
+        args: argparse.Namespace,
+        stop: threading.Event | None = None,
+    ) -> None:
         self.session = session
         self.keys = keys
         self.args = args
@@ -150,7 +156,7 @@ class SimNode:
         self.vehicle = Vehicle(self.world, VehicleConfig(margin_m=args.margin))
         pose = StartSampler(spec).fixed(args.start_index, seed=args.seed)
         self.vehicle.reset((pose.x, pose.y, pose.z), pose.yaw_deg, flying=bool(args.airborne))
-        self.stop = threading.Event()
+        self.stop = stop or threading.Event()
         self.inbox: queue.Queue[_Inbox] = queue.Queue(maxsize=256)
         self.drops = DropCounter("sim cmd", log)
         self.fresh = Freshness()
@@ -343,18 +349,19 @@ class SimNode:
 
 def run(args: argparse.Namespace) -> int:
     keys = keyspace_from_args(args)
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    # Before anything is declared: a signal during start-up still ends in a clean exit.
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
     session = open_session(ZenohOptions.from_args(args))
     node: SimNode | None = None
     try:
-        node = SimNode(session, keys, args)
-        stop = node.stop
-
-        def _on_signal(signum: int, _frame: Any) -> None:
-            log.info("signal %d: stopping", signum)
-            stop.set()
-
-        signal.signal(signal.SIGINT, _on_signal)
-        signal.signal(signal.SIGTERM, _on_signal)
+        node = SimNode(session, keys, args, stop)
         node.run()
         log.info("sim stopped after %d frames, %d states", node.frames, node.states)
     finally:

@@ -17,6 +17,7 @@ import json
 import logging
 import os
 import queue
+import secrets
 import signal
 import socket
 import sys
@@ -222,27 +223,19 @@ class Worker:
                 query.drop()
 
 
-def pick_index(session: zenoh.Session, keys: TrainKeys, timeout_s: float = 1.0) -> int:
-    """The lowest worker number with no liveliness token now.
-
-    Two workers starting at the same instant may pick the same number: pass ``--index`` then.
-    """
-    taken = set()
-    for reply in session.liveliness().get(keys.alive_any(), timeout=timeout_s):
-        if reply.ok is not None:
-            taken.add(keys.worker_of(str(reply.ok.key_expr)))
-    n = 0
-    while n in taken:
-        n += 1
-    return n
+def pick_index() -> int:
+    """A random worker number, so workers started at the same instant (compose replicas) never
+    collide: "lowest free number" would race. The trainer uses the lowest-numbered alive workers
+    and keeps the rest as spares, so any numbers work."""
+    return 1000 + secrets.randbelow(2**31 - 1001)
 
 
 def run(args: argparse.Namespace) -> int:
+    TrainKeys(args.pool)  # refuse a bad pool name before the env is built
     kwargs = env_kwargs_from_args(args)
     env = gym.make(args.env_id, **kwargs)
-    keys = TrainKeys(args.pool)
     with open_session(ZenohOptions.from_args(args)) as session:
-        index = args.index if args.index is not None else pick_index(session, keys)
+        index = args.index if args.index is not None else pick_index()
         worker = Worker(
             session, args.pool, index, env, {"env_id": args.env_id, "env_kwargs": jsonable(kwargs)}
         )

@@ -110,15 +110,81 @@ def _box_mesh(
     return verts, idx, uvs, normals
 
 
+#: Tiled arenas (``spec.tiled``) split each box along its longest horizontal side into pieces of
+#: these lengths (m), so a few hundred meshes serve every layout (see :meth:`World.build`).
+PIECES_M = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)
+#: Floor and ceiling of a tiled arena: one fixed slab, larger than any layout, half extents (m).
+SLAB_HALF_M = 25.0
+_PARK = (0.0, 0.0, -1000.0)
+_NO_TURN = (0.0, 0.0, 0.0, 1.0)
+
+MeshKey = tuple[float, float, float, Faces]
+
+
+def _split(length: float) -> list[float] | None:
+    """``length`` as a sum of :data:`PIECES_M` (largest first), or None if it is not a multiple of
+    the smallest piece."""
+    q = PIECES_M[-1]
+    n = round(length / q)
+    if n <= 0 or abs(n * q - length) > 1e-6:
+        return None
+    out = []
+    rest = length
+    for piece in PIECES_M:
+        while rest >= piece - 1e-9:
+            out.append(piece)
+            rest -= piece
+    return out
+
+
+def render_pieces(
+    b: Box, spec: ArenaSpec
+) -> list[tuple[tuple[float, float, float], tuple[float, float, float]]]:
+    """(centre, half extents) of the meshes that draw box ``b``: the box itself, or for a tiled
+    spec its split into catalogue lengths (the floor and ceiling: one fixed slab)."""
+    if not spec.tiled:
+        return [(b.centre, b.half)]
+    if b.kind in ("floor", "ceiling"):
+        return [(b.centre, (SLAB_HALF_M, SLAB_HALF_M, b.half[2]))]
+    axis = 0 if b.half[0] >= b.half[1] else 1
+    parts = _split(2 * b.half[axis])
+    if parts is None or len(parts) == 1:
+        return [(b.centre, b.half)]
+    out = []
+    a = b.centre[axis] - b.half[axis]
+    for length in parts:
+        c = list(b.centre)
+        h = list(b.half)
+        c[axis] = a + length / 2
+        h[axis] = length / 2
+        out.append(((c[0], c[1], c[2]), (h[0], h[1], h[2])))
+        a += length
+    return out
+
+
 class World:
-    """An arena in its own pybullet client. Rebuild with :meth:`build`; close with :meth:`close`."""
+    """An arena in its own pybullet client. Rebuild with :meth:`build`; close with :meth:`close`.
+
+    pybullet never frees the vertex data of a mesh visual shape (about 0.5 KB per vertex, even
+    after ``resetSimulation`` or a new client), so meshes are created once per size and kept,
+    and bodies are moved rather than rebuilt: a new layout reuses parked bodies of the same mesh.
+    A tiled spec (``meta``) quantises its sizes so the set of meshes stays small for ever (about
+    120), and the pool of bodies stops growing once it covers the layouts drawn (about 800).
+    """
 
     def __init__(self, spec: ArenaSpec, camera: CameraConfig | None = None, texture_seed: int = 0) -> None:
         self.cid = p.connect(p.DIRECT)
         self.camera = camera or CameraConfig()
-        self._texture_seed = texture_seed
-        self._textures: list[int] = []
-        self.bodies: list[int] = []
+        # Loaded once: textures, like meshes, are never reset in this client.
+        self._textures = [
+            p.loadTexture(str(f), physicsClientId=self.cid) for f in textures.texture_files(texture_seed)
+        ]
+        #: Body ids drawing each box of the spec, in spec order.
+        self.box_bodies: list[list[int]] = []
+        self._meshes: dict[MeshKey, int] = {}
+        self._body_key: dict[int, MeshKey] = {}
+        self._parked: dict[MeshKey, list[int]] = {}
+        self._transient: set[int] = set()
         self.spec = spec
         self.lighting = Lighting()
         self._proj: dict[tuple[int, int], list[float]] = {}
@@ -126,40 +192,86 @@ class World:
         self._inflate = (0.0, 0.0, 0.0)
         self.build(spec)
 
+    @property
+    def bodies(self) -> list[int]:
+        return [b for ids in self.box_bodies for b in ids]
+
+    @property
+    def mesh_count(self) -> int:
+        """Distinct meshes created in this client so far (each costs memory for good)."""
+        return len(self._meshes)
+
     # ------------------------------------------------------------ building
 
+    def _mesh(self, key: MeshKey) -> int:
+        vis = self._meshes.get(key)
+        if vis is None:
+            v, i, uv, n = _box_mesh(key[:3], textures.TILE_M, key[3])
+            vis = p.createVisualShape(
+                p.GEOM_MESH, vertices=v, indices=i, uvs=uv, normals=n, physicsClientId=self.cid
+            )
+            self._meshes[key] = vis
+        return vis
+
+    def _body(self, key: MeshKey, centre: tuple[float, float, float]) -> int:
+        parked = self._parked.get(key)
+        if parked:
+            body = parked.pop()
+            p.resetBasePositionAndOrientation(body, list(centre), _NO_TURN, physicsClientId=self.cid)
+            return body
+        body = p.createMultiBody(0, -1, self._mesh(key), basePosition=list(centre), physicsClientId=self.cid)
+        self._body_key[body] = key
+        return body
+
+    def _park_all(self) -> None:
+        # Parked bodies are made fully transparent, which TinyRenderer skips at no cost (a parked
+        # opaque body still costs ~2.7 us per frame); removing bodies instead would leak memory.
+        for body in self.bodies:
+            if body in self._transient:
+                p.removeBody(body, physicsClientId=self.cid)
+                self._transient.discard(body)
+                self._body_key.pop(body, None)
+                continue
+            p.resetBasePositionAndOrientation(body, _PARK, _NO_TURN, physicsClientId=self.cid)
+            p.changeVisualShape(body, -1, rgbaColor=[1.0, 1.0, 1.0, 0.0], physicsClientId=self.cid)
+            self._parked.setdefault(self._body_key[body], []).append(body)
+        self.box_bodies = []
+
     def build(self, spec: ArenaSpec) -> None:
-        """Load ``spec``'s boxes (replacing the previous arena's, if any)."""
-        if self.bodies:
-            p.resetSimulation(physicsClientId=self.cid)
-            self.bodies = []
-        # Textures do not survive resetSimulation, so they are (re)loaded here; the PNGs are cached.
-        self._textures = [
-            p.loadTexture(str(f), physicsClientId=self.cid)
-            for f in textures.texture_files(self._texture_seed)
-        ]
+        """Show ``spec``'s boxes (replacing the previous arena's: its bodies are parked for reuse)."""
+        self._park_all()
         self.spec = spec
-        meshes: dict[tuple[float, float, float, Faces], int] = {}
         # TinyRenderer depth-tests before shading, so what is drawn first should be what is
         # usually nearest: obstacles, then the outer walls, floor and ceiling last (-20 % time).
         rank = {"floor": 3, "ceiling": 2, "outer": 1}
         order = sorted(range(len(spec.boxes)), key=lambda i: rank.get(spec.boxes[i].kind, 0))
-        bodies = [0] * len(spec.boxes)
+        box_bodies: list[list[int]] = [[] for _ in spec.boxes]
         for idx in order:
             b = spec.boxes[idx]
-            keep = visible_faces(b, spec)
-            if not any(keep):
-                keep = (True,) * 6  # pybullet wants a non-empty mesh
-            key = (round(b.half[0], 4), round(b.half[1], 4), round(b.half[2], 4), keep)
-            vis = meshes.get(key)
-            if vis is None:
-                v, i, uv, n = _box_mesh(b.half, textures.TILE_M, keep)
-                vis = p.createVisualShape(
-                    p.GEOM_MESH, vertices=v, indices=i, uvs=uv, normals=n, physicsClientId=self.cid
+            # The floor and ceiling cover most of every frame: they must be drawn after the rest
+            # (the newest bodies), so in a tiled arena they are re-created on every build (two
+            # bodies, about 1 KB that pybullet never frees) instead of reused from the pool.
+            transient = spec.tiled and b.kind in ("floor", "ceiling")
+            for centre, half in render_pieces(b, spec):
+                # Tiled pieces keep all faces: fewer distinct meshes beat the small culling gain.
+                keep = (
+                    visible_faces(Box(centre, half, b.kind), spec)
+                    if not spec.tiled or b.kind in ("floor", "ceiling")
+                    else (True,) * 6
                 )
-                meshes[key] = vis
-            bodies[idx] = p.createMultiBody(0, -1, vis, basePosition=list(b.centre), physicsClientId=self.cid)
-        self.bodies = bodies
+                if not any(keep):
+                    keep = (True,) * 6  # pybullet wants a non-empty mesh
+                key = (round(half[0], 4), round(half[1], 4), round(half[2], 4), keep)
+                if transient:
+                    body = p.createMultiBody(
+                        0, -1, self._mesh(key), basePosition=list(centre), physicsClientId=self.cid
+                    )
+                    self._body_key[body] = key
+                    self._transient.add(body)
+                else:
+                    body = self._body(key, centre)
+                box_bodies[idx].append(body)
+        self.box_bodies = box_bodies
         self.apply_colours([b.colour for b in spec.boxes], [b.material for b in spec.boxes])
         self._lo = np.array([b.lo for b in spec.boxes], dtype=np.float64)
         self._hi = np.array([b.hi for b in spec.boxes], dtype=np.float64)
@@ -167,21 +279,23 @@ class World:
         self.set_inflation(*self._inflate)
 
     def apply_colours(self, colours: list[tuple[float, float, float]], materials: list[int]) -> None:
-        for body, c, m in zip(self.bodies, colours, materials, strict=True):
-            p.changeVisualShape(
-                body,
-                -1,
-                rgbaColor=[c[0], c[1], c[2], 1.0],
-                textureUniqueId=self._textures[m % len(self._textures)],
-                physicsClientId=self.cid,
-            )
+        """One tint and material per spec box (all its pieces)."""
+        for ids, c, m in zip(self.box_bodies, colours, materials, strict=True):
+            for body in ids:
+                p.changeVisualShape(
+                    body,
+                    -1,
+                    rgbaColor=[c[0], c[1], c[2], 1.0],
+                    textureUniqueId=self._textures[m % len(self._textures)],
+                    physicsClientId=self.cid,
+                )
 
     def randomise_appearance(
         self, rng: np.random.Generator, colours: bool = True, lighting: bool = True
     ) -> None:
         """New tints, materials and light (domain randomisation); geometry is untouched."""
         if colours:
-            n = len(self.bodies)
+            n = len(self.box_bodies)
             cols = rng.uniform(0.3, 1.0, (n, 3))
             mats = rng.integers(0, len(self._textures), n)
             self.apply_colours([tuple(map(float, c)) for c in cols], [int(m) for m in mats])  # type: ignore[misc]

@@ -15,6 +15,10 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from gcs.depth.data import FrameSet
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _collect(
     arena: str, frames: int, seed: int, args: argparse.Namespace, env_kwargs: dict[str, object]
-) -> object:
+) -> tuple[FrameSet, bool]:
+    """(frames, whether they came from the cache)."""
     from tqdm import tqdm
 
     from gcs.depth.data import FrameSet, collect_sim
@@ -79,13 +84,13 @@ def _collect(
     cache = None if args.cache is None else args.cache / f"{arena}-{frames}-{seed}-{w}x{h}.npz"
     if cache is not None and cache.is_file():
         log.info("reusing %s", cache)
-        return FrameSet.load(str(cache))
+        return FrameSet.load(str(cache)), True
     with tqdm(total=frames, desc=f"frames {arena}", unit="frame", disable=args.no_progress) as bar:
         fs = collect_sim(arena, frames, seed, render_wh=(w, h), env_kwargs=env_kwargs, progress=bar.update)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         fs.save(str(cache))
-    return fs
+    return fs, False
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,7 +100,6 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from gcs.depth.card import machine, write_card
-    from gcs.depth.data import FrameSet
     from gcs.depth.error_model import fit_error_model
     from gcs.depth.student import StudentBackend, StudentMeta, StudentNet, save_student
     from gcs.depth.train import TrainConfig, constant_prior, evaluate, predict, span_min_for, train_student
@@ -109,14 +113,13 @@ def run(args: argparse.Namespace) -> int:
         "layout_every": args.layout_every,
         "seed": args.seed,
     }
-    train = _collect("meta", args.frames, args.seed, args, train_kw)
-    assert isinstance(train, FrameSet)
+    train, cached = _collect("meta", args.frames, args.seed, args, train_kw)
     evals: dict[str, FrameSet] = {}
     for k, arena in enumerate((*HELD_OUT, "meta")):
         # Unseen meta layouts: another seed range than training's.
         kw: dict[str, object] = {"seed": 10_000 + k} if arena == "meta" else {"seed": k}
-        fs = _collect(arena, args.eval_frames, 10_000 + k, args, kw)
-        assert isinstance(fs, FrameSet)
+        fs, hit = _collect(arena, args.eval_frames, 10_000 + k, args, kw)
+        cached = cached and hit
         evals["meta (unseen layouts)" if arena == "meta" else arena] = fs
     t_data = time.monotonic()
     log.info(
@@ -200,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
             "eval_frames": args.eval_frames,
             "layout_every": args.layout_every,
             "render_wh": [int(v) for v in args.render.lower().split("x")],
+            "cached": "collected by an earlier run" if cached else "",
         },
         "train": tc.to_dict(),
         "train_steps": len(history),

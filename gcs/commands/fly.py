@@ -123,7 +123,12 @@ def run(args: argparse.Namespace) -> int:
     pilot: Pilot | None = None
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("%s: landing and writing the summary", signal.Signals(signum).name)
+        name = signal.Signals(signum).name
+        if stop.is_set() and pilot is not None:
+            log.warning("%s again: not waiting for the landing to finish", name)
+            pilot.abort.set()
+            return
+        log.info("%s: landing and writing the summary (send it again not to wait for the landing)", name)
         if pilot is not None and not pilot.exit_reason:
             pilot.exit_reason = "signal"
         stop.set()

@@ -35,7 +35,10 @@ def write_card(path: Path, r: dict[str, Any]) -> None:
     rw, rh = data["render_wh"]
     nan = float("nan")
     noise, corr = fit.get("noise_std", nan), fit.get("noise_corr_px", nan)
-    shift_mean, lg_mean = fit.get("shift_mean", nan), fit.get("log_gamma_mean", nan)
+    shift_med, lg_med = fit.get("shift_median", nan), fit.get("log_gamma_median", nan)
+    cached = ""
+    if data.get("cached"):
+        cached = f" (frames reused from --cache; {data['cached']})"
     text = f"""# Student depth network (`models/student/student.safetensors`)
 
 **It knows only the simulator.** It was trained on pybullet/TinyRenderer frames of the `meta`
@@ -50,8 +53,8 @@ for simulator work, CI and as a CPU-fast starting point for distillation.
   arbitrary scale and shift) at {r["input_hw"][1] // 2}x{r["input_hw"][0] // 2}.
 - For the view contract: `kind = "inverse"`, `span_min = {r["span_min"]:.4g}` (the metric
   minimum span of 0.05 1/m carried into the output's units by the median alignment scale).
-- Latency (this machine, 2 threads, 320x240 frame, preprocessing included): p50 {lat["p50"]:.2f} ms,
-  p99 {lat["p99"]:.2f} ms (`python bench/depth.py` for the full table).
+- Latency (this machine, {r["threads"]} torch thread(s), 320x240 frame, preprocessing included):
+  p50 {lat["p50"]:.2f} ms, p99 {lat["p99"]:.2f} ms (`python bench/depth.py` for the full table).
 
 ## Data
 - Training: {r["data"]["train_frames"]} frames from the simulator's `meta` arenas (procedural rooms,
@@ -70,11 +73,12 @@ for simulator work, CI and as a CPU-fast starting point for distillation.
 - Command: `{r["command"]}`
 - Loss: scale-and-shift-invariant L1 in inverse depth (MiDaS normalisation: median and mean
   absolute deviation per frame) + {r["train"]["grad_weight"]} x multi-scale gradient matching.
-- AdamW, one-cycle cosine, peak lr {tr["lr"]}, batch {tr["batch"]},
-  {r["train_steps"]} steps, seed {tr["seed"]}.
-- Wall time: {wall["total"] / 60:.1f} min in all (data {wall["data"] / 60:.1f} min,
+- AdamW, peak lr {tr["lr"]}, batch {tr["batch"]}, seed {tr["seed"]}: linear warm-up, then cosine
+  decay over whichever ran out first, {tr["steps"]} steps or the {tr["time_budget_s"]:.0f} s time budget
+  ({r["train_steps"]} steps done).
+- Wall time: {wall["total"] / 60:.1f} min in all (data {wall["data"] / 60:.1f} min{cached},
   training {wall["train"] / 60:.1f} min, evaluation {wall["eval"] / 60:.1f} min) on {r["machine"]},
-  {r["threads"]} torch threads, shared with other work at the time.
+  {r["threads"]} torch thread(s), shared with other work at the time.
 
 ## Accuracy (held-out arenas, standard protocol)
 Per frame: least-squares scale and shift of the prediction to the true inverse depth, back to
@@ -86,11 +90,20 @@ targets (it knows the floor is near at the bottom and the middle is far), aligne
 |---|---|---|---|---|---|
 {rows}
 
-## Estimator-error model for the simulator (`models/student/error_model.json`)
+## Estimator-error model for the simulator (`error_model.json`; details: `error_model_fit.json`)
 Fitted from this student's errors on the held-out frames ({fit.get("frames", 0)} frames, at the env's render
 size): `{est}`. Also measured, not yet modelled by the env: per-pixel residual
-noise_std {noise:.3f} (of the frame's median inverse depth), correlation length {corr:.1f} px;
-mean shift {shift_mean:+.3f}, mean log gamma {lg_mean:+.3f}.
+noise_std {noise:.3f} (of the view's 0..1 range), correlation length {corr:.1f} px;
+median shift {shift_med:+.3f}, median log gamma {lg_med:+.3f} (the env's draws are zero-mean).
+
+## For real flight: distil Depth Anything on your own frames
+```
+python -m gcs record --out flight1.mcap --duration 300          # fly (or walk) the building
+python -m gcs depth-distill --teacher depth-anything --depth-model /path/to/Depth-Anything-V2-Small-hf \\
+    --depth-size 252 flight1.mcap --out models/student/distilled.safetensors
+python -m gcs fly --depth student --depth-model models/student/distilled.safetensors ...
+```
+The distilled file carries its own provenance and span; it starts from these weights.
 
 ## Limits
 - Simulator only (see the top). Textures, lights and geometry are TinyRenderer's and the

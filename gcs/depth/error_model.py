@@ -6,10 +6,12 @@ distorts true inverse depth ``t`` (1/m, at the render size, 128x96 by default) p
 ``shift ~ N(0, shift_std)`` and ``log gamma ~ N(0, gamma_std)``. We fit exactly those numbers
 from the estimator's output ``p`` on held-out frames: for each blur sigma on a grid, each frame's
 best ``gamma`` (grid) and least-squares ``a, b`` in ``p ~ a * G(t) ** gamma + b``; the sigma with the
-smallest residual wins. Then ``scale_std = std(log a)``, ``shift = (b / a) / median(G(t) ** gamma)``,
-``gamma_std = rms(log gamma)``, and the residual left after all that is reported as
-``noise_std`` (per pixel, in units of the frame's median inverse depth) with its correlation
-length: the env has no per-pixel term today (see the report), so it is stored beside the rest.
+smallest residual, judged in units of the frame's p2-p98 span (the view's own normalisation),
+wins. Then, with robust spreads (1.4826 x the median absolute deviation), ``scale_std`` is the
+spread of ``log a``, ``shift_std`` that of ``shift = (b / a) / median(G(t) ** gamma)`` about 0
+and ``gamma_std`` that of ``log gamma`` about 0. The residual left after all that is reported as
+``noise_std`` (per pixel, in units of the frame's p2-p98 span, i.e. of the view's 0..1 range)
+with its correlation length: the env has no per-pixel term today, so it is stored beside the rest.
 """
 
 from __future__ import annotations
@@ -24,8 +26,10 @@ import numpy as np
 
 from gcs.depth.data import MAX_VALID_M, MIN_VALID_M
 
-BLUR_GRID = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
-GAMMA_GRID = tuple(float(g) for g in np.exp(np.linspace(-0.7, 0.7, 15)))
+BLUR_GRID = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+GAMMA_GRID = tuple(float(g) for g in np.exp(np.linspace(-1.0, 1.0, 21)))
+#: MAD -> standard deviation for a normal distribution.
+MAD_TO_STD = 1.4826
 
 
 @dataclass
@@ -38,8 +42,8 @@ class ErrorModel:
     gamma_std: float
     noise_std: float
     noise_corr_px: float
-    shift_mean: float
-    log_gamma_mean: float
+    shift_median: float
+    log_gamma_median: float
     frames: int
     render_hw: tuple[int, int]
     residual_by_blur: dict[str, float] = field(default_factory=dict)
@@ -53,14 +57,20 @@ class ErrorModel:
         }
 
     def to_json(self, source: str) -> dict[str, Any]:
-        """The file's body: ``estimator`` (the env's fields) plus the fit's details under ``fit``.
-
-        ``Randomisation.coerce`` rejects unknown top-level keys, so the env reads ``["estimator"]``.
-        """
+        """``estimator`` (the env's fields) plus the fit's details under ``fit`` (for reports)."""
         return {"estimator": self.estimator(), "fit": {"source": source, **asdict(self)}}
 
-    def save(self, path: Path, source: str) -> None:
-        path.write_text(json.dumps(self.to_json(source), indent=2) + "\n")
+    def save(self, path: Path, source: str) -> Path:
+        """Write ``path`` (``{"estimator": {...}}`` only) and ``<stem>_fit.json`` beside it.
+
+        ``path`` is a complete settings file for the env: ``sim.env.Randomisation.coerce`` reads
+        it as is (it rejects unknown keys, hence the fit's details in their own file).
+        """
+        body = self.to_json(source)
+        path.write_text(json.dumps({"estimator": body["estimator"]}, indent=2) + "\n")
+        fit = path.with_name(path.stem + "_fit.json")
+        fit.write_text(json.dumps(body, indent=2) + "\n")
+        return fit
 
 
 def _corr_length(res: np.ndarray) -> float:
@@ -111,7 +121,10 @@ def fit_error_model(preds: np.ndarray, depth: np.ndarray, max_frames: int = 300,
             if a <= 0:
                 continue
             med = float(np.median(x))
-            rel = ((pv - b) / a - x) / med
+            lo, hi = np.percentile(x, [2.0, 98.0])
+            # Judge the fit in units of the frame's p2-p98 span, the view's own normalisation:
+            # relative to the median instead, a tiny gamma (everything near 1) would always win.
+            rel = ((pv - b) / a - x) / max(float(hi - lo), 1e-9)
             err = float(np.sqrt(np.mean(rel**2)))
             if err < best[0]:
                 best = (err, g, float(a), float(b), med)
@@ -135,15 +148,20 @@ def fit_error_model(preds: np.ndarray, depth: np.ndarray, max_frames: int = 300,
         tb = cv2.GaussianBlur(t, (0, 0), sigma) if sigma > 0 else t
         res = np.where(v, ((p - f[3]) / f[2] - tb ** f[1]) / f[4], 0.0)
         lengths.append(_corr_length(res))
+    # Robust spreads (MAD-based): shift and gamma trade off on some frames and give heavy tails
+    # that an RMS would turn into an error model far worse than the typical frame. The env's
+    # draws are zero-mean, so shift and log gamma are measured about 0; the scale's mean is the
+    # output's arbitrary unit, so it is measured about its median.
+    log_a = np.log(a)
     return ErrorModel(
         blur_px=float(sigma),
-        scale_std=float(np.std(np.log(a))),
-        shift_std=float(np.sqrt(np.mean(shift**2))),
-        gamma_std=float(np.sqrt(np.mean(np.log(gam) ** 2))),
+        scale_std=float(MAD_TO_STD * np.median(np.abs(log_a - np.median(log_a)))),
+        shift_std=float(MAD_TO_STD * np.median(np.abs(shift))),
+        gamma_std=float(MAD_TO_STD * np.median(np.abs(np.log(gam)))),
         noise_std=float(np.median(err)),
         noise_corr_px=float(np.median(lengths)) if lengths else 0.0,
-        shift_mean=float(np.mean(shift)),
-        log_gamma_mean=float(np.mean(np.log(gam))),
+        shift_median=float(np.median(shift)),
+        log_gamma_median=float(np.median(np.log(gam))),
         frames=len(fits),
         render_hw=(int(h), int(w)),
         residual_by_blur={f"{s:g}": round(e, 5) for s, e in mean_err.items()},

@@ -5,11 +5,12 @@ The GCS cannot render; ``python -m sim --publish-depth`` publishes each frame's 
 (or let :meth:`attach` subscribe), then :meth:`estimate` returns it whatever RGB it is given.
 It is labelled ``diagnosis_only``: a real vehicle has no such source.
 
-Payloads understood by :func:`decode_truth_depth` (what the simulator may publish):
-- ``.npy`` bytes (``numpy.save`` of a float16/float32 (H, W) array in metres): self-describing,
-  the recommended form;
-- raw little-endian pixels with a JSON attachment ``{"width", "height", "dtype"}`` where dtype is
-  ``float32``, ``float16`` or ``uint16`` (then millimetres, or ``"scale"`` metres per unit).
+Payloads understood by :func:`decode_truth_depth`:
+- what ``sim/node.py`` publishes: raw little-endian pixels with a JSON attachment
+  ``{"width", "height", "dtype", "seq", ...}``, dtype ``float16`` (its default), ``float32`` or
+  ``uint16`` (then millimetres, or ``"scale"`` metres per unit); ``seq`` is the camera frame's
+  header ``seq``, kept as :attr:`SimTruthBackend.seq` so the pilot can pair truth and frame;
+- ``.npy`` bytes (``numpy.save`` of a float16/float32 (H, W) array in metres).
 """
 
 from __future__ import annotations
@@ -85,16 +86,19 @@ class SimTruthBackend:
         self._depth: np.ndarray | None = None
         self._arrived = 0.0
         self._sub: Any = None
+        #: The camera ``seq`` the newest truth belongs to (None when not given).
+        self.seq: int | None = None
         self.received = 0
         self.dropped = 0
 
-    def set_truth(self, depth_m: np.ndarray) -> None:
-        """Store the newest truth depth (metres, (H, W))."""
+    def set_truth(self, depth_m: np.ndarray, seq: int | None = None) -> None:
+        """Store the newest truth depth (metres, (H, W)); ``seq``: its camera frame's seq."""
         d = np.asarray(depth_m, dtype=np.float32)
         if d.ndim != 2:
             raise ValueError(f"truth depth must be 2-D (H, W), got shape {d.shape}")
         with self._lock:
             self._depth = d
+            self.seq = seq
             self._arrived = time.monotonic()
             self.received += 1
 
@@ -114,12 +118,15 @@ class SimTruthBackend:
         """Subscribe to ``key`` (``Keyspace.truth_depth()``) on a Zenoh session and feed ourselves."""
 
         def on_sample(sample: Any) -> None:
-            att = sample.attachment
+            att = None if sample.attachment is None else sample.attachment.to_bytes()
             try:
-                self.set_truth(
-                    decode_truth_depth(sample.payload.to_bytes(), None if att is None else att.to_bytes())
-                )
-            except (TruthDepthError, ValueError) as e:
+                depth = decode_truth_depth(sample.payload.to_bytes(), att)
+                seq = None
+                if att:
+                    head = json.loads(att)
+                    seq = int(head["seq"]) if isinstance(head, dict) and "seq" in head else None
+                self.set_truth(depth, seq)
+            except (TruthDepthError, ValueError, TypeError) as e:
                 self.dropped += 1
                 if self.dropped == 1:
                     log.warning("dropping bad truth depth on %s: %s", key, e)

@@ -14,6 +14,22 @@ Hold conditions, all judged on this machine's monotonic clock:
 - ``operator``: an operator command was seen on ``cmd``; until the operator's ``release``. The
   pilot sends nothing then (the operator is flying; the vehicle ignores the pilot anyway).
 
+Publishes (keys from :class:`shared.keys.Keyspace`; every message stamped by one ``Sequencer``
+whose ``seq`` starts at the wall clock in microseconds, so a restarted pilot's commands are never
+taken for replays of the previous run's):
+
+- ``cmd``: commands with ``source = "pilot"``; moves and ``stop`` carry ``ttl_ms = 1000``;
+- ``decision``: :class:`shared.messages.Decision` per decision: ``action``, the 49 ``probs``,
+  ``latency_ms`` with ``wait`` (frame arrival to processing start), ``decode``, ``depth``,
+  ``view``, ``policy``, ``publish`` and ``total`` (frame arrival to command ``put``), ``mode``,
+  ``frame_seq`` (the camera header's ``seq``) and ``policy`` (its name);
+- ``depth``: the 128x128 uint8 policy view as a grayscale PNG (encoding ``image/png``, 255 =
+  nearest), attachment JSON ``{"v": 1, "width": 128, "height": 128, "frame_seq": n}``;
+- ``heartbeat`` at ``heartbeat_hz`` (10 Hz) from its own thread, withheld when the fly loop has
+  not ticked for ``loop_stall_s`` (a hung pilot must look absent to the edge's failsafe);
+- ``event`` (origin ``pilot``): ``hover`` with the hold reason, ``info`` on resume, take-off, exit;
+- the liveliness token ``alive/pilot`` (declared only after checking that no other pilot is alive).
+
 ``step`` mode: ``cw``/``ccw`` then ``go``, each waiting for completion (see
 :mod:`gcs.pilot.vehicle`); the next decision uses a frame that arrived after the last move
 finished. ``rc`` mode: every ``rc_period_s`` one ``rc`` with ``ttl_ms = 1.5 x period`` decided on
@@ -122,6 +138,8 @@ class Pilot:
         self.actor = actor
         self.grid = grid or ActionGrid()
         self.stop = stop or threading.Event()
+        #: A second Ctrl-C: stop waiting for the landing too (the land command has been sent).
+        self.abort = threading.Event()
         self.exit_reason = ""
         # Seq from the wall clock (us): a restarted pilot is never taken for a replay of the old one.
         self.seq = Sequencer(start=time.time_ns() // 1_000)
@@ -185,7 +203,8 @@ class Pilot:
             self._pub_hb.put(encode(self.seq.stamp(Heartbeat())))
             self.heartbeats += 1
 
-    def _tock(self) -> None:
+    def tick(self) -> None:
+        """The fly loop's liveness tick (the heartbeat needs it) and the ~1 Hz status line."""
         self._tick = time.monotonic()
         if self._tick - self._status_at >= self.cfg.status_period_s:
             self._status()
@@ -264,7 +283,7 @@ class Pilot:
         log.info("waiting up to %.0f s for the vehicle (%s)", self.cfg.vehicle_wait_s, self.keys.base)
         deadline = time.monotonic() + self.cfg.vehicle_wait_s
         while not self.stop.is_set():
-            self._tock()
+            self.tick()
             if self.watch.vehicle_alive() and self.watch.latest() is not None:
                 break
             if time.monotonic() > deadline:
@@ -285,19 +304,24 @@ class Pilot:
         return not self.stop.is_set()
 
     def _wait_settled(self, timeout_s: float, pred_flying: bool) -> bool:
-        """Wait for ``flying == pred_flying`` and then two still states."""
+        """Wait for ``flying == pred_flying``; for a take-off also its end: the vehicle's
+        ``takeoff`` event, or (no such event) the climb seen and then two still states."""
         t0 = time.monotonic()
         tracker: MoveTracker | None = None
         while time.monotonic() - t0 < timeout_s:
-            self._tock()
-            if self.stop.is_set() and pred_flying:
+            self.tick()
+            if (self.stop.is_set() and pred_flying) or self.abort.is_set():
+                return False
+            if pred_flying and self.watch.operator_latched:
+                log.error("no take-off: %s", self.watch.operator_reason)
+                self._finish("operator")
                 return False
             rec = self.watch.latest()
             if rec is not None and rec.state.flying == pred_flying:
-                if not pred_flying:
+                if not pred_flying or self.watch.took_off_since(t0):
                     return True
                 if tracker is None:
-                    tracker = MoveTracker(time.monotonic(), rec.index, no_motion_s=0.0)
+                    tracker = MoveTracker(t0, rec.index, no_motion_s=1.5)
                 if tracker.feed(self.watch.states_after(tracker.after_index), time.monotonic()):
                     return True
             if not self.watch.vehicle_alive():
@@ -370,7 +394,7 @@ class Pilot:
 
     def _decide_loop(self) -> Decided | None:
         while not self._time_up():
-            self._tock()
+            self.tick()
             # bad_frames holds motion but not decoding: only a usable frame can clear it.
             if self._update_holds() - {"bad_frames"}:
                 # Not decoding while held: the bad-frame clock must not run, and the decision
@@ -414,23 +438,35 @@ class Pilot:
         sent = time.monotonic()
         tracker = MoveTracker(sent, self.watch.state_index)
         while time.monotonic() - sent < self.cfg.move_timeout_s:
-            self._tock()
+            self.tick()
             if self._time_up():
                 return False
             if self._update_holds():
                 return False
-            if tracker.feed(self.watch.states_after(tracker.after_index), time.monotonic()):
-                return True
-            outcome = self.watch.outcome_since(sent)
+            outcome = self.watch.outcome_since(sent, cmd)
             if outcome is not None:
                 ok, why = outcome
                 if not ok:
                     log.warning("vehicle refused %s: %s", cmd.KIND, why)
+                    self._settle()
                 return ok
+            done = tracker.feed(self.watch.states_after(tracker.after_index), time.monotonic())
+            if done and not self.watch.acknowledges:
+                return True
             time.sleep(0.01)
         log.warning("move %s did not complete within %.1f s: stopping", cmd.KIND, self.cfg.move_timeout_s)
         self._hover()
         return False
+
+    def _settle(self, timeout_s: float = 1.5) -> None:
+        """After a refused move: let whatever the vehicle is still doing end (no rapid re-sending)."""
+        t0 = time.monotonic()
+        tracker = MoveTracker(t0, self.watch.state_index, no_motion_s=0.0)
+        while time.monotonic() - t0 < timeout_s and not self._time_up():
+            self.tick()
+            if tracker.feed(self.watch.states_after(tracker.after_index), time.monotonic()):
+                return
+            time.sleep(0.02)
 
     def _fly_step(self) -> None:
         while not self._time_up():
@@ -468,7 +504,7 @@ class Pilot:
             self.estimate_m += m.forward_cm / 100.0
             # Hold the command for one period, still watching for holds.
             while time.monotonic() - sent < period and not self._time_up():
-                self._tock()
+                self.tick()
                 if self._update_holds():
                     break
                 time.sleep(0.01)
@@ -567,9 +603,18 @@ class Pilot:
 
     # ------------------------------------------------------------------ entry point
 
+    def start_heartbeat(self) -> None:
+        """The heartbeat thread (``run`` starts it; stopped by ``close``)."""
+        if self._hb_thread is None:
+            self.tick()
+            self._hb_thread = threading.Thread(
+                target=self._heartbeat_loop, name="pilot-heartbeat", daemon=True
+            )
+            self._hb_thread.start()
+
     def run(self) -> int:
-        self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="pilot-heartbeat", daemon=True)
-        self._hb_thread.start()
+        self.start_heartbeat()
+        assert self._hb_thread is not None
         try:
             if self._wait_vehicle():
                 if self.cfg.takeoff:
@@ -599,6 +644,8 @@ class Pilot:
 
     def close(self) -> None:
         self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(2.0)
         self.slot.close()
         self.watch.close()
         if self._token is not None:

@@ -5,11 +5,13 @@ hold decisions use this machine's monotonic clock (time since arrival), never th
 
 Move completion (``step`` mode), first signal wins:
 
-1. the vehicle's acknowledgement: an ``info`` event whose reason starts with ``ok `` (the
-   simulator publishes the Tello's ``ok <command>`` when a move, turn or go ends); an ``error``
-   or ``rejected`` event after the command ends the move as failed;
-2. the state stream, so the rule also works where no acknowledgement is published (the edge
-   relays the Tello's ``ok`` only as the absence of an error): among the states that arrived
+1. the vehicle's acknowledgement: an ``info`` event ``ok <command>`` naming this command (the
+   simulator publishes the Tello's ``ok`` when a move, turn or go ends); an ``error`` or
+   ``rejected`` event naming it ends the move as failed. Once a vehicle has acknowledged one
+   move, only acknowledgements end moves (state-based guesses could end one early and make the
+   next command arrive while the vehicle is still busy);
+2. otherwise the state stream, so the rule also works where no acknowledgement is published
+   (the edge relays the Tello's ``ok`` only as the absence of an error): among the states that arrived
    after the command was sent, the vehicle was seen moving (any body velocity above
    ``still_cm_s``, a yaw change above ``still_deg``, or a pose change above 1 cm between two
    states) and then ``still_states`` consecutive states show it still; or, if it never seemed to
@@ -32,7 +34,17 @@ from dataclasses import dataclass, field
 import zenoh
 
 from shared.keys import Keyspace
-from shared.messages import DropCounter, Event, MessageError, State, decode, decode_command
+from shared.messages import (
+    Command,
+    DropCounter,
+    Event,
+    GoCmd,
+    MessageError,
+    MoveCmd,
+    State,
+    decode,
+    decode_command,
+)
 from shared.msf import FlightAccount
 from shared.transport import Presence
 
@@ -72,8 +84,11 @@ class VehicleWatch:
         self._last_collision_at: float | None = None
         self.operator_latched = False
         self.operator_reason = ""
+        self._released_at = -math.inf
         #: Move acknowledgements and refusals: (arrival, ok, reason).
         self._outcomes: deque[tuple[float, bool, str]] = deque(maxlen=64)
+        self._takeoffs: deque[float] = deque(maxlen=8)
+        self._acks_seen = 0
         self._subs = [
             self.session.declare_subscriber(self.keys.state(), self._on_state),
             self.session.declare_subscriber(self.keys.event(), self._on_event),
@@ -128,16 +143,39 @@ class VehicleWatch:
             return
         if ev.origin == "pilot":
             return  # our own announcements
+        self._mirror_latch(ev, now)
         with self._lock:
             if ev.kind == "collision":
                 self._register_collision(now, None)
                 self._last_collision_at = now
+            elif ev.kind == "takeoff":
+                self._takeoffs.append(now)
             elif ev.kind in ("rejected", "error") or (ev.kind == "info" and ev.reason.startswith("error ")):
                 self._outcomes.append((now, False, ev.reason))
             elif ev.kind == "info" and ev.reason.startswith("ok "):
                 self._outcomes.append((now, True, ev.reason))
+                self._acks_seen += 1
         if ev.kind in ("rejected", "failsafe", "error"):
             log.warning("vehicle %s: %s (%s)", ev.kind, ev.reason, ev.origin or "?")
+
+    def _mirror_latch(self, ev: Event, now: float) -> None:
+        """Follow the vehicle's own operator latch, as its events word it (simulator and edge).
+
+        Covers an operator who took control before this pilot started (the pilot never saw that
+        command). A latch is not taken from an event within a second of a release: a refusal of a
+        command sent just before the release must not latch the pilot out for good.
+        """
+        text = ev.reason
+        with self._lock:
+            if "released control" in text:
+                self.operator_latched = False
+                self._released_at = now
+            elif ("operator has control" in text or "operator took control" in text) and (
+                now - self._released_at > 1.0
+            ):
+                if not self.operator_latched:
+                    self.operator_reason = f"the vehicle says: {text}"
+                self.operator_latched = True
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         try:
@@ -150,6 +188,7 @@ class VehicleWatch:
         with self._lock:
             if cmd.KIND == "release":
                 self.operator_latched = False
+                self._released_at = time.monotonic()
             else:
                 self.operator_latched = True
                 self.operator_reason = f"operator sent {cmd.KIND}"
@@ -169,13 +208,31 @@ class VehicleWatch:
         with self._lock:
             return self._state_index
 
-    def outcome_since(self, t: float) -> tuple[bool, str] | None:
-        """The first acknowledgement (True, reason) or refusal (False, reason) arrived after ``t``."""
+    @property
+    def acknowledges(self) -> bool:
+        """This vehicle publishes ``ok <command>`` events (then they, not the states, end a move)."""
+        with self._lock:
+            return self._acks_seen > 0
+
+    def outcome_since(self, t: float, cmd: Command) -> tuple[bool, str] | None:
+        """The vehicle's acknowledgement (True, reason) or refusal (False, reason) of ``cmd``,
+        arrived after ``t``. Only events naming the command count: a late ``ok`` of the previous
+        move, or a refusal of somebody else's command, must not end this one."""
+        sdk = cmd.sdk() if isinstance(cmd, MoveCmd | GoCmd) else cmd.KIND
         with self._lock:
             for at, ok, reason in self._outcomes:
-                if at >= t:
-                    return ok, reason
+                if at < t:
+                    continue
+                if ok and reason == f"ok {sdk}":
+                    return True, reason
+                if not ok and (reason.startswith(f"{cmd.KIND}:") or sdk in reason):
+                    return False, reason
         return None
+
+    def took_off_since(self, t: float) -> bool:
+        """The vehicle announced a completed take-off (event ``takeoff``) after ``t``."""
+        with self._lock:
+            return any(at >= t for at in self._takeoffs)
 
     def in_collision(self, now: float, clear_s: float) -> bool:
         """A collision (rising edge of ``collided`` or a ``collision`` event) less than ``clear_s`` ago."""

@@ -10,6 +10,13 @@ Names the trainer uses (stable API)::
     model.save("run/ckpt.zip"); stamp_sb3_zip("run/ckpt.zip", contract, meta={...})
     export_sb3(model, "models/policy.pt", contract, meta={"steps": 1_000_000, ...})
 
+    pol = load_policy("models/policy.pt", make_contract(motion="step"))  # or the stamped .zip
+    action, probs = pol.act(view_u8)        # (128, 128) uint8 -> int 0..48, float32[49]
+
+Errors: a missing file raises ``FileNotFoundError`` naming the path and what was expected; a
+foreign or incompatible file ``PolicyFileError``; another contract ``ContractMismatchError``
+whose ``differences`` lists each field (``"grid.step_m: policy 0.4, here 0.5"``).
+
 Format of a ``.pt`` policy file (``torch.save`` of a plain dict, loadable with
 ``torch.load(weights_only=True)``)::
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import logging
 import numbers
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -115,8 +116,15 @@ class TrainCallback(BaseCallback):
         self.last_saved = start
         self._steps_rollout = start
         if self.progress:
+            # Into a log file (nohup), a redraw every 30 s instead of ten a second.
+            every = 0.5 if sys.stderr.isatty() else 30.0
             self.bar = tqdm(
-                total=self.total_steps, initial=start, unit="step", dynamic_ncols=True, smoothing=0.05
+                total=self.total_steps,
+                initial=start,
+                unit="step",
+                dynamic_ncols=True,
+                smoothing=0.05,
+                mininterval=every,
             )
 
     def _on_rollout_start(self) -> None:
@@ -150,8 +158,9 @@ class TrainCallback(BaseCallback):
             self.writer.add_scalar("charts/collided", float(ep.collided), s)
             self._csv.writerow(ep.to_dict())
             if self.bar is not None:
+                # No refresh here: the bar redraws at its own interval (a log file stays small).
                 self.bar.set_postfix(
-                    ep=ep.episode, ret=f"{ep.return_raw:.0f}", msf=f"{ep.safe_flight_m:.1f}m"
+                    ep=ep.episode, ret=f"{ep.return_raw:.0f}", msf=f"{ep.safe_flight_m:.1f}m", refresh=False
                 )
         if self._csv_file is not None:
             self._csv_file.flush()

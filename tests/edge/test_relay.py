@@ -72,7 +72,7 @@ def test_refusals_preflight_envelope_and_stale(rig_factory: Any) -> None:
             return super().apply(cmd)
 
     veh = NoImu(OpenSpace())
-    rig: Rig = rig_factory(vehicle=veh, max_height_cm=150.0)
+    rig: Rig = rig_factory(vehicle=veh, max_height_cm=150.0, rc_max=50)
     p = rig.pilot
     p.alive()
     p.heartbeat()
@@ -91,6 +91,10 @@ def test_refusals_preflight_envelope_and_stale(rig_factory: Any) -> None:
     # Moves on the ground would be refused; in the air the height envelope refuses climbing above it.
     p.send(MoveCmd(op="up", cm=100))
     p.wait_event("rejected", "envelope")
+    # rc beyond the configured bound is scaled down as a whole (same direction), and said.
+    p.send(RcCmd(fb=100, yaw=-40, ttl_ms=300))
+    p.wait_event("info", "scaled to |stick| <=50")
+    assert wait_until(lambda: _still(rig), 3.0)  # its ttl ran out: hovering again
     # Stale (older than its ttl on arrival) and replayed commands are dropped. Over Zenoh the age
     # comes from the sample's HLC timestamp; a command queued for 2 s is handed in as it would arrive.
     old = RcCmd(fb=50, ttl_ms=100, seq=10_000, stamp_ns=now_ns() - 2_000_000_000)
@@ -202,3 +206,29 @@ def test_drone_link_cut_and_restored(rig_factory: Any) -> None:
     p.wait_event("info", "drone link up", 5.0, since_ns=t0)
     n = rig.edge.frames_published
     assert wait_until(lambda: rig.edge.frames_published > n + 3, 5.0), "video did not resume"
+
+
+def test_keepalive_holds_off_the_drones_auto_land(rig_factory: Any) -> None:
+    from sim.vehicle import VehicleConfig
+
+    # The drone lands by itself 2 s (15 s on the real one) after the last command it received.
+    veh = Vehicle(OpenSpace(), VehicleConfig(auto_land_s=2.0))
+    rig: Rig = rig_factory(vehicle=veh, keepalive_s=0.5)
+    p = rig.pilot
+    p.alive()
+    p.heartbeat()
+    rig.fly()
+    assert not wait_until(lambda: not veh.flying, 4.0), "auto-landed although the edge kept it alive"
+    sent = rig.edge.client.sent
+    assert wait_until(lambda: rig.edge.client.sent > sent, 2.0)
+
+
+def test_edge_started_under_a_flying_drone_arms_its_failsafes(rig_factory: Any) -> None:
+    # The edge restarts mid-flight and no pilot is there: it must notice the drone flies and land it.
+    veh = Vehicle(OpenSpace())
+    veh.reset((0.0, 0.0, 1.2), 0.0, flying=True)
+    rig: Rig = rig_factory(vehicle=veh, pilot_hover_s=0.5, pilot_land_s=1.5)
+    p = rig.pilot
+    p.wait_event("info", "airborne", 5.0)
+    p.wait_event("failsafe", "-> land", 5.0)
+    assert wait_until(lambda: not veh.flying, 8.0)

@@ -93,7 +93,7 @@ def test_late_reply_never_answers_the_next_command(
 ) -> None:
     def script(text: str) -> list[tuple[float, str]] | None:
         if text == "forward 100":
-            return [(0.5, "ok")]  # arrives after the client gave up at 0.2 s
+            return [(0.35, "ok")]  # arrives after the client gave up at 0.2 s
         if text == "back 20":
             return [(0.05, "error Not joystick")]
         if text == "battery?":

@@ -118,21 +118,23 @@ def test_student_rejects_bad_frames(random_student: Path) -> None:
 
 
 def test_sim_truth_fed_by_the_pilot() -> None:
-    from gcs.depth.sim_truth import TruthUnavailableError
+    from gcs.depth.sim_truth import SimTruthBackend, TruthUnavailableError
 
     b = make_backend("sim-truth")
+    assert isinstance(b, SimTruthBackend)
     assert b.diagnosis_only and b.kind == "metric"
     with pytest.raises(TruthUnavailableError):
         b.estimate(FRAME)
     depth = np.full((96, 128), 4.0, np.float32)
     depth[:, :40] = 1.0
-    b.set_truth(depth)  # type: ignore[attr-defined]
+    b.set_truth(depth)
     raw = check_view(b)
     assert np.array_equal(raw, depth)
     with pytest.raises(ValueError):
-        b.set_truth(np.zeros(5, np.float32))  # type: ignore[attr-defined]
+        b.set_truth(np.zeros(5, np.float32))
     stale = make_backend("sim-truth", max_age_s=0.0)
-    stale.set_truth(depth)  # type: ignore[attr-defined]
+    assert isinstance(stale, SimTruthBackend)
+    stale.set_truth(depth)
     with pytest.raises(TruthUnavailableError, match="older"):
         stale.estimate(FRAME)
 
@@ -164,8 +166,11 @@ def test_sim_truth_attach_over_zenoh(zenoh_pair: tuple) -> None:
 
     a, b = zenoh_pair
     keys = Keyspace()
+    from gcs.depth.sim_truth import SimTruthBackend
+
     backend = make_backend("sim-truth")
-    backend.attach(b, keys.truth_depth())  # type: ignore[attr-defined]
+    assert isinstance(backend, SimTruthBackend)
+    backend.attach(b, keys.truth_depth())
     pub = a.declare_publisher(keys.truth_depth(), congestion_control=zenoh.CongestionControl.BLOCK)
     assert wait_matching(pub, 15.0)
     depth = np.linspace(0.5, 8.0, 96 * 128, dtype=np.float32).reshape(96, 128)
@@ -173,10 +178,19 @@ def test_sim_truth_attach_over_zenoh(zenoh_pair: tuple) -> None:
     np.save(buf, depth)
     pub.put(b"garbage")
     # Like the simulator, publish every frame until it is seen (routes may still be settling).
-    assert wait_until(lambda: (pub.put(buf.getvalue()), backend.received >= 1)[1], 15.0, poll_s=0.05)  # type: ignore[attr-defined]
+    assert wait_until(lambda: (pub.put(buf.getvalue()), backend.received >= 1)[1], 15.0, poll_s=0.05)
     np.testing.assert_array_equal(backend.estimate(FRAME), depth)
-    assert wait_until(lambda: backend.dropped == 1, 5.0)  # type: ignore[attr-defined]
-    backend.close()  # type: ignore[attr-defined]
+    assert wait_until(lambda: backend.dropped == 1, 5.0)
+    # What sim/node.py publishes: raw float16 metres, header attachment with the camera seq.
+    half = depth.astype("<f2")
+    head = json.dumps(
+        {"v": 1, "seq": 42, "stamp_ns": 1, "width": 128, "height": 96, "dtype": "float16", "unit": "m"}
+    )
+    assert wait_until(
+        lambda: (pub.put(half.tobytes(), attachment=head.encode()), backend.seq == 42)[1], 15.0, 0.05
+    )
+    np.testing.assert_allclose(backend.estimate(FRAME), depth, rtol=1e-3)
+    backend.close()
     pub.undeclare()
 
 

@@ -24,7 +24,9 @@ def test_eval_tiny_cap_writes_table_json_and_plots(tmp_path: Path) -> None:
         w = csv.DictWriter(f, fieldnames=EPISODE_FIELDS)
         w.writeheader()
         for i in range(30):
-            w.writerow({k: 0 for k in EPISODE_FIELDS} | {"episode": i + 1, "step": 10 * i, "return_raw": float(i)})
+            w.writerow(
+                {k: 0 for k in EPISODE_FIELDS} | {"episode": i + 1, "step": 10 * i, "return_raw": float(i)}
+            )
     out = tmp_path / "eval"
     rc = main(
         ["eval", "--policy", str(pol), "--policy", "random", "--policy", "straight", "--policy", "heuristic",
@@ -70,7 +72,14 @@ class FakeBackend:
 
 def test_eval_feeds_rendered_rgb_through_the_depth_backend() -> None:
     fake = FakeBackend()
-    spec = EvalSpec(arenas=[("hallway", "medium")], policies=["heuristic"], runs=1, cap_m=2.0, depth="fake", frame_size=(160, 120))
+    spec = EvalSpec(
+        arenas=[("hallway", "medium")],
+        policies=["heuristic"],
+        runs=1,
+        cap_m=2.0,
+        depth="fake",
+        frame_size=(160, 120),
+    )
     records, maps = evaluate(spec, backend=fake)
     assert fake.frames and set(fake.frames) == {(120, 160)}
     assert records[0].depth == "fake" and len(fake.frames) == records[0].steps

@@ -16,7 +16,7 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,9 @@ import numpy as np
 import pytest
 import zenoh
 
+from gcs.depth.sim_truth import SimTruthBackend
+from gcs.pilot.heuristic import HeuristicPolicy
+from gcs.pilot.loop import Pilot, PilotConfig
 from shared.camera import encode_jpeg
 from shared.keys import Keyspace
 from shared.messages import (
@@ -450,3 +453,70 @@ def test_sigterm_lands_and_writes_summary(flight: Flight) -> None:
     reasons = {h["reason"] for h in s["holds"]}
     assert {"no_frame", "collision", "vehicle_gone", "operator", "bad_frames"} <= reasons
     assert (f.out / "flight_path.png").stat().st_size > 1000
+
+
+def test_rc_mode_hovers_with_a_zero_rc_when_frames_stop(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keyspace(vehicle="fakerc")
+    session = open_session(ZenohOptions(listen=[endpoint], multicast=False))
+    rec = Recorder()
+    subs = rec.attach(session, keys)
+    vehicle = FakeVehicle(session, keys)
+    procs = Procs(tmp_path)
+    try:
+        pilot = procs.start(
+            "-m", "gcs", "fly", "--depth", "sim-truth", "--takeoff", "--mode", "rc",
+            "--vehicle", keys.vehicle, *zenoh_flags(endpoint, listen=False), name="pilot",
+        )  # fmt: skip
+        assert wait_until(lambda: len(rec.motion_after(0)) >= 3 or pilot.poll() is not None, 90)
+        assert pilot.poll() is None, Procs.output(pilot)[-3000:]
+        assert all(c.ttl_ms == 750 for c in rec.motion_after(0))  # 1.5 x the 0.5 s period
+        t = time.monotonic()
+        vehicle.frames_on = False
+        assert wait_until(lambda: rec.hover_event("no_frame", t) is not None, 5), Procs.output(pilot)[-2000:]
+        zero = [c for at, c in rec.cmds if at > t and isinstance(c, RcCmd) and c.is_zero()]
+        assert zero and zero[0].ttl_ms is not None
+        assert wait_until(lambda: rec.stop_after(t), 2)
+        t_hold = time.monotonic()
+        assert wait_until(lambda: time.monotonic() - t_hold > 1.0, 2)
+        assert rec.motion_after(t_hold + 0.1) == []
+        vehicle.frames_on = True
+        assert wait_until(lambda: len(rec.motion_after(t_hold + 0.1)) >= 1, 10)
+    finally:
+        procs.stop_all()
+        vehicle.close()
+        for s in subs:
+            s.undeclare()
+        session.close()
+
+
+def test_heartbeat_is_withheld_while_the_loop_is_stalled(
+    zenoh_pair: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    a, b = zenoh_pair
+    keys = Keyspace(vehicle="hbstall")
+    beats: list[float] = []
+    sub = b.declare_subscriber(keys.heartbeat(), lambda x: beats.append(time.monotonic()))
+    pilot = Pilot(a, keys, SimTruthBackend(), HeuristicPolicy(), PilotConfig(loop_stall_s=0.6))
+
+    def ticked(pred: Callable[[], bool]) -> bool:
+        pilot.tick()  # what the fly loop does on every pass
+        return pred()
+
+    try:
+        pilot.start_heartbeat()
+        t0 = time.monotonic()
+        # Ticking: >= 5 Hz.
+        assert wait_until(lambda: ticked(lambda: time.monotonic() - t0 > 1.0), 2)
+        assert len([x for x in beats if x > t0]) >= 5
+        # Not ticking (a hung loop): the heartbeat stops once the stall limit passes.
+        t1 = time.monotonic()
+        assert wait_until(lambda: time.monotonic() - t1 > 2.2, 3)
+        late = [x for x in beats if x > t1 + 1.2]
+        assert late == [], f"{len(late)} heartbeats while stalled"
+        # Ticking again: it comes back.
+        t2 = time.monotonic()
+        assert wait_until(lambda: ticked(lambda: any(x > t2 for x in beats)), 2)
+    finally:
+        pilot.close()
+        sub.undeclare()

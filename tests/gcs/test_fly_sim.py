@@ -14,14 +14,25 @@ import time
 from pathlib import Path
 from typing import Any
 
-import pytest
+import torch
 import zenoh
 
 from gcs.policy.files import make_contract, save_policy
 from gcs.policy.net import DPPONet
 from shared.keys import Keyspace
-from shared.messages import Decision, Event, Heartbeat, State, decode, decode_command
-from shared.transport import wait_until
+from shared.messages import (
+    Decision,
+    Event,
+    Heartbeat,
+    ReleaseCmd,
+    Sequencer,
+    State,
+    StopCmd,
+    decode,
+    decode_command,
+    encode,
+)
+from shared.transport import wait_matching, wait_until
 from tests.conftest import Procs, zenoh_flags
 
 
@@ -113,7 +124,7 @@ def test_rc_mode_policy_file_flies_the_simulator(
     out = tmp_path / "out"
     try:
         pilot = _start(
-            procs, zenoh_endpoint, keys.vehicle, "--mode", "rc", "--policy", str(policy), "--duration", "6",
+            procs, zenoh_endpoint, keys.vehicle, "--mode", "rc", "--policy", str(policy), "--duration", "4",
             "--out", str(out),
         )  # fmt: skip
         _check_flight(w, pilot, "rc")
@@ -129,14 +140,93 @@ def test_rc_mode_policy_file_flies_the_simulator(
         w.close()
 
 
-@pytest.mark.parametrize("mode", ["step", "rc"])
-def test_mismatched_policy_is_refused_at_start(tmp_path: Path, procs: Procs, mode: str) -> None:
-    other = "rc" if mode == "step" else "step"
-    contract = make_contract(motion=other, rc_period_s=0.5 if other == "rc" else None)  # type: ignore[arg-type]
-    policy = save_policy(tmp_path / "p.pt", DPPONet(), contract)
+def test_mismatched_policy_is_refused_at_start(tmp_path: Path, procs: Procs) -> None:
+    # Trained for rc, asked to fly step (the other direction is covered in test_policy.py).
+    policy = save_policy(tmp_path / "p.pt", DPPONet(), make_contract(motion="rc", rc_period_s=0.5))
     p = procs.start(
-        "-m", "gcs", "fly", "--policy", str(policy), "--mode", mode, "--no-multicast", name="pilot"
+        "-m", "gcs", "fly", "--policy", str(policy), "--mode", "step", "--no-multicast", name="pilot"
     )
     assert p.wait(60) == 2
     out = Procs.output(p)
-    assert f"motion: policy '{other}', here '{mode}'" in out
+    assert "motion: policy 'rc', here 'step'" in out
+    assert "rc.period_s: policy 0.5, here none" in out
+
+
+def test_collision_in_the_simulator_holds_then_resumes(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs, tmp_path: Path
+) -> None:
+    # A policy that always flies straight: it must meet the hallway's wall.
+    net = DPPONet()
+    with torch.no_grad():
+        net.action_net.weight.zero_()
+        net.action_net.bias.zero_()
+        net.action_net.bias[24] = 10.0
+    policy = save_policy(tmp_path / "straight.pt", net, make_contract())
+    keys = Keyspace(vehicle="simhit")
+    w = Watch(hub, keys)
+    try:
+        pilot = _start(procs, zenoh_endpoint, keys.vehicle, "--policy", str(policy))
+
+        def pilot_event(kind: str, prefix: str) -> Event | None:
+            return next(
+                (
+                    e
+                    for e in w.events
+                    if e.origin == "pilot" and e.kind == kind and e.reason.startswith(prefix)
+                ),
+                None,
+            )
+
+        ok = wait_until(
+            lambda: pilot_event("hover", "collision") is not None or pilot.poll() is not None, 120
+        )
+        assert ok and pilot.poll() is None, Procs.output(pilot)[-3000:]
+        assert any(e.kind == "collision" and e.origin == "sim" for e in w.events)
+        n_stop = sum(c.KIND == "stop" for c in w.cmds)
+        assert n_stop >= 1
+        # The simulator's collided flag stays set; the pilot still resumes after its hold.
+        n_go = sum(c.KIND == "go" for c in w.cmds)
+        assert wait_until(lambda: pilot_event("info", "resuming") is not None, 10), Procs.output(pilot)[
+            -3000:
+        ]
+        assert wait_until(lambda: sum(c.KIND == "go" for c in w.cmds) > n_go, 10)
+    finally:
+        w.close()
+
+
+def test_operator_latch_taken_before_the_pilot_started(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs
+) -> None:
+    keys = Keyspace(vehicle="simop")
+    w = Watch(hub, keys)
+    z = [*zenoh_flags(zenoh_endpoint, listen=False), "--vehicle", keys.vehicle]
+    pub = hub.declare_publisher(keys.cmd())
+    seq = Sequencer()
+    try:
+        procs.start("-m", "sim", "--arena", "hallway", "--publish-depth", "--airborne", *z, name="sim")
+        assert wait_until(lambda: len(w.states) > 2, 60)
+        assert wait_until(lambda: wait_matching(pub, 0.1), 10)
+        pub.put(encode(seq.stamp(StopCmd(source="operator"))))
+        assert wait_until(lambda: any("operator has control" in e.reason for e in w.events), 10)
+        # The pilot never saw that command: it learns of the latch from the vehicle's refusal.
+        pilot = procs.start("-m", "gcs", "fly", "--depth", "sim-truth", *z, name="pilot")
+
+        def pilot_event(kind: str, prefix: str) -> bool:
+            return any(
+                e.origin == "pilot" and e.kind == kind and e.reason.startswith(prefix) for e in w.events
+            )
+
+        ok = wait_until(lambda: pilot_event("hover", "operator") or pilot.poll() is not None, 90)
+        assert ok and pilot.poll() is None, Procs.output(pilot)[-3000:]
+        t = time.monotonic()
+        n = len(w.cmds)
+        assert wait_until(lambda: time.monotonic() - t > 1.5, 2)
+        assert not [c for c in w.cmds[n:] if c.source == "pilot" and c.KIND in ("go", "move")]
+        pub.put(encode(seq.stamp(ReleaseCmd(source="operator"))))
+        assert wait_until(lambda: pilot_event("info", "resuming"), 10), Procs.output(pilot)[-3000:]
+        assert wait_until(
+            lambda: any(e.kind == "info" and e.reason.startswith("ok go") for e in w.events), 20
+        )
+    finally:
+        pub.undeclare()
+        w.close()

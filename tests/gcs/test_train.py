@@ -6,10 +6,12 @@ takes seconds; the worker-protocol tests against the real simulator are in tests
 
 from __future__ import annotations
 
+import argparse
 import csv
 import threading
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -27,7 +29,7 @@ from shared.transport import ZenohOptions, wait_until
 from tests.conftest import Procs, zenoh_flags
 from tests.gcs.test_train_env import ENV_ID
 
-CFG = dict(
+CFG: dict[str, Any] = dict(
     env_id=ENV_ID,
     env_kwargs={"max_steps": 40},
     workers=2,
@@ -69,7 +71,7 @@ def adam_steps(ckpt: Path) -> int:
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory: pytest.TempPathFactory) -> TrainResult:
-    return train(TrainConfig(**CFG), tmp_path_factory.mktemp("short"), progress=False)  # type: ignore[arg-type]
+    return train(TrainConfig(**CFG), tmp_path_factory.mktemp("short"), progress=False)
 
 
 def test_short_run_writes_checkpoint_tensorboard_and_policy(short_run: TrainResult) -> None:
@@ -81,8 +83,9 @@ def test_short_run_writes_checkpoint_tensorboard_and_policy(short_run: TrainResu
     assert not list((out / "checkpoints").glob("*.tmp"))
     model = PPO.load(ckpt, device="cpu")
     assert model.num_timesteps == 512
-    assert model.mavnav_train["contract"] == make_contract(motion="step")
-    assert model.mavnav_train["config"]["n_steps"] == 64
+    meta = model.mavnav_train  # type: ignore[attr-defined]  # set by the trainer, saved in SB3's data
+    assert meta["contract"] == make_contract(motion="step")
+    assert meta["config"]["n_steps"] == 64
     with zipfile.ZipFile(ckpt) as zf:
         assert CONTRACT_MEMBER in zf.namelist()
     # Both the checkpoint and the exported policy file load with the contract check on.
@@ -90,7 +93,7 @@ def test_short_run_writes_checkpoint_tensorboard_and_policy(short_run: TrainResu
     pol = load_policy(out / "policy.pt", expected_contract=make_contract(motion="step"))
     assert pol.meta["steps"] == 512
     ea = scalars(out)
-    assert TAGS <= set(ea.Tags()["scalars"])
+    assert set(ea.Tags()["scalars"]) >= TAGS
     with open(out / "episodes.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == short_run.episodes
@@ -103,7 +106,7 @@ def test_short_run_writes_checkpoint_tensorboard_and_policy(short_run: TrainResu
 
 
 def test_same_seed_same_result(short_run: TrainResult, tmp_path: Path) -> None:
-    again = train(TrainConfig(**CFG), tmp_path, progress=False)  # type: ignore[arg-type]
+    again = train(TrainConfig(**CFG), tmp_path, progress=False)
     a = load_policy(short_run.out / "policy.pt").net.state_dict()
     b = load_policy(again.out / "policy.pt").net.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -153,7 +156,16 @@ def test_kill_9_then_resume_continues_steps_optimiser_and_schedule(tmp_path: Pat
 
 def test_frozen_layers_stay_frozen(short_run: TrainResult, tmp_path: Path) -> None:
     init = short_run.out / "policy.pt"
-    cfg = TrainConfig(**{**CFG, "workers": 1, "total_steps": 256, "init": str(init), "train_layers": "last2"})  # type: ignore[arg-type]
+    cfg = TrainConfig(
+        **{
+            **CFG,
+            "workers": 1,
+            "batch_size": 64,
+            "total_steps": 256,
+            "init": str(init),
+            "train_layers": "last2",
+        }
+    )
     res = train(cfg, tmp_path, progress=False, in_process=True)
     before = load_policy(init).net.state_dict()
     after = load_policy(res.out / "policy.pt").net.state_dict()
@@ -195,7 +207,7 @@ def test_remote_training_survives_a_lost_worker(
 
     killer = threading.Thread(target=kill_when_running, daemon=True)
     killer.start()
-    cfg = TrainConfig(**{**CFG, "workers": 0, "remote_workers": 2, "pool": pool, "worker_timeout_s": 3.0})  # type: ignore[arg-type]
+    cfg = TrainConfig(**{**CFG, "workers": 0, "remote_workers": 2, "pool": pool, "worker_timeout_s": 3.0})
     with caplog.at_level("WARNING", logger="gcs.train.remote"):
         res = train(
             cfg, tmp_path, progress=False, zenoh_opts=ZenohOptions(connect=[zenoh_endpoint], multicast=False)
@@ -204,3 +216,22 @@ def test_remote_training_survives_a_lost_worker(
     assert ps[0].poll() is not None, "the worker was never killed"
     assert res.steps == 512
     assert "replacing it with spare worker 2" in caplog.text
+
+
+def test_cli_reads_the_config_file_then_flags(tmp_path: Path) -> None:
+    from gcs.__main__ import main
+    from gcs.commands.train import add_arguments, build_config
+    from tests.conftest import REPO
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(
+        ["--config", str(REPO / "configs/train/meta.yaml"), "--out", str(tmp_path), "--workers", "3",
+         "--set", "bf16=false", "--arena", "hallway", "--train-layers", "last2"]
+    )  # fmt: skip
+    cfg = build_config(args)
+    assert (cfg.workers, cfg.bf16, cfg.train_layers) == (3, False, "last2")
+    assert cfg.env_kwargs == {"arena": "hallway", "mode": "step", "max_steps": 1000, "randomisation": "train"}
+    assert cfg.total_steps == 2_000_000  # from the file
+    assert main(["train", "--out", str(tmp_path), "--set", "n_step=5"]) == 2  # a typo is refused
+    assert main(["train", "--out", str(tmp_path / "none"), "--resume"]) == 3  # nothing to resume

@@ -11,6 +11,7 @@ import signal
 import subprocess
 import time
 import uuid
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -38,7 +39,7 @@ def start_worker(procs: Procs, endpoint: str, pool: str, index: int, *extra: str
 
 def test_remote_rollout_equals_local(hub: zenoh.Session, zenoh_endpoint: str, procs: Procs) -> None:
     pool = _pool()
-    kw = {"arena": "hallway", "max_steps": 25, "obs": "depth"}
+    kw: dict[str, Any] = {"arena": "hallway", "max_steps": 25, "obs": "depth"}
     start_worker(procs, zenoh_endpoint, pool, 0, "--arena", "hallway", "--max-steps", "25", "--obs", "depth")
     remote = ZenohVecEnv(hub, pool, 1, timeout_s=20.0, discover_timeout_s=60.0)
     local = DummyVecEnv([lambda: gym.make("sim:MavNav-v0", **kw)])
@@ -47,13 +48,14 @@ def test_remote_rollout_equals_local(hub: zenoh.Session, zenoh_endpoint: str, pr
         assert remote.remote_info["env_kwargs"] == kw
         remote.seed(7)
         local.seed(7)
-        assert np.array_equal(remote.reset(), local.reset())
+        assert np.array_equal(np.asarray(remote.reset()), np.asarray(local.reset()))
         rng = np.random.default_rng(0)
         ends = 0
         for _ in range(60):
             a = rng.integers(0, 49, size=1)
-            ro, rr, rd, ri = remote.step(a)
-            lo, lr, ld, li = local.step(a)
+            ro_, rr, rd, ri = remote.step(a)
+            lo_, lr, ld, li = local.step(a)
+            ro, lo = np.asarray(ro_), np.asarray(lo_)
             assert np.array_equal(ro, lo)
             assert ro.dtype == np.uint8
             assert np.array_equal(rr, lr) and np.array_equal(rd, ld)
@@ -68,7 +70,9 @@ def test_remote_rollout_equals_local(hub: zenoh.Session, zenoh_endpoint: str, pr
         local.close()
 
 
-def test_lost_worker_is_replaced_then_a_clear_error(hub: zenoh.Session, zenoh_endpoint: str, procs: Procs) -> None:
+def test_lost_worker_is_replaced_then_a_clear_error(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs
+) -> None:
     pool = _pool()
     ps = {i: start_worker(procs, zenoh_endpoint, pool, i, "--env-id", TOY_ID) for i in range(3)}
     wait_for_workers(hub, pool, 3, timeout_s=60.0)
@@ -83,7 +87,8 @@ def test_lost_worker_is_replaced_then_a_clear_error(hub: zenoh.Session, zenoh_en
         ps[0].kill()
         ps[0].wait(10)
         t0 = time.monotonic()
-        obs, _, dones, infos = venv.step(np.array([24, 24]))
+        obs_, _, dones, infos = venv.step(np.array([24, 24]))
+        obs = np.asarray(obs_)
         assert time.monotonic() - t0 < 3.0
         assert dones[0] and infos[0]["worker_lost"] and infos[0]["TimeLimit.truncated"]
         assert infos[0]["terminal_observation"].shape == (1, 128, 128)
@@ -103,10 +108,17 @@ def test_lost_worker_is_replaced_then_a_clear_error(hub: zenoh.Session, zenoh_en
         venv.close()
 
 
-def test_worker_stops_on_sigterm_and_drops_its_token(hub: zenoh.Session, zenoh_endpoint: str, procs: Procs) -> None:
+def test_worker_picks_its_own_number_and_stops_on_sigterm(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs
+) -> None:
     pool = _pool()
-    p = start_worker(procs, zenoh_endpoint, pool, 4, "--env-id", TOY_ID)
-    assert wait_for_workers(hub, pool, 1, timeout_s=60.0) == [4]
+    # No --index: a random number, so replicas started together (compose) never share one.
+    p = procs.start(
+        "-m", "sim", "worker", "--pool", pool, "--env-id", TOY_ID,
+        *zenoh_flags(zenoh_endpoint, False), name="w",
+    )  # fmt: skip
+    (index,) = wait_for_workers(hub, pool, 1, timeout_s=60.0)
+    assert index >= 1000
     keys = TrainKeys(pool)
     p.terminate()
     assert p.wait(15) == 0, Procs.output(p)

@@ -1,0 +1,113 @@
+"""The student's training pieces: the protocol's metrics, the loss, the error-model fit, the command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from gcs.depth.error_model import fit_error_model
+from gcs.depth.metrics import align_scale_shift, score_frame
+from gcs.depth.train import constant_prior, ssi_loss
+
+RNG = np.random.default_rng(0)
+
+
+def _room(h: int = 96, w: int = 128) -> np.ndarray:
+    """Metric depth of a simple scene: a floor getting farther to the horizon, a wall, a box."""
+    rows = np.arange(h, dtype=np.float32)[:, None]
+    depth = np.full((h, w), 6.0, np.float32)
+    floor = rows > h / 2
+    depth = np.where(floor, np.minimum(6.0, 1.0 * (h / 2) / np.maximum(rows - h / 2, 1.0)) + 0.5, depth)
+    x0 = int(RNG.integers(10, w - 40))
+    depth[20:70, x0 : x0 + 30] = float(RNG.uniform(1.0, 3.0))
+    return depth.astype(np.float32)
+
+
+def test_alignment_and_scores() -> None:
+    p = RNG.uniform(0, 1, (50, 60))
+    s, t = align_scale_shift(p, 3.0 * p - 0.5)
+    assert s == pytest.approx(3.0) and t == pytest.approx(-0.5)
+    depth = _room()
+    perfect = score_frame(2.0 / depth + 7.0, depth)
+    assert perfect.abs_rel == pytest.approx(0.0, abs=1e-6) and perfect.delta1 == 1.0
+    flat = score_frame(np.ones_like(depth), depth)
+    assert flat.abs_rel > 0.2 and flat.delta1 < perfect.delta1
+    # Predictions at half resolution are scored at the truth's.
+    half = cv2.resize(1.0 / depth, (64, 48), interpolation=cv2.INTER_AREA)
+    assert score_frame(half, depth).abs_rel < 0.1
+
+
+def test_ssi_loss_is_scale_shift_invariant_but_not_sign_blind() -> None:
+    t = torch.rand(3, 24, 32) + 0.1
+    m = torch.ones_like(t, dtype=torch.bool)
+    same, _ = ssi_loss(5 * t + 2, t, m)
+    flipped, _ = ssi_loss(-t, t, m)
+    assert float(same) < 1e-5 and float(flipped) > 1.0
+
+
+def test_constant_prior_is_a_map() -> None:
+    inv = np.stack([1.0 / _room() for _ in range(8)])[:, ::2, ::2]
+    prior = constant_prior(inv, np.ones(inv.shape, bool))
+    assert prior.shape == inv.shape[1:] and (prior > 0).all()
+
+
+def test_error_model_recovers_known_distortion() -> None:
+    frames, preds = [], []
+    for _ in range(40):
+        depth = _room()
+        t = 1.0 / depth
+        g = float(np.exp(RNG.normal(0.0, 0.15)))
+        a = float(np.exp(RNG.normal(1.0, 0.3)))
+        b = float(RNG.normal(0.0, 0.1)) * a * float(np.median(t**g))
+        p = a * cv2.GaussianBlur(t, (0, 0), 1.5) ** g + b
+        frames.append(depth)
+        preds.append(cv2.resize(p.astype(np.float32), (64, 48), interpolation=cv2.INTER_AREA))
+    em = fit_error_model(np.stack(preds), np.stack(frames).astype(np.float16))
+    assert em.blur_px in (1.5, 2.0)  # the half-resolution output adds its own blur
+    assert em.scale_std == pytest.approx(0.3, abs=0.1)
+    assert em.gamma_std == pytest.approx(0.15, abs=0.08)
+    assert em.shift_std < 0.25
+    body = em.estimator()
+    assert set(body) == {"blur_px", "scale_std", "shift_std", "gamma_std"}
+
+
+def test_depth_train_command_end_to_end(tmp_path: Path) -> None:
+    """A tiny run of the real command: simulator through gymnasium, training, evaluation, files."""
+    from gcs.__main__ import main
+
+    files = {
+        "out": tmp_path / "student.safetensors",
+        "card": tmp_path / "MODEL_CARD.md",
+        "error-model": tmp_path / "error_model.json",
+        "report": tmp_path / "report.json",
+    }
+    argv = [
+        "depth-train",
+        "--frames",
+        "48",
+        "--eval-frames",
+        "12",
+        "--steps",
+        "6",
+        "--batch",
+        "8",
+        "--render",
+        "160x120",
+    ]
+    argv += [a for k, v in files.items() for a in (f"--{k}", str(v))] + ["--no-progress"]
+    assert main(argv) == 0
+    report = json.loads(files["report"].read_text())
+    assert set(report["eval"]) == {"hallway", "testbed", "warehouse", "meta (unseen layouts)"}
+    assert report["data"]["train_frames"] == 48 and report["span_min"] > 0
+    em = json.loads(files["error-model"].read_text())
+    assert set(em) == {"estimator"}
+    assert (tmp_path / "error_model_fit.json").is_file()
+    assert "knows only the simulator" in files["card"].read_text()
+    from gcs.depth import make_backend
+
+    assert make_backend("student", files["out"]).estimate(np.zeros((240, 320, 3), np.uint8)).shape == (48, 64)
