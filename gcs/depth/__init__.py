@@ -15,14 +15,17 @@ raises :class:`DepthModelError` at construction, naming the path and the files e
 - ``student`` (default): the project's small CNN, RGB -> relative inverse depth, trained on the
   simulator (``python -m gcs depth-train``) or distilled from a teacher on recorded frames
   (``python -m gcs depth-distill``). Default weights ``models/student/student.safetensors``;
-  ``model_path`` or ``$MAVNAV_STUDENT_MODEL`` picks another file. Options: ``threads``.
+  ``model_path`` or ``$MAVNAV_STUDENT_MODEL`` picks another file. Options: ``threads`` (torch's,
+  process-wide; use 1 on a busy 2-core machine, where 2 threads measured ~10x slower).
   It knows only the simulator unless distilled: real flight wants Depth Anything or a distilled student.
 - ``depth-anything``: Depth Anything V2 through transformers, offline, from a Hugging Face model
   directory (``config.json`` + ``model.safetensors``), a bare ``.safetensors`` (+ ``config.json``
   beside it, or V2-Small's config assumed), or the original ``depth_anything_v2_vits.pth``;
   ``model_path`` or ``$MAVNAV_DEPTH_MODEL``. Loading is strict (missing or unexpected tensors fail).
-  Options: ``input_size`` (short side, a multiple of 14; default 252), ``bf16`` (True/False/None =
-  auto: on where the CPU has AMX/avx512-bf16), ``threads``, ``span_min``.
+  Options: ``input_size`` (short side, a multiple of 14; default: the model's
+  ``preprocessor_config.json``, 518 for V2, about 1.5-2 s a frame on a 2-core CPU: fly with 252 or
+  126), ``bf16`` (True/False/None = auto: on where the CPU has AMX/AVX512-BF16; 1.6-3x faster
+  here), ``threads``, ``span_min``.
 - ``onnx``: an ONNX export (``python -m gcs depth-export``, or a third-party Depth Anything export)
   through onnxruntime; ``model_path`` or ``$MAVNAV_DEPTH_ONNX``. Preprocessing comes from the
   file's metadata when it was written by depth-export; otherwise Depth Anything's (ImageNet
@@ -32,9 +35,10 @@ raises :class:`DepthModelError` at construction, naming the path and the files e
   the simulator with ``python -m sim --publish-depth``, which publishes metric depth on
   ``Keyspace.truth_depth()``; then either ``backend.attach(session, keys.truth_depth())`` (it
   subscribes and decodes by itself), or decode each sample with
-  :func:`gcs.depth.sim_truth.decode_truth_depth` and call ``backend.set_truth(depth_m)``. Then
-  ``backend.estimate(rgb)`` returns the newest truth (``kind == "metric"``) and raises
-  :class:`~gcs.depth.sim_truth.TruthUnavailableError` before the first one (or when older than ``max_age_s``).
+  :func:`gcs.depth.sim_truth.decode_truth_depth` and call ``backend.set_truth(depth_m, seq)``.
+  Then ``backend.estimate(rgb)`` returns the newest truth (``kind == "metric"``; ``backend.seq`` is
+  the camera ``seq`` it belongs to) and raises :class:`~gcs.depth.sim_truth.TruthUnavailableError`
+  before the first one (or when older than ``max_age_s``).
 
 ``add_depth_args(parser)`` gives the common flags (``--depth``, ``--depth-model``, ``--depth-size``,
 ``--depth-bf16``) and ``backend_from_args(args)`` builds from them.
