@@ -3,7 +3,7 @@
     .venv/bin/python bench/depth.py [--iters 60] [--da-iters 12] [--threads 1 2] [--sizes 126 252]
 
 - ``student``: the shipped weights, a 320x240 frame (the simulator stream's size) and a
-  960x720 one (the Tello's), torch eager, and the same network through onnxruntime.
+  960x720 one (the Tello's), torch eager and ``engine="onnxruntime"``.
 - ``depth-anything``: V2-Small's architecture with random weights (same compute as the real
   one: 24.8 M parameters), built through the real loading code from a temporary directory, at
   two input short sides, fp32 and bf16 autocast.
@@ -50,7 +50,6 @@ def main() -> None:
     from gcs.depth import make_backend
     from gcs.depth.anything import cpu_has_bf16, save_random_model
     from gcs.depth.da_keys import v2_small_config_dict
-    from gcs.depth.export import export_onnx
 
     rng = np.random.default_rng(0)
     small = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
@@ -58,17 +57,16 @@ def main() -> None:
     load = os.getloadavg()[0]
     rows: list[tuple[str, str, str, str, int, float, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        onnx_path = Path(tmp) / "student.onnx"
-        export_onnx("student", None, onnx_path)
         for th in args.threads:
             torch.set_num_threads(th)
             st = make_backend("student")
             for name, frame in (("320x240", small), ("960x720", big)):
                 p50, p99 = measure(st.estimate, frame, args.iters, 10)
                 rows.append(("student", "torch fp32", name, "128x96", th, p50, p99))
-            ox = make_backend("onnx", onnx_path, threads=th)
-            p50, p99 = measure(ox.estimate, small, args.iters, 10)
-            rows.append(("student", "onnxruntime fp32", "320x240", "128x96", th, p50, p99))
+            ox = make_backend("student", engine="onnxruntime", threads=th)
+            for name, frame in (("320x240", small), ("960x720", big)):
+                p50, p99 = measure(ox.estimate, frame, args.iters, 10)
+                rows.append(("student", "onnxruntime fp32", name, "128x96", th, p50, p99))
         if not args.no_da:
             d = Path(tmp) / "da-v2-small-random"
             save_random_model(d, v2_small_config_dict())

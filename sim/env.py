@@ -61,7 +61,8 @@ class EstimatorError:
     blur_px: float = 0.0
     #: Std of the log of a per-frame scale on inverse depth.
     scale_std: float = 0.0
-    #: Std of a per-frame shift on inverse depth, in units of the frame's median inverse depth.
+    #: Std of a per-frame shift on inverse depth, in units of the frame's median (after blur and
+    #: gamma); applied before the scale: ``scale * (G(t) ** gamma + shift * median)``.
     shift_std: float = 0.0
     #: Std of a per-frame exponent around 1 (non-linear distortion).
     gamma_std: float = 0.0
@@ -379,7 +380,9 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         med = float(np.median(inv))
         scale = float(np.exp(rng.normal(0.0, e.scale_std))) if e.scale_std > 0 else 1.0
         shift = float(rng.normal(0.0, e.shift_std)) * med if e.shift_std > 0 else 0.0
-        inv = np.maximum(inv * scale + shift, 0.0).astype(np.float32)
+        # p = scale * (G(t) ** gamma + shift * median): the fit in gcs/depth/error_model.py reads
+        # shift as (b / a) / median for p ~ a * G(t) ** gamma + b.
+        inv = np.maximum((inv + shift) * scale, 0.0).astype(np.float32)
         return depth_to_view(inv, kind="inverse", span_min=METRIC_SPAN_MIN * scale)
 
     def _info(self, step_m: float, collided: bool, centre: tuple[float, float] | None) -> dict[str, Any]:

@@ -114,12 +114,12 @@ class Phase(Enum):
 
 @dataclass
 class _Task:
-    """A running SDK move: a target position and/or yaw and a speed."""
+    """A running SDK move: a target position (speed in m/s) or a target yaw (speed in deg/s)."""
 
     label: str
     target: np.ndarray | None
     yaw_target: float | None
-    speed_m_s: float
+    speed: float
     deadline_s: float
 
 
@@ -373,7 +373,9 @@ class Vehicle:
         new_vel = self.vel + (v_world_set - self.vel) * a_v
         self.acc = (new_vel - self.vel) / dt
         self.vel = new_vel
-        self.yaw_rate += (self.yaw_rate_set - self.yaw_rate) * a_y
+        if self.task is None or self.task.yaw_target is None:
+            # An SDK turn shapes its own rate in _turn; otherwise the rc set point, lagged.
+            self.yaw_rate += (self.yaw_rate_set - self.yaw_rate) * a_y
         self._turn(dt)
         self._translate(self.vel * dt)
         self._finish_tasks()
@@ -389,7 +391,7 @@ class Vehicle:
             if dist < 1e-9:
                 return np.zeros(3)
             # Ease in: the speed set point falls off near the target (no overshoot through lag).
-            speed = min(t.speed_m_s, dist / c.tau_pos_s)
+            speed = min(t.speed, dist / c.tau_pos_s)
             return err / dist * speed
         return self.body_to_world(self.v_set)
 
@@ -398,7 +400,7 @@ class Vehicle:
         if t is not None and t.yaw_target is not None:
             err = t.yaw_target - self.yaw_deg
             # Spin up with the yaw lag, brake at a constant rate so the turn stops on target.
-            want = math.copysign(min(t.speed_m_s, math.sqrt(2.0 * self.cfg.yaw_brake_deg_s2 * abs(err))), err)
+            want = math.copysign(min(t.speed, math.sqrt(2.0 * self.cfg.yaw_brake_deg_s2 * abs(err))), err)
             self.yaw_rate += (want - self.yaw_rate) * (1.0 - math.exp(-dt / self.cfg.tau_yaw_s))
             step = self.yaw_rate * dt
             if abs(step) >= abs(err) or step * err < 0:

@@ -16,7 +16,8 @@ raises :class:`DepthModelError` at construction, naming the path and the files e
   simulator (``python -m gcs depth-train``) or distilled from a teacher on recorded frames
   (``python -m gcs depth-distill``). Default weights ``models/student/student.safetensors``;
   ``model_path`` or ``$MAVNAV_STUDENT_MODEL`` picks another file. Options: ``threads`` (torch's,
-  process-wide; use 1 on a busy 2-core machine, where 2 threads measured ~10x slower).
+  process-wide; use 1 on a busy 2-core machine, where 2 threads measured ~10x slower) and
+  ``engine`` (``"torch"``, or ``"onnxruntime"``: ~1 s more at start, faster and steadier per frame).
   It knows only the simulator unless distilled: real flight wants Depth Anything or a distilled student.
 - ``depth-anything``: Depth Anything V2 through transformers, offline, from a Hugging Face model
   directory (``config.json`` + ``model.safetensors``), a bare ``.safetensors`` (+ ``config.json``
@@ -41,7 +42,7 @@ raises :class:`DepthModelError` at construction, naming the path and the files e
   before the first one (or when older than ``max_age_s``).
 
 ``add_depth_args(parser)`` gives the common flags (``--depth``, ``--depth-model``, ``--depth-size``,
-``--depth-bf16``) and ``backend_from_args(args)`` builds from them.
+``--depth-bf16``, ``--depth-engine``) and ``backend_from_args(args)`` builds from them.
 """
 
 from __future__ import annotations
@@ -125,6 +126,12 @@ def add_depth_args(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="bf16 autocast for depth-anything (default: auto, on where the CPU supports it)",
     )
+    g.add_argument(
+        "--depth-engine",
+        choices=["torch", "onnxruntime"],
+        default="torch",
+        help="how the student runs (default: torch; onnxruntime is faster and steadier on a busy CPU)",
+    )
 
 
 def backend_from_args(args: argparse.Namespace, **extra: Any) -> DepthBackend:
@@ -134,4 +141,6 @@ def backend_from_args(args: argparse.Namespace, **extra: Any) -> DepthBackend:
         opts["input_size"] = args.depth_size
     if args.depth == "depth-anything":
         opts["bf16"] = {"auto": None, "on": True, "off": False}[getattr(args, "depth_bf16", "auto")]
+    if args.depth == "student" and getattr(args, "depth_engine", "torch") != "torch":
+        opts["engine"] = args.depth_engine
     return make_backend(args.depth, getattr(args, "depth_model", None), **opts)

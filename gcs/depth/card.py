@@ -110,6 +110,8 @@ The distilled file carries its own provenance and span; it starts from these wei
   arenas' boxes: no reflections, no real sensor noise, no motion blur, no people.
 - Relative depth only: the scale and shift of each frame are unknown (the view contract
   normalises them away).
+- Worst case seen: a close, nearly textureless wall filling the frame at an angle (the slope is
+  guessed, not seen); the testbed's large open hall (depth to 20 m) is its weakest arena.
 """
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)

@@ -174,28 +174,72 @@ def load_student(path: str | Path | None = None) -> tuple[StudentNet, StudentMet
 
 
 class StudentBackend:
-    """``student``: the shipped (or a given) student network on the CPU."""
+    """``student``: the shipped (or a given) student network on the CPU.
+
+    ``engine``: ``"torch"`` (eager, default) or ``"onnxruntime"`` (the same network exported in
+    memory at load, about 1 s more to start; measured 1.2 ms against 5.9 ms a frame on this
+    2-core machine under load, with a much shorter tail).
+    """
 
     name = "student"
     kind: DepthOutput = "inverse"
     diagnosis_only = False
 
-    def __init__(self, model_path: str | Path | None = None, threads: int | None = None) -> None:
+    def __init__(
+        self, model_path: str | Path | None = None, threads: int | None = None, engine: str = "torch"
+    ) -> None:
         t0 = time.perf_counter()
+        if engine not in ("torch", "onnxruntime"):
+            raise ValueError(f"student engine must be 'torch' or 'onnxruntime', got {engine!r}")
         net, self.meta = load_student(model_path)
         self.path = Path(model_path) if model_path is not None else DEFAULT_STUDENT
         if threads:
             torch.set_num_threads(int(threads))
         self.net = fold_batchnorm(net)
+        self.engine = engine
         self.span_min = float(self.meta.span_min)
         cfg = self.meta.config
         self._hw = cfg.input_hw
         self._mean, self._std = cfg.mean, cfg.std
-        log.info("student depth %s loaded in %.0f ms", self.path, 1e3 * (time.perf_counter() - t0))
+        self._session: Any = None
+        if engine == "onnxruntime":
+            self._session = _onnx_session(self.net, self._hw, threads)
+        log.info(
+            "student depth %s loaded in %.0f ms (%s)", self.path, 1e3 * (time.perf_counter() - t0), engine
+        )
 
     def estimate(self, rgb: np.ndarray) -> np.ndarray:
         check_rgb(rgb)
         x = to_tensor_array(rgb, self._hw[0], self._hw[1], self._mean, self._std, "area")
+        if self._session is not None:
+            (y,) = self._session.run(None, {"image": x})
+            return np.asarray(y[0, 0], dtype=np.float32)
         with torch.inference_mode():
-            y = self.net(torch.from_numpy(x))
-        return y[0, 0].numpy()
+            out = self.net(torch.from_numpy(x))
+        return out[0, 0].numpy()
+
+
+def _onnx_session(net: nn.Module, hw: tuple[int, int], threads: int | None) -> Any:
+    import tempfile
+    import warnings
+
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory(prefix="mavnav-student-") as tmp:
+        path = Path(tmp) / "student.onnx"
+        with warnings.catch_warnings():
+            # The TorchScript exporter is deprecated in favour of one that needs onnxscript (not installed).
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                net,
+                (torch.zeros(1, 3, *hw),),
+                str(path),
+                input_names=["image"],
+                output_names=["depth"],
+                dynamo=False,
+            )
+        model = path.read_bytes()
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads or 1)
+    so.log_severity_level = 3
+    return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])

@@ -92,9 +92,13 @@ def make_actor(spec: str, contract: dict[str, Any] | None, seed: int) -> tuple[s
             log.warning(
                 "%s: flown under another motion mode than it was trained in: %s", spec, "; ".join(motion)
             )
-    p = Path(spec)
-    # A run's policy.pt is named after its run directory (runs/dppo-meta/policy.pt -> dppo-meta).
-    return (p.parent.name if p.stem == "policy" and p.parent.name else p.stem), pol
+    p = Path(spec).resolve()
+    # Name a run's files after the run: runs/dppo-meta/policy.pt and .../checkpoints/latest.zip -> dppo-meta.
+    if p.stem == "policy":
+        return p.parent.name, pol
+    if p.parent.name == "checkpoints":
+        return f"{p.parent.parent.name}@{p.stem}", pol
+    return p.stem, pol
 
 
 @dataclass

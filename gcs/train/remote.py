@@ -116,7 +116,9 @@ class ZenohVecEnv(VecEnv):
                 f"{discover_timeout_s:.0f} s: start more with `python -m sim worker --pool {pool}` "
                 "(same Zenoh endpoints) or ask for fewer"
             )
-        alive = sorted(self.keys.worker_of(k) for k in self.presence.alive())
+        # The subscription's history may still be arriving: a liveliness query answers with every
+        # token the network knows now, so the choice of the lowest n does not depend on timing.
+        alive = sorted({self.keys.worker_of(k) for k in self.presence.alive()} | self._snapshot())
         self.workers: list[int] = alive[:n]
         self.dead: set[int] = set()
         self.replaced = 0
@@ -144,6 +146,13 @@ class ZenohVecEnv(VecEnv):
         log.info("remote workers of pool %r: using %s (spares: %s)", pool, self.workers, alive[n:])
 
     # -- plumbing -------------------------------------------------------------------------------
+    def _snapshot(self) -> set[int]:
+        out: set[int] = set()
+        for reply in self.session.liveliness().get(self.keys.alive_any(), timeout=min(self.timeout_s, 5.0)):
+            if reply.ok is not None:
+                out.add(self.keys.worker_of(str(reply.ok.key_expr)))
+        return out
+
     def _get(self, key: str, body: dict[str, Any]) -> Any:
         # No consolidation: a reply is delivered as it arrives, not held until the query ends.
         return self.session.get(

@@ -85,6 +85,14 @@ def test_student_file_round_trip(random_student: Path) -> None:
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
 
 
+def test_student_onnxruntime_engine(random_student: Path) -> None:
+    ref = make_backend("student", random_student).estimate(FRAME)
+    ort_backend = make_backend("student", random_student, engine="onnxruntime", threads=1)
+    np.testing.assert_allclose(check_view(ort_backend), ref, rtol=1e-3, atol=1e-4)
+    with pytest.raises(ValueError, match="engine"):
+        make_backend("student", random_student, engine="tensorrt")
+
+
 def test_student_env_var(random_student: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MAVNAV_STUDENT_MODEL", str(random_student))
     assert make_backend("student").path == random_student  # type: ignore[attr-defined]

@@ -186,7 +186,7 @@ def test_climb_is_clipped_to_the_height_envelope(room_env: MavNavEnv) -> None:
     assert not term and info["pose"][2] == pytest.approx(room_env.vcfg.max_height_m)
 
 
-def test_rc_mode_moves_with_lags(room_env: MavNavEnv) -> None:
+def test_rc_mode_moves_with_lags() -> None:
     env = make(arena=room_spec(), mode="rc")
     try:
         env.reset(seed=0, options={"pose": (1.0, 7.0, 1.0, 0.0)})

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import signal
 import threading
 from typing import Any
@@ -161,6 +160,5 @@ def test_sim_node_no_realtime_runs_fast(hub: zenoh.Session, zenoh_endpoint: str,
     assert rate > 40, rate
     p.send_signal(signal.SIGINT)
     assert p.wait(15) == 0
-    json.dumps({"rate": rate})
     for sub in seen.subs:
         sub.undeclare()

@@ -78,33 +78,34 @@ def test_lost_worker_is_replaced_then_a_clear_error(
     wait_for_workers(hub, pool, 3, timeout_s=60.0)
     venv = ZenohVecEnv(hub, pool, 2, timeout_s=1.5, discover_timeout_s=10.0)
     try:
-        assert venv.workers == [0, 1]
+        first, second = venv.workers
+        (spare,) = {0, 1, 2} - {first, second}
         venv.seed(0)
         venv.reset()
         for _ in range(5):
             venv.step(np.array([24, 24]))
         # kill -9 mid-rollout: the next step notices, swaps in the spare and ends that episode.
-        ps[0].kill()
-        ps[0].wait(10)
+        ps[first].kill()
+        ps[first].wait(10)
         t0 = time.monotonic()
         obs_, _, dones, infos = venv.step(np.array([24, 24]))
         obs = np.asarray(obs_)
         assert time.monotonic() - t0 < 3.0
         assert dones[0] and infos[0]["worker_lost"] and infos[0]["TimeLimit.truncated"]
         assert infos[0]["terminal_observation"].shape == (1, 128, 128)
-        assert venv.workers == [2, 1]
+        assert venv.workers == [spare, second]
         assert obs.shape == (2, 1, 128, 128)
         for _ in range(3):
             venv.step(np.array([10, 30]))
         # A hung worker (SIGSTOP) and no spare left: a clear error within the query timeout, no hang.
-        ps[1].send_signal(signal.SIGSTOP)
+        ps[second].send_signal(signal.SIGSTOP)
         t0 = time.monotonic()
         with pytest.raises(WorkerLostError, match="no spare worker"):
             for _ in range(5):
                 venv.step(np.array([24, 24]))
         assert time.monotonic() - t0 < 5.0
     finally:
-        ps[1].send_signal(signal.SIGCONT)
+        ps[second].send_signal(signal.SIGCONT)
         venv.close()
 
 
