@@ -4,8 +4,9 @@ Writes ``docs/arenas.md`` and ``docs/img/arena-<name>.png`` (top-down map with t
 poses and one random flight) and ``docs/img/arena-<name>-view.png`` (the camera at start 0).
 The reference bands are Mean Safe Flight over ``--runs`` flights from the arena's fixed, seeded
 start poses (``reset(options={"start_index": i})``) for two trivial policies: uniformly random
-actions, and always straight ahead (action 24). A trained policy is worth something only above
-both. ``meta`` draws a new layout per flight.
+actions, and always straight ahead (action 24), and a reactive oracle that steers at the reward's
+free-space centroid (ground-truth depth) to show what each arena allows. A trained policy is
+worth something only above the first two. ``meta`` draws a new layout per flight.
 """
 
 from __future__ import annotations
@@ -45,18 +46,34 @@ class ArenaReport:
     stats: dict[str, float]
     random: MsfSummary
     straight: MsfSummary
+    centre: MsfSummary
     map_png: str
     view_png: str
+
+
+def centre_action(centre: tuple[float, float] | None) -> int:
+    """Steer at the free-space centroid the reward uses (ground truth: an oracle-ish baseline)."""
+    if centre is None:
+        return 3 * 7 + 6  # nothing free in view: turn right hard, level
+    dx, dy = (centre[0] - 63.5) / 63.5, (centre[1] - 63.5) / 63.5
+    col = int(np.clip(round(3 + dx * 6), 0, 6))
+    row = int(np.clip(round(3 + dy * 3), 0, 6))
+    return row * 7 + col
 
 
 def fly(env: MavNavEnv, policy: str, runs: int, max_steps: int) -> list[FlightAccount]:
     flights = []
     for i in range(runs):
         rng = np.random.default_rng(1000 + i)
-        env.reset(seed=i, options={"start_index": i})
+        _, info = env.reset(seed=i, options={"start_index": i})
         for _ in range(max_steps):
-            a = int(rng.integers(49)) if policy == "random" else STRAIGHT_ACTION
-            _, _, term, trunc, _ = env.step(a)
+            if policy == "random":
+                a = int(rng.integers(49))
+            elif policy == "centre":
+                a = centre_action(info["free_centre"])
+            else:
+                a = STRAIGHT_ACTION
+            _, _, term, trunc, info = env.step(a)
             if term or trunc:
                 break
         flights.append(env.account)
@@ -91,11 +108,23 @@ def draw_map(env: MavNavEnv, flights: list[FlightAccount], starts: int, path: Pa
     plt.close(fig)
 
 
-def report_one(label: str, arena: str, density: str, runs: int, max_steps: int, img_dir: Path) -> ArenaReport:
+def report_one(
+    label: str,
+    arena: str,
+    density: str,
+    runs: int,
+    max_steps: int,
+    centre_runs: int,
+    centre_steps: int,
+    img_dir: Path,
+) -> ArenaReport:
     env = MavNavEnv(arena=arena, density=density, seed=0, max_steps=max_steps, layout_every=1)
     try:
         rnd = fly(env, "random", runs, max_steps)
         straight = fly(env, "straight", runs, max_steps)
+        env.max_steps = centre_steps
+        centre = fly(env, "centre", centre_runs, centre_steps)
+        env.max_steps = max_steps
         # Map and screenshot of the seed-0 layout (meta: the layout of the first flight).
         env.reset(seed=0, options={"start_index": 0})
         stats = arena_stats(env.spec_arena)
@@ -108,12 +137,16 @@ def report_one(label: str, arena: str, density: str, runs: int, max_steps: int, 
         )
         rgb, _ = env.render_rgbd(320, 240)
         cv2.imwrite(str(view_png), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        return ArenaReport(label, stats, summarise(rnd), summarise(straight), map_png.name, view_png.name)
+        return ArenaReport(
+            label, stats, summarise(rnd), summarise(straight), summarise(centre), map_png.name, view_png.name
+        )
     finally:
         env.close()
 
 
-def markdown(reports: list[ArenaReport], runs: int, max_steps: int, seconds: float) -> str:
+def markdown(
+    reports: list[ArenaReport], runs: int, max_steps: int, centre_runs: int, centre_steps: int, seconds: float
+) -> str:
     lines = [
         "# Arenas",
         "",
@@ -131,10 +164,13 @@ def markdown(reports: list[ArenaReport], runs: int, max_steps: int, seconds: flo
         f"Reference bands: Mean Safe Flight (m) over {runs} flights from start poses 0..{runs - 1}, cap",
         f"{max_steps} steps of 0.4 m, for uniformly random actions and for always-straight (action 24).",
         "A policy is worth something only above both. `meta` draws a new layout for each flight.",
+        f"The last column is a reactive oracle over {centre_runs} flights capped at {centre_steps} steps",
+        f"({centre_steps * 0.4:.0f} m): it steers at the free-space centroid the reward is computed from",
+        "(ground-truth depth), so it shows what the arena and the reward allow rather than a target.",
         "",
         "| arena | floor m2 | free m2 | height m | obstacles | random MSF mean [min, max] "
-        "| straight MSF mean [min, max] |",
-        "|---|---|---|---|---|---|---|",
+        "| straight MSF mean [min, max] | free-centre oracle MSF mean [min, max] |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in reports:
         s = r.stats
@@ -142,7 +178,8 @@ def markdown(reports: list[ArenaReport], runs: int, max_steps: int, seconds: flo
             f"| {r.label} | {s['floor_m2']:.0f} | {s['free_m2']:.0f} | {s['height_m']:.1f} "
             f"| {s['obstacles']:.0f} | "
             f"{r.random.mean_m:.1f} [{r.random.min_m:.1f}, {r.random.max_m:.1f}] | "
-            f"{r.straight.mean_m:.1f} [{r.straight.min_m:.1f}, {r.straight.max_m:.1f}] |"
+            f"{r.straight.mean_m:.1f} [{r.straight.min_m:.1f}, {r.straight.max_m:.1f}] | "
+            f"{r.centre.mean_m:.0f} [{r.centre.min_m:.0f}, {r.centre.max_m:.0f}] |"
         )
     lines.append("")
     for r in reports:
@@ -174,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("docs"), help="docs folder (default docs)")
     ap.add_argument("--runs", type=int, default=10, help="flights per policy and arena")
     ap.add_argument("--max-steps", type=int, default=2000, help="step cap per flight")
+    ap.add_argument("--oracle-runs", type=int, default=5, help="flights of the free-centre oracle per arena")
+    ap.add_argument("--oracle-steps", type=int, default=1000, help="step cap of the oracle's flights")
     ap.add_argument("-v", "--verbose", action="count", default=0)
     args = ap.parse_args(argv)
     setup_logging(args.verbose)
@@ -182,8 +221,16 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     reports = []
     for label, arena, density in ARENA_SET:
-        r = report_one(label, arena, density, args.runs, args.max_steps, img)
-        log.info("%s: random MSF %.1f m, straight %.1f m", label, r.random.mean_m, r.straight.mean_m)
+        r = report_one(
+            label, arena, density, args.runs, args.max_steps, args.oracle_runs, args.oracle_steps, img
+        )
+        log.info(
+            "%s: random MSF %.1f m, straight %.1f m, oracle %.0f m",
+            label,
+            r.random.mean_m,
+            r.straight.mean_m,
+            r.centre.mean_m,
+        )
         reports.append(r)
     (args.out / "arenas.md").write_text(
         markdown(reports, args.runs, args.max_steps, time.perf_counter() - t0)
