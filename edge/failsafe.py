@@ -11,8 +11,21 @@ Every rule is configurable and can be switched off with a zero (or a negative) t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from enum import Enum
+from dataclasses import dataclass
+
+# The pilot-loss rule and its vocabulary are shared with the simulator node (same semantics);
+# re-exported here so the relay and its tests keep importing them from the edge.
+from shared.failsafe import Action, PilotLoss, PilotWatch, Verdict
+
+__all__ = [
+    "Action",
+    "DistanceEstimate",
+    "FailsafeConfig",
+    "Failsafes",
+    "PilotWatch",
+    "Verdict",
+    "bound_rc",
+]
 
 
 @dataclass
@@ -49,77 +62,17 @@ class FailsafeConfig:
     keepalive_s: float = 5.0
 
 
-class Action(Enum):
-    HOVER = "hover"
-    LAND = "land"
-
-
-@dataclass
-class Verdict:
-    """What to do now (at most one action) and the events to announce."""
-
-    action: Action | None = None
-    events: list[tuple[str, str]] = field(default_factory=list)
-
-    def add(self, kind: str, reason: str) -> None:
-        self.events.append((kind, reason))
-
-    def escalate(self, action: Action) -> None:
-        # Landing outranks hovering.
-        if self.action is None or action is Action.LAND:
-            self.action = action
-
-
-@dataclass
-class PilotWatch:
-    """The pilot's pulse: heartbeat arrivals and its liveliness token (times on our clock)."""
-
-    last_heartbeat: float | None = None
-    alive: bool = False
-    lost_alive_at: float | None = None
-
-    def heartbeat(self, now: float) -> None:
-        self.last_heartbeat = now
-
-    def set_alive(self, alive: bool, now: float) -> None:
-        if self.alive and not alive:
-            self.lost_alive_at = now
-        if alive:
-            self.lost_alive_at = None
-        self.alive = alive
-
-    def silent_for(self, now: float, since: float) -> tuple[float, str]:
-        """How long the pilot has been missing (0 when present), measured from no earlier than ``since``.
-
-        Missing = no heartbeat OR no liveliness; the longer of the two counts.
-        """
-        hb_ref = self.last_heartbeat if self.last_heartbeat is not None else since
-        hb_gap = now - max(hb_ref, since)
-        if self.alive:
-            alive_gap = 0.0
-        else:
-            ref = self.lost_alive_at if self.lost_alive_at is not None else since
-            alive_gap = now - max(ref, since)
-        if alive_gap >= hb_gap:
-            return alive_gap, "no pilot liveliness"
-        return hb_gap, "no pilot heartbeat"
-
-
-class Stage(Enum):
-    OK = 0
-    HOVERED = 1
-    LANDING = 2
-
-
 class Failsafes:
     """The in-flight rules. Call :meth:`takeoff`/:meth:`landed` on those transitions."""
 
     def __init__(self, config: FailsafeConfig | None = None) -> None:
         self.config = config or FailsafeConfig()
-        self.pilot = PilotWatch()
+        c = self.config
+        # The edge counts from take-off (require_seen off): a flying drone with no pilot at all,
+        # e.g. under a restarted edge, is landed.
+        self.pilot_loss = PilotLoss(c.pilot_hover_s, c.pilot_land_s, require_seen=False)
         self.flying = False
         self.takeoff_at = 0.0
-        self._pilot_stage = Stage.OK
         self._battery_fired = False
         self._time_fired = False
         self._above_ceiling = False
@@ -133,13 +86,19 @@ class Failsafes:
     def takeoff(self, now: float) -> None:
         self.flying = True
         self.takeoff_at = now
-        self._pilot_stage = Stage.OK
+        self.pilot_loss.takeoff(now)
         self._battery_fired = False
         self._time_fired = False
         self._above_ceiling = False
 
     def landed(self) -> None:
         self.flying = False
+        self.pilot_loss.landed()
+
+    @property
+    def pilot(self) -> PilotWatch:
+        """The pilot's heartbeat and liveliness, fed by the relay."""
+        return self.pilot_loss.watch
 
     @property
     def above_ceiling(self) -> bool:
@@ -166,19 +125,7 @@ class Failsafes:
             self.link_silent = silent
         if not self.flying:
             return v
-        if pilot_in_command and (c.pilot_hover_s > 0 or c.pilot_land_s > 0):
-            gap, why = self.pilot.silent_for(now, self.takeoff_at)
-            if c.pilot_land_s > 0 and gap >= c.pilot_land_s and self._pilot_stage is not Stage.LANDING:
-                self._pilot_stage = Stage.LANDING
-                v.escalate(Action.LAND)
-                v.add("failsafe", f"{why} for {gap:.1f} s -> land")
-            elif c.pilot_hover_s > 0 and gap >= c.pilot_hover_s and self._pilot_stage is Stage.OK:
-                self._pilot_stage = Stage.HOVERED
-                v.escalate(Action.HOVER)
-                v.add("failsafe", f"{why} for {gap:.1f} s -> hover")
-            elif gap < max(c.pilot_hover_s, 0.2) / 2 and self._pilot_stage is Stage.HOVERED:
-                self._pilot_stage = Stage.OK
-                v.add("info", "pilot back: heartbeat and liveliness present")
+        self.pilot_loss.tick(now, pilot_in_command, v)
         if c.max_flight_s > 0 and not self._time_fired and now - self.takeoff_at >= c.max_flight_s:
             self._time_fired = True
             v.escalate(Action.LAND)
@@ -187,8 +134,7 @@ class Failsafes:
 
     def pilot_missing(self, now: float) -> bool:
         """True when the pilot is past the hover threshold (the relay refuses nothing for it)."""
-        gap, _ = self.pilot.silent_for(now, self.takeoff_at if self.flying else now)
-        return gap >= self.config.pilot_hover_s > 0
+        return self.pilot_loss.missing(now)
 
     # ------------------------------------------------------------ per-state rules
 

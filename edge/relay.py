@@ -11,6 +11,8 @@ Threads (none blocks a Zenoh callback):
 - :meth:`Edge.run` ticks the periodic rules at 20 Hz (pilot presence, rc ttl, keep-alive, flight time).
 
 All safety timing uses this host's monotonic clock (time since arrival), never a remote wall clock.
+A move, turn or go the Tello answers ``ok`` is announced as an ``info`` event ``ok <sdk command>``
+(``shared.messages.ack_reason``, the simulator's wording), so the pilot ends a step on it.
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ from shared.messages import (
     Sequencer,
     StopCmd,
     TakeoffCmd,
+    ack_reason,
     decode,
     decode_command,
     encode,
@@ -378,8 +381,7 @@ class Edge:
                     was = self._operator_latched
                     self._operator_latched = False
                     # The pilot takes over from now: its silence before this does not count.
-                    if self.rules.pilot.alive:
-                        self.rules.pilot.heartbeat(time.monotonic())
+                    self.rules.pilot_loss.released(time.monotonic())
                     if was:
                         self._event("info", "operator released control to the pilot")
                     return True
@@ -505,10 +507,15 @@ class Edge:
                 f"landed; estimated distance {self.distance.integrated_m:.1f} m (integrated velocity), "
                 f"{self.distance.acknowledged_m:.1f} m (acknowledged moves): estimates",
             )
-        elif isinstance(cmd, MoveCmd) and cmd.op in ("forward", "back", "left", "right"):
-            self.distance.on_move(float(cmd.cm or 0))
-        elif isinstance(cmd, GoCmd):
-            self.distance.on_move((cmd.x**2 + cmd.y**2) ** 0.5)
+        else:
+            if isinstance(cmd, MoveCmd) and cmd.op in ("forward", "back", "left", "right"):
+                self.distance.on_move(float(cmd.cm or 0))
+            elif isinstance(cmd, GoCmd):
+                self.distance.on_move((cmd.x**2 + cmd.y**2) ** 0.5)
+            if isinstance(cmd, MoveCmd | GoCmd):
+                # The Tello's "ok": announced in the simulator's words, so the pilot's step mode ends
+                # the move on acknowledgement on the real drone too.
+                self._event("info", ack_reason(text))
 
     def preflight(self) -> list[str]:
         fields = self.state_rx.newest()

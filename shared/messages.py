@@ -93,6 +93,23 @@ class Event(Message, kw_only=True):
     origin: str = ""
 
 
+#: An ``info`` event with this reason prefix is the vehicle's acknowledgement of an SDK command.
+ACK_PREFIX = "ok "
+
+
+def ack_reason(sdk_text: str) -> str:
+    """The ``info`` event reason a vehicle (simulator or edge) publishes when an SDK move, turn or
+    go completes (the Tello's ``ok``): ``"ok " + sdk_text``, e.g. ``ok forward 50``, where
+    ``sdk_text`` is the command's :meth:`MoveCmd.sdk` / :meth:`GoCmd.sdk`."""
+    return ACK_PREFIX + sdk_text
+
+
+def acked_sdk(reason: str) -> str | None:
+    """The SDK command text an acknowledgement reason names (``ok forward 50`` -> ``forward 50``),
+    or None when ``reason`` is not an acknowledgement."""
+    return reason[len(ACK_PREFIX) :] if reason.startswith(ACK_PREFIX) else None
+
+
 class Decision(Message, kw_only=True):
     """One pilot decision: the action, the 49 probabilities, and where the time went (ms)."""
 

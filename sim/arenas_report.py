@@ -232,9 +232,9 @@ def main(argv: list[str] | None = None) -> int:
             r.centre.mean_m,
         )
         reports.append(r)
-    (args.out / "arenas.md").write_text(
-        markdown(reports, args.runs, args.max_steps, time.perf_counter() - t0)
-    )
+    seconds = time.perf_counter() - t0
+    text = markdown(reports, args.runs, args.max_steps, args.oracle_runs, args.oracle_steps, seconds)
+    (args.out / "arenas.md").write_text(text)
     log.info("wrote %s", args.out / "arenas.md")
     return 0
 

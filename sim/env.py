@@ -23,6 +23,7 @@ Extra public methods (reach them via ``env.unwrapped``): :meth:`render_rgbd`, :m
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections import deque
@@ -49,12 +50,19 @@ Mode = Literal["step", "rc"]
 
 @dataclass(frozen=True)
 class EstimatorError:
-    """A model of a depth estimator's error, applied to inverse depth before the view.
+    """A model of a depth estimator's error, applied to inverse depth ``t`` before the view.
+
+    Per frame: ``p = scale * (G(t) ** gamma + shift * median + n * noise_std * span)``, clipped at
+    0, where ``G`` is a Gaussian blur of ``blur_px``, ``log gamma ~ N(gamma_mean, gamma_std)``,
+    ``log scale ~ N(0, scale_std)``, ``shift ~ N(0, shift_std)``, ``median`` and ``span``
+    (p98 - p2) are those of ``G(t) ** gamma``, and ``n`` is a unit-variance Gaussian field whose
+    autocorrelation falls to 1/e at ``noise_corr_px`` (white per pixel when 0).
 
     The view normalises each frame by its percentiles, so a pure per-frame scale and shift of
-    inverse depth changes the view only through clipping and the minimum span; ``gamma_std``
-    (inverse depth raised to a random power) is the part normalisation cannot undo. The depth
-    work fits these numbers from the student's real errors and saves them as JSON.
+    inverse depth changes the view only through clipping and the minimum span; ``gamma`` (inverse
+    depth raised to a random power) and the residual noise are what normalisation cannot undo:
+    ``noise_std`` is therefore in units of the view's 0..1 range. The depth work fits these numbers
+    from the student's real errors (``gcs/depth/error_model.py``) and saves them as JSON.
     """
 
     #: Gaussian blur sigma (pixels of the render).
@@ -64,12 +72,59 @@ class EstimatorError:
     #: Std of a per-frame shift on inverse depth, in units of the frame's median (after blur and
     #: gamma); applied before the scale: ``scale * (G(t) ** gamma + shift * median)``.
     shift_std: float = 0.0
-    #: Std of a per-frame exponent around 1 (non-linear distortion).
+    #: Std of a per-frame exponent's log around ``gamma_mean`` (non-linear distortion).
     gamma_std: float = 0.0
+    #: Mean of the exponent's log (the student's is +0.2: it compresses the far range).
+    gamma_mean: float = 0.0
+    #: Std of the residual per-pixel noise, in units of the frame's p2-p98 span (the view's range).
+    noise_std: float = 0.0
+    #: Distance (render pixels) where the noise's autocorrelation falls to 1/e; 0 = white noise.
+    noise_corr_px: float = 0.0
 
     @property
     def active(self) -> bool:
-        return any(v > 0 for v in (self.blur_px, self.scale_std, self.shift_std, self.gamma_std))
+        return self.gamma_mean != 0 or any(
+            v > 0 for v in (self.blur_px, self.scale_std, self.shift_std, self.gamma_std, self.noise_std)
+        )
+
+
+#: Autocorrelation of bilinearly interpolated white noise (cell ``L``) falls to 1/e at ``0.86 L``
+#: (1 - 1.5 x**2 + 0.75 x**3 = 1/e, x = lag / L): the cell for a wanted correlation length.
+_CELL_PER_CORR = 1.0 / 0.86
+
+
+@functools.lru_cache(maxsize=16)
+def _noise_grid(h: int, w: int, corr_px: float) -> tuple[tuple[int, int], tuple[int, int], np.ndarray]:
+    """For ``corr_px`` at h x w: the coarse grid's size, the upsampled size (the grid's nodes one
+    cell apart, a margin all round, so no border half-cell is flat) and the per-pixel factor of
+    the central h x w crop that makes it unit-variance (interpolation shrinks it between nodes)."""
+    if corr_px <= 0:
+        return (h, w), (h, w), np.ones((h, w), np.float32)
+    cell = max(corr_px * _CELL_PER_CORR, 1.0)
+    gh, gw = math.ceil(h / cell) + 2, math.ceil(w / cell) + 2
+    uh, uw = round(gh * cell), round(gw * cell)
+    # The upsampling is linear: out = Ry @ z @ Rx.T, so the variance at (i, j) of unit white z is
+    # sum_k Ry[i, k]**2 * sum_l Rx[j, l]**2; resizing identities gives Ry and Rx exactly.
+    oy, ox = (uh - h) // 2, (uw - w) // 2
+    ry = cv2.resize(np.eye(gh, dtype=np.float32), (gh, uh), interpolation=cv2.INTER_LINEAR)[oy : oy + h]
+    rx = cv2.resize(np.eye(gw, dtype=np.float32), (gw, uw), interpolation=cv2.INTER_LINEAR)[ox : ox + w]
+    var = np.outer((ry**2).sum(1), (rx**2).sum(1))
+    return (gh, gw), (uh, uw), (1.0 / np.sqrt(var)).astype(np.float32)
+
+
+def correlated_noise(rng: np.random.Generator, h: int, w: int, corr_px: float) -> np.ndarray:
+    """A unit-variance Gaussian field (h, w) float32 with autocorrelation 1/e at ``corr_px``.
+
+    Cheap: white noise on a coarse grid, bilinear upsampling with cv2.resize, a fixed per-pixel
+    normalisation (some microseconds at 128x96, against a millisecond for the render).
+    """
+    (gh, gw), (uh, uw), norm = _noise_grid(int(h), int(w), float(corr_px))
+    z = rng.standard_normal((gh, gw), dtype=np.float32)
+    if (gh, gw) == (h, w):
+        return z
+    up = cv2.resize(z, (uw, uh), interpolation=cv2.INTER_LINEAR)
+    oy, ox = (uh - h) // 2, (uw - w) // 2
+    return up[oy : oy + h, ox : ox + w] * norm
 
 
 @dataclass(frozen=True)
@@ -375,13 +430,25 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         inv = to_inverse(d, "metric")
         if e.blur_px > 0:
             inv = cv2.GaussianBlur(inv, (0, 0), e.blur_px)
-        if e.gamma_std > 0:
-            inv = np.power(np.maximum(inv, 0.0), float(np.exp(rng.normal(0.0, e.gamma_std))))
-        med = float(np.median(inv))
+        if e.gamma_std > 0 or e.gamma_mean != 0:
+            # exp(gamma_mean + N(0, std)): with gamma_mean 0 the same draw and value as before.
+            log_g = e.gamma_mean + (float(rng.normal(0.0, e.gamma_std)) if e.gamma_std > 0 else 0.0)
+            inv = np.power(np.maximum(inv, 0.0), float(np.exp(log_g)))
+        if e.noise_std > 0:
+            # One pass for the median and the p2-p98 span the noise is measured in (the fit's
+            # units, the view's own normalisation).
+            lo, med, hi = (float(x) for x in np.percentile(inv, [2.0, 50.0, 98.0]))
+        else:
+            med = float(np.median(inv))
         scale = float(np.exp(rng.normal(0.0, e.scale_std))) if e.scale_std > 0 else 1.0
         shift = float(rng.normal(0.0, e.shift_std)) * med if e.shift_std > 0 else 0.0
-        # p = scale * (G(t) ** gamma + shift * median): the fit in gcs/depth/error_model.py reads
-        # shift as (b / a) / median for p ~ a * G(t) ** gamma + b.
+        if e.noise_std > 0:
+            # Drawn last, so settings without noise keep their exact random stream.
+            h, w = inv.shape
+            amp = np.float32(e.noise_std * (hi - lo))
+            inv = inv + amp * correlated_noise(rng, h, w, e.noise_corr_px)
+        # p = scale * (G(t) ** gamma + shift * median + noise): the fit in gcs/depth/error_model.py
+        # reads shift as (b / a) / median for p ~ a * G(t) ** gamma + b.
         inv = np.maximum((inv + shift) * scale, 0.0).astype(np.float32)
         return depth_to_view(inv, kind="inverse", span_min=METRIC_SPAN_MIN * scale)
 

@@ -21,6 +21,13 @@ Publishes (keys from ``shared.keys.Keyspace``):
   ``np.frombuffer(payload, "<f2").reshape(height, width)``.
 - liveliness token ``alive/sim``.
 
+The pilot-loss rule of the edge (``shared.failsafe.PilotLoss``): while flying with the pilot in
+command, no ``heartbeat`` OR no pilot liveliness (``alive/pilot``) for ``--pilot-hover-s`` (1 s)
+-> hover; still none at ``--pilot-land-s`` (5 s) -> land; each announced as a ``failsafe`` event;
+0 switches a step off; times on this host's monotonic clock. Unlike the edge, the rule arms in a
+flight only once a pilot is seen (present at take-off, or a heartbeat or token during the flight),
+so a plain script flying the simulator without heartbeats is not landed under it.
+
 Subscribes to ``cmd``: each payload is decoded with ``decode_command``; ``Freshness`` drops stale
 or replayed commands; an operator command latches the pilot out until ``release``. Rejected input
 is counted (``DropCounter``) and reported as events, rate-limited so a flood cannot flood back;
@@ -47,19 +54,25 @@ import numpy as np
 import zenoh
 
 from shared.camera import encode_jpeg
+from shared.failsafe import Action, PilotLoss
 from shared.keys import Keyspace
 from shared.messages import (
     CameraHeader,
     DropCounter,
     Event,
     Freshness,
+    Heartbeat,
+    LandCmd,
     MessageError,
     ReleaseCmd,
     Sequencer,
+    StopCmd,
+    decode,
     decode_command,
     encode,
 )
 from shared.transport import (
+    Presence,
     ZenohOptions,
     add_zenoh_args,
     declare_alive,
@@ -76,6 +89,8 @@ log = logging.getLogger(__name__)
 PHYSICS_DT_S = 0.02
 #: Rejection events per second at most; the rest are only counted.
 MAX_REJECT_EVENTS_S = 20.0
+#: The pilot-loss rule is ticked this often (wall clock), as the edge does.
+PILOT_TICK_S = 0.05
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -126,6 +141,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality 1..100")
     parser.add_argument(
         "--margin", type=float, default=0.05, help="collision margin around the 10x10x4 cm body (m)"
+    )
+    parser.add_argument(
+        "--pilot-hover-s",
+        type=float,
+        default=1.0,
+        help="no pilot heartbeat or liveliness this long while flying: hover (s; 0: off; default 1)",
+    )
+    parser.add_argument(
+        "--pilot-land-s",
+        type=float,
+        default=5.0,
+        help="... and this long: land (s, from the same moment; 0: off; default 5)",
     )
     if "--connect" not in parser._option_string_actions:
         add_zenoh_args(parser)
@@ -187,6 +214,14 @@ class SimNode:
             else None
         )
         self.sub_cmd = session.declare_subscriber(keys.cmd(), self._on_cmd)
+        # The pilot's pulse, read on the simulation thread; heartbeat arrivals come from Zenoh's.
+        self.pilot_loss = PilotLoss(args.pilot_hover_s, args.pilot_land_s, require_seen=True)
+        self._pilot_lock = threading.Lock()
+        self._pilot_key = keys.alive("pilot")
+        self._pilot_tick = 0.0
+        self._was_flying = False
+        self.sub_heartbeat = session.declare_subscriber(keys.heartbeat(), self._on_heartbeat)
+        self.pilot_presence = Presence(session, self._pilot_key)
         self.token = declare_alive(session, keys, "sim")
         self.frames = 0
         self.states = 0
@@ -199,6 +234,15 @@ class SimNode:
             self.inbox.put_nowait(item)
         except queue.Full:
             self.drops.drop("overflow", "command queue full (sender faster than the simulation)")
+
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        try:
+            decode(sample.payload.to_bytes(), Heartbeat)
+        except MessageError as e:
+            self.drops.drop(f"heartbeat_{e.kind}", e.reason)
+            return
+        with self._pilot_lock:
+            self.pilot_loss.watch.heartbeat(time.monotonic())
 
     # ------------------------------------------------------------ output
 
@@ -226,9 +270,8 @@ class SimNode:
         v = self.vehicle
         rgb, depth = self.world.render_rgbd(v.pos, v.yaw_deg, w, h)
         header = self.seq_frame.stamp(CameraHeader(width=w, height=h))
-        self.pub_camera.put(
-            encode_jpeg(np.ascontiguousarray(rgb), self.args.jpeg_quality), attachment=encode(header)
-        )
+        # Depth first: a subscriber pairing each frame with the newest depth (``gcs fly --depth
+        # sim-truth``) then holds this render's depth when the frame arrives, not the previous one.
         if self.pub_depth is not None:
             dtype = "<f2" if self.args.depth_dtype == "float16" else "<f4"
             meta = {
@@ -241,6 +284,9 @@ class SimNode:
                 "unit": "m",
             }
             self.pub_depth.put(depth.astype(dtype).tobytes(), attachment=json.dumps(meta).encode())
+        self.pub_camera.put(
+            encode_jpeg(np.ascontiguousarray(rgb), self.args.jpeg_quality), attachment=encode(header)
+        )
         self.frames += 1
 
     # ------------------------------------------------------------ commands (simulation thread)
@@ -263,6 +309,8 @@ class SimNode:
                 return
             if self.operator_latched:
                 self.operator_latched = False
+                with self._pilot_lock:
+                    self.pilot_loss.released(time.monotonic())
                 self.event("info", "operator released control to the pilot")
             return
         if cmd.source == "operator":
@@ -279,6 +327,37 @@ class SimNode:
         if reason is not None:
             self.drops.drop("refused", reason)
             self.event("rejected", f"{cmd.KIND}: {reason}")
+
+    # ------------------------------------------------------------ pilot-loss rule (simulation thread)
+
+    def check_pilot(self) -> None:
+        """Follow take-off/landing and the pilot's liveliness, tick the rule, act on its verdict."""
+        now = time.monotonic()
+        flying = self.vehicle.flying
+        with self._pilot_lock:
+            rule = self.pilot_loss
+            if flying and not self._was_flying:
+                rule.takeoff(now)
+            elif not flying and self._was_flying:
+                rule.landed()
+            self._was_flying = flying
+            alive = self.pilot_presence.is_alive(self._pilot_key)
+            if alive != rule.watch.alive:
+                rule.watch.set_alive(alive, now)
+                log.info("pilot liveliness %s", "up" if alive else "gone")
+            if now - self._pilot_tick < PILOT_TICK_S:
+                return
+            self._pilot_tick = now
+            verdict = rule.tick(now, not self.operator_latched)
+        for kind, reason in verdict.events:
+            self.event(kind, reason)
+        if verdict.action is None:
+            return
+        cmd = StopCmd(source="operator") if verdict.action is Action.HOVER else LandCmd(source="operator")
+        why = self.vehicle.apply(cmd)
+        if why is not None:
+            # E.g. a hover while still climbing out of a take-off (it ends hovering anyway).
+            log.warning("pilot-loss %s not applied: %s", cmd.KIND, why)
 
     # ------------------------------------------------------------ loop
 
@@ -307,6 +386,7 @@ class SimNode:
                 except queue.Empty:
                     break
                 self.handle(item)
+            self.check_pilot()
             self.vehicle.step(dt)
             sim_t += dt
             for kind, reason in self.vehicle.pop_events():
@@ -328,8 +408,10 @@ class SimNode:
                     wall0 = time.monotonic() - sim_t
 
     def close(self) -> None:
+        self.pilot_presence.close()
         for ent in (
             self.sub_cmd,
+            self.sub_heartbeat,
             self.token,
             self.pub_camera,
             self.pub_state,

@@ -48,6 +48,7 @@ from shared.messages import (
     State,
     StopCmd,
     TakeoffCmd,
+    ack_reason,
 )
 
 GRAVITY = 9.81
@@ -507,7 +508,7 @@ class Vehicle:
             self.vel[:] = 0.0
             self.acc[:] = 0.0
             self.yaw_rate = 0.0
-            self._event("info", f"ok {t.label}" if done else f"error {t.label} timed out")
+            self._event("info", ack_reason(t.label) if done else f"error {t.label} timed out")
 
     # ------------------------------------------------------------ teleport (the env's step mode)
 

@@ -3,8 +3,8 @@
 Serves ``reset``, ``step`` and ``info`` queryables on ``TrainKeys(pool)`` for worker number ``n``
 and holds the liveliness token ``TrainKeys(pool).alive(n)`` while it serves. Observations travel
 as raw uint8 bytes; the episode auto-resets like SB3's SubprocVecEnv (the terminal observation
-follows the new one in the same reply). The protocol is described in ``gcs/train/remote.py``;
-both sides must agree (version ``PROTOCOL_V``).
+follows the new one in the same reply). The protocol (encoding, version) is
+``shared/trainproto.py``, shared with the trainer side (``gcs/train/remote.py``).
 
 Queries are handed from Zenoh's callback threads to the main thread through a queue, so the env
 is only ever touched by one thread and Ctrl-C / SIGTERM stop the worker cleanly.
@@ -25,16 +25,18 @@ import threading
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import zenoh
 
+from shared import trainproto as tp
 from shared.keys import TrainKeys
 from shared.logs import setup_logging
 from shared.transport import ZenohOptions, add_zenoh_args, open_session
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_V = 1
+PROTOCOL_V = tp.PROTOCOL_V
+#: Kept here for callers of the worker module; the one definition is ``shared.trainproto``.
+jsonable = tp.jsonable
 DEFAULT_ENV_ID = "sim:MavNav-v0"
 
 
@@ -72,38 +74,17 @@ def env_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return kw
 
 
-def jsonable(x: Any) -> Any:
-    """Info values as plain JSON (numpy arrays and scalars become lists and numbers)."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float | int | str | bool) or x is None:
-        return x
-    return repr(x)
-
-
-def _space_desc(space: gym.spaces.Box) -> dict[str, Any]:
-    low = np.asarray(space.low)
-    high = np.asarray(space.high)
-    return {
-        "shape": list(space.shape),
-        "dtype": str(space.dtype),
-        # A uniform bound travels as one number (a 128x128 list would be 16 k numbers).
-        "low": low.flat[0].item() if np.all(low == low.flat[0]) else low.tolist(),
-        "high": high.flat[0].item() if np.all(high == high.flat[0]) else high.tolist(),
-    }
-
-
 class Worker:
-    """One env behind three queryables. ``serve()`` runs until ``stop()``."""
+    """One env behind three queryables. ``serve()`` runs until ``stop()`` or ``stop_event`` is set."""
 
     def __init__(
-        self, session: zenoh.Session, pool: str, index: int, env: gym.Env[Any, Any], env_desc: dict[str, Any]
+        self,
+        session: zenoh.Session,
+        pool: str,
+        index: int,
+        env: gym.Env[Any, Any],
+        env_desc: dict[str, Any],
+        stop_event: threading.Event | None = None,
     ):
         self.session = session
         self.keys = TrainKeys(pool)
@@ -114,12 +95,14 @@ class Worker:
         self.needs_reset = True
         self.steps = 0
         self._q: queue.Queue[tuple[str, zenoh.Query] | None] = queue.Queue()
-        self._stop = threading.Event()
+        self._stop = stop_event if stop_event is not None else threading.Event()
         obs_space = env.observation_space
         if not isinstance(obs_space, gym.spaces.Box) or not isinstance(env.action_space, gym.spaces.Discrete):
             raise TypeError("a training worker serves a Box observation and a Discrete action space")
         self.obs_space = obs_space
         self.n_actions = int(env.action_space.n)
+        self.codec = tp.ObsCodec(tuple(obs_space.shape), obs_space.dtype)
+        self.space_desc = tp.SpaceDesc.of(obs_space.shape, obs_space.dtype, obs_space.low, obs_space.high)
         self._qs = [
             session.declare_queryable(self.keys.reset(index), lambda q: self._q.put(("reset", q))),
             session.declare_queryable(self.keys.step(index), lambda q: self._q.put(("step", q))),
@@ -130,6 +113,7 @@ class Worker:
         log.info("worker %d of pool %r serving %s", index, pool, env_desc.get("env_id"))
 
     def stop(self) -> None:
+        """Stop serving (from another thread; a signal handler only sets ``stop_event``)."""
         self._stop.set()
         self._q.put(None)
 
@@ -139,74 +123,59 @@ class Worker:
             q.undeclare()
         self.env.close()
 
-    def _obs_bytes(self, obs: Any) -> bytes:
-        arr = np.ascontiguousarray(obs, dtype=self.obs_space.dtype)
-        if arr.shape != self.obs_space.shape:
-            raise ValueError(
-                f"env returned observation of shape {arr.shape}, space says {self.obs_space.shape}"
-            )
-        return arr.tobytes()
-
     @staticmethod
-    def _body(query: zenoh.Query) -> dict[str, Any]:
-        if query.payload is None:
-            return {}
-        raw = query.payload.to_bytes()
-        out = json.loads(raw) if raw else {}
-        if not isinstance(out, dict):
-            raise ValueError("query payload must be a JSON object")
-        return out
+    def _raw(query: zenoh.Query) -> bytes | None:
+        return None if query.payload is None else query.payload.to_bytes()
 
     def handle(self, kind: str, query: zenoh.Query) -> None:
         try:
-            body = self._body(query)
             if kind == "info":
-                desc = {
-                    "v": PROTOCOL_V,
-                    **self.env_desc,
-                    "observation_space": _space_desc(self.obs_space),
-                    "n_actions": self.n_actions,
-                    "pid": os.getpid(),
-                    "host": socket.gethostname(),
-                    "client": self.client,
-                    "steps": self.steps,
-                }
-                query.reply(query.key_expr, json.dumps(desc).encode())
+                tp.decode_info_request(self._raw(query))
+                desc = tp.encode_info_reply(
+                    self.env_desc,
+                    self.space_desc,
+                    self.n_actions,
+                    pid=os.getpid(),
+                    host=socket.gethostname(),
+                    client=self.client,
+                    steps=self.steps,
+                )
+                query.reply(query.key_expr, desc)
             elif kind == "reset":
-                client = body.get("client")
-                if client != self.client:
-                    log.info("worker %d: now serving trainer %s", self.index, client)
-                    self.client = client
-                seed = body.get("seed")
-                options = body.get("options") or None
-                obs, info = self.env.reset(seed=None if seed is None else int(seed), options=options)
+                req = tp.decode_reset_request(self._raw(query))
+                if req.client != self.client:
+                    log.info("worker %d: now serving trainer %s", self.index, req.client)
+                    self.client = req.client
+                obs, info = self.env.reset(seed=req.seed, options=req.options or None)
                 self.needs_reset = False
-                head = {"v": PROTOCOL_V, "info": jsonable(info)}
-                query.reply(query.key_expr, self._obs_bytes(obs), attachment=json.dumps(head).encode())
+                payload, att = tp.encode_reset_reply(self.codec, obs, info)
+                query.reply(query.key_expr, payload, attachment=att)
             elif kind == "step":
+                step = tp.decode_step_request(self._raw(query))
                 if self.needs_reset:
                     raise RuntimeError("step before reset")
-                action = int(body["action"])
-                obs, reward, terminated, truncated, info = self.env.step(action)
+                obs, reward, terminated, truncated, info = self.env.step(step.action)
                 self.steps += 1
-                payload = self._obs_bytes(obs)
-                att: dict[str, Any] = {
-                    "v": PROTOCOL_V,
-                    "reward": float(reward),
-                    "terminated": bool(terminated),
-                    "truncated": bool(truncated),
-                    "info": jsonable(info),
-                }
+                new_obs, reset_info = None, None
                 if terminated or truncated:
                     new_obs, reset_info = self.env.reset()
-                    payload = self._obs_bytes(new_obs) + payload
-                    att["reset_info"] = jsonable(reset_info)
-                query.reply(query.key_expr, payload, attachment=json.dumps(att).encode())
+                payload, att = tp.encode_step_reply(
+                    self.codec,
+                    obs,
+                    float(reward),
+                    bool(terminated),
+                    bool(truncated),
+                    info,
+                    new_obs,
+                    reset_info,
+                )
+                query.reply(query.key_expr, payload, attachment=att)
         except Exception as e:
             log.warning("worker %d: %s query failed: %s", self.index, kind, e)
             query.reply_err(f"{type(e).__name__}: {e}".encode())
 
     def serve(self) -> None:
+        # The 0.5 s poll is what a signal's stop_event.set() waits for at most.
         while not self._stop.is_set():
             try:
                 item = self._q.get(timeout=0.5)
@@ -232,20 +201,29 @@ def pick_index() -> int:
 
 def run(args: argparse.Namespace) -> int:
     TrainKeys(args.pool)  # refuse a bad pool name before the env is built
+    # Handlers first, before the env is built and long before the liveliness token says "here":
+    # a SIGTERM at any point after this (a trainer or compose stopping a worker it just saw)
+    # exits cleanly with 0, never -15. The handler only sets an event: the serve loop polls it,
+    # and taking the queue's lock inside a handler could deadlock against the main thread.
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        log.info("worker: signal %d, stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
     kwargs = env_kwargs_from_args(args)
+    log.info("worker: building env %s", args.env_id)
     env = gym.make(args.env_id, **kwargs)
+    if stop.is_set():
+        env.close()
+        return 0
     with open_session(ZenohOptions.from_args(args)) as session:
         index = args.index if args.index is not None else pick_index()
         worker = Worker(
-            session, args.pool, index, env, {"env_id": args.env_id, "env_kwargs": jsonable(kwargs)}
+            session, args.pool, index, env, {"env_id": args.env_id, "env_kwargs": jsonable(kwargs)}, stop
         )
-
-        def _on_signal(signum: int, _frame: Any) -> None:
-            log.info("worker %d: signal %d, stopping", index, signum)
-            worker.stop()
-
-        signal.signal(signal.SIGTERM, _on_signal)
-        signal.signal(signal.SIGINT, _on_signal)
         try:
             worker.serve()
         finally:

@@ -2,16 +2,21 @@
 
 The simulator's env (``sim.env.EstimatorError``, set through its ``randomisation`` setting)
 distorts true inverse depth ``t`` (1/m, at the render size, 128x96 by default) per frame as
-``max(G_blur(t) ** gamma * scale + shift * median(t), 0)`` with ``log scale ~ N(0, scale_std)``,
-``shift ~ N(0, shift_std)`` and ``log gamma ~ N(0, gamma_std)``. We fit exactly those numbers
-from the estimator's output ``p`` on held-out frames: for each blur sigma on a grid, each frame's
-best ``gamma`` (grid) and least-squares ``a, b`` in ``p ~ a * G(t) ** gamma + b``; the sigma with the
-smallest residual, judged in units of the frame's p2-p98 span (the view's own normalisation),
-wins. Then, with robust spreads (1.4826 x the median absolute deviation), ``scale_std`` is the
-spread of ``log a``, ``shift_std`` that of ``shift = (b / a) / median(G(t) ** gamma)`` about 0
-and ``gamma_std`` that of ``log gamma`` about 0. The residual left after all that is reported as
-``noise_std`` (per pixel, in units of the frame's p2-p98 span, i.e. of the view's 0..1 range)
-with its correlation length: the env has no per-pixel term today, so it is stored beside the rest.
+``max(scale * (G(t) ** gamma + shift * median + noise_std * span * n), 0)``, where ``G`` is a
+Gaussian blur of ``blur_px``, ``log scale ~ N(0, scale_std)``, ``shift ~ N(0, shift_std)``,
+``log gamma ~ N(gamma_mean, gamma_std)``, ``median`` and ``span`` (p98 - p2) are those of
+``G(t) ** gamma``, and ``n`` is a unit-variance Gaussian field whose autocorrelation falls to 1/e
+at ``noise_corr_px``. We fit exactly those numbers from the estimator's output ``p`` on held-out
+frames: for each blur sigma on a grid, each frame's best ``gamma`` (grid) and least-squares
+``a, b`` in ``p ~ a * G(t) ** gamma + b``; the sigma with the smallest residual, judged in units
+of the frame's p2-p98 span (the view's own normalisation), wins. Then, with robust statistics
+(medians; spreads 1.4826 x the median absolute deviation): ``gamma_mean`` is the median of
+``log gamma`` and ``gamma_std`` its spread about that median; ``scale_std`` is the spread of
+``log a`` about its median (the mean is the output's arbitrary unit); ``shift_std`` is that of
+``shift = (b / a) / median(G(t) ** gamma)`` about 0 (its median, ``shift_median``, is reported
+only: the env's shift is zero-mean). The residual ``((p - b) / a - G(t) ** gamma) / span`` left
+after all that is ``noise_std`` (per pixel, per frame RMS, median over frames: in units of the
+view's 0..1 range) and ``noise_corr_px`` its 1/e correlation length.
 """
 
 from __future__ import annotations
@@ -54,6 +59,9 @@ class ErrorModel:
             "scale_std": round(self.scale_std, 4),
             "shift_std": round(self.shift_std, 4),
             "gamma_std": round(self.gamma_std, 4),
+            "gamma_mean": round(self.log_gamma_median, 4),
+            "noise_std": round(self.noise_std, 4),
+            "noise_corr_px": round(self.noise_corr_px, 1),
         }
 
     def to_json(self, source: str) -> dict[str, Any]:
@@ -150,18 +158,20 @@ def fit_error_model(preds: np.ndarray, depth: np.ndarray, max_frames: int = 300,
         lengths.append(_corr_length(res))
     # Robust spreads (MAD-based): shift and gamma trade off on some frames and give heavy tails
     # that an RMS would turn into an error model far worse than the typical frame. The env's
-    # draws are zero-mean, so shift and log gamma are measured about 0; the scale's mean is the
-    # output's arbitrary unit, so it is measured about its median.
+    # shift is zero-mean, so it is measured about 0; log gamma has a mean in the env
+    # (gamma_mean, its median here), so its spread is about that median, not counted twice; the
+    # scale's mean is the output's arbitrary unit, so it is measured about its median.
     log_a = np.log(a)
+    log_g = np.log(gam)
     return ErrorModel(
         blur_px=float(sigma),
         scale_std=float(MAD_TO_STD * np.median(np.abs(log_a - np.median(log_a)))),
         shift_std=float(MAD_TO_STD * np.median(np.abs(shift))),
-        gamma_std=float(MAD_TO_STD * np.median(np.abs(np.log(gam)))),
+        gamma_std=float(MAD_TO_STD * np.median(np.abs(log_g - np.median(log_g)))),
         noise_std=float(np.median(err)),
         noise_corr_px=float(np.median(lengths)) if lengths else 0.0,
         shift_median=float(np.median(shift)),
-        log_gamma_median=float(np.median(np.log(gam))),
+        log_gamma_median=float(np.median(log_g)),
         frames=len(fits),
         render_hw=(int(h), int(w)),
         residual_by_blur={f"{s:g}": round(e, 5) for s, e in mean_err.items()},

@@ -42,6 +42,7 @@ from shared.messages import (
     MessageError,
     MoveCmd,
     State,
+    acked_sdk,
     decode,
     decode_command,
 )
@@ -152,7 +153,7 @@ class VehicleWatch:
                 self._takeoffs.append(now)
             elif ev.kind in ("rejected", "error") or (ev.kind == "info" and ev.reason.startswith("error ")):
                 self._outcomes.append((now, False, ev.reason))
-            elif ev.kind == "info" and ev.reason.startswith("ok "):
+            elif ev.kind == "info" and acked_sdk(ev.reason) is not None:
                 self._outcomes.append((now, True, ev.reason))
                 self._acks_seen += 1
         if ev.kind in ("rejected", "failsafe", "error"):
@@ -223,7 +224,7 @@ class VehicleWatch:
             for at, ok, reason in self._outcomes:
                 if at < t:
                     continue
-                if ok and reason == f"ok {sdk}":
+                if ok and acked_sdk(reason) == sdk:
                     return True, reason
                 if not ok and (reason.startswith(f"{cmd.KIND}:") or sdk in reason):
                     return False, reason

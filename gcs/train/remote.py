@@ -1,18 +1,7 @@
 """Remote training envs: ``python -m sim worker --pool NAME`` processes reached over Zenoh.
 
-Wire protocol (version 1; the worker side is ``sim/worker.py``, which must agree byte for byte):
-
-- ``TrainKeys(pool).info(n)``: query payload ``{}``; reply payload JSON ``{"v", "env_id",
-  "env_kwargs", "observation_space": {"shape", "dtype", "low", "high"}, "n_actions", "pid",
-  "host", "client"}``.
-- ``reset(n)``: query payload JSON ``{"v", "seed": int|null, "options": {...}, "client": str}``;
-  reply payload = the observation's raw bytes (C order), attachment JSON ``{"v", "info"}``.
-- ``step(n)``: query payload JSON ``{"v", "action": int, "client"}``; reply payload = the next
-  observation's bytes, followed by the terminal observation's bytes when the episode ended (the
-  worker auto-resets, as SB3's SubprocVecEnv does); attachment JSON ``{"v", "reward",
-  "terminated", "truncated", "info", "reset_info"}``.
-- A worker announces itself with the liveliness token ``alive(n)``; errors come back as
-  ``reply_err`` with a UTF-8 message.
+The wire protocol (requests, replies, version) lives in ``shared/trainproto.py``, which the
+worker side (``sim/worker.py``) uses too; a malformed reply raises :class:`WorkerError` at once.
 
 A worker that stops answering (killed, hung, network gone) is noticed by the query timeout or
 by its liveliness token going away, whichever comes first; its env is replaced by a spare worker
@@ -22,26 +11,27 @@ raised with a message saying what to do. Nothing here waits without a deadline.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import socket
 import uuid
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
 import zenoh
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvObs, VecEnvStepReturn
 
+from shared import trainproto as tp
 from shared.keys import TrainKeys
 from shared.transport import Presence
 
 log = logging.getLogger(__name__)
 
-PROTOCOL_V = 1
+PROTOCOL_V = tp.PROTOCOL_V
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
+_T = TypeVar("_T")
 
 
 class WorkerLostError(RuntimeError):
@@ -56,27 +46,18 @@ class _NoReplyError(Exception):
     pass
 
 
-def space_from_info(desc: dict[str, Any]) -> gym.spaces.Box:
-    dtype = np.dtype(desc["dtype"])
-    return gym.spaces.Box(
-        low=np.asarray(desc["low"], dtype=dtype).reshape(desc["shape"])
-        if isinstance(desc["low"], list)
-        else desc["low"],
-        high=np.asarray(desc["high"], dtype=dtype).reshape(desc["shape"])
-        if isinstance(desc["high"], list)
-        else desc["high"],
-        shape=tuple(desc["shape"]),
-        dtype=dtype,
-    )
+def space_from_info(desc: dict[str, Any] | tp.SpaceDesc) -> gym.spaces.Box:
+    """The Box a worker's ``observation_space`` description stands for."""
+    d = desc if isinstance(desc, tp.SpaceDesc) else tp.SpaceDesc.from_json(desc)
+    return gym.spaces.Box(low=d.low, high=d.high, shape=d.shape, dtype=np.dtype(d.dtype))
 
 
-def _first_reply(handler: Any, what: str) -> tuple[bytes, dict[str, Any]]:
-    """The first reply of a query: (payload, attachment JSON); raises _NoReplyError or WorkerError."""
+def _first_reply(handler: Any, what: str) -> tuple[bytes, bytes | None]:
+    """The first reply of a query: (payload, raw attachment); raises _NoReplyError or WorkerError."""
     for reply in handler:
         if reply.ok is not None:
             s = reply.ok
-            att = json.loads(s.attachment.to_bytes()) if s.attachment is not None else {}
-            return s.payload.to_bytes(), att
+            return s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment is not None else None
         err = reply.err
         msg = err.payload.to_bytes().decode(errors="replace") if err is not None else "unknown error"
         if msg.startswith("timeout") or "Timeout" in msg:
@@ -122,23 +103,23 @@ class ZenohVecEnv(VecEnv):
         self.workers: list[int] = alive[:n]
         self.dead: set[int] = set()
         self.replaced = 0
+        info_key = self.keys.info(self.workers[0])
         try:
-            payload, _ = self._query(self.keys.info(self.workers[0]), {"v": PROTOCOL_V}, "info")
+            payload, _ = self._query(info_key, tp.encode_info_request(), "info")
+            info, desc = self._decode(tp.decode_info_reply, f"info {info_key}", payload)
         except _NoReplyError as e:
             self.presence.close()
             raise WorkerLostError(
                 f"remote worker {self.workers[0]} of pool {pool!r} did not answer: {e}"
             ) from e
-        desc = json.loads(payload)
-        if int(desc.get("v", -1)) != PROTOCOL_V:
-            raise WorkerError(f"worker speaks protocol v{desc.get('v')}, this trainer v{PROTOCOL_V}")
+        except WorkerError:
+            self.presence.close()
+            raise
         self.remote_info = desc
-        obs_space = space_from_info(desc["observation_space"])
-        act_space = gym.spaces.Discrete(int(desc["n_actions"]))
+        obs_space = space_from_info(info.observation_space)
+        act_space = gym.spaces.Discrete(info.n_actions)
         super().__init__(n, obs_space, act_space)
-        self._obs_dtype = np.dtype(obs_space.dtype)
-        self._obs_shape = tuple(obs_space.shape)
-        self._obs_nbytes = int(np.prod(self._obs_shape)) * self._obs_dtype.itemsize
+        self._codec = tp.ObsCodec(tuple(obs_space.shape), obs_space.dtype)
         self._pending: list[Any] = [None] * n
         self._last_obs: list[np.ndarray | None] = [None] * n
         self._actions: np.ndarray | None = None
@@ -153,30 +134,29 @@ class ZenohVecEnv(VecEnv):
                 out.add(self.keys.worker_of(str(reply.ok.key_expr)))
         return out
 
-    def _get(self, key: str, body: dict[str, Any]) -> Any:
+    def _get(self, key: str, body: bytes) -> Any:
         # No consolidation: a reply is delivered as it arrives, not held until the query ends.
-        return self.session.get(
-            key, payload=json.dumps(body).encode(), timeout=self.timeout_s, consolidation=_NO_CONSOLIDATION
-        )
+        return self.session.get(key, payload=body, timeout=self.timeout_s, consolidation=_NO_CONSOLIDATION)
 
-    def _query(self, key: str, body: dict[str, Any], what: str) -> tuple[bytes, dict[str, Any]]:
+    def _query(self, key: str, body: bytes, what: str) -> tuple[bytes, bytes | None]:
         return _first_reply(self._get(key, body), f"{what} {key}")
 
-    def _obs_from(self, payload: bytes, offset: int = 0) -> np.ndarray:
-        buf = payload[offset : offset + self._obs_nbytes]
-        if len(buf) != self._obs_nbytes:
-            raise WorkerError(f"observation of {len(buf)} bytes, expected {self._obs_nbytes}")
-        return np.frombuffer(buf, dtype=self._obs_dtype).reshape(self._obs_shape).copy()
+    @staticmethod
+    def _decode(fn: Callable[..., _T], what: str, *args: Any) -> _T:
+        """A reply decoded by ``fn``; a malformed one is a WorkerError (a bug: not retried)."""
+        try:
+            return fn(*args)
+        except tp.ProtocolError as e:
+            raise WorkerError(f"{what}: malformed reply: {e}") from e
 
     def _reset_one(
         self, i: int, seed: int | None, options: dict[str, Any] | None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        w = self.workers[i]
-        body = {"v": PROTOCOL_V, "seed": seed, "options": options or {}, "client": self.client_id}
-        payload, att = self._query(self.keys.reset(w), body, "reset")
-        obs = self._obs_from(payload)
+        key = self.keys.reset(self.workers[i])
+        payload, att = self._query(key, tp.encode_reset_request(seed, options, self.client_id), "reset")
+        obs, info = self._decode(tp.decode_reset_reply, f"reset {key}", self._codec, payload, att)
         self._last_obs[i] = obs
-        return obs, dict(att.get("info", {}))
+        return obs, info
 
     def _spare(self) -> int | None:
         in_use = set(self.workers)
@@ -214,20 +194,15 @@ class ZenohVecEnv(VecEnv):
             self._base_seed = self._seeds[0]
         handles = []
         for i, w in enumerate(self.workers):
-            body = {
-                "v": PROTOCOL_V,
-                "seed": self._seeds[i],
-                "options": self._options[i],
-                "client": self.client_id,
-            }
+            body = tp.encode_reset_request(self._seeds[i], self._options[i], self.client_id)
             handles.append(self._get(self.keys.reset(w), body))
         obs = []
         for i, h in enumerate(handles):
+            what = f"reset {self.keys.reset(self.workers[i])}"
             try:
-                payload, att = _first_reply(h, f"reset {self.keys.reset(self.workers[i])}")
-                o = self._obs_from(payload)
+                payload, att = _first_reply(h, what)
+                o, self.reset_infos[i] = self._decode(tp.decode_reset_reply, what, self._codec, payload, att)
                 self._last_obs[i] = o
-                self.reset_infos[i] = dict(att.get("info", {}))
             except _NoReplyError as e:
                 o, self.reset_infos[i] = self._replace(i, str(e))
             obs.append(o)
@@ -241,7 +216,7 @@ class ZenohVecEnv(VecEnv):
             if not self.presence.is_alive(self.keys.alive(w)):
                 self._pending[i] = None  # liveliness already gone: do not wait for a timeout
                 continue
-            body = {"v": PROTOCOL_V, "action": int(self._actions[i]), "client": self.client_id}
+            body = tp.encode_step_request(int(self._actions[i]), self.client_id)
             self._pending[i] = self._get(self.keys.step(w), body)
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -252,10 +227,11 @@ class ZenohVecEnv(VecEnv):
         for i in range(self.num_envs):
             h = self._pending[i]
             self._pending[i] = None
+            what = f"step {self.keys.step(self.workers[i])}"
             try:
                 if h is None:
                     raise _NoReplyError("its liveliness token is gone")
-                payload, att = _first_reply(h, f"step {self.keys.step(self.workers[i])}")
+                payload, att = _first_reply(h, what)
             except _NoReplyError as e:
                 last = self._last_obs[i]
                 o, _ = self._replace(i, str(e))
@@ -265,18 +241,16 @@ class ZenohVecEnv(VecEnv):
                 dones[i] = True
                 infos.append(info)
                 continue
-            terminated = bool(att["terminated"])
-            truncated = bool(att["truncated"])
-            info = dict(att.get("info", {}))
-            o = self._obs_from(payload)
-            if terminated or truncated:
-                info["terminal_observation"] = self._obs_from(payload, self._obs_nbytes)
-                info["TimeLimit.truncated"] = truncated and not terminated
-                self.reset_infos[i] = dict(att.get("reset_info", {}))
-            self._last_obs[i] = o
-            rewards[i] = float(att["reward"])
-            dones[i] = terminated or truncated
-            obs.append(o)
+            r = self._decode(tp.decode_step_reply, what, self._codec, payload, att)
+            info = r.info
+            if r.terminal_obs is not None:
+                info["terminal_observation"] = r.terminal_obs
+                info["TimeLimit.truncated"] = r.truncated and not r.terminated
+                self.reset_infos[i] = r.reset_info
+            self._last_obs[i] = r.obs
+            rewards[i] = r.reward
+            dones[i] = r.terminated or r.truncated
+            obs.append(r.obs)
             infos.append(info)
         return np.stack(obs), rewards, dones, infos
 

@@ -10,12 +10,15 @@ import numpy as np
 
 from shared.messages import (
     EmergencyCmd,
+    GoCmd,
     LandCmd,
     MoveCmd,
     RcCmd,
     ReleaseCmd,
     StopCmd,
     TakeoffCmd,
+    ack_reason,
+    acked_sdk,
     encode,
     now_ns,
 )
@@ -54,9 +57,21 @@ def test_takeoff_state_video_rc_ttl_and_land(rig_factory: Any) -> None:
     assert wait_until(lambda: _moving(rig), 2.0)
     p.wait_event("failsafe", "rc ttl expired", 2.0, since_ns=t0)
     assert wait_until(lambda: _still(rig), 3.0)
-    # A move is acknowledged when done; distance estimates grow.
-    p.send(MoveCmd(op="forward", cm=30))
+    # A move is acknowledged when done, in the simulator's words (the pilot's step mode ends a move
+    # on it); distance estimates grow.
+    t1 = now_ns()
+    move = MoveCmd(op="forward", cm=30)
+    p.send(move)
+    ack = p.wait_event("info", ack_reason(move.sdk()), 6.0, since_ns=t1)
+    assert ack.reason == "ok forward 30" and ack.origin == "edge"
     assert wait_until(lambda: rig.edge.distance.acknowledged_m >= 0.3, 6.0)
+    go = GoCmd(x=30, y=0, z=20, speed=60)
+    p.send(go)
+    assert p.wait_event("info", ack_reason(go.sdk()), 8.0, since_ns=t1).reason == "ok go 30 0 20 60"
+    assert [acked_sdk(e.reason) for e in p.events if e.stamp_ns >= t1 and acked_sdk(e.reason)] == [
+        "forward 30",
+        "go 30 0 20 60",
+    ]
     p.send(LandCmd())
     p.wait_event("landed", "estimate", 10.0)
     assert not rig.vehicle.flying

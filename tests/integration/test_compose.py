@@ -12,12 +12,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-import pytest
 import yaml
 import zenoh
 
 from shared.keys import Keyspace
-from shared.messages import now_ns
+from shared.messages import Event, now_ns
 from shared.transport import ZenohOptions, open_session, wait_until
 from tests.conftest import REPO, Procs, free_port
 from tests.edge.conftest import TestPilot
@@ -169,17 +168,27 @@ def test_compose_default_profile_runs_as_processes(procs: Procs, tmp_path: Path)
 
         assert wait_until(lambda: speed() < 10, 1.5), "the simulator kept moving after the pilot died"
 
+        def land_event() -> Event | None:
+            return next((e for e in list(watch.events) if e.stamp_ns > cut and "-> land" in e.reason), None)
+
+        # The pilot-loss rule (shared.failsafe, as on the edge): land 5 s after the pilot went.
+        assert wait_until(lambda: land_event() is not None, max(0.1, 6.0 - (time.monotonic() - t_cut))), [
+            e.reason for e in list(watch.events) if e.stamp_ns > cut
+        ]
+        land = land_event()
+        assert land is not None and land.kind == "failsafe" and land.origin == "sim"
+        assert any(
+            e.kind == "failsafe" and "-> hover" in e.reason for e in list(watch.events) if e.stamp_ns > cut
+        )
+        st = watch.newest_state()
+        # Then on the ground after the descent (0.5 m/s from wherever the pilot left it).
+        descent_s = 2.0 + (st.height_cm / 100.0 / 0.5 if st is not None else 6.0)
+
         def on_ground() -> bool:
             st = watch.newest_state()
             return st is not None and not st.flying
 
-        landed = wait_until(on_ground, max(0.1, 6.0 - (time.monotonic() - t_cut)))
-        if not landed:
-            since = [e.reason for e in watch.events if e.stamp_ns > cut]
-            pytest.xfail(
-                "sim node has no pilot-loss rule (heartbeat/liveliness -> land in 5 s): needed from the "
-                f"simulator (issue 3); events since the kill: {since}"
-            )
+        assert wait_until(on_ground, descent_s), watch.newest_state()
     finally:
         watch.close()
         router.close()

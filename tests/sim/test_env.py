@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -12,7 +13,8 @@ from gymnasium.utils.env_checker import check_env
 
 from shared.grid import STRAIGHT_ACTION
 from shared.reward import COLLISION_REWARD
-from sim.env import MavNavEnv, Randomisation
+from shared.view import METRIC_SPAN_MIN, depth_to_view, to_inverse
+from sim.env import EstimatorError, MavNavEnv, Randomisation, correlated_noise
 from tests.sim.conftest import PANEL_X, WALL_X, room_spec
 
 
@@ -30,18 +32,24 @@ def room_env() -> Any:
         env.close()
 
 
-def test_gymnasium_check_env() -> None:
-    env = make(arena="meta", max_steps=20)
+#: The student's fitted estimator error (gamma_mean and correlated noise included).
+STUDENT_ERROR = str(Path(__file__).resolve().parents[2] / "models" / "student" / "error_model.json")
+
+
+@pytest.mark.parametrize("rand", [None, STUDENT_ERROR])
+def test_gymnasium_check_env(rand: str | None) -> None:
+    env = make(arena="meta", max_steps=20, randomisation=rand)
     try:
         check_env(env, skip_render_check=True)
     finally:
         env.close()
 
 
-def test_sb3_check_env() -> None:
+@pytest.mark.parametrize("rand", [None, STUDENT_ERROR])
+def test_sb3_check_env(rand: str | None) -> None:
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
-    env = make(arena="hallway", max_steps=20)
+    env = make(arena="hallway", max_steps=20, randomisation=rand)
     try:
         sb3_check(env, warn=True)
     finally:
@@ -86,9 +94,11 @@ def rollout(env: MavNavEnv, seed: int, n: int) -> list[tuple[Any, ...]]:
     return out
 
 
-@pytest.mark.parametrize("arena", ["meta", "testbed"])
-def test_same_seed_same_rollout(arena: str) -> None:
-    kw = {"arena": arena, "max_steps": 25, "randomisation": "train"}
+@pytest.mark.parametrize(
+    ("arena", "rand"), [("meta", "train"), ("testbed", "train"), ("meta", STUDENT_ERROR)]
+)
+def test_same_seed_same_rollout(arena: str, rand: str) -> None:
+    kw = {"arena": arena, "max_steps": 25, "randomisation": rand}
     a, b = make(**kw), make(**kw)
     try:
         ra, rb = rollout(a, 7, 60), rollout(b, 7, 60)
@@ -240,3 +250,103 @@ def test_randomisation_settings_coerce() -> None:
         assert info["pose"][3] == pytest.approx(0.0) and math.isclose(info["step_m"], 0.4)
     finally:
         env.close()
+
+
+def _ramp_depth() -> np.ndarray:
+    """A 128x96 render-sized depth: a floor-like ramp 0.8..12 m plus a near box, a wide span."""
+    d = np.repeat(np.geomspace(12.0, 0.8, 96, dtype=np.float32)[:, None], 128, axis=1)
+    d[30:60, 40:70] = 1.5
+    return d
+
+
+def _view_with(env: MavNavEnv, est: EstimatorError, depth: np.ndarray, seed: int) -> np.ndarray:
+    env.rand = Randomisation(estimator=est)
+    env.reset(seed=seed)
+    return env._depth_view(depth)
+
+
+def test_new_estimator_fields_default_to_off() -> None:
+    e = EstimatorError()
+    assert (e.gamma_mean, e.noise_std, e.noise_corr_px) == (0.0, 0.0, 0.0) and not e.active
+    # The training preset (and so the running training) is unchanged by the new fields.
+    train = Randomisation.preset("train").estimator
+    assert (train.gamma_mean, train.noise_std) == (0.0, 0.0)
+    assert EstimatorError(gamma_mean=0.2).active and EstimatorError(noise_std=0.01).active
+
+
+def test_student_error_model_file_carries_gamma_mean_and_noise() -> None:
+    est = Randomisation.coerce(STUDENT_ERROR).estimator
+    assert est.gamma_mean == pytest.approx(0.2)
+    assert est.noise_std == pytest.approx(0.033, abs=0.002) and est.noise_corr_px == pytest.approx(24.5)
+    assert est.blur_px == 3.0
+
+
+def test_gamma_mean_raises_inverse_depth_to_that_power(room_env: MavNavEnv) -> None:
+    depth = _ramp_depth()
+    view = _view_with(room_env, EstimatorError(gamma_mean=0.2), depth, seed=0)
+    want = depth_to_view(to_inverse(depth, "metric") ** np.exp(0.2), kind="inverse", span_min=METRIC_SPAN_MIN)
+    np.testing.assert_allclose(view, want, atol=1e-5)
+    plain = _view_with(room_env, EstimatorError(), depth, seed=0)
+    # gamma > 1 stretches the near range and squeezes the far: mid-range pixels get darker.
+    assert float(np.mean(view - plain)) < -0.01
+    # With a spread too, each frame draws its own exponent around exp(gamma_mean).
+    assert not np.array_equal(
+        _view_with(room_env, EstimatorError(gamma_mean=0.2, gamma_std=0.1), depth, 0), view
+    )
+
+
+def test_residual_noise_has_the_fitted_std_and_correlation(room_env: MavNavEnv) -> None:
+    depth = _ramp_depth()
+    plain = _view_with(room_env, EstimatorError(), depth, seed=0)
+    inside = (plain > 0.05) & (plain < 0.95)  # away from the view's clip at 0 and 1
+    stats = {}
+    for corr in (0.0, 24.5):
+        sd, rough = [], []
+        for seed in range(12):
+            e = EstimatorError(noise_std=0.033, noise_corr_px=corr)
+            diff = _view_with(room_env, e, depth, seed) - plain
+            sd.append(float(diff[inside].std()))
+            # Roughness: the step between horizontal neighbours against the noise itself.
+            rough.append(float(np.diff(diff, axis=1)[inside[:, 1:] & inside[:, :-1]].std()) / sd[-1])
+        stats[corr] = (float(np.mean(sd)), float(np.mean(rough)))
+    # In units of the view's 0..1 range (the percentiles move a little with the noise).
+    assert stats[24.5][0] == pytest.approx(0.033, rel=0.15)
+    # White noise at the render size: the squash to the 128x128 view averages some of it away.
+    assert 0.6 * 0.033 < stats[0.0][0] < 0.033
+    assert stats[24.5][1] < 0.2 < 1.0 < stats[0.0][1]
+    # Same seed, same noise; another seed, other noise.
+    e = EstimatorError(noise_std=0.033, noise_corr_px=24.5)
+    assert np.array_equal(_view_with(room_env, e, depth, 5), _view_with(room_env, e, depth, 5))
+    assert not np.array_equal(_view_with(room_env, e, depth, 5), _view_with(room_env, e, depth, 6))
+
+
+def test_correlated_noise_field() -> None:
+    rng = np.random.default_rng(0)
+    for corr in (0.0, 6.0, 24.5):
+        a = np.stack([correlated_noise(rng, 96, 128, corr) for _ in range(150)])
+        assert a.shape == (150, 96, 128) and a.dtype == np.float32
+        assert float(a.std()) == pytest.approx(1.0, abs=0.06)
+        for axis in (1, 2):
+            n = a.shape[axis]
+            rho = [
+                float((np.take(a, range(n - k), axis=axis) * np.take(a, range(k, n), axis=axis)).mean())
+                for k in range(1, n // 2)
+            ]
+            # The first lag where the autocorrelation is below 1/e (1 for white noise).
+            first = 1 + next(k for k, r in enumerate(rho) if r < 1 / np.e)
+            assert first == pytest.approx(max(corr, 1.0), abs=max(2.0, 0.12 * corr)), (corr, axis)
+
+
+def test_estimator_noise_keeps_the_rollout_seeded_and_differs_from_none() -> None:
+    est = {"blur_px": 1.0, "gamma_std": 0.1, "gamma_mean": 0.2, "noise_std": 0.033, "noise_corr_px": 24.5}
+    a = make(arena="testbed", max_steps=25, randomisation={"estimator": est})
+    b = make(arena="testbed", max_steps=25, randomisation={"estimator": {"blur_px": 1.0, "gamma_std": 0.1}})
+    try:
+        ra, rb = rollout(a, 4, 20), rollout(b, 4, 20)
+        assert ra == rollout(a, 4, 20)
+        assert [x[0] for x in ra] != [x[0] for x in rb]  # the views differ
+        # Rewards and motion do not (until an auto-reset: the noise draws move the start pose's).
+        assert ra[0][1] == rb[0][1] and ra[1][1:] == rb[1][1:]
+    finally:
+        a.close()
+        b.close()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -14,16 +15,19 @@ from shared.keys import Keyspace
 from shared.messages import (
     CameraHeader,
     Event,
+    Heartbeat,
     LandCmd,
     MoveCmd,
     ReleaseCmd,
     Sequencer,
     State,
     TakeoffCmd,
+    ack_reason,
     decode,
     encode,
+    now_ns,
 )
-from shared.transport import Presence, attachment_json, wait_matching, wait_until
+from shared.transport import Presence, attachment_json, declare_alive, wait_matching, wait_until
 from tests.conftest import Procs, zenoh_flags
 
 
@@ -36,6 +40,8 @@ class Seen:
         self.states: list[State] = []
         self.events: list[Event] = []
         self.depth: list[tuple[bytes, dict[str, Any]]] = []
+        #: (frame seq, seq of the newest depth received when that frame arrived)
+        self.pairs: list[tuple[int, int | None]] = []
         self.subs = [
             session.declare_subscriber(keys.camera(), self._camera),
             session.declare_subscriber(
@@ -58,6 +64,9 @@ class Seen:
         att = s.attachment
         assert att is not None
         header = decode(att.to_bytes(), CameraHeader)
+        with self.lock:
+            newest = self.depth[-1][1]["seq"] if self.depth else None
+            self.pairs.append((header.seq, newest))
         self._add(self.frames, (decode_jpeg(s.payload.to_bytes(), header), header))
 
     def event(self, kind: str, text: str = "") -> bool:
@@ -67,6 +76,12 @@ class Seen:
     def last_state(self) -> State:
         with self.lock:
             return self.states[-1]
+
+    def event_after(self, t_ns: int, kind: str, text: str = "") -> Event | None:
+        with self.lock:
+            return next(
+                (e for e in self.events if e.stamp_ns > t_ns and e.kind == kind and text in e.reason), None
+            )
 
 
 def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Procs) -> None:
@@ -89,6 +104,12 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
     assert meta["dtype"] == "float16" and (meta["width"], meta["height"]) == (160, 120)
     depth = np.frombuffer(payload, "<f2").reshape(meta["height"], meta["width"])
     assert 0.05 < float(depth.min()) < float(depth.max()) < 100
+    # Each render's depth goes out before its frame: a subscriber pairing a frame with the newest
+    # depth (gcs fly --depth sim-truth) holds that frame's own depth, not the previous one's. Judged
+    # in steady state: the first frames of a fresh connection were seen off by one (~1 run in 15).
+    assert wait_until(lambda: sum(d is not None for _, d in list(seen.pairs)) >= 10, 30)
+    paired = [(f, d) for f, d in list(seen.pairs) if d is not None]
+    assert all(f == d for f, d in paired[-5:]) and sum(f == d for f, d in paired) >= 0.7 * len(paired), paired
     st = seen.last_state()
     assert st.flying is False and st.pose_m is not None and st.collided is False and st.battery_pct > 90
 
@@ -103,6 +124,8 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
     before = seen.last_state().pose_m
     assert before is not None
     pub.put(encode(seq.stamp(MoveCmd(op="forward", cm=50))))
+    # The acknowledgement in the one shared wording (the edge uses it too; the pilot parses it).
+    assert ack_reason(MoveCmd(op="forward", cm=50).sdk()) == "ok forward 50"
     assert wait_until(lambda: seen.event("info", "ok forward 50"), 15), Procs.output(p)
 
     def moved() -> float:
@@ -160,5 +183,127 @@ def test_sim_node_no_realtime_runs_fast(hub: zenoh.Session, zenoh_endpoint: str,
     assert rate > 40, rate
     p.send_signal(signal.SIGINT)
     assert p.wait(15) == 0
+    for sub in seen.subs:
+        sub.undeclare()
+
+
+#: A pilot in its own process (killed with SIGKILL by the test): a real Zenoh session with the
+#: pilot's liveliness token and 10 Hz heartbeats; takes off, then holds a slow forward rc with a
+#: long ttl, so only the simulator's pilot-loss rule (not the rc dead-man) can stop it.
+PILOT_CHILD = """
+import sys, time
+from shared.keys import Keyspace
+from shared.messages import Heartbeat, RcCmd, Sequencer, TakeoffCmd, encode
+from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching
+endpoint, vehicle = sys.argv[1:3]
+s = open_session(ZenohOptions(connect=[endpoint], multicast=False))
+keys = Keyspace(vehicle=vehicle)
+token = declare_alive(s, keys, "pilot")
+hb, cmd = s.declare_publisher(keys.heartbeat()), s.declare_publisher(keys.cmd())
+assert wait_matching(cmd, 30)
+seq, hb_seq = Sequencer(), Sequencer()
+cmd.put(encode(seq.stamp(TakeoffCmd())))
+print("pilot up", flush=True)
+n = 0
+while True:
+    hb.put(encode(hb_seq.stamp(Heartbeat())))
+    if n % 3 == 0:
+        cmd.put(encode(seq.stamp(RcCmd(fb=15, ttl_ms=20000))))
+    n += 1
+    time.sleep(0.1)
+"""
+
+
+def test_sim_pilot_loss_hovers_at_1s_and_lands_at_5s(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs
+) -> None:
+    keys = Keyspace(vehicle="pilotloss")
+    seen = Seen(hub, keys)
+    alive = Presence(hub, keys.alive_any())
+    sim = procs.start(
+        "-m", "sim", "--arena", "testbed", "--density", "low", "--camera-size", "64x48", "--rate", "2",
+        "--vehicle", "pilotloss", *zenoh_flags(zenoh_endpoint, listen=False), name="sim",
+    )  # fmt: skip
+    assert alive.wait_for(lambda a: keys.alive("sim") in a, 30), Procs.output(sim)
+    pilot = procs.start("-c", PILOT_CHILD, zenoh_endpoint, "pilotloss", name="pilot")
+
+    def speed() -> float:
+        return max(abs(v) for v in seen.last_state().vel_cm_s) if seen.states else 0.0
+
+    assert wait_until(lambda: seen.event("takeoff") and speed() > 8, 40), Procs.output(pilot) + Procs.output(
+        sim
+    )
+    assert alive.wait_for(lambda a: keys.alive("pilot") in a, 10)
+    assert not seen.event("failsafe"), [e.reason for e in seen.events]  # a live pilot: no failsafe
+
+    cut, t_cut = now_ns(), time.monotonic()
+    pilot.send_signal(signal.SIGKILL)
+    pilot.wait(10)
+
+    # Hover at 1 s (liveliness gone at once, the last heartbeat <= 0.1 s before the kill).
+    assert wait_until(lambda: seen.event_after(cut, "failsafe", "-> hover") is not None, 3.0), (
+        [e.reason for e in seen.events], Procs.output(sim)[-2000:],
+    )  # fmt: skip
+    hover = seen.event_after(cut, "failsafe", "-> hover")
+    assert hover is not None and "no pilot" in hover.reason
+    hover_s = (hover.stamp_ns - cut) / 1e9
+    assert 0.8 <= hover_s < 2.0, hover_s
+    assert wait_until(lambda: speed() < 2 and seen.last_state().flying, 2.0), seen.last_state()
+
+    # Land at 5 s (from the same moment), then on the ground after the descent (0.5 m/s).
+    assert wait_until(
+        lambda: seen.event_after(cut, "failsafe", "-> land") is not None, 7.0 - (time.monotonic() - t_cut)
+    )
+    land = seen.event_after(cut, "failsafe", "-> land")
+    assert land is not None
+    land_s = (land.stamp_ns - cut) / 1e9
+    assert 4.8 <= land_s < 6.0, land_s
+    assert wait_until(lambda: not seen.last_state().flying, 6.0), seen.last_state()
+    assert seen.event_after(cut, "landed") is not None
+    assert sim.poll() is None, Procs.output(sim)
+    for sub in seen.subs:
+        sub.undeclare()
+    alive.close()
+
+
+def test_sim_without_a_pilot_is_not_landed_and_flags_configure_the_rule(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs
+) -> None:
+    """A plain script (no heartbeat, no pilot token) flies on; with --pilot-hover-s 0 and a short
+    --pilot-land-s, a pilot that stops beating (its token still up: hung) is landed, not hovered."""
+    keys = Keyspace(vehicle="plain")
+    seen = Seen(hub, keys)
+    sim = procs.start(
+        "-m", "sim", "--arena", "testbed", "--density", "low", "--camera-size", "64x48", "--rate", "2",
+        "--pilot-hover-s", "0", "--pilot-land-s", "1.5",
+        "--vehicle", "plain", *zenoh_flags(zenoh_endpoint, listen=False), name="sim",
+    )  # fmt: skip
+    assert wait_until(lambda: len(seen.states) >= 2, 30), Procs.output(sim)
+    pub = hub.declare_publisher(keys.cmd())
+    assert wait_matching(pub, 10)
+    seq = Sequencer()
+    pub.put(encode(seq.stamp(TakeoffCmd())))
+    assert wait_until(lambda: seen.event("takeoff"), 15), Procs.output(sim)
+    t_up = time.monotonic()
+    # Longer than the land time with no pilot ever seen: still flying, no failsafe.
+    assert not wait_until(lambda: seen.event("failsafe") or not seen.last_state().flying, 3.0)
+    assert time.monotonic() - t_up >= 3.0
+
+    # Now a pilot appears (its token), beats twice and hangs: landed 1.5 s later, no hover step.
+    token = declare_alive(hub, keys, "pilot")
+    hb = hub.declare_publisher(keys.heartbeat())
+    hb_seq = Sequencer()
+    for _ in range(2):
+        hb.put(encode(hb_seq.stamp(Heartbeat())))
+    cut = now_ns()
+    assert wait_until(lambda: seen.event_after(cut, "failsafe", "no pilot heartbeat") is not None, 5.0), [
+        e.reason for e in seen.events
+    ]
+    assert seen.event_after(cut, "failsafe", "-> land") is not None
+    assert seen.event_after(cut, "failsafe", "-> hover") is None
+    assert wait_until(lambda: not seen.last_state().flying, 6.0)
+    token.undeclare()
+    hb.undeclare()
+    pub.undeclare()
     for sub in seen.subs:
         sub.undeclare()

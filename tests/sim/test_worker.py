@@ -19,7 +19,8 @@ import pytest
 import zenoh
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from gcs.train.remote import WorkerLostError, ZenohVecEnv, wait_for_workers
+from gcs.train.remote import WorkerError, WorkerLostError, ZenohVecEnv, wait_for_workers
+from shared import trainproto as tp
 from shared.keys import TrainKeys
 from shared.transport import wait_until
 from tests.conftest import Procs, zenoh_flags
@@ -128,3 +129,56 @@ def test_worker_picks_its_own_number_and_stops_on_sigterm(
         return not list(hub.liveliness().get(keys.alive_any(), timeout=0.5))
 
     assert wait_until(gone, 10.0)
+
+
+def test_sigterm_while_the_env_is_built_exits_cleanly(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs
+) -> None:
+    # The handlers go in before the env is built and before the liveliness token: a SIGTERM
+    # that early (compose stopping a replica it just started) is a clean exit, not -15.
+    pool = _pool()
+    p = start_worker(procs, zenoh_endpoint, pool, 0, "--arena", "meta")
+    assert wait_until(lambda: "building env" in Procs.output(p) or p.poll() is not None, 60.0)
+    p.terminate()
+    assert p.wait(30) == 0, Procs.output(p)
+    assert "stopping" in Procs.output(p)
+    assert not list(hub.liveliness().get(TrainKeys(pool).alive_any(), timeout=0.5))
+
+
+def test_malformed_replies_are_a_clear_error_not_a_hang(
+    zenoh_pair: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    # A stand-in worker on a real session that answers info and reset properly and step with
+    # garbage (say, a worker of another build): the trainer fails at once with what was wrong.
+    fake, trainer = zenoh_pair
+    pool = _pool()
+    keys = TrainKeys(pool)
+    codec = tp.ObsCodec((1, 128, 128), np.uint8)
+    space = tp.SpaceDesc.of((1, 128, 128), np.uint8, 0, 255)
+    obs = np.zeros((1, 128, 128), np.uint8)
+    info_body = tp.encode_info_reply({"env_id": "fake", "env_kwargs": {}}, space, 49)
+
+    def reply(q: zenoh.Query, payload: bytes, att: bytes | None = None) -> None:
+        q.reply(q.key_expr, payload, attachment=att)
+
+    def on_reset(q: zenoh.Query) -> None:
+        reply(q, *tp.encode_reset_reply(codec, obs, {}))
+
+    qs = [
+        fake.declare_queryable(keys.info(0), lambda q: reply(q, info_body)),
+        fake.declare_queryable(keys.reset(0), on_reset),
+        fake.declare_queryable(keys.step(0), lambda q: reply(q, b"\0" * 10, b'{"v": 1, "reward": "x"}')),
+    ]
+    token = fake.liveliness().declare_token(keys.alive(0))
+    venv = ZenohVecEnv(trainer, pool, 1, timeout_s=20.0, discover_timeout_s=20.0)
+    try:
+        assert np.asarray(venv.reset()).shape == (1, 1, 128, 128)
+        t0 = time.monotonic()
+        with pytest.raises(WorkerError, match=r"malformed reply.*'reward' must be a number"):
+            venv.step(np.array([24]))
+        assert time.monotonic() - t0 < 5.0  # far inside the 20 s query timeout
+    finally:
+        venv.close()
+        token.undeclare()
+        for q in qs:
+            q.undeclare()
