@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 
@@ -13,6 +12,7 @@ import zenoh
 from edge.failsafe import FailsafeConfig
 from edge.relay import Edge, EdgeConfig
 from edge.tello import TelloConfig
+from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
 from shared.transport import (
     PeerTimeout,
@@ -105,14 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     cfg = config_from_args(args)
-    stop = threading.Event()
-
-    def _quit(signum: int, _frame: object) -> None:
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, _quit)
-    signal.signal(signal.SIGINT, _quit)
+    stop = stop_on_signals("stopping the edge")
     opts = ZenohOptions.from_args(args)
     try:
         session = open_session(opts)

@@ -44,11 +44,9 @@ import argparse
 import json
 import logging
 import queue
-import signal
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import zenoh
@@ -56,6 +54,7 @@ import zenoh
 from shared.camera import encode_jpeg
 from shared.failsafe import Action, PilotLoss
 from shared.keys import Keyspace
+from shared.lifecycle import stop_on_signals
 from shared.messages import (
     CameraHeader,
     DropCounter,
@@ -431,15 +430,8 @@ class SimNode:
 
 def run(args: argparse.Namespace) -> int:
     keys = keyspace_from_args(args)
-    stop = threading.Event()
-
-    def _on_signal(signum: int, _frame: Any) -> None:
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
     # Before anything is declared: a signal during start-up still ends in a clean exit.
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop = stop_on_signals("stopping the simulator")
     session = open_session(ZenohOptions.from_args(args))
     node: SimNode | None = None
     try:

@@ -28,7 +28,6 @@ import json
 import logging
 import math
 import select
-import signal
 import socket
 import threading
 import time
@@ -40,6 +39,7 @@ from typing import Any, Protocol
 import av
 import numpy as np
 
+from shared.lifecycle import stop_on_signals
 from shared.messages import (
     AnyCommand,
     EmergencyCmd,
@@ -608,14 +608,7 @@ def run(args: argparse.Namespace) -> int:
         if getattr(args, "publish_depth", False):
             session, sink = _truth_depth_publisher(args)
         render = world_renderer(world, vehicle, cfg.render_size, sink)
-    stop = threading.Event()
-
-    def _quit(signum: int, _frame: object) -> None:
-        log.info("signal %d: stopping the emulator", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, _quit)
-    signal.signal(signal.SIGINT, _quit)
+    stop = stop_on_signals("stopping the emulator")
     emu = TelloEmulator(vehicle, render, cfg)
     try:
         emu.start()

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
 import time
 from pathlib import Path
 
+from shared.lifecycle import stop_on_signals
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
@@ -45,15 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from shared.transport import ZenohOptions, declare_alive, keyspace_from_args, open_session, sample_sent_ns
 
     keys = keyspace_from_args(args)
-    stop = threading.Event()
-    reason = ["interrupted"]
-
-    def on_signal(signum: int, _frame: object) -> None:
-        reason[0] = signal.Signals(signum).name
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = stop_on_signals("closing the recording")
+    reason = "interrupted"
 
     # The Zenoh callback only queues: writing (and compressing) happens on this thread.
     q: queue.SimpleQueue[tuple[str, bytes, str, bytes | None, int, int | None]] = queue.SimpleQueue()
@@ -89,10 +81,10 @@ def run(args: argparse.Namespace) -> int:
         try:
             while not stop.is_set():
                 if args.duration is not None and time.monotonic() - t0 >= args.duration:
-                    reason[0] = "duration"
+                    reason = "duration"
                     break
                 if rec.bytes_written >= cap:
-                    reason[0] = f"size cap of {args.max_mb:g} MB"
+                    reason = f"size cap of {args.max_mb:g} MB"
                     break
                 try:
                     item = q.get(timeout=0.05)
@@ -115,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
             token.undeclare()
     log.info(
         "stopped (%s): %d messages, %.1f MB in %s",
-        reason[0],
+        stop.signal_name or reason,
         rec.count,
         args.out.stat().st_size / 1e6,
         args.out,

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
 import time
 from pathlib import Path
 
+from shared.lifecycle import stop_on_signals
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
@@ -75,9 +74,7 @@ def run(args: argparse.Namespace) -> int:
         src,
         keys.base,
     )
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_on_signals("stopping the replay")
     with open_session(ZenohOptions.from_args(args)) as session:
         token = declare_alive(session, keys, "gcs")
         pubs: dict[str, zenoh.Publisher] = {}
