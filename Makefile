@@ -32,3 +32,38 @@ bench: setup
 
 clean:
 	rm -rf $(VENV) $(DJT_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+
+# ---------------------------------------------------------------- the reproduction (docs/results.md)
+POLICY ?= models/policy/dppo.pt
+ARENAS := --arena hallway --arena testbed:low --arena testbed:medium --arena testbed:high --arena warehouse
+EVAL := $(PY) -m gcs eval --runs 10 --cap-m 5000 --seed 0 $(ARENAS)
+
+.PHONY: results eval-sim-truth eval-student eval-rc table1 bench-all
+
+# MSF of the shipped policy and the baselines, simulator depth, step mode (10 runs, 5000 m cap).
+eval-sim-truth: setup
+	OMP_NUM_THREADS=1 $(EVAL) --policy $(POLICY) --policy random --policy straight --policy heuristic \
+	  --depth sim-truth --training-log models/policy --out docs/results/eval-sim-truth
+
+# The same with the embedded student depth network in the loop (the pilot's real input).
+eval-student: setup
+	OMP_NUM_THREADS=1 $(EVAL) --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime \
+	  --out docs/results/eval-student
+
+# rc mode (velocities held for one control period, with the vehicle's lags).
+eval-rc: setup
+	OMP_NUM_THREADS=1 $(EVAL) --policy $(POLICY) --policy heuristic --depth sim-truth --mode rc \
+	  --out docs/results/eval-rc
+
+# Table I in spirit: depth view vs RGB view, same config and seed (needs both training runs' logs).
+table1: setup
+	$(PY) bench/table1.py --depth runs/dppo-meta --rgb runs/dppo-meta-rgb --threshold 2000 --window 100 \
+	  --out docs/img/table1-return.png --json docs/results/table1.json
+
+bench-all: setup
+	$(PY) bench/transport.py
+	$(PY) bench/sim.py
+	$(PY) bench/depth.py
+	$(PY) bench/pilot.py
+	$(PY) bench/train.py
+	$(PY) bench/edge.py

@@ -18,7 +18,6 @@ import logging
 import os
 import queue
 import secrets
-import signal
 import socket
 import sys
 import threading
@@ -29,6 +28,7 @@ import zenoh
 
 from shared import trainproto as tp
 from shared.keys import TrainKeys
+from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
 from shared.transport import ZenohOptions, add_zenoh_args, open_session
 
@@ -203,16 +203,9 @@ def run(args: argparse.Namespace) -> int:
     TrainKeys(args.pool)  # refuse a bad pool name before the env is built
     # Handlers first, before the env is built and long before the liveliness token says "here":
     # a SIGTERM at any point after this (a trainer or compose stopping a worker it just saw)
-    # exits cleanly with 0, never -15. The handler only sets an event: the serve loop polls it,
-    # and taking the queue's lock inside a handler could deadlock against the main thread.
-    stop = threading.Event()
-
-    def _on_signal(signum: int, _frame: Any) -> None:
-        log.info("worker: signal %d, stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    # exits cleanly with 0, never -15. The handler only sets the event, which the serve loop
+    # polls (taking the queue's lock inside a handler could deadlock against the main thread).
+    stop = stop_on_signals("worker stopping")
     kwargs = env_kwargs_from_args(args)
     log.info("worker: building env %s", args.env_id)
     env = gym.make(args.env_id, **kwargs)

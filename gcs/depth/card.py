@@ -92,9 +92,10 @@ targets (it knows the floor is near at the bottom and the middle is far), aligne
 
 ## Estimator-error model for the simulator (`error_model.json`; details: `error_model_fit.json`)
 Fitted from this student's errors on the held-out frames ({fit.get("frames", 0)} frames, at the env's render
-size): `{est}`. Also measured, not yet modelled by the env: per-pixel residual
-noise_std {noise:.3f} (of the view's 0..1 range), correlation length {corr:.1f} px;
-median shift {shift_med:+.3f}, median log gamma {lg_med:+.3f} (the env's draws are zero-mean).
+size): `{est}`. The env applies all of it: blur, scale, shift, gamma about its median
+(log gamma median {lg_med:+.3f}) and spatially correlated residual noise (noise_std {noise:.3f} of the
+view's range, correlation length {corr:.1f} px). Measured, not applied: the median shift
+{shift_med:+.3f} (the env's shift draws are zero-mean).
 
 ## For real flight: distil Depth Anything on your own frames
 ```

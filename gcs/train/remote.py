@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import time
 import uuid
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
@@ -69,9 +70,10 @@ def _first_reply(handler: Any, what: str) -> tuple[bytes, bytes | None]:
 class ZenohVecEnv(VecEnv):
     """An SB3 VecEnv whose envs are remote workers of one pool (one env per worker).
 
-    Workers are discovered by liveliness; the ``n`` lowest-numbered alive ones are used and the
-    rest are spares. Steps go out to all workers at once (``step_async``) and are collected with
-    a deadline (``step_wait``), so a slow or dead worker costs at most ``timeout_s``.
+    Workers are discovered by liveliness; once no new token has arrived for ``settle_s``, the
+    ``n`` lowest-numbered alive ones are used and the rest are spares. Steps go out to all
+    workers at once (``step_async``) and are collected with a deadline (``step_wait``), so a
+    slow or dead worker costs at most ``timeout_s``.
     """
 
     def __init__(
@@ -82,12 +84,14 @@ class ZenohVecEnv(VecEnv):
         timeout_s: float = 10.0,
         discover_timeout_s: float = 60.0,
         client_id: str | None = None,
+        settle_s: float = 0.5,
     ) -> None:
         self.session = session
         self.keys = TrainKeys(pool)
         self.pool = pool
         self.timeout_s = float(timeout_s)
         self.client_id = client_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        deadline = time.monotonic() + discover_timeout_s
         self.presence = Presence(session, self.keys.alive_any())
         if not self.presence.wait_for(lambda s: len(s) >= n, discover_timeout_s):
             have = len(self.presence.alive())
@@ -97,9 +101,7 @@ class ZenohVecEnv(VecEnv):
                 f"{discover_timeout_s:.0f} s: start more with `python -m sim worker --pool {pool}` "
                 "(same Zenoh endpoints) or ask for fewer"
             )
-        # The subscription's history may still be arriving: a liveliness query answers with every
-        # token the network knows now, so the choice of the lowest n does not depend on timing.
-        alive = sorted({self.keys.worker_of(k) for k in self.presence.alive()} | self._snapshot())
+        alive = self._settled(settle_s, deadline)
         self.workers: list[int] = alive[:n]
         self.dead: set[int] = set()
         self.replaced = 0
@@ -127,6 +129,25 @@ class ZenohVecEnv(VecEnv):
         log.info("remote workers of pool %r: using %s (spares: %s)", pool, self.workers, alive[n:])
 
     # -- plumbing -------------------------------------------------------------------------------
+    def _settled(self, settle_s: float, deadline: float) -> list[int]:
+        """The alive workers once no new token has arrived for ``settle_s`` (or at ``deadline``).
+
+        Just after connecting, tokens arrive one by one and a liveliness query can answer with
+        only those this session has heard of so far (seen: workers 1 and 2 of 0, 1, 2), so
+        "the lowest n" would depend on arrival order; a short quiet period makes it not.
+        """
+        seen = {self.keys.worker_of(k) for k in self.presence.alive()} | self._snapshot()
+        while time.monotonic() < deadline:
+            now = seen
+
+            def changed(s: set[str], now: set[int] = now) -> bool:
+                return not {self.keys.worker_of(k) for k in s} <= now
+
+            if not self.presence.wait_for(changed, min(settle_s, max(0.0, deadline - time.monotonic()))):
+                break
+            seen = now | {self.keys.worker_of(k) for k in self.presence.alive()}
+        return sorted(seen)
+
     def _snapshot(self) -> set[int]:
         out: set[int] = set()
         for reply in self.session.liveliness().get(self.keys.alive_any(), timeout=min(self.timeout_s, 5.0)):

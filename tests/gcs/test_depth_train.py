@@ -73,7 +73,15 @@ def test_error_model_recovers_known_distortion() -> None:
     assert em.gamma_std == pytest.approx(0.15, abs=0.08)
     assert em.shift_std < 0.25
     body = em.estimator()
-    assert set(body) == {"blur_px", "scale_std", "shift_std", "gamma_std"}
+    assert set(body) == {
+        "blur_px",
+        "scale_std",
+        "shift_std",
+        "gamma_std",
+        "gamma_mean",
+        "noise_std",
+        "noise_corr_px",
+    }
 
 
 def test_depth_train_command_end_to_end(tmp_path: Path) -> None:
