@@ -45,10 +45,14 @@ eval-sim-truth: setup
 	OMP_NUM_THREADS=1 $(EVAL) --policy $(POLICY) --policy random --policy straight --policy heuristic \
 	  --depth sim-truth --training-log models/policy --out docs/results/eval-sim-truth
 
-# The same with the embedded student depth network in the loop (the pilot's real input).
+# The embedded student depth network in the loop (the pilot's real input): the RGB render goes
+# through the student, then the view. Rendering RGB costs 7-26 ms a frame on this CPU, so this
+# table uses a 500 m cap, 160x120 frames and three arenas; compare it with the sim-truth runs
+# capped at 500 m (the same seeds fly the same path until the cap).
 eval-student: setup
-	OMP_NUM_THREADS=1 $(EVAL) --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime \
-	  --out docs/results/eval-student
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --runs 10 --cap-m 500 --seed 0 --arena hallway --arena testbed:medium \
+	  --arena warehouse --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime \
+	  --frame-size 160x120 --out docs/results/eval-student
 
 # rc mode (velocities held for one control period, with the vehicle's lags).
 eval-rc: setup

@@ -126,7 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="scripts/main_job.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=60.0, help="flight time after take-off (s)")
     ap.add_argument("--arena", default="hallway", help="simulator arena (default hallway)")
-    ap.add_argument("--policy", default="heuristic", help="policy file or 'heuristic' (default)")
+    ap.add_argument(
+        "--policy",
+        default=str(REPO / "models" / "policy" / "dppo.pt"),
+        help="policy file or 'heuristic' (default: the shipped D-PPO policy, models/policy/dppo.pt)",
+    )
     ap.add_argument("--depth", default="student", help="depth backend (default student)")
     ap.add_argument("--mode", default="step", choices=["step", "rc"], help="command mode")
     ap.add_argument("--out", type=Path, help="output folder (default runs/main_job/<time>)")

@@ -2,8 +2,8 @@
 
 Examples::
 
-    python -m gcs fly --takeoff --duration 60 --out runs/fly1            # heuristic, student depth
-    python -m gcs fly --policy models/policy.pt --mode rc --takeoff
+    python -m gcs fly --takeoff --duration 60 --out runs/fly1     # shipped policy, student depth
+    python -m gcs fly --policy heuristic --mode rc --takeoff
     python -m gcs fly --depth sim-truth --takeoff   # with `python -m sim --publish-depth`
 
 On exit (``--duration``, Ctrl-C, SIGTERM) it lands the vehicle and writes ``flight_summary.json``
@@ -26,16 +26,20 @@ from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
 
+#: The D-PPO policy this repository ships (models/policy/MODEL_CARD.md), flown unless --policy says otherwise.
+DEFAULT_POLICY = Path(__file__).resolve().parents[2] / "models" / "policy" / "dppo.pt"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from gcs.depth import add_depth_args
 
     parser.add_argument(
         "--policy",
-        default="heuristic",
+        default=str(DEFAULT_POLICY),
         metavar="PATH|heuristic",
         help="a policy file (.pt from export_sb3/save_policy, or a stamped SB3 .zip), or 'heuristic' "
-        "(steer to the free-space centre; the default until a trained policy ships)",
+        "(steer to the free-space centre: the baseline); default: the shipped D-PPO policy "
+        "models/policy/dppo.pt",
     )
     parser.add_argument("--mode", choices=["step", "rc"], default="step", help="command mode (default: step)")
     parser.add_argument(

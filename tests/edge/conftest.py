@@ -33,7 +33,10 @@ class TestPilot:
         self.session = session
         self.keys = keys
         self.seq = Sequencer()
-        self._pub = session.declare_publisher(keys.cmd())
+        # BLOCK: the tests judge what the edge does with every command sent. With the default (DROP),
+        # Zenoh's own send queue discards samples under a flood on a loaded machine (seen: 370 of 400
+        # gone before reaching the edge, the one valid rc among them), which is not the edge's doing.
+        self._pub = session.declare_publisher(keys.cmd(), congestion_control=zenoh.CongestionControl.BLOCK)
         self._hb = session.declare_publisher(keys.heartbeat())
         self.events: list[Event] = []
         self.states: list[State] = []

@@ -24,7 +24,7 @@ from shared.messages import (
 )
 from shared.transport import wait_until
 from sim.tello import OpenSpace
-from sim.vehicle import Vehicle
+from sim.vehicle import Vehicle, wrap_deg
 
 from .conftest import Rig
 
@@ -164,13 +164,19 @@ def test_malformed_flood_valid_ones_still_get_through(rig_factory: Any) -> None:
         json.dumps({"v": 99, "kind": "land"}).encode(),
         b"x" * 300_000,
     ]
+    yaw0 = rig.vehicle.yaw_deg
     for i in range(400):
         p.put_raw(junk[i % len(junk)])
         if i == 200:
             p.send(RcCmd(yaw=60, ttl_ms=1500))
-    assert wait_until(lambda: abs(rig.vehicle.yaw_rate) > 5, 3.0), "valid rc lost in the flood"
-    assert rig.edge.drops.total >= 390
+    # The rc turned the vehicle: its heading changed (a lasting effect, unlike the yaw rate, which its
+    # 1.5 s ttl ends, maybe before a loaded machine gets here).
+    turned = lambda: abs(wrap_deg(rig.vehicle.yaw_deg - yaw0)) > 5  # noqa: E731
+    assert wait_until(turned, 5.0), "valid rc lost in the flood"
+    # Every piece of junk reached the edge and was refused (counted as it is handled, behind the rc).
+    assert wait_until(lambda: rig.edge.drops.total >= 390, 10.0), rig.edge.drops.total
     # Rejections are announced, but rate-limited (no event flood).
+    assert wait_until(lambda: any(e.kind == "rejected" for e in list(p.events)), 5.0)
     rejected = [e for e in p.events if e.kind == "rejected"]
     assert 1 <= len(rejected) < 60
 

@@ -151,14 +151,14 @@ def test_rc_and_emergency_do_not_wait(
 
     t = threading.Thread(target=move)
     t.start()
-    deadline = time.monotonic() + 1.0
+    deadline = time.monotonic() + 5.0  # generous for a loaded machine: the loop ends on the condition
     while not drone.received and time.monotonic() < deadline:
         time.sleep(0.005)
     t0 = time.monotonic()
     assert client.rc(10, -20, 30, -40) == "rc 10 -20 30 -40"
     client.emergency()
     assert time.monotonic() - t0 < 0.05
-    deadline = time.monotonic() + 1.0
+    deadline = time.monotonic() + 5.0  # generous for a loaded machine: the loop ends on the condition
     while len(drone.received) < 3 and time.monotonic() < deadline:
         time.sleep(0.005)
     assert [r for _, r in drone.received][:3] == ["forward 500", "rc 10 -20 30 -40", "emergency"]
@@ -188,7 +188,7 @@ def test_urgent_land_takes_over_a_move_in_flight(
 
     t = threading.Thread(target=move)
     t.start()
-    deadline = time.monotonic() + 1.0
+    deadline = time.monotonic() + 5.0  # generous for a loaded machine: the loop ends on the condition
     while not client.busy and time.monotonic() < deadline:
         time.sleep(0.005)
     assert client.command("land", 1.0, urgent=True) == "ok"

@@ -46,7 +46,7 @@ from shared.messages import (
     decode_command,
     encode,
 )
-from shared.transport import ZenohOptions, declare_alive, open_session, wait_until
+from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching, wait_until
 from tests.conftest import Procs, free_port, zenoh_flags
 
 VEHICLE = "fakeveh"
@@ -305,7 +305,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Flight]:
     procs = Procs(tmp)
     out = tmp / "out"
     pilot = procs.start(
-        "-m", "gcs", "fly", "--depth", "sim-truth", "--takeoff", "--out", str(out),
+        "-m", "gcs", "fly", "--policy", "heuristic", "--depth", "sim-truth", "--takeoff", "--out", str(out),
         "--vehicle", VEHICLE, *zenoh_flags(endpoint, listen=False),
         name="pilot",
     )  # fmt: skip
@@ -399,6 +399,7 @@ def test_hover_when_vehicle_gone(flight: Flight) -> None:
 def test_operator_takes_over_and_releases(flight: Flight) -> None:
     f = flight
     pub = f.session.declare_publisher(f.keys.cmd())
+    assert wait_matching(pub, 10)
     seq = Sequencer(start=1000)
     t = time.monotonic()
     pub.put(encode(seq.stamp(StopCmd(source="operator"))))
@@ -465,7 +466,7 @@ def test_rc_mode_hovers_with_a_zero_rc_when_frames_stop(tmp_path: Path) -> None:
     procs = Procs(tmp_path)
     try:
         pilot = procs.start(
-            "-m", "gcs", "fly", "--depth", "sim-truth", "--takeoff", "--mode", "rc",
+            "-m", "gcs", "fly", "--policy", "heuristic", "--depth", "sim-truth", "--takeoff", "--mode", "rc",
             "--vehicle", keys.vehicle, *zenoh_flags(endpoint, listen=False), name="pilot",
         )  # fmt: skip
         assert wait_until(lambda: len(rec.motion_after(0)) >= 3 or pilot.poll() is not None, 90)

@@ -42,8 +42,13 @@ class Seen:
         self.depth: list[tuple[bytes, dict[str, Any]]] = []
         #: (frame seq, seq of the newest depth received when that frame arrived)
         self.pairs: list[tuple[int, int | None]] = []
+        # Camera and depth callbacks run on Zenoh's receive thread (indirect=False), in the order the
+        # samples came off the wire. With the default (indirect=True) each subscriber gets its own
+        # Python thread, so a frame's callback can run before its depth's although the depth was
+        # published and received first: that, not the simulator, was the off-by-one pairing seen
+        # under load (about 1 run in 3 with a second busy process, ~30 frames in 400 reordered).
         self.subs = [
-            session.declare_subscriber(keys.camera(), self._camera),
+            session.declare_subscriber(keys.camera(), zenoh.handlers.Callback(self._camera, indirect=False)),
             session.declare_subscriber(
                 keys.state(), lambda s: self._add(self.states, decode(s.payload.to_bytes(), State))
             ),
@@ -52,13 +57,16 @@ class Seen:
             ),
             session.declare_subscriber(
                 keys.truth_depth(),
-                lambda s: self._add(self.depth, (s.payload.to_bytes(), attachment_json(s))),
+                zenoh.handlers.Callback(self._depth, indirect=False),
             ),
         ]
 
     def _add(self, where: list[Any], item: Any) -> None:
         with self.lock:
             where.append(item)
+
+    def _depth(self, s: zenoh.Sample) -> None:
+        self._add(self.depth, (s.payload.to_bytes(), attachment_json(s)))
 
     def _camera(self, s: zenoh.Sample) -> None:
         att = s.attachment
@@ -105,11 +113,10 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
     depth = np.frombuffer(payload, "<f2").reshape(meta["height"], meta["width"])
     assert 0.05 < float(depth.min()) < float(depth.max()) < 100
     # Each render's depth goes out before its frame: a subscriber pairing a frame with the newest
-    # depth (gcs fly --depth sim-truth) holds that frame's own depth, not the previous one's. Judged
-    # in steady state: the first frames of a fresh connection were seen off by one (~1 run in 15).
+    # depth, in arrival order, holds that frame's own depth, not the previous one's (every pair).
     assert wait_until(lambda: sum(d is not None for _, d in list(seen.pairs)) >= 10, 30)
     paired = [(f, d) for f, d in list(seen.pairs) if d is not None]
-    assert all(f == d for f, d in paired[-5:]) and sum(f == d for f, d in paired) >= 0.7 * len(paired), paired
+    assert all(f == d for f, d in paired), [(f, d) for f, d in paired if f != d]
     st = seen.last_state()
     assert st.flying is False and st.pose_m is not None and st.collided is False and st.battery_pct > 90
 
@@ -292,6 +299,8 @@ def test_sim_without_a_pilot_is_not_landed_and_flags_configure_the_rule(
     # Now a pilot appears (its token), beats twice and hangs: landed 1.5 s later, no hover step.
     token = declare_alive(hub, keys, "pilot")
     hb = hub.declare_publisher(keys.heartbeat())
+    # The two beats must reach the simulator (routes form asynchronously): wait for its subscriber.
+    assert wait_matching(hb, 10)
     hb_seq = Sequencer()
     for _ in range(2):
         hb.put(encode(hb_seq.stamp(Heartbeat())))
