@@ -54,9 +54,11 @@ eval-student: setup
 	  --arena warehouse --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime \
 	  --frame-size 160x120 --out docs/results/eval-student
 
-# rc mode (velocities held for one control period, with the vehicle's lags).
+# rc mode (velocities held for one control period, with the vehicle's lags); the same 500 m cap
+# and arenas as the student table, for time.
 eval-rc: setup
-	OMP_NUM_THREADS=1 $(EVAL) --policy $(POLICY) --policy heuristic --depth sim-truth --mode rc \
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --runs 10 --cap-m 500 --seed 0 --arena hallway --arena testbed:medium \
+	  --arena warehouse --policy $(POLICY) --policy heuristic --depth sim-truth --mode rc \
 	  --out docs/results/eval-rc
 
 # Table I in spirit: depth view vs RGB view, same config and seed (needs both training runs' logs).

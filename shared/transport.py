@@ -151,6 +151,22 @@ def wait_for_peers(session: zenoh.Session, timeout_s: float, what: str = "a peer
     )
 
 
+def declare_control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for what must not be dropped silently: commands, heartbeats, events.
+
+    Zenoh's default congestion control drops a put when the send queue is full (fine for camera
+    frames: newest wins). Control traffic blocks instead, goes out at once (express) and ahead of
+    video (high priority). If the link stalls the put blocks: the heartbeat then stops and the
+    edge's pilot-loss rule hovers the vehicle, and commands queued meanwhile die of their ttl.
+    """
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=zenoh.Priority.INTERACTIVE_HIGH,
+        express=True,
+    )
+
+
 def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     """Wait until a subscriber matches ``publisher`` (early puts are lost while routes form)."""
     deadline = time.monotonic() + timeout_s

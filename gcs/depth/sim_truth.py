@@ -116,6 +116,7 @@ class SimTruthBackend:
 
     def attach(self, session: Any, key: str) -> None:
         """Subscribe to ``key`` (``Keyspace.truth_depth()``) on a Zenoh session and feed ourselves."""
+        import zenoh
 
         def on_sample(sample: Any) -> None:
             att = None if sample.attachment is None else sample.attachment.to_bytes()
@@ -131,7 +132,9 @@ class SimTruthBackend:
                 if self.dropped == 1:
                     log.warning("dropping bad truth depth on %s: %s", key, e)
 
-        self._sub = session.declare_subscriber(key, on_sample)
+        # On Zenoh's receive thread (not a separate Python thread): the simulator publishes each
+        # depth just before its frame, and this keeps the depth set before that frame is handled.
+        self._sub = session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
 
     def close(self) -> None:
         if self._sub is not None:

@@ -70,7 +70,7 @@ from shared.messages import (
     TakeoffCmd,
     encode,
 )
-from shared.transport import declare_alive
+from shared.transport import declare_alive, declare_control_publisher
 
 log = logging.getLogger(__name__)
 
@@ -145,11 +145,11 @@ class Pilot:
         self.seq = Sequencer(start=time.time_ns() // 1_000)
         self.frame_drops = DropCounter("pilot frames", log)
         self.pipeline = Pipeline(depth, actor, self.frame_drops)
-        self._pub_cmd = session.declare_publisher(keys.cmd())
-        self._pub_event = session.declare_publisher(keys.event())
+        self._pub_cmd = declare_control_publisher(session, keys.cmd())
+        self._pub_event = declare_control_publisher(session, keys.event())
         self._pub_depth = session.declare_publisher(keys.depth())
         self._pub_decision = session.declare_publisher(keys.decision())
-        self._pub_hb = session.declare_publisher(keys.heartbeat())
+        self._pub_hb = declare_control_publisher(session, keys.heartbeat())
         self.slot = FrameSlot(session, keys.camera())
         self.watch = VehicleWatch(session, keys)
         #: Declared once no other pilot is seen (our own token would show in our own Presence).
