@@ -63,7 +63,7 @@ eval-rc: setup
 
 # Table I in spirit: depth view vs RGB view, same config and seed (needs both training runs' logs).
 table1: setup
-	$(PY) bench/table1.py --depth runs/dppo-meta --rgb runs/dppo-meta-rgb --threshold 2000 --window 100 \
+	$(PY) bench/table1.py --depth models/policy --rgb models/policy/rgb-run --threshold 2000 --window 100 --max-steps 184320 \
 	  --out docs/img/table1-return.png --json docs/results/table1.json
 
 bench-all: setup

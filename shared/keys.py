@@ -39,6 +39,17 @@ class Keyspace:
         _check_chunk("vehicle id", self.vehicle)
         _check_chunk("prefix", self.prefix)
 
+    @classmethod
+    def of(cls, key: str) -> Keyspace | None:
+        """The vehicle keyspace a concrete key belongs to (``lab/v1/camera`` -> prefix lab, v1)."""
+        parts = key.split("/")
+        if len(parts) < 3:
+            return None
+        try:
+            return cls(vehicle=parts[1], prefix=parts[0])
+        except ValueError:
+            return None
+
     @property
     def base(self) -> str:
         return f"{self.prefix}/{self.vehicle}"

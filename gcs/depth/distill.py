@@ -22,6 +22,7 @@ from gcs.depth.student import StudentNet
 from gcs.depth.train import ssi_loss
 from gcs.recording import read_recording
 from shared.camera import decode_jpeg
+from shared.keys import Keyspace
 from shared.messages import MessageError
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,8 @@ def camera_frames(files: Iterable[Path], every: int = 1, max_frames: int | None 
     for path in files:
         n = 0
         for r in read_recording(path):
-            if not r.key.endswith("/camera"):
+            ks = Keyspace.of(r.key)
+            if ks is None or r.key != ks.camera():
                 continue
             n += 1
             if (n - 1) % every:

@@ -82,3 +82,9 @@ def test_flags_parse_on_all_programs() -> None:
     a = gm.build_parser().parse_args(["fly", *flags])
     assert a.listen == ["tcp/127.0.0.1:7447"] and a.vehicle == "v9"
     assert sys.executable
+
+
+def test_keyspace_of_a_concrete_key() -> None:
+    ks = Keyspace.of("lab/tello7/camera")
+    assert ks == Keyspace(vehicle="tello7", prefix="lab") and ks.camera() == "lab/tello7/camera"
+    assert Keyspace.of("camera") is None and Keyspace.of("a/*/camera") is None
