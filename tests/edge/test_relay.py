@@ -107,9 +107,13 @@ def test_refusals_preflight_envelope_and_stale(rig_factory: Any) -> None:
     p.send(MoveCmd(op="up", cm=100))
     p.wait_event("rejected", "envelope")
     # rc beyond the configured bound is scaled down as a whole (same direction), and said.
+    t0 = now_ns()
     p.send(RcCmd(fb=100, yaw=-40, ttl_ms=300))
-    p.wait_event("info", "scaled to |stick| <=50")
-    assert wait_until(lambda: _still(rig), 3.0)  # its ttl ran out: hovering again
+    p.wait_event("info", "scaled to |stick| <=50", since_ns=t0)
+    # The event can arrive before the vehicle has started to move, so wait for the ttl's end itself
+    # (seen in CI: "still" held at once, then the 300 ms of rc ran on under the next checks).
+    p.wait_event("failsafe", "rc ttl expired", 3.0, since_ns=t0)
+    assert wait_until(lambda: _still(rig), 3.0)  # hovering again
     # Stale (older than its ttl on arrival) and replayed commands are dropped. Over Zenoh the age
     # comes from the sample's HLC timestamp; a command queued for 2 s is handed in as it would arrive.
     old = RcCmd(fb=50, ttl_ms=100, seq=10_000, stamp_ns=now_ns() - 2_000_000_000)
@@ -119,7 +123,8 @@ def test_refusals_preflight_envelope_and_stale(rig_factory: Any) -> None:
     replay = RcCmd(fb=50, ttl_ms=500, seq=1, stamp_ns=now_ns())
     p.put_raw(encode(replay))
     p.wait_event("rejected", "replayed")
-    assert _still(rig)
+    # Neither the stale nor the replayed rc (fb=50) may set the vehicle moving.
+    assert not wait_until(lambda: _moving(rig), 0.8)
 
 
 def test_operator_latch_release_and_emergency(rig_factory: Any) -> None:
