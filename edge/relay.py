@@ -61,11 +61,11 @@ from shared.messages import (
     StopCmd,
     TakeoffCmd,
     ack_reason,
-    decode,
     decode_command,
+    decode_heartbeat,
     encode,
 )
-from shared.transport import declare_alive, sample_sent_ns
+from shared.transport import MessageInbox, declare_alive, sample_sent_ns
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +186,7 @@ class Edge:
         self._urgent.handler = self._do_command
         self._normal.handler = self._do_command
         self._subs: list[zenoh.Subscriber] = []
+        self._hb_inbox: MessageInbox | None = None
         self._token: zenoh.LivelinessToken | None = None
 
     # ------------------------------------------------------------ lifecycle
@@ -212,7 +213,9 @@ class Edge:
         self._urgent.start()
         self._normal.start()
         self._subs.append(s.declare_subscriber(self.keys.cmd(), self._on_cmd))
-        self._subs.append(s.declare_subscriber(self.keys.heartbeat(), self._on_heartbeat))
+        self._hb_inbox = MessageInbox(
+            s, self.keys.heartbeat(), decode_heartbeat, self._on_heartbeat, self.drops, "heartbeat_"
+        )
         self._subs.append(
             s.liveliness().declare_subscriber(self.keys.alive_any(), self._on_alive, history=True)
         )
@@ -241,6 +244,9 @@ class Edge:
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()
+        if self._hb_inbox is not None:
+            self._hb_inbox.close()
+            self._hb_inbox = None
         if self._token is not None:
             self._token.undeclare()
             self._token = None
@@ -305,12 +311,7 @@ class Edge:
                 self.rules.pilot.set_alive(alive, now)
             log.info("pilot liveliness %s", "up" if alive else "gone")
 
-    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        try:
-            decode(sample.payload.to_bytes(), Heartbeat)
-        except MessageError as e:
-            self.drops.drop(f"heartbeat_{e.kind}", e.reason)
-            return
+    def _on_heartbeat(self, _beat: Heartbeat, _sample: zenoh.Sample) -> None:
         with self._lock:
             self.rules.pilot.heartbeat(time.monotonic())
 

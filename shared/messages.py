@@ -312,6 +312,11 @@ def decode_command(data: bytes | bytearray | memoryview | str) -> AnyCommand:
     return decode(data, AnyCommand)  # type: ignore[arg-type]
 
 
+def decode_heartbeat(data: bytes | bytearray | memoryview | str) -> Heartbeat:
+    """Decode a pilot heartbeat (for a :class:`shared.transport.MessageInbox`)."""
+    return decode(data, Heartbeat)
+
+
 def to_dict(msg: Message) -> dict[str, Any]:
     return msgspec.to_builtins(msg)  # type: ignore[no-any-return,unused-ignore]
 

@@ -315,11 +315,14 @@ class MessageInbox:
         decoder: Callable[[bytes], Any],
         handler: Callable[[Any, zenoh.Sample], None],
         drops: Any | None = None,
+        drop_prefix: str = "",
     ) -> None:
         from shared.messages import DropCounter, MessageError
 
         self._error_type = MessageError
         self.drops = drops if drops is not None else DropCounter(f"inbox {key}")
+        # A shared counter tells its inboxes apart by prefix (e.g. "heartbeat_" + the error kind).
+        self._prefix = drop_prefix
         self.accepted = 0
         self._decoder = decoder
         self._handler = handler
@@ -329,13 +332,13 @@ class MessageInbox:
         try:
             msg = self._decoder(sample.payload.to_bytes())
         except self._error_type as e:
-            self.drops.drop(e.kind, e.reason)
+            self.drops.drop(self._prefix + e.kind, e.reason)
             return
         self.accepted += 1
         try:
             self._handler(msg, sample)
         except Exception as e:  # a bug in one handler must not kill the subscription
-            self.drops.drop("handler_error", repr(e))
+            self.drops.drop(self._prefix + "handler_error", repr(e))
             log.exception("handler for %s failed", self._sub.key_expr)
 
     def close(self) -> None:

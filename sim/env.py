@@ -179,11 +179,21 @@ class Randomisation:
                 return cls.coerce(json.loads(path.read_text()))
             return cls.preset(value)
         d = dict(value)
+        # "base" starts from a preset (or file) and the other keys override it, so a config can say
+        # "the train preset, but with the student's fitted estimator error" without copying numbers.
+        base = cls.coerce(d.pop("base")) if "base" in d else cls()
         est = d.pop("estimator", None)
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown randomisation settings {sorted(unknown)}")
-        out = cls(**d)
+        out = replace(base, **d)
+        if isinstance(est, str):
+            # A file holding {"estimator": {...}} (what gcs depth-train writes) or its fields.
+            path = Path(est)
+            if not path.is_file():
+                raise ValueError(f"randomisation estimator file {path} not found")
+            loaded = json.loads(path.read_text())
+            est = loaded.get("estimator", loaded)
         if est is not None:
             out = replace(out, estimator=est if isinstance(est, EstimatorError) else EstimatorError(**est))
         return out

@@ -66,11 +66,12 @@ from shared.messages import (
     ReleaseCmd,
     Sequencer,
     StopCmd,
-    decode,
     decode_command,
+    decode_heartbeat,
     encode,
 )
 from shared.transport import (
+    MessageInbox,
     Presence,
     ZenohOptions,
     add_zenoh_args,
@@ -219,7 +220,9 @@ class SimNode:
         self._pilot_key = keys.alive("pilot")
         self._pilot_tick = 0.0
         self._was_flying = False
-        self.sub_heartbeat = session.declare_subscriber(keys.heartbeat(), self._on_heartbeat)
+        self.hb_inbox = MessageInbox(
+            session, keys.heartbeat(), decode_heartbeat, self._on_heartbeat, self.drops, "heartbeat_"
+        )
         self.pilot_presence = Presence(session, self._pilot_key)
         self.token = declare_alive(session, keys, "sim")
         self.frames = 0
@@ -234,12 +237,7 @@ class SimNode:
         except queue.Full:
             self.drops.drop("overflow", "command queue full (sender faster than the simulation)")
 
-    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        try:
-            decode(sample.payload.to_bytes(), Heartbeat)
-        except MessageError as e:
-            self.drops.drop(f"heartbeat_{e.kind}", e.reason)
-            return
+    def _on_heartbeat(self, _beat: Heartbeat, _sample: zenoh.Sample) -> None:
         with self._pilot_lock:
             self.pilot_loss.watch.heartbeat(time.monotonic())
 
@@ -408,9 +406,9 @@ class SimNode:
 
     def close(self) -> None:
         self.pilot_presence.close()
+        self.hb_inbox.close()
         for ent in (
             self.sub_cmd,
-            self.sub_heartbeat,
             self.token,
             self.pub_camera,
             self.pub_state,

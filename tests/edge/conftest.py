@@ -64,6 +64,9 @@ class TestPilot:
     def put_raw(self, payload: bytes) -> None:
         self._pub.put(payload)
 
+    def put_raw_heartbeat(self, payload: bytes) -> None:
+        self._hb.put(payload)
+
     def alive(self, on: bool = True) -> None:
         if on and self._token is None:
             self._token = declare_alive(self.session, self.keys, "pilot")

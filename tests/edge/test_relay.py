@@ -151,6 +151,20 @@ def test_operator_latch_release_and_emergency(rig_factory: Any) -> None:
     assert time.monotonic() - t1 < 3.0
 
 
+def test_junk_heartbeats_are_counted_apart_and_are_no_sign_of_life(rig_factory: Any) -> None:
+    rig: Rig = rig_factory()
+    p = rig.pilot
+    # Unknown fields are allowed (forward compatibility), so the junk is unparsable or another schema.
+    for payload in (b"", b"{", json.dumps({"v": 99}).encode()):
+        p.put_raw_heartbeat(payload)
+    heartbeat_drops = lambda: sum(n for k, n in rig.edge.drops.counts.items() if k.startswith("heartbeat_"))  # noqa: E731
+    assert wait_until(lambda: heartbeat_drops() == 3, 5.0), dict(rig.edge.drops.counts)
+    assert rig.edge.rules.pilot.last_heartbeat is None
+    # A real one counts.
+    p.heartbeat()
+    assert wait_until(lambda: rig.edge.rules.pilot.last_heartbeat is not None, 5.0)
+
+
 def test_malformed_flood_valid_ones_still_get_through(rig_factory: Any) -> None:
     rig: Rig = rig_factory()
     p = rig.pilot

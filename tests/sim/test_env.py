@@ -241,6 +241,14 @@ def test_randomisation_settings_coerce() -> None:
     assert Randomisation.coerce("train").appearance
     with pytest.raises(ValueError, match="unknown randomisation settings"):
         Randomisation.coerce({"depth_noise": 0.1})
+    # A preset as the base, with the student's fitted estimator error from its file.
+    mixed = Randomisation.coerce({"base": "train", "estimator": STUDENT_ERROR, "pixel_dropout": 0.0})
+    train = Randomisation.preset("train")
+    assert mixed.appearance and mixed.camera_pitch_std_deg == train.camera_pitch_std_deg
+    assert mixed.pixel_dropout == 0.0 and mixed.estimator == Randomisation.coerce(STUDENT_ERROR).estimator
+    assert mixed.estimator != train.estimator
+    with pytest.raises(ValueError, match="not found"):
+        Randomisation.coerce({"base": "train", "estimator": "no/such/error_model.json"})
     r = Randomisation.coerce({"action_latency_steps": 1})
     env = make(arena=room_spec(), randomisation=r)
     try:
