@@ -20,6 +20,7 @@ import json
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -87,52 +88,97 @@ def stats(
     )
 
 
+def _fmt(v: float | None, unit: str = "", scale: float = 1.0) -> str:
+    return "not reached" if v is None else f"{v / scale:,.1f}{unit}" if unit else f"{v / scale:,.0f}"
+
+
+def compare_pair(d: RunStats, r: RunStats) -> dict[str, Any]:
+    """Depth against RGB for one seed: the ratios, or a bound where RGB never got there."""
+    out: dict[str, Any] = {"steps_ratio": None, "wall_ratio": None, "bound": False}
+    if d.steps_to_threshold is None:
+        return out
+    if r.steps_to_threshold is not None and r.wall_s_to_threshold is not None:
+        out["steps_ratio"] = r.steps_to_threshold / d.steps_to_threshold
+        out["wall_ratio"] = (d.wall_s_to_threshold or 0.0) / r.wall_s_to_threshold
+    else:
+        # RGB had not reached it by the end of the compared budget: depth is at least this much faster.
+        out["steps_ratio"] = r.steps / d.steps_to_threshold
+        out["wall_ratio"] = (d.wall_s_to_threshold or 0.0) / max(r.wall_s, 1e-9)
+        out["bound"] = True
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--depth", type=Path, required=True, help="run directory trained with --obs depth")
-    ap.add_argument("--rgb", type=Path, required=True, help="run directory trained with --obs rgb")
+    ap.add_argument(
+        "--depth",
+        type=Path,
+        action="append",
+        required=True,
+        help="run trained with --obs depth (repeat per seed)",
+    )
+    ap.add_argument(
+        "--rgb",
+        type=Path,
+        action="append",
+        required=True,
+        help="run trained with --obs rgb (same order of seeds)",
+    )
     ap.add_argument("--threshold", type=float, required=True, help="moving-average raw return to reach")
     ap.add_argument("--window", type=int, default=100, help="moving-average window (episodes)")
     ap.add_argument("--max-steps", type=int, help="compare only the first N env steps of each run")
-    ap.add_argument("--out", type=Path, help="PNG of both return curves")
+    ap.add_argument("--out", type=Path, help="PNG of the return curves")
     ap.add_argument("--json", type=Path, help="also write the figures as JSON")
     args = ap.parse_args()
+    if len(args.depth) != len(args.rgb):
+        ap.error(f"{len(args.depth)} --depth runs but {len(args.rgb)} --rgb runs: give one of each per seed")
 
-    rows = {}
-    curves = {}
-    for name, run in (("depth", args.depth), ("rgb", args.rgb)):
-        st, s, avg = stats(run, args.threshold, args.window, args.max_steps)
-        rows[name] = st
-        curves[name] = (s, avg)
-
-    def fmt(v: float | None, unit: str) -> str:
-        return "not reached" if v is None else f"{v:,.0f}{unit}"
+    pairs = []
+    curves: list[tuple[str, int, np.ndarray, np.ndarray]] = []
+    for i, (drun, rrun) in enumerate(zip(args.depth, args.rgb, strict=True)):
+        # Each pair is compared over the budget both got (and at most --max-steps).
+        budget = min(int(load(drun)[0][-1]), int(load(rrun)[0][-1]))
+        if args.max_steps is not None:
+            budget = min(budget, args.max_steps)
+        d, ds, davg = stats(drun, args.threshold, args.window, budget)
+        r, rs, ravg = stats(rrun, args.threshold, args.window, budget)
+        pairs.append({"budget_steps": budget, "depth": asdict(d), "rgb": asdict(r), **compare_pair(d, r)})
+        curves += [("depth", i, ds, davg), ("rgb", i, rs, ravg)]
 
     print(f"threshold: moving average ({args.window} episodes) of raw return >= {args.threshold:g}")
     print(
-        f"{'obs':>5} | {'episodes':>8} | {'steps':>9} | {'wall':>8} | {'steps/s':>7} | "
+        f"{'pair':>4} | {'obs':>5} | {'episodes':>8} | {'steps':>9} | {'wall':>8} | {'steps/s':>7} | "
         f"{'final avg':>9} | {'steps to thr':>12} | {'wall to thr':>11}"
     )
-    for name, st in rows.items():
+    for i, pr in enumerate(pairs):
+        for name in ("depth", "rgb"):
+            st = RunStats(**pr[name])
+            print(
+                f"{i:>4} | {name:>5} | {st.episodes:>8} | {st.steps:>9,} | {st.wall_s / 60:>6.1f} m | "
+                f"{st.sps:>7.1f} | {st.final_avg_return:>9.0f} | {_fmt(st.steps_to_threshold):>12} | "
+                f"{_fmt(st.wall_s_to_threshold, ' m', 60.0):>11}"
+            )
+    for i, pr in enumerate(pairs):
+        if pr["steps_ratio"] is None:
+            print(
+                f"pair {i}: depth did not reach the threshold within {pr['budget_steps']:,} steps: no ratio"
+            )
+            continue
+        rel = ">=" if pr["bound"] else "="
         print(
-            f"{name:>5} | {st.episodes:>8} | {st.steps:>9,} | {st.wall_s / 60:>6.1f} m | {st.sps:>7.1f} | "
-            f"{st.final_avg_return:>9.0f} | {fmt(st.steps_to_threshold, ''):>12} | "
-            f"{fmt(None if st.wall_s_to_threshold is None else st.wall_s_to_threshold / 60, ' m'):>11}"
+            f"pair {i} ({pr['depth']['run']} vs {pr['rgb']['run']}, {pr['budget_steps']:,} steps compared): "
+            f"RGB/depth env steps to threshold {rel} {pr['steps_ratio']:.2f}x; depth wall time "
+            f"{'<=' if pr['bound'] else '='} {pr['wall_ratio']:.2f} of RGB's "
+            f"({100 * (1 - pr['wall_ratio']):.0f} % less{' or better' if pr['bound'] else ''})"
         )
-    d, r = rows["depth"], rows["rgb"]
-    if d.wall_s_to_threshold is not None and r.wall_s_to_threshold is not None:
+    ratios = [pr["steps_ratio"] for pr in pairs if pr["steps_ratio"] is not None]
+    if len(ratios) > 1:
+        gm = float(np.exp(np.mean(np.log(ratios))))
+        some_bound = any(pr["bound"] for pr in pairs if pr["steps_ratio"] is not None)
         print(
-            f"wall-time ratio depth/rgb to threshold: {d.wall_s_to_threshold / r.wall_s_to_threshold:.2f} "
-            f"({100 * (1 - d.wall_s_to_threshold / r.wall_s_to_threshold):.0f} % less)"
+            f"over {len(ratios)} seeds: geometric mean of the env-step ratio "
+            f"{'>=' if some_bound else '='} {gm:.2f}x (min {min(ratios):.2f}x, max {max(ratios):.2f}x)"
         )
-    elif d.wall_s_to_threshold is not None:
-        print(
-            f"depth reached the threshold in {d.wall_s_to_threshold / 60:.1f} min; rgb did not within "
-            f"{r.wall_s / 60:.1f} min ({r.steps:,} steps): ratio is at most "
-            f"{d.wall_s_to_threshold / r.wall_s:.2f}"
-        )
-    else:
-        print("depth did not reach the threshold: no ratio")
     if args.out:
         import matplotlib
 
@@ -140,19 +186,28 @@ def main() -> int:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(7, 4))
-        for name, (s, avg) in curves.items():
-            ax.plot(s, avg, label=f"{name} view")
+        styles = ["-", "--", ":", "-."]
+        for name, i, s, avg in curves:
+            ax.plot(
+                s,
+                avg,
+                ls=styles[i % len(styles)],
+                color="tab:blue" if name == "depth" else "tab:orange",
+                label=f"{name} view, pair {i}",
+            )
         ax.axhline(args.threshold, color="grey", ls="--", lw=1, label="threshold")
         ax.set_xlabel("env steps")
         ax.set_ylabel(f"raw episodic return ({args.window}-episode moving average)")
         ax.set_title("D-PPO on meta arenas: depth view vs RGB view")
-        ax.legend()
+        ax.legend(fontsize=8)
         fig.tight_layout()
         args.out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(args.out, dpi=120)
         print(f"wrote {args.out}")
     if args.json:
-        args.json.write_text(json.dumps({k: asdict(v) for k, v in rows.items()}, indent=2))
+        args.json.write_text(
+            json.dumps({"threshold": args.threshold, "window": args.window, "pairs": pairs}, indent=2)
+        )
     return 0
 
 

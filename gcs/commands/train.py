@@ -14,8 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import time
 from pathlib import Path
+from types import FrameType
 
 from gcs.train.config import TrainConfig  # light: a dataclass, no torch
 from shared.transport import add_zenoh_args
@@ -113,6 +115,20 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
+def _interrupt_on_signals() -> None:
+    """SIGTERM (docker stop, a job scheduler) and SIGINT end a run the way Ctrl-C does.
+
+    SB3's learn() polls no stop flag, so the signal raises KeyboardInterrupt in the main thread.
+    SIGINT is set explicitly because a job started with ``&`` from a script inherits it ignored.
+    """
+
+    def _raise(signum: int, _frame: FrameType | None) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, _raise)
+    signal.signal(signal.SIGINT, _raise)
+
+
 def run(args: argparse.Namespace) -> int:
     from gcs.train.remote import WorkerError, WorkerLostError
     from gcs.train.trainer import TrainError, train
@@ -130,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
         env = cfg.env_id.split(":")[-1]
         args.out = f"runs/{env}__{cfg.exp_name}__{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
         log.info("run directory: %s", args.out)
+    _interrupt_on_signals()
     try:
         res = train(
             cfg,
@@ -141,8 +158,12 @@ def run(args: argparse.Namespace) -> int:
     except (TrainError, WorkerLostError, WorkerError) as e:
         log.error("%s", e)
         return 3
-    except KeyboardInterrupt:
-        log.error("interrupted: the last checkpoint is in %s/checkpoints (continue with --resume)", args.out)
+    except KeyboardInterrupt as e:
+        log.error(
+            "interrupted (%s): the last checkpoint is in %s/checkpoints (continue with --resume)",
+            e or "SIGINT",
+            args.out,
+        )
         return 130
     log.info(
         "done: %d steps, %d episodes, %.0f s, %.1f steps/s; checkpoint %s; policy %s",

@@ -154,6 +154,22 @@ def test_kill_9_then_resume_continues_steps_optimiser_and_schedule(tmp_path: Pat
         assert e.value == pytest.approx(lr0 * (1 - e.step / total), rel=1e-4, abs=1e-9)
 
 
+def test_sigterm_ends_a_run_like_ctrl_c(tmp_path: Path, procs: Procs) -> None:
+    out = tmp_path / "run"
+    args = [
+        "-m", "gcs", "train", "--out", str(out), "--env-id", ENV_ID, "--workers", "2",
+        "--total-steps", "100000", "--n-steps", "64", "--batch-size", "128", "--n-epochs", "2",
+        "--checkpoint-every", "128", "--set", "target_kl=null", "--set", 'env_kwargs={"max_steps": 40}',
+        "--no-progress",
+    ]  # fmt: skip
+    p = procs.start(*args, name="train")
+    latest = out / "checkpoints" / "latest.json"
+    assert wait_until(lambda: latest.is_file() or p.poll() is not None, 120.0, poll_s=0.05), Procs.output(p)
+    p.terminate()
+    assert p.wait(30) == 130, Procs.output(p)
+    assert "interrupted (SIGTERM)" in Procs.output(p) and "--resume" in Procs.output(p)
+
+
 def test_frozen_layers_stay_frozen(short_run: TrainResult, tmp_path: Path) -> None:
     init = short_run.out / "policy.pt"
     cfg = TrainConfig(
