@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "depth-train": ("depth_train", "train the embedded student depth network on simulator data"),
     "depth-distill": ("depth_distill", "distil a teacher depth backend into the student on recorded frames"),
     "depth-export": ("depth_export", "export a depth backend to ONNX"),
+    "policy-export": ("policy_export", "write a training checkpoint (.zip) as a flying policy file (.pt)"),
     "record": ("record", "record every message of a vehicle to an MCAP file"),
     "replay": ("replay", "publish a recording back on the vehicle's keys"),
 }

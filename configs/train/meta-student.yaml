@@ -3,6 +3,10 @@
 # blur, gamma distortion, correlated residual noise) in place of the train preset's milder
 # estimator error, so that the policy sees what the pilot's real input looks like (issue 7's
 # student-in-the-loop goal). Everything else is meta.yaml.
+# Tried on 2026-12-13 and stopped at 92k steps: it made things worse. The student-in-the-loop
+# hallway MSF of the step-61,440 checkpoint fell to 28 m (the policy it started from: 186 m, same
+# seeds and cap), and the policy's entropy rose towards uniform (ln 49) near 78k steps. See
+# docs/results.md ("What was tried").
 #   python -m gcs train --config configs/train/meta-student.yaml --out runs/dppo-meta-student
 env_id: "sim:MavNav-v0"
 env_kwargs:

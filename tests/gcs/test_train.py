@@ -170,6 +170,21 @@ def test_sigterm_ends_a_run_like_ctrl_c(tmp_path: Path, procs: Procs) -> None:
     assert "interrupted (SIGTERM)" in Procs.output(p) and "--resume" in Procs.output(p)
 
 
+def test_policy_export_writes_a_checkpoint_as_the_flying_file(short_run: TrainResult, tmp_path: Path) -> None:
+    from gcs.__main__ import main
+
+    assert short_run.checkpoint is not None
+    out = tmp_path / "picked.pt"
+    assert main(["policy-export", str(short_run.checkpoint), "--out", str(out)]) == 0
+    src = load_policy(short_run.checkpoint, expected_contract=None)
+    pol = load_policy(out, expected_contract=src.contract)
+    assert pol.meta["steps"] == short_run.steps and pol.meta["exported_from"] == short_run.checkpoint.name
+    obs = np.random.default_rng(2).integers(0, 256, size=(5, 128, 128), dtype=np.uint8)
+    assert [pol.act(o)[0] for o in obs] == [src.act(o)[0] for o in obs]
+    # A missing checkpoint is refused at start with the path.
+    assert main(["policy-export", str(tmp_path / "none.zip"), "--out", str(out)]) == 2
+
+
 def test_frozen_layers_stay_frozen(short_run: TrainResult, tmp_path: Path) -> None:
     init = short_run.out / "policy.pt"
     cfg = TrainConfig(
