@@ -38,7 +38,15 @@ POLICY ?= models/policy/dppo.pt
 ARENAS := --arena hallway --arena testbed:low --arena testbed:medium --arena testbed:high --arena warehouse
 EVAL := $(PY) -m gcs eval --runs 10 --cap-m 5000 --seed 0 $(ARENAS)
 
-.PHONY: results eval-sim-truth eval-student eval-rc table1 bench-all
+.PHONY: results select-checkpoint eval-sim-truth eval-student eval-rc table1 bench-all
+
+# Model selection on validation arenas, never on the held-out ones: fresh procedural `meta`
+# layouts (seeds 1000+, training draws its own), 40 runs, 1000 m cap, simulator depth. Pass the
+# checkpoints to compare, e.g. make select-checkpoint CKPTS="models/policy/dppo.pt runs/x/step_*.zip"
+CKPTS ?= $(POLICY)
+select-checkpoint: setup
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --runs 40 --cap-m 1000 --seed 1000 --arena meta --depth sim-truth \
+	  $(foreach c,$(CKPTS),--policy $(c)) --no-plots --out docs/results/val-meta
 
 # MSF of the shipped policy and the baselines, simulator depth, step mode (10 runs, 5000 m cap).
 eval-sim-truth: setup

@@ -11,6 +11,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import time
@@ -63,6 +64,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--window", type=int, default=100, help="moving-average window of the return curve (episodes)"
     )
     parser.add_argument("--no-plots", action="store_true", help="JSON and table only")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="processes flying (arena, policy) cells side by side; same records as 1 (default 1)",
+    )
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
     add_depth_args(parser)
     # Evaluation's default input is the simulator's own depth; the pilot's backends are opt-in.
@@ -71,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from gcs.evaluation.report import plot_return_curve, write_outputs
-    from gcs.evaluation.runner import EvalSpec, evaluate
+    from gcs.evaluation.runner import EvalSpec, evaluate, evaluate_parallel
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -106,10 +113,15 @@ def run(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
     )
     backend = None
+    factory = None
     if args.depth != "sim-truth":
         from gcs.depth import backend_from_args
 
-        backend = backend_from_args(args)
+        # Workers rebuild the backend from the flags (a loaded network does not cross processes);
+        # the namespace loses the subcommand's module object, which does not pickle.
+        flags = argparse.Namespace(**{k: v for k, v in vars(args).items() if not k.startswith("_")})
+        factory = functools.partial(backend_from_args, flags)
+        backend = factory()  # here too, so a missing model file fails at start with its path
     t0 = time.monotonic()
 
     def progress(rec: object) -> None:
@@ -123,7 +135,12 @@ def run(args: argparse.Namespace) -> int:
         )
 
     try:
-        records, maps = evaluate(spec, backend, progress=progress)
+        if args.jobs > 1:
+            records, maps = evaluate_parallel(
+                spec, args.jobs, factory, progress=lambda line: log.info("%s", line)
+            )
+        else:
+            records, maps = evaluate(spec, backend, progress=progress)
     except (FileNotFoundError, ValueError) as e:
         log.error("%s", e)
         return 2

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing as mp
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -289,4 +291,59 @@ def evaluate(
             maps[key] = um() if callable(um) else None
         finally:
             env.close()
+    return records, maps
+
+
+def _eval_cell(
+    spec: EvalSpec, backend_factory: Callable[[], Any] | None
+) -> tuple[list[RunRecord], dict[str, Any]]:
+    """One (arena, policy) cell in a worker process: its own env, actor and depth backend."""
+    import torch
+
+    torch.set_num_threads(1)  # one process per core: the cells are the parallelism
+    return evaluate(spec, backend_factory() if backend_factory is not None else None)
+
+
+def evaluate_parallel(
+    spec: EvalSpec,
+    jobs: int,
+    backend_factory: Callable[[], Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[list[RunRecord], dict[str, Any]]:
+    """:func:`evaluate` with the (arena, policy) cells spread over ``jobs`` processes.
+
+    Each cell flies the same seeds and start poses as in one process, so the records are the same
+    (and come back in the same order); ``backend_factory`` (picklable) builds each worker's depth
+    backend, since a loaded network does not cross a process boundary. ``progress`` gets one line
+    per finished cell, with the elapsed time and an estimate of the rest.
+    """
+    cells = [replace(spec, arenas=[a], policies=[p]) for a in spec.arenas for p in spec.policies]
+    if jobs <= 1 or len(cells) == 1:
+        backend = backend_factory() if backend_factory is not None else None
+        return evaluate(spec, backend)
+    results: dict[int, tuple[list[RunRecord], dict[str, Any]]] = {}
+    t0 = time.monotonic()
+    # spawn: a forked pybullet or torch state is not safe to reuse in a child.
+    with ProcessPoolExecutor(min(jobs, len(cells)), mp_context=mp.get_context("spawn")) as ex:
+        futures = {ex.submit(_eval_cell, c, backend_factory): i for i, c in enumerate(cells)}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            results[i] = fut.result()
+            if progress is not None:
+                done, elapsed = len(results), time.monotonic() - t0
+                recs = results[i][0]
+                mean = sum(r.safe_flight_m for r in recs) / max(len(recs), 1)
+                a, d = cells[i].arenas[0]
+                progress(
+                    f"cell {done}/{len(cells)} {a}:{d} {recs[0].policy if recs else cells[i].policies[0]}: "
+                    f"MSF {mean:.1f} m; {elapsed / 60:.1f} min elapsed, about "
+                    f"{elapsed / done * (len(cells) - done) / 60:.1f} min to go"
+                )
+    records: list[RunRecord] = []
+    maps: dict[str, Any] = {}
+    for i in range(len(cells)):
+        recs, cell_maps = results[i]
+        records += recs
+        for k, v in cell_maps.items():
+            maps.setdefault(k, v)
     return records, maps

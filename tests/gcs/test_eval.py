@@ -54,6 +54,23 @@ def test_eval_tiny_cap_writes_table_json_and_plots(tmp_path: Path) -> None:
     assert (out / "return_curve.png").stat().st_size > 5000
 
 
+def test_jobs_spread_cells_over_processes_with_the_same_records(tmp_path: Path) -> None:
+    pol = save_policy(tmp_path / "net.pt", DPPONet(), make_contract(motion="step"), {"steps": 0})
+    common = ["--policy", str(pol), "--policy", "heuristic", "--arena", "hallway", "--arena", "testbed:low",
+              "--runs", "2", "--cap-m", "4", "--seed", "3", "--no-plots"]  # fmt: skip
+    for depth in ("sim-truth", "student"):
+        extra = ["--depth", depth] + (["--frame-size", "160x120"] if depth == "student" else [])
+        assert main(["eval", *common, *extra, "--out", str(tmp_path / f"one-{depth}")]) == 0
+        assert main(["eval", *common, *extra, "--jobs", "2", "--out", str(tmp_path / f"two-{depth}")]) == 0
+        one = json.loads((tmp_path / f"one-{depth}" / "msf.json").read_text())["runs"]
+        two = json.loads((tmp_path / f"two-{depth}" / "msf.json").read_text())["runs"]
+        assert len(one) == 8
+        drop = ("wall_s",)
+        assert [{k: v for k, v in r.items() if k not in drop} for r in two] == [
+            {k: v for k, v in r.items() if k not in drop} for r in one
+        ]
+
+
 class FakeBackend:
     """A depth backend registered like the real ones: RGB in, 'inverse depth' (brightness) out."""
 
