@@ -35,8 +35,10 @@ clean:
 
 # ---------------------------------------------------------------- the reproduction (docs/results.md)
 POLICY ?= models/policy/dppo.pt
+# Processes flying eval cells side by side (same records as 1; one per core).
+JOBS ?= 2
 ARENAS := --arena hallway --arena testbed:low --arena testbed:medium --arena testbed:high --arena warehouse
-EVAL := $(PY) -m gcs eval --runs 10 --cap-m 5000 --seed 0 $(ARENAS)
+EVAL := $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 5000 --seed 0 $(ARENAS)
 
 .PHONY: results select-checkpoint eval-sim-truth eval-student eval-rc table1 bench-all
 
@@ -45,7 +47,7 @@ EVAL := $(PY) -m gcs eval --runs 10 --cap-m 5000 --seed 0 $(ARENAS)
 # checkpoints to compare, e.g. make select-checkpoint CKPTS="models/policy/dppo.pt runs/x/step_*.zip"
 CKPTS ?= $(POLICY)
 select-checkpoint: setup
-	OMP_NUM_THREADS=1 $(PY) -m gcs eval --runs 40 --cap-m 1000 --seed 1000 --arena meta --depth sim-truth \
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 40 --cap-m 1000 --seed 1000 --arena meta --depth sim-truth \
 	  $(foreach c,$(CKPTS),--policy $(c)) --no-plots --out docs/results/val-meta
 
 # MSF of the shipped policy and the baselines, simulator depth, step mode (10 runs, 5000 m cap).
@@ -58,21 +60,23 @@ eval-sim-truth: setup
 # table uses a 500 m cap, 160x120 frames and three arenas; compare it with the sim-truth runs
 # capped at 500 m (the same seeds fly the same path until the cap).
 eval-student: setup
-	OMP_NUM_THREADS=1 $(PY) -m gcs eval --runs 10 --cap-m 500 --seed 0 --arena hallway --arena testbed:medium \
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 500 --seed 0 --arena hallway --arena testbed:medium \
 	  --arena warehouse --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime \
 	  --frame-size 160x120 --out docs/results/eval-student
 
 # rc mode (velocities held for one control period, with the vehicle's lags); the same 500 m cap
 # and arenas as the student table, for time.
 eval-rc: setup
-	OMP_NUM_THREADS=1 $(PY) -m gcs eval --runs 10 --cap-m 500 --seed 0 --arena hallway --arena testbed:medium \
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 500 --seed 0 --arena hallway --arena testbed:medium \
 	  --arena warehouse --policy $(POLICY) --policy heuristic --depth sim-truth --mode rc \
 	  --out docs/results/eval-rc
 
-# Table I in spirit: depth view vs RGB view, same config and seed (needs both training runs' logs).
+# Table I in spirit: depth view vs RGB view, same config, per seed pair (seed 0: 184k steps each;
+# seed 1: 80k steps each, run side by side). The training logs are committed under models/policy.
 table1: setup
-	$(PY) bench/table1.py --depth models/policy --rgb models/policy/rgb-run --threshold 2000 --window 100 --max-steps 184320 \
-	  --out docs/img/table1-return.png --json docs/results/table1.json
+	$(PY) bench/table1.py --depth models/policy --rgb models/policy/rgb-run \
+	  --depth models/policy/table1-s1/depth --rgb models/policy/table1-s1/rgb \
+	  --threshold 1000 --window 100 --max-steps 184320 --out docs/img/table1-return.png --json docs/results/table1.json
 
 bench-all: setup
 	$(PY) bench/transport.py

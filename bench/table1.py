@@ -88,6 +88,14 @@ def stats(
     )
 
 
+def _seed(run: Path) -> str:
+    """The run's seed from its config.json, for the plot legend."""
+    try:
+        return f"seed {json.loads((run / 'config.json').read_text())['seed']}"
+    except (OSError, ValueError, KeyError):
+        return run.name
+
+
 def _fmt(v: float | None, unit: str = "", scale: float = 1.0) -> str:
     return "not reached" if v is None else f"{v / scale:,.1f}{unit}" if unit else f"{v / scale:,.0f}"
 
@@ -134,7 +142,7 @@ def main() -> int:
         ap.error(f"{len(args.depth)} --depth runs but {len(args.rgb)} --rgb runs: give one of each per seed")
 
     pairs = []
-    curves: list[tuple[str, int, np.ndarray, np.ndarray]] = []
+    curves: list[tuple[str, int, np.ndarray, np.ndarray, str]] = []
     for i, (drun, rrun) in enumerate(zip(args.depth, args.rgb, strict=True)):
         # Each pair is compared over the budget both got (and at most --max-steps).
         budget = min(int(load(drun)[0][-1]), int(load(rrun)[0][-1]))
@@ -143,7 +151,7 @@ def main() -> int:
         d, ds, davg = stats(drun, args.threshold, args.window, budget)
         r, rs, ravg = stats(rrun, args.threshold, args.window, budget)
         pairs.append({"budget_steps": budget, "depth": asdict(d), "rgb": asdict(r), **compare_pair(d, r)})
-        curves += [("depth", i, ds, davg), ("rgb", i, rs, ravg)]
+        curves += [("depth", i, ds, davg, _seed(drun)), ("rgb", i, rs, ravg, _seed(rrun))]
 
     print(f"threshold: moving average ({args.window} episodes) of raw return >= {args.threshold:g}")
     print(
@@ -187,15 +195,15 @@ def main() -> int:
 
         fig, ax = plt.subplots(figsize=(7, 4))
         styles = ["-", "--", ":", "-."]
-        for name, i, s, avg in curves:
+        for name, i, s, avg, seed in curves:
             ax.plot(
                 s,
                 avg,
                 ls=styles[i % len(styles)],
                 color="tab:blue" if name == "depth" else "tab:orange",
-                label=f"{name} view, pair {i}",
+                label=f"{name} view, {seed}",
             )
-        ax.axhline(args.threshold, color="grey", ls="--", lw=1, label="threshold")
+        ax.axhline(args.threshold, color="grey", ls=(0, (1, 3)), lw=1, label="threshold")
         ax.set_xlabel("env steps")
         ax.set_ylabel(f"raw episodic return ({args.window}-episode moving average)")
         ax.set_title("D-PPO on meta arenas: depth view vs RGB view")
