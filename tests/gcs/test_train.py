@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import subprocess
 import threading
 import zipfile
 from pathlib import Path
@@ -113,18 +114,28 @@ def test_same_seed_same_result(short_run: TrainResult, tmp_path: Path) -> None:
     assert (short_run.out / "episodes.csv").read_text() == (again.out / "episodes.csv").read_text()
 
 
-def test_kill_9_then_resume_continues_steps_optimiser_and_schedule(tmp_path: Path, procs: Procs) -> None:
-    out = tmp_path / "run"
-    total = 1024
-    args = [
+def _cli_args(out: Path, total: int) -> list[str]:
+    """``python -m gcs train`` on the toy env, small rollouts, a checkpoint every 128 steps."""
+    return [
         "-m", "gcs", "train", "--out", str(out), "--env-id", ENV_ID, "--workers", "2",
         "--total-steps", str(total), "--n-steps", "64", "--batch-size", "128", "--n-epochs", "2",
         "--checkpoint-every", "128", "--set", "target_kl=null", "--set", 'env_kwargs={"max_steps": 40}',
         "--no-progress",
     ]  # fmt: skip
+
+
+def _start_until_first_checkpoint(procs: Procs, args: list[str], out: Path) -> subprocess.Popen[bytes]:
     p = procs.start(*args, name="train")
     latest = out / "checkpoints" / "latest.json"
     assert wait_until(lambda: latest.is_file() or p.poll() is not None, 120.0, poll_s=0.05), Procs.output(p)
+    return p
+
+
+def test_kill_9_then_resume_continues_steps_optimiser_and_schedule(tmp_path: Path, procs: Procs) -> None:
+    out = tmp_path / "run"
+    total = 1024
+    args = _cli_args(out, total)
+    p = _start_until_first_checkpoint(procs, args, out)
     p.kill()
     p.wait(10)
     ckpt = out / "checkpoints" / "latest.zip"
@@ -156,15 +167,7 @@ def test_kill_9_then_resume_continues_steps_optimiser_and_schedule(tmp_path: Pat
 
 def test_sigterm_ends_a_run_like_ctrl_c(tmp_path: Path, procs: Procs) -> None:
     out = tmp_path / "run"
-    args = [
-        "-m", "gcs", "train", "--out", str(out), "--env-id", ENV_ID, "--workers", "2",
-        "--total-steps", "100000", "--n-steps", "64", "--batch-size", "128", "--n-epochs", "2",
-        "--checkpoint-every", "128", "--set", "target_kl=null", "--set", 'env_kwargs={"max_steps": 40}',
-        "--no-progress",
-    ]  # fmt: skip
-    p = procs.start(*args, name="train")
-    latest = out / "checkpoints" / "latest.json"
-    assert wait_until(lambda: latest.is_file() or p.poll() is not None, 120.0, poll_s=0.05), Procs.output(p)
+    p = _start_until_first_checkpoint(procs, _cli_args(out, 100_000), out)
     p.terminate()
     assert p.wait(30) == 130, Procs.output(p)
     assert "interrupted (SIGTERM)" in Procs.output(p) and "--resume" in Procs.output(p)
