@@ -1,12 +1,13 @@
 """Table I in spirit: training time with the depth view against the RGB view.
 
-Reads two training runs' TensorBoard logs (same config, seed and budget, differing only in
-``obs``), and reports for each: env steps and wall time until the moving average of the raw
-episodic return first reaches a threshold, the mean steps/s, and the ratio. Also plots both
-return curves against env steps.
+Reads pairs of training runs' TensorBoard logs (per seed: same config, seed and schedules,
+differing only in ``obs``), and reports for each run: env steps and wall time until the moving
+average of the raw episodic return first reaches a threshold, and the mean steps/s; for each pair
+the ratio (a bound where RGB never got there), and across seeds their geometric mean. Also plots
+the return curves against env steps. ``make table1`` is the published comparison.
 
-    .venv/bin/python bench/table1.py --depth runs/dppo-meta --rgb runs/dppo-meta-rgb \
-        --threshold 2000 --window 100 --out docs/img/table1-return.png
+    .venv/bin/python bench/table1.py --depth runs/a-depth --rgb runs/a-rgb \
+        --depth runs/b-depth --rgb runs/b-rgb --threshold 1000 --out docs/img/table1-return.png
 
 The paper reports 6 h (depth) against 68 h (RGB), 91 % less, to a return of about 800 on its
 reward scale; our reward's per-episode scale differs (episodes here are up to 1000 steps), so the
@@ -62,9 +63,14 @@ def moving_average(x: np.ndarray, window: int) -> np.ndarray:
 
 
 def stats(
-    run: Path, threshold: float, window: int, max_steps: int | None
+    run: Path,
+    logged: tuple[np.ndarray, np.ndarray, np.ndarray],
+    threshold: float,
+    window: int,
+    max_steps: int | None,
 ) -> tuple[RunStats, np.ndarray, np.ndarray]:
-    steps, wall, ret = load(run)
+    """``logged``: the run's (steps, wall, return) from :func:`load`."""
+    steps, wall, ret = logged
     if max_steps is not None:
         keep = steps <= max_steps
         steps, wall, ret = steps[keep], wall[keep], ret[keep]
@@ -144,12 +150,13 @@ def main() -> int:
     pairs = []
     curves: list[tuple[str, int, np.ndarray, np.ndarray, str]] = []
     for i, (drun, rrun) in enumerate(zip(args.depth, args.rgb, strict=True)):
+        dlog, rlog = load(drun), load(rrun)  # parsing a TensorBoard log is the slow part: once each
         # Each pair is compared over the budget both got (and at most --max-steps).
-        budget = min(int(load(drun)[0][-1]), int(load(rrun)[0][-1]))
+        budget = min(int(dlog[0][-1]), int(rlog[0][-1]))
         if args.max_steps is not None:
             budget = min(budget, args.max_steps)
-        d, ds, davg = stats(drun, args.threshold, args.window, budget)
-        r, rs, ravg = stats(rrun, args.threshold, args.window, budget)
+        d, ds, davg = stats(drun, dlog, args.threshold, args.window, budget)
+        r, rs, ravg = stats(rrun, rlog, args.threshold, args.window, budget)
         pairs.append({"budget_steps": budget, "depth": asdict(d), "rgb": asdict(r), **compare_pair(d, r)})
         curves += [("depth", i, ds, davg, _seed(drun)), ("rgb", i, rs, ravg, _seed(rrun))]
 

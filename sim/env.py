@@ -188,12 +188,10 @@ class Randomisation:
             raise ValueError(f"unknown randomisation settings {sorted(unknown)}")
         out = replace(base, **d)
         if isinstance(est, str):
-            # A file holding {"estimator": {...}} (what gcs depth-train writes) or its fields.
-            path = Path(est)
-            if not path.is_file():
-                raise ValueError(f"randomisation estimator file {path} not found")
-            loaded = json.loads(path.read_text())
-            est = loaded.get("estimator", loaded)
+            # A randomisation file such as gcs depth-train's error_model.json: take its estimator.
+            if not Path(est).is_file():
+                raise ValueError(f"randomisation estimator file {est} not found")
+            est = cls.coerce(est).estimator
         if est is not None:
             out = replace(out, estimator=est if isinstance(est, EstimatorError) else EstimatorError(**est))
         return out
