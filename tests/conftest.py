@@ -69,7 +69,14 @@ class Procs:
         self, *args: str, env: dict[str, str] | None = None, name: str = "proc"
     ) -> subprocess.Popen[bytes]:
         log = open(self.tmp / f"{name}-{len(self.procs)}.log", "wb")  # noqa: SIM115 - closed with the process
-        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **(env or {})}
+        # PYTHONFAULTHANDLER: a child that hangs can be made to print every thread's stack (wait_exit).
+        full_env = {
+            **os.environ,
+            "PYTHONUNBUFFERED": "1",
+            "PYTHONFAULTHANDLER": "1",
+            "OMP_NUM_THREADS": "1",
+            **(env or {}),
+        }
         p = subprocess.Popen(
             [sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=full_env
         )
@@ -80,6 +87,24 @@ class Procs:
     @staticmethod
     def output(p: subprocess.Popen[bytes]) -> str:
         return Path(p.log_path).read_text(errors="replace")  # type: ignore[attr-defined]
+
+    @staticmethod
+    def wait_exit(p: subprocess.Popen[bytes], timeout_s: float) -> int:
+        """The child's exit code; a child still running after ``timeout_s`` fails the test.
+
+        Before it fails, the hung child gets SIGABRT: Python's fault handler then writes every
+        thread's stack into its log, so the failure says where it hung, not only that it did.
+        """
+        try:
+            return p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.send_signal(signal.SIGABRT)
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+            pytest.fail(f"{p.args!r} still running after {timeout_s:g} s; its log:\n{Procs.output(p)}")
 
     def stop_all(self) -> None:
         for p in self.procs:

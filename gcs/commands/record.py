@@ -69,13 +69,11 @@ def run(args: argparse.Namespace) -> int:
         "started_ns": str(time.time_ns()),
     }
     cap = int(args.max_mb * 1024 * 1024)
-    with (
-        open_session(ZenohOptions.from_args(args)) as session,
-        Recorder(args.out, meta, flush_s=args.flush_s) as rec,
-    ):
+    with open_session(ZenohOptions.from_args(args)) as session:
         token = declare_alive(session, keys, "gcs")
         sub = session.declare_subscriber(keys.all(), on_sample)
         log.info("recording %s to %s", keys.all(), args.out)
+        rec = Recorder(args.out, meta, flush_s=args.flush_s)
         t0 = time.monotonic()
         bar = tqdm(desc="record", unit="msg", disable=args.no_progress, dynamic_ncols=True)
         try:
@@ -96,20 +94,23 @@ def run(args: argparse.Namespace) -> int:
                 if rec.count % 50 == 0:
                     bar.set_postfix(MB=f"{rec.bytes_written / 1e6:.1f}")
         finally:
-            sub.undeclare()
-            # What arrived before the subscription closed is still written.
+            # The file is finished before any Zenoh teardown (undeclare, close), which waits on
+            # the network and on callbacks: if that stalls, the recording is already complete.
+            # What is queued now is written; what arrives later only fills a queue nobody reads.
             while True:
                 try:
                     rec.add(*q.get_nowait())
                 except queue.Empty:
                     break
+            rec.close()
             bar.close()
+            log.info(
+                "stopped (%s): %d messages, %.1f MB in %s",
+                stop.signal_name or reason,
+                rec.count,
+                args.out.stat().st_size / 1e6,
+                args.out,
+            )
+            sub.undeclare()
             token.undeclare()
-    log.info(
-        "stopped (%s): %d messages, %.1f MB in %s",
-        stop.signal_name or reason,
-        rec.count,
-        args.out.stat().st_size / 1e6,
-        args.out,
-    )
     return 0

@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--train-layers", help="all | heads | lastK | comma list of layer names (rest frozen)"
     )
     parser.add_argument("--checkpoint-every", type=int, help="env steps between checkpoints")
+    parser.add_argument(
+        "--keep-checkpoints", type=int, metavar="K", help="numbered checkpoints to keep (0 = all; default 3)"
+    )
     parser.add_argument("--n-steps", type=int, help="steps per env per rollout")
     parser.add_argument("--batch-size", type=int, help="PPO minibatch size")
     parser.add_argument("--n-epochs", type=int, help="PPO epochs per rollout")
@@ -109,6 +112,7 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
         init=args.init,
         train_layers=args.train_layers,
         checkpoint_every=args.checkpoint_every,
+        keep_checkpoints=args.keep_checkpoints,
         n_steps=args.n_steps,
         batch_size=args.batch_size,
         n_epochs=args.n_epochs,

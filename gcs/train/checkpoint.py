@@ -3,7 +3,7 @@
 Layout of a run directory::
 
     <out>/checkpoints/latest.zip          the newest checkpoint (written to a tmp file, then os.replace)
-    <out>/checkpoints/step_<N>.zip        kept copies (the newest ``keep`` of them)
+    <out>/checkpoints/step_<N>.zip        kept copies (the newest ``keep`` of them, or all)
     <out>/checkpoints/latest.json         human-readable summary of latest.zip (not authoritative)
 
 Each zip holds SB3's ``data`` (with ``num_timesteps``, the schedules and ``mavnav_train``: the
@@ -41,7 +41,10 @@ def latest_checkpoint(out: Path) -> Path | None:
 def save_checkpoint(
     model: Any, out: Path, contract: dict[str, Any], meta: dict[str, Any], keep: int = 3
 ) -> Path:
-    """Write ``latest.zip`` atomically (and a numbered copy); returns the path of latest.zip."""
+    """Write ``latest.zip`` atomically (and a numbered copy); returns the path of latest.zip.
+
+    Only the newest ``keep`` numbered copies stay (``keep=0``: all of them).
+    """
     d = checkpoint_dir(out)
     d.mkdir(parents=True, exist_ok=True)
     steps = int(model.num_timesteps)
@@ -64,7 +67,8 @@ def save_checkpoint(
     jtmp = d / ".latest.json.tmp"
     jtmp.write_text(json.dumps(summary, indent=1))
     os.replace(jtmp, d / "latest.json")
-    for old in sorted(d.glob("step_*.zip"))[:-keep]:
-        old.unlink(missing_ok=True)
+    if keep > 0:
+        for old in sorted(d.glob("step_*.zip"))[:-keep]:
+            old.unlink(missing_ok=True)
     log.info("checkpoint at step %d: %s", steps, final)
     return final

@@ -75,6 +75,9 @@ class TrainConfig:
     torch_threads: int = 1
     #: Write a checkpoint every this many env steps (at the next rollout boundary).
     checkpoint_every: int = 20_000
+    #: How many numbered checkpoints (``step_<N>.zip``) to keep, newest first; 0 keeps every one
+    #: (for choosing a checkpoint on validation after the run).
+    keep_checkpoints: int = 3
     #: Which layers train: ``all``, ``lastK`` (last K trunk layers + heads), ``heads``, or names.
     train_layers: str = "all"
     #: Weights to start from (an SB3 checkpoint .zip or a policy file); None = random init.
@@ -132,6 +135,8 @@ class TrainConfig:
             raise ValueError("total_steps, n_steps, n_epochs must be >= 1 and batch_size >= 2")
         if self.checkpoint_every < 1:
             raise ValueError("checkpoint_every must be >= 1 step")
+        if self.keep_checkpoints < 0:
+            raise ValueError("keep_checkpoints must be >= 0 (0 keeps every checkpoint)")
         if self.worker_timeout_s <= 0:
             raise ValueError("worker_timeout_s must be > 0")
 

@@ -226,6 +226,7 @@ def train(
                 remote_workers=cfg.remote_workers,
                 pool=cfg.pool,
                 checkpoint_every=cfg.checkpoint_every,
+                keep_checkpoints=cfg.keep_checkpoints,
             )
     seed_everything(cfg.seed)
     contract = contract_for(cfg)
@@ -277,7 +278,7 @@ def train(
             }
 
         def save() -> None:
-            save_checkpoint(model, out, contract, meta())
+            save_checkpoint(model, out, contract, meta(), keep=cfg.keep_checkpoints)
 
         cb = TrainCallback(
             writer,

@@ -146,7 +146,7 @@ def test_mismatched_policy_is_refused_at_start(tmp_path: Path, procs: Procs) -> 
     p = procs.start(
         "-m", "gcs", "fly", "--policy", str(policy), "--mode", "step", "--no-multicast", name="pilot"
     )
-    assert p.wait(60) == 2
+    assert Procs.wait_exit(p, 60) == 2, Procs.output(p)
     out = Procs.output(p)
     assert "motion: policy 'rc', here 'step'" in out
     assert "rc.period_s: policy 0.5, here none" in out

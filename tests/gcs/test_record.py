@@ -110,7 +110,7 @@ def test_record_then_replay_same_messages_same_order(
         lambda: out.is_file() and sum(1 for _ in read_recording(out)) == len(msgs), 30.0, 0.1
     ), Procs.output(rec)
     rec.send_signal(signal.SIGINT)
-    assert rec.wait(20) == 0, Procs.output(rec)
+    assert Procs.wait_exit(rec, 20) == 0, Procs.output(rec)
     info = recording_info(out)
     assert info["complete"] and info["messages"] == len(msgs)
     assert [_strip(r) for r in read_recording(out)] == msgs
@@ -142,7 +142,7 @@ def test_record_then_replay_same_messages_same_order(
         *zenoh_flags(zenoh_endpoint, False),
         name="replay",
     )
-    assert rep.wait(60) == 0, Procs.output(rep)
+    assert Procs.wait_exit(rep, 60) == 0, Procs.output(rep)
     assert wait_until(lambda: len(got) >= len(msgs), 15.0)
     sub.undeclare()
     assert got == msgs
@@ -171,7 +171,7 @@ def test_replay_skips_commands_unless_asked(
         *zenoh_flags(zenoh_endpoint, False),
         name="replay",
     )
-    assert rep.wait(60) == 0, Procs.output(rep)
+    assert Procs.wait_exit(rep, 60) == 0, Procs.output(rep)
     assert wait_until(lambda: KEYS.camera() in got, 10.0)
     assert KEYS.cmd() not in got and KEYS.heartbeat() not in got
     # To another vehicle id, with commands: keys are remapped.
@@ -192,7 +192,7 @@ def test_replay_skips_commands_unless_asked(
         *zenoh_flags(zenoh_endpoint, False),
         name="replay",
     )
-    assert rep.wait(60) == 0, Procs.output(rep)
+    assert Procs.wait_exit(rep, 60) == 0, Procs.output(rep)
     assert wait_until(lambda: len(got2) >= 3, 10.0), got2
     assert got2 == [other.cmd(), other.heartbeat(), other.camera()]
     sub.undeclare()
@@ -234,5 +234,5 @@ def test_recorder_stops_at_size_cap_and_duration(
     assert recording_info(capped)["complete"]
     pub.undeclare()
     timed = _start_recorder(procs, zenoh_endpoint, tmp_path / "timed.mcap", "--duration", "1")
-    assert timed.wait(30) == 0, Procs.output(timed)
+    assert Procs.wait_exit(timed, 30) == 0, Procs.output(timed)
     assert "duration" in Procs.output(timed)

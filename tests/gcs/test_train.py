@@ -106,6 +106,24 @@ def test_short_run_writes_checkpoint_tensorboard_and_policy(short_run: TrainResu
     assert "commit" in (out / "runs.jsonl").read_text()
 
 
+def test_numbered_checkpoints_kept_newest_k_or_all(short_run: TrainResult, tmp_path: Path) -> None:
+    from gcs.train.checkpoint import save_checkpoint
+
+    assert len(list((short_run.out / "checkpoints").glob("step_*.zip"))) == 3  # the default keep
+    model = PPO.load(short_run.out / "checkpoints" / "latest.zip", device="cpu")
+    meta = model.mavnav_train  # type: ignore[attr-defined]  # set by the trainer
+    for keep, out in ((0, tmp_path / "all"), (2, tmp_path / "two")):
+        for steps in (100, 200, 300, 400):
+            model.num_timesteps = steps
+            save_checkpoint(model, out, meta["contract"], meta, keep=keep)
+        names = sorted(p.name for p in (out / "checkpoints").glob("step_*.zip"))
+        want = [f"step_{n:09d}.zip" for n in (100, 200, 300, 400)]
+        assert names == (want if keep == 0 else want[-keep:])
+        assert PPO.load(out / "checkpoints" / "latest.zip", device="cpu").num_timesteps == 400
+    with pytest.raises(ValueError, match="keep_checkpoints"):
+        TrainConfig(**{**CFG, "keep_checkpoints": -1}).validate()
+
+
 def test_same_seed_same_result(short_run: TrainResult, tmp_path: Path) -> None:
     again = train(TrainConfig(**CFG), tmp_path, progress=False)
     a = load_policy(short_run.out / "policy.pt").net.state_dict()
@@ -152,7 +170,7 @@ def test_kill_9_then_resume_continues_steps_optimiser_and_schedule(tmp_path: Pat
     assert [pol.act(o[0])[0] for o in obs] == [int(a) for a in sb3_actions]
 
     p2 = procs.start(*args, "--resume", name="resume")
-    assert p2.wait(180) == 0, Procs.output(p2)
+    assert Procs.wait_exit(p2, 180) == 0, Procs.output(p2)
     m1 = PPO.load(ckpt, device="cpu")
     assert m1.num_timesteps == total
     # Adam's moments and step count were loaded, not restarted.
@@ -169,7 +187,7 @@ def test_sigterm_ends_a_run_like_ctrl_c(tmp_path: Path, procs: Procs) -> None:
     out = tmp_path / "run"
     p = _start_until_first_checkpoint(procs, _cli_args(out, 100_000), out)
     p.terminate()
-    assert p.wait(30) == 130, Procs.output(p)
+    assert Procs.wait_exit(p, 30) == 130, Procs.output(p)
     assert "interrupted (SIGTERM)" in Procs.output(p) and "--resume" in Procs.output(p)
 
 
@@ -261,10 +279,10 @@ def test_cli_reads_the_config_file_then_flags(tmp_path: Path) -> None:
     add_arguments(parser)
     args = parser.parse_args(
         ["--config", str(REPO / "configs/train/meta.yaml"), "--out", str(tmp_path), "--workers", "3",
-         "--set", "bf16=false", "--arena", "hallway", "--train-layers", "last2"]
+         "--set", "bf16=false", "--arena", "hallway", "--train-layers", "last2", "--keep-checkpoints", "0"]
     )  # fmt: skip
     cfg = build_config(args)
-    assert (cfg.workers, cfg.bf16, cfg.train_layers) == (3, False, "last2")
+    assert (cfg.workers, cfg.bf16, cfg.train_layers, cfg.keep_checkpoints) == (3, False, "last2", 0)
     assert cfg.env_kwargs == {"arena": "hallway", "mode": "step", "max_steps": 1000, "randomisation": "train"}
     assert cfg.total_steps == 2_000_000  # from the file
     assert main(["train", "--out", str(tmp_path), "--set", "n_step=5"]) == 2  # a typo is refused

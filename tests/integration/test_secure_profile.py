@@ -108,7 +108,7 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
             "--tello-state-port", str(udp_port()), "--tello-video-port", str(udp_port()), *secure,
             "--zenoh-config", str(rogue / "edge.json5"), name="bad-edge",
         )  # fmt: skip
-        assert bad_edge.wait(30) == 1
+        assert Procs.wait_exit(bad_edge, 30) == 1, Procs.output(bad_edge)
         assert "TLS certificates" in Procs.output(bad_edge)
         assert edge.poll() is None
     finally:

@@ -166,7 +166,7 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
 
     # Clean exit on SIGTERM, liveliness gone.
     p.send_signal(signal.SIGTERM)
-    assert p.wait(15) == 0, Procs.output(p)
+    assert Procs.wait_exit(p, 15) == 0, Procs.output(p)
     assert alive.wait_for(lambda a: keys.alive("sim") not in a, 10)
     assert "sim stopped" in Procs.output(p)
     for s in seen.subs:
@@ -189,7 +189,7 @@ def test_sim_node_no_realtime_runs_fast(hub: zenoh.Session, zenoh_endpoint: str,
     rate = (s.seq - s0) / ((s.stamp_ns - t0) / 1e9)
     assert rate > 40, rate
     p.send_signal(signal.SIGINT)
-    assert p.wait(15) == 0
+    assert Procs.wait_exit(p, 15) == 0, Procs.output(p)
     for sub in seen.subs:
         sub.undeclare()
 

@@ -123,7 +123,7 @@ def test_worker_picks_its_own_number_and_stops_on_sigterm(
     assert index >= 1000
     keys = TrainKeys(pool)
     p.terminate()
-    assert p.wait(15) == 0, Procs.output(p)
+    assert Procs.wait_exit(p, 15) == 0, Procs.output(p)
 
     def gone() -> bool:
         return not list(hub.liveliness().get(keys.alive_any(), timeout=0.5))
@@ -140,7 +140,7 @@ def test_sigterm_while_the_env_is_built_exits_cleanly(
     p = start_worker(procs, zenoh_endpoint, pool, 0, "--arena", "meta")
     assert wait_until(lambda: "building env" in Procs.output(p) or p.poll() is not None, 60.0)
     p.terminate()
-    assert p.wait(30) == 0, Procs.output(p)
+    assert Procs.wait_exit(p, 30) == 0, Procs.output(p)
     assert "stopping" in Procs.output(p)
     assert not list(hub.liveliness().get(TrainKeys(pool).alive_any(), timeout=0.5))
 
