@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
 import numpy as np
@@ -408,6 +408,29 @@ class MetaConfig:
     pillar_half_m: tuple[float, ...] = (0.15, 0.25, 0.35)
     panel_half_m: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25)
     panel_bottom_m: tuple[float, ...] = (1.5, 2.0)
+    #: Chance that a row or column of the room grid is a corridor (``corridor_m`` wide) instead of
+    #: a room. Corridors that meet at the outer walls make L-corners like the hallway's: rooms
+    #: alone never show the policy a 2.5-3.5 m corridor that ends in a wall with the way on hidden
+    #: beside the field of view. 0 (the default) draws no extra numbers, so layouts stay as before.
+    corridor_p: float = 0.0
+    corridor_m: tuple[float, float] = (2.5, 3.5)
+    #: A wall along a corridor is always there, with one narrow door; one across a corridor is
+    #: left out with ``corridor_open_p``, else it is a doorway partition as in the hallway.
+    side_door_m: tuple[float, float] = (1.0, 1.5)
+    corridor_open_p: float = 0.6
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> MetaConfig:
+        """Overrides from a config file (lists become tuples); unknown keys are refused."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown meta arena keys {unknown}; known keys: {sorted(names)}")
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        cfg = cls(**values)
+        if not 0.0 <= cfg.corridor_p <= 1.0:
+            raise ValueError(f"corridor_p must be in [0, 1], got {cfg.corridor_p}")
+        return cfg
 
 
 QUANTUM_M = 0.25
@@ -425,8 +448,16 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
 
     nx = int(rng.integers(cfg.rooms_x[0], cfg.rooms_x[1] + 1))
     ny = int(rng.integers(cfg.rooms_y[0], cfg.rooms_y[1] + 1))
-    xs = np.concatenate([[0.0], np.cumsum([_q(v) for v in rng.uniform(*cfg.room_m, nx)])])
-    ys = np.concatenate([[0.0], np.cumsum([_q(v) for v in rng.uniform(*cfg.room_m, ny)])])
+    sizes_x = rng.uniform(*cfg.room_m, nx)
+    sizes_y = rng.uniform(*cfg.room_m, ny)
+    narrow_x = np.zeros(nx, bool)
+    narrow_y = np.zeros(ny, bool)
+    if cfg.corridor_p > 0:
+        for sizes, narrow in ((sizes_x, narrow_x), (sizes_y, narrow_y)):
+            narrow[:] = rng.random(len(sizes)) < cfg.corridor_p
+            sizes[narrow] = rng.uniform(*cfg.corridor_m, int(narrow.sum()))
+    xs = np.concatenate([[0.0], np.cumsum([_q(v) for v in sizes_x])])
+    ys = np.concatenate([[0.0], np.cumsum([_q(v) for v in sizes_y])])
     h = pick(cfg.heights_m)
     lx, wy = float(xs[-1]), float(ys[-1])
     wall_mat = int(rng.integers(0, 8))
@@ -444,14 +475,21 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
     half_t = WALL_T / 2
     doors: list[tuple[float, float]] = []
 
-    def wall(x0: float, x1: float, y0: float, y1: float, along_x: bool) -> None:
-        """An interior wall segment with one doorway (or none at all: open plan)."""
-        if rng.random() < cfg.open_p:
-            return
+    def wall(x0: float, x1: float, y0: float, y1: float, along_x: bool, where: str = "room") -> None:
+        """An interior wall segment with one doorway (or none at all: open plan).
+
+        ``where``: ``room`` (between rooms), ``side`` (along a corridor) or ``across`` (a corridor).
+        """
+        if where == "side":
+            door_m = cfg.side_door_m
+        else:
+            if rng.random() < (cfg.corridor_open_p if where == "across" else cfg.open_p):
+                return
+            door_m = cfg.door_m
         mat = int(rng.integers(0, 8))
         col = _colour(rng, 0.4, 0.95)
         a0, a1 = (x0, x1) if along_x else (y0, y1)
-        dw = min(_q(float(rng.uniform(*cfg.door_m))), (a1 - a0) - 2 * QUANTUM_M)
+        dw = min(_q(float(rng.uniform(*door_m))), (a1 - a0) - 2 * QUANTUM_M)
         d0 = _q(float(rng.uniform(a0 + QUANTUM_M, a1 - QUANTUM_M - dw)))
         for s0, s1 in ((a0, d0), (d0 + dw, a1)):
             if s1 - s0 < QUANTUM_M - 1e-6:
@@ -463,12 +501,17 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
         mid = d0 + dw / 2
         doors.append((mid, y0) if along_x else (x0, mid))
 
+    def where(span_narrow: bool, side_narrow: bool) -> str:
+        return "across" if span_narrow else "side" if side_narrow else "room"
+
     for i in range(1, nx):
         for j in range(ny):
-            wall(float(xs[i]), float(xs[i]), float(ys[j]), float(ys[j + 1]), along_x=False)
+            w = where(bool(narrow_y[j]), bool(narrow_x[i - 1] or narrow_x[i]))
+            wall(float(xs[i]), float(xs[i]), float(ys[j]), float(ys[j + 1]), along_x=False, where=w)
     for j in range(1, ny):
         for i in range(nx):
-            wall(float(xs[i]), float(xs[i + 1]), float(ys[j]), float(ys[j]), along_x=True)
+            w = where(bool(narrow_x[i]), bool(narrow_y[j - 1] or narrow_y[j]))
+            wall(float(xs[i]), float(xs[i + 1]), float(ys[j]), float(ys[j]), along_x=True, where=w)
     # Clutter in each room, kept off doorways so every room stays reachable.
     for i in range(nx):
         for j in range(ny):
@@ -511,15 +554,23 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
                 placed.append(fp)
                 mat = int(rng.integers(0, 8))
                 boxes.append(Box((x, y, (z0 + z1) / 2), (hx, hy, (z1 - z0) / 2), kind, mat, _colour(rng)))
-    notes = {"rooms": nx * ny, "height_m": h, "doorways": len(doors)}
+    notes: dict[str, Any] = {"rooms": nx * ny, "height_m": h, "doorways": len(doors)}
+    if cfg.corridor_p > 0:
+        notes["corridors"] = int(narrow_x.sum() + narrow_y.sum())
+        notes["corridor_widths_m"] = [round(float(v), 2) for v in np.diff(xs)[narrow_x]] + [
+            round(float(v), 2) for v in np.diff(ys)[narrow_y]
+        ]
     return ArenaSpec("meta", (0.0, lx, 0.0, wy), h, boxes, notes, (0.3, min(2.8, h - 0.3)), tiled=True)
 
 
 # ---------------------------------------------------------------- registry, maps, start poses
 
 
-def build_arena(name: str, density: str = "medium", seed: int = 0) -> ArenaSpec:
-    """The arena ``name`` (one of :data:`ARENAS`); ``density`` applies to the testbed only."""
+def build_arena(
+    name: str, density: str = "medium", seed: int = 0, meta: MetaConfig | None = None
+) -> ArenaSpec:
+    """The arena ``name`` (one of :data:`ARENAS`); ``density`` applies to the testbed only,
+    ``meta`` (the generator's settings) to ``meta`` only."""
     if name == "hallway":
         return build_hallway(seed=seed)
     if name == "testbed":
@@ -527,7 +578,7 @@ def build_arena(name: str, density: str = "medium", seed: int = 0) -> ArenaSpec:
     if name == "warehouse":
         return build_warehouse(seed=seed)
     if name == "meta":
-        return build_meta(seed=seed)
+        return build_meta(meta or MetaConfig(), seed=seed)
     raise ValueError(f"unknown arena {name!r}; expected one of {ARENAS}")
 
 

@@ -40,7 +40,7 @@ from shared.grid import ActionGrid, GridMove, RcCalibration
 from shared.msf import FlightAccount
 from shared.reward import DEFAULT_FREE_M, reward_metric
 from shared.view import METRIC_SPAN_MIN, VIEW_SIZE, depth_to_view, resize_to_view, to_inverse, view_to_uint8
-from sim.arenas import ArenaMap, ArenaSpec, Pose, StartSampler, arena_map, build_arena
+from sim.arenas import ArenaMap, ArenaSpec, MetaConfig, Pose, StartSampler, arena_map, build_arena
 from sim.vehicle import Vehicle, VehicleConfig
 from sim.world import Lighting, World
 
@@ -224,6 +224,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         start_clearance_m: float = 0.7,
         render_mode: str | None = None,
         vehicle: VehicleConfig | None = None,
+        meta: MetaConfig | dict[str, Any] | None = None,
     ) -> None:
         if obs not in ("depth", "rgb"):
             raise ValueError(f"obs must be 'depth' or 'rgb', got {obs!r}")
@@ -232,6 +233,8 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unsupported render_mode {render_mode!r}")
         self.arena = arena if isinstance(arena, str) else arena.name
+        # The procedural generator's settings (arena ``meta`` only): e.g. {"corridor_p": 0.4}.
+        self.meta_cfg = meta if isinstance(meta, MetaConfig) else MetaConfig.from_dict(meta or {})
         self.density = density
         self.layout_seed = int(seed)
         self.obs_kind: ObsKind = obs
@@ -261,7 +264,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         channels = 1 if obs == "depth" else 3
         self.observation_space = spaces.Box(0, 255, (channels, VIEW_SIZE, VIEW_SIZE), dtype=np.uint8)
 
-        self.spec_arena: ArenaSpec = self._load_arena(arena, density, self.layout_seed)
+        self.spec_arena: ArenaSpec = self._load_arena(arena, density, self.layout_seed, self.meta_cfg)
         self.world = World(self.spec_arena)
         self.vehicle = Vehicle(self.world, self.vcfg)
         self._sampler = StartSampler(self.spec_arena, clearance_m=start_clearance_m, height_m=1.0)
@@ -390,17 +393,17 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
     # ------------------------------------------------------------ internals
 
     @staticmethod
-    def _load_arena(arena: str | ArenaSpec, density: str, seed: int) -> ArenaSpec:
+    def _load_arena(arena: str | ArenaSpec, density: str, seed: int, meta: MetaConfig) -> ArenaSpec:
         """A named arena, a spec, or a JSON file written by ``ArenaSpec.to_json``."""
         if isinstance(arena, ArenaSpec):
             return arena
         if arena.endswith(".json"):
             return ArenaSpec.from_json(Path(arena).read_text())
-        return build_arena(arena, density, seed)
+        return build_arena(arena, density, seed, meta)
 
     def _rebuild(self, layout_seed: int) -> None:
         self.layout_seed = layout_seed
-        self.spec_arena = build_arena(self.arena, self.density, layout_seed)
+        self.spec_arena = build_arena(self.arena, self.density, layout_seed, self.meta_cfg)
         self.world.build(self.spec_arena)
         self.world.lighting = Lighting()
         self._sampler = StartSampler(self.spec_arena, clearance_m=self._clearance, height_m=1.0)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from sim.arenas import ARENAS, ArenaSpec, StartSampler, arena_map, arena_stats, build_arena
+from sim.arenas import ARENAS, ArenaSpec, MetaConfig, StartSampler, arena_map, arena_stats, build_arena
 from sim.world import World
 
 
@@ -56,6 +56,23 @@ def test_meta_layouts_vary_and_stay_connected() -> None:
     for s in specs:
         comps = _components(s, 0.2)
         assert comps[0] > 0.95 * sum(comps), s.notes
+
+
+def test_meta_corridors_are_opt_in_narrow_and_connected() -> None:
+    # Off by default: the layouts (and so every trained policy's training distribution) are unchanged.
+    assert build_arena("meta", seed=3).to_json() == build_arena("meta", seed=3, meta=MetaConfig()).to_json()
+    cfg = MetaConfig.from_dict({"corridor_p": 0.4, "corridor_m": [2.5, 3.5]})
+    specs = [build_arena("meta", seed=s, meta=cfg) for s in range(12)]
+    widths = [w for s in specs for w in s.notes["corridor_widths_m"]]
+    assert sum(s.notes["corridors"] > 0 for s in specs) >= 6 and len(widths) >= 8
+    assert all(2.25 <= w <= 3.75 for w in widths)  # corridor_m, to the 0.25 m grid
+    for s in specs:
+        comps = _components(s, 0.2)
+        assert comps[0] > 0.95 * sum(comps), s.notes
+    with pytest.raises(ValueError, match="unknown meta arena keys"):
+        MetaConfig.from_dict({"corridor_pct": 0.4})
+    with pytest.raises(ValueError, match="corridor_p"):
+        MetaConfig.from_dict({"corridor_p": 1.5})
 
 
 def test_hallway_corridors_are_loop_wide() -> None:

@@ -125,6 +125,21 @@ def test_meta_draws_new_layouts_and_fixed_starts_repeat() -> None:
         env.close()
 
 
+def test_meta_generator_settings_reach_every_new_layout() -> None:
+    from sim.arenas import MetaConfig, build_arena
+
+    env = make(arena="meta", meta={"corridor_p": 0.5})
+    try:
+        for seed in (1, 2):
+            env.reset(seed=seed)
+            want = build_arena("meta", seed=env.layout_seed, meta=MetaConfig(corridor_p=0.5))
+            assert env.spec_arena.to_json() == want.to_json() and "corridors" in env.spec_arena.notes
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="unknown meta arena keys"):
+        make(arena="meta", meta={"corridors": 1})
+
+
 def test_held_out_arena_keeps_its_world_on_reset() -> None:
     env = make(arena="hallway")
     try:
