@@ -554,12 +554,12 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
                 placed.append(fp)
                 mat = int(rng.integers(0, 8))
                 boxes.append(Box((x, y, (z0 + z1) / 2), (hx, hy, (z1 - z0) / 2), kind, mat, _colour(rng)))
-    notes: dict[str, Any] = {"rooms": nx * ny, "height_m": h, "doorways": len(doors)}
+    notes = {"rooms": nx * ny, "height_m": h, "doorways": len(doors)}
+    widths = np.concatenate([np.diff(xs)[narrow_x], np.diff(ys)[narrow_y]])
     if cfg.corridor_p > 0:
-        notes["corridors"] = int(narrow_x.sum() + narrow_y.sum())
-        notes["corridor_widths_m"] = [round(float(v), 2) for v in np.diff(xs)[narrow_x]] + [
-            round(float(v), 2) for v in np.diff(ys)[narrow_y]
-        ]
+        notes["corridors"] = len(widths)
+    if len(widths):
+        notes["corridor_min_m"], notes["corridor_max_m"] = float(widths.min()), float(widths.max())
     return ArenaSpec("meta", (0.0, lx, 0.0, wy), h, boxes, notes, (0.3, min(2.8, h - 0.3)), tiled=True)
 
 

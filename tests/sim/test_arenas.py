@@ -63,9 +63,10 @@ def test_meta_corridors_are_opt_in_narrow_and_connected() -> None:
     assert build_arena("meta", seed=3).to_json() == build_arena("meta", seed=3, meta=MetaConfig()).to_json()
     cfg = MetaConfig.from_dict({"corridor_p": 0.4, "corridor_m": [2.5, 3.5]})
     specs = [build_arena("meta", seed=s, meta=cfg) for s in range(12)]
-    widths = [w for s in specs for w in s.notes["corridor_widths_m"]]
-    assert sum(s.notes["corridors"] > 0 for s in specs) >= 6 and len(widths) >= 8
-    assert all(2.25 <= w <= 3.75 for w in widths)  # corridor_m, to the 0.25 m grid
+    with_corridors = [s for s in specs if s.notes["corridors"] > 0]
+    assert len(with_corridors) >= 6 and sum(s.notes["corridors"] for s in specs) >= 8
+    for s in with_corridors:  # corridor_m, to the 0.25 m grid
+        assert 2.25 <= s.notes["corridor_min_m"] <= s.notes["corridor_max_m"] <= 3.75
     for s in specs:
         comps = _components(s, 0.2)
         assert comps[0] > 0.95 * sum(comps), s.notes
