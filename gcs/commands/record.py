@@ -12,7 +12,7 @@ import logging
 import time
 from pathlib import Path
 
-from shared.lifecycle import stop_on_signals
+from shared.lifecycle import exit_watchdog, stop_on_signals
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         rec = Recorder(args.out, meta, flush_s=args.flush_s)
         t0 = time.monotonic()
         bar = tqdm(desc="record", unit="msg", disable=args.no_progress, dynamic_ncols=True)
+        failed = True  # until the loop ends without an exception
         try:
             while not stop.is_set():
                 if args.duration is not None and time.monotonic() - t0 >= args.duration:
@@ -93,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
                 bar.update(1)
                 if rec.count % 50 == 0:
                     bar.set_postfix(MB=f"{rec.bytes_written / 1e6:.1f}")
+            failed = False
         finally:
             # The file is finished before any Zenoh teardown (undeclare, close), which waits on
             # the network and on callbacks: if that stalls, the recording is already complete.
@@ -111,6 +113,9 @@ def run(args: argparse.Namespace) -> int:
                 args.out.stat().st_size / 1e6,
                 args.out,
             )
+            # Nothing is left to lose: a teardown that stalls (seen once on a loaded CI machine,
+            # cause unknown) must not keep the recorder running; the watchdog says so and exits.
+            exit_watchdog(10.0, int(failed), "the recording is complete")
             sub.undeclare()
             token.undeclare()
     return 0

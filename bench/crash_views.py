@@ -1,0 +1,178 @@
+"""What the policy saw before it crashed: the last views, its choices and the free space in them.
+
+Flies the evaluation's seeded runs (same start poses as ``gcs eval``, simulator depth, step mode)
+and, for every run that collides before ``--cap-m``, keeps the last ``--last`` decisions: the
+view, the action (yaw, climb), the policy's top probability and the free-space centre the reward
+uses (``None`` when no region of the view is free beyond 2 m). Writes a figure (one row per crash,
+oldest view left) and a Markdown table, and prints the table, with the shares of left, straight
+and right turns over every decision of every run (a policy that turns one way only can fly a
+loop in one direction only).
+
+    .venv/bin/python -m bench.crash_views --arena hallway --cap-m 100 --out docs/results/crashes
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from gcs.evaluation.runner import EvalSpec, eval_contract, make_actor
+from shared.grid import ActionGrid
+from shared.logs import setup_logging
+
+log = logging.getLogger("bench.crash_views")
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Decision:
+    view: np.ndarray
+    action: int
+    p_max: float
+    free_centre: tuple[float, float] | None
+    pose: tuple[float, float, float, float]
+
+
+@dataclass
+class Crash:
+    run: int
+    start: tuple[float, float, float, float]
+    flown_m: float
+    steps: int
+    last: list[Decision]
+
+
+def fly_until_crash(
+    env: gym.Env, actor: object, run: int, seed: int, cap_m: float, keep: int, actions: list[int]
+) -> Crash | None:
+    obs, info = env.reset(seed=seed, options={"start_index": run})
+    start = tuple(float(v) for v in info["pose"])
+    free = info["free_centre"]
+    recent: deque[Decision] = deque(maxlen=keep)
+    steps = 0
+    while True:
+        view = np.asarray(obs)[0]
+        action, probs = actor.act(view)  # type: ignore[attr-defined]
+        recent.append(Decision(view, int(action), float(np.max(probs)), free, tuple(info["pose"])))
+        actions.append(int(action))
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        free = info["free_centre"]
+        if terminated:
+            return Crash(run, start, float(info["safe_flight_m"]), steps, list(recent))  # type: ignore[arg-type]
+        if truncated or info["safe_flight_m"] >= cap_m:
+            return None
+
+
+def table(crashes: list[Crash], grid: ActionGrid) -> str:
+    rows = [
+        "| run | start (x, y, yaw) | flown m | steps | last yaws, deg (oldest first) "
+        "| views with free space |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in crashes:
+        yaws = ", ".join(f"{grid.decode(d.action).yaw_deg:+d}" for d in c.last)
+        free = sum(d.free_centre is not None for d in c.last)
+        sx, sy, _, syaw = c.start
+        rows.append(
+            f"| {c.run} | ({sx:.1f}, {sy:.1f}, {syaw:.0f}) | {c.flown_m:.1f} | {c.steps} | {yaws} "
+            f"| {free}/{len(c.last)} |"
+        )
+    return "\n".join(rows)
+
+
+def figure(crashes: list[Crash], grid: ActionGrid, title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = max(len(c.last) for c in crashes)
+    fig, axes = plt.subplots(len(crashes), k, figsize=(2.2 * k, 2.4 * len(crashes)), squeeze=False)
+    for row, c in zip(axes, crashes, strict=True):
+        for j, ax in enumerate(row):
+            ax.set_xticks([])
+            ax.set_yticks([])
+            i = j - (k - len(c.last))
+            if i < 0:
+                ax.axis("off")
+                continue
+            d = c.last[i]
+            ax.imshow(d.view, cmap="magma_r", vmin=0, vmax=255)  # near = dark
+            m = grid.decode(d.action)
+            n = grid.steps
+            # Where the chosen action points, on the view's grid of 7 x 7 directions.
+            cx, cy = (m.col + 0.5) * 128 / n, (m.row + 0.5) * 128 / n
+            ax.plot(cx, cy, marker="x", color="cyan", ms=9, mew=2)
+            if d.free_centre is not None:
+                ax.plot(*d.free_centre, marker="o", mfc="none", color="lime", ms=9, mew=2)
+            ax.set_title(f"t-{len(c.last) - i}: yaw {m.yaw_deg:+d}, p {d.p_max:.2f}", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(f"run {c.run}\n{c.flown_m:.1f} m", fontsize=8)
+    fig.suptitle(title + "\ncyan x: chosen move; green o: free-space centre (none = nothing free beyond 2 m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", default=str(REPO / "models" / "policy" / "dppo.pt"))
+    ap.add_argument("--arena", default="hallway")
+    ap.add_argument("--density", default="medium")
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cap-m", type=float, default=100.0, help="runs flying this far count as no crash")
+    ap.add_argument("--last", type=int, default=6, help="decisions kept before each crash")
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    setup_logging()
+    spec = EvalSpec(
+        arenas=[(args.arena, args.density)], policies=[args.policy], runs=args.runs, seed=args.seed
+    )
+    label, actor = make_actor(args.policy, eval_contract(spec), args.seed)
+    grid = ActionGrid()
+    env = gym.make(
+        spec.env_id, arena=args.arena, density=args.density, seed=args.seed, obs="depth", mode="step",
+        max_steps=int(args.cap_m / grid.step_m * 1.2) + 10, cap_m=5000.0,
+    )  # fmt: skip
+    crashes: list[Crash] = []
+    actions: list[int] = []
+    try:
+        for run in range(args.runs):
+            c = fly_until_crash(env, actor, run, args.seed + run, args.cap_m, args.last, actions)
+            log.info(
+                "run %d: %s", run, "no crash before the cap" if c is None else f"crash at {c.flown_m:.1f} m"
+            )
+            if c is not None:
+                crashes.append(c)
+    finally:
+        env.close()
+    args.out.mkdir(parents=True, exist_ok=True)
+    head = (
+        f"{label} in {args.arena} ({args.density}), simulator depth, step mode: {len(crashes)} of "
+        f"{args.runs} runs crash within {args.cap_m:g} m"
+    )
+    yaw = np.array([grid.decode(a).yaw_deg for a in actions])
+    turns = (
+        f"All {len(yaw)} decisions: {np.mean(yaw < 0):.0%} turn left, {np.mean(yaw == 0):.0%} straight, "
+        f"{np.mean(yaw > 0):.0%} right; {np.mean(yaw == yaw.min()):.0%} at the hardest left, "
+        f"{np.mean(yaw == yaw.max()):.0%} at the hardest right."
+    )
+    md = f"{head}\n\n{turns}\n\n{table(crashes, grid)}\n" if crashes else f"{head}\n\n{turns}\n"
+    (args.out / f"crashes_{args.arena}-{args.density}.md").write_text(md)
+    if crashes:
+        figure(crashes, grid, head, args.out / f"crashes_{args.arena}-{args.density}.png")
+    sys.stdout.write(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
