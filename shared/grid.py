@@ -81,6 +81,11 @@ class ActionGrid:
     def d_theta_deg(self) -> float:
         return self.vfov_deg / (self.steps * self.fov_divisor)
 
+    def mirror(self, action: int) -> int:
+        """The same move seen in a mirror: yaw reversed (column ``c`` -> ``steps - 1 - c``), same climb."""
+        r, c = divmod(int(action), self.steps)
+        return r * self.steps + (self.steps - 1 - c)
+
     def decode(self, action: int) -> GridMove:
         if not 0 <= int(action) < self.n_actions:
             raise ValueError(f"action {action} outside 0..{self.n_actions - 1}")

@@ -20,11 +20,17 @@ whose ``differences`` lists each field (``"grid.step_m: policy 0.4, here 0.5"``)
 Format of a ``.pt`` policy file (``torch.save`` of a plain dict, loadable with
 ``torch.load(weights_only=True)``)::
 
-    {"format": "mavnav-policy", "format_version": 1,
+    {"format": "mavnav-policy", "format_version": 2,
      "arch": "dppo-cnn-v1", "n_actions": 49, "view_size": 128,
      "state_dict": DPPONet.state_dict(),     # trunk.*, action_net.*, value_net.*
      "contract": make_contract(...),        # JSON-able, compared at load
+     "mirror_average": False,               # version 2: how to act (below); version 1 files: False
      "meta": {...}}                          # JSON-able, free-form (steps, seed, git commit, ...)
+
+``mirror_average``: act on the mean of the logits for the view and, with every action mirrored
+(yaw reversed), for the view flipped left to right. A left-right mirror of an indoor scene is
+as likely as the scene, so the best policy is mirror-symmetric; a trained network need not be
+(one can learn to prefer one way round). Averaging makes it symmetric at the cost of a batch of two.
 
 An SB3 PPO checkpoint zip loads too (:func:`load_policy` maps ``features_extractor.trunk.*`` ->
 ``trunk.*`` and keeps ``action_net``/``value_net``); its contract lives in the zip as
@@ -40,6 +46,7 @@ The contract (:func:`make_contract`)::
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import logging
@@ -60,7 +67,9 @@ from shared.view import VIEW_SIZE, ViewContract
 log = logging.getLogger(__name__)
 
 FORMAT = "mavnav-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions this build reads: 1 lacks ``mirror_average`` (read as False).
+READABLE_VERSIONS = (1, 2)
 ARCH = "dppo-cnn-v1"
 OBS_KIND = "relative-inverse-depth-u8"
 CONTRACT_MEMBER = "mavnav_contract.json"
@@ -158,6 +167,8 @@ class Policy:
     contract: dict[str, Any]
     meta: dict[str, Any] = field(default_factory=dict)
     path: str = ""
+    #: Act on the mean of the view's logits and the mirrored view's, mirrored back (module doc).
+    mirror_average: bool = False
 
     @property
     def name(self) -> str:
@@ -166,9 +177,13 @@ class Policy:
     @torch.inference_mode()
     def probs(self, view_u8: np.ndarray) -> np.ndarray:
         """The 49 action probabilities (float32) for one (128, 128) uint8 view."""
-        x = torch.from_numpy(np.ascontiguousarray(view_u8))
-        logits, _ = self.net(x)
-        return torch.softmax(logits[0], dim=-1).numpy().astype(np.float32)
+        if not self.mirror_average:
+            logits, _ = self.net(torch.from_numpy(np.ascontiguousarray(view_u8)))
+            return torch.softmax(logits[0], dim=-1).numpy().astype(np.float32)
+        v = np.asarray(view_u8).reshape(VIEW_SIZE, VIEW_SIZE)
+        logits, _ = self.net(torch.from_numpy(np.ascontiguousarray(np.stack([v, v[:, ::-1]])[:, None])))
+        mean = (logits[0] + logits[1][_mirror_index()]) / 2
+        return torch.softmax(mean, dim=-1).numpy().astype(np.float32)
 
     def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
         """(action, probs): the most likely action, or a sample when ``rng`` is given."""
@@ -176,6 +191,12 @@ class Policy:
         if rng is None:
             return int(np.argmax(p)), p
         return int(rng.choice(len(p), p=p / p.sum())), p
+
+
+@functools.cache
+def _mirror_index() -> torch.Tensor:
+    grid = ActionGrid()
+    return torch.tensor([grid.mirror(a) for a in range(grid.n_actions)])
 
 
 def _check_json(what: str, obj: Mapping[str, Any]) -> dict[str, Any]:
@@ -186,7 +207,12 @@ def _check_json(what: str, obj: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def save_policy(
-    path: str | Path, net: DPPONet, contract: Mapping[str, Any], meta: Mapping[str, Any] | None = None
+    path: str | Path,
+    net: DPPONet,
+    contract: Mapping[str, Any],
+    meta: Mapping[str, Any] | None = None,
+    *,
+    mirror_average: bool = False,
 ) -> Path:
     """Write a ``.pt`` policy file (format in the module docstring); returns its path."""
     path = Path(path)
@@ -199,6 +225,7 @@ def save_policy(
         "view_size": int(net.size),
         "state_dict": {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()},
         "contract": _check_json("contract", contract),
+        "mirror_average": bool(mirror_average),
         "meta": _check_json("meta", meta or {}),
     }
     tmp = path.with_name(path.name + ".tmp")
@@ -318,6 +345,7 @@ def load_policy(
             "or an SB3 PPO checkpoint .zip stamped with a contract; or use --policy heuristic)"
         )
     where = str(path)
+    mirror = False  # a training checkpoint acts as PPO trained it
     if _is_sb3_zip(path):
         sb3_sd, contract, meta = _read_sb3_zip(path)
         if contract is None:
@@ -333,11 +361,12 @@ def load_policy(
             raise PolicyFileError(f"{where}: not a policy file ({type(e).__name__}: {e})") from None
         if not isinstance(blob, dict) or blob.get("format") != FORMAT:
             raise PolicyFileError(f"{where}: not a {FORMAT} file")
-        if blob.get("format_version") != FORMAT_VERSION:
+        if blob.get("format_version") not in READABLE_VERSIONS:
             raise PolicyFileError(
                 f"{where}: policy format version {blob.get('format_version')}, "
-                f"this build reads {FORMAT_VERSION}"
+                f"this build reads {', '.join(map(str, READABLE_VERSIONS))}"
             )
+        mirror = bool(blob.get("mirror_average", False))
         if blob.get("arch") != ARCH:
             raise PolicyFileError(f"{where}: architecture {blob.get('arch')!r}, this build runs {ARCH!r}")
         sd, contract, meta = blob["state_dict"], blob.get("contract"), dict(blob.get("meta") or {})
@@ -348,7 +377,7 @@ def load_policy(
         if diffs:
             raise ContractMismatchError(where, diffs)
     net = _net_from_state_dict(sd, where, bf16, channels_last)
-    return Policy(net=net, contract=dict(contract), meta=meta, path=where)
+    return Policy(net=net, contract=dict(contract), meta=meta, path=where, mirror_average=mirror)
 
 
 def _sb3_policy_state(model_or_zip: Any) -> tuple[dict[str, torch.Tensor], str, dict[str, Any]]:
@@ -372,6 +401,8 @@ def export_sb3(
     path: str | Path,
     contract: Mapping[str, Any],
     meta: Mapping[str, Any] | None = None,
+    *,
+    mirror_average: bool = False,
 ) -> Path:
     """Write a ``.pt`` policy file from an SB3 PPO model (or its checkpoint zip); returns the path.
 
@@ -379,7 +410,7 @@ def export_sb3(
     """
     sd, where, zmeta = _sb3_policy_state(model_or_zip)
     net = _net_from_state_dict(_map_sb3_state_dict(sd, where), where, bf16=False, channels_last=False)
-    return save_policy(path, net, contract, {**zmeta, **(meta or {})})
+    return save_policy(path, net, contract, {**zmeta, **(meta or {})}, mirror_average=mirror_average)
 
 
 def stamp_sb3_zip(

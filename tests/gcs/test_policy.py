@@ -211,6 +211,43 @@ def test_contract_and_meta_must_be_json(tmp_path: Path) -> None:
     assert blob["contract"]["rc"]["period_s"] == 0.5
 
 
+def test_mirror_average_is_left_right_symmetric_and_kept_in_the_file(tmp_path: Path) -> None:
+    grid = ActionGrid()
+    assert [grid.decode(grid.mirror(a)).yaw_deg for a in range(49)] == [
+        -grid.decode(a).yaw_deg for a in range(49)
+    ]
+    assert [grid.decode(grid.mirror(a)).climb_cm for a in range(49)] == [
+        grid.decode(a).climb_cm for a in range(49)
+    ]
+    torch.manual_seed(0)
+    net = DPPONet()
+    plain = load_policy(save_policy(tmp_path / "plain.pt", net, make_contract()))
+    sym = load_policy(save_policy(tmp_path / "sym.pt", net, make_contract(), mirror_average=True))
+    assert (plain.mirror_average, sym.mirror_average) == (False, True)
+    rng = np.random.default_rng(3)
+    mirror = [grid.mirror(a) for a in range(49)]
+    asym = 0.0
+    for _ in range(4):
+        v = rng.integers(0, 256, (128, 128), dtype=np.uint8)
+        flipped = np.ascontiguousarray(v[:, ::-1])
+        # Seen in a mirror, every move's probability goes to its mirror move.
+        np.testing.assert_allclose(sym.probs(flipped)[mirror], sym.probs(v), rtol=1e-5, atol=1e-7)
+        asym = max(asym, float(np.abs(plain.probs(flipped)[mirror] - plain.probs(v)).max()))
+        assert sym.probs(v).sum() == pytest.approx(1.0, abs=1e-5)
+    assert asym > 1e-4  # a random network is not symmetric by itself
+    # A version-1 file (before mirror_average existed) still loads, acting as it always did.
+    blob = torch.load(tmp_path / "plain.pt", weights_only=True)
+    blob["format_version"] = 1
+    del blob["mirror_average"]
+    torch.save(blob, tmp_path / "v1.pt")
+    old = load_policy(tmp_path / "v1.pt", make_contract())
+    assert not old.mirror_average and np.array_equal(old.probs(v), plain.probs(v))
+    blob["format_version"] = 99
+    torch.save(blob, tmp_path / "v99.pt")
+    with pytest.raises(PolicyFileError, match="format version 99, this build reads 1, 2"):
+        load_policy(tmp_path / "v99.pt", make_contract())
+
+
 def _corridor_view(free_cols: slice, free_rows: slice = slice(None)) -> np.ndarray:
     v = np.full((128, 128), 230, dtype=np.uint8)  # near everywhere
     v[free_rows, free_cols] = 0  # far

@@ -201,7 +201,18 @@ def test_policy_export_writes_a_checkpoint_as_the_flying_file(short_run: TrainRe
     pol = load_policy(out, expected_contract=src.contract)
     assert pol.meta["steps"] == short_run.steps and pol.meta["exported_from"] == short_run.checkpoint.name
     obs = np.random.default_rng(2).integers(0, 256, size=(5, 128, 128), dtype=np.uint8)
-    assert [pol.act(o)[0] for o in obs] == [src.act(o)[0] for o in obs]
+    assert [pol.act(o)[0] for o in obs] == [src.act(o)[0] for o in obs] and not pol.mirror_average
+    # From a policy file too, here to the mirror-averaged variant: same network, symmetric acting.
+    sym = tmp_path / "picked-mirror.pt"
+    assert main(["policy-export", str(out), "--out", str(sym), "--mirror-average"]) == 0
+    sym_pol = load_policy(sym, expected_contract=src.contract)
+    assert sym_pol.mirror_average and sym_pol.meta["steps"] == short_run.steps
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(
+            sym_pol.net(torch.from_numpy(obs[:, None])), pol.net(torch.from_numpy(obs[:, None])), strict=True
+        )
+    )
     # A missing checkpoint is refused at start with the path.
     assert main(["policy-export", str(tmp_path / "none.zip"), "--out", str(out)]) == 2
 
