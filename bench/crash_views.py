@@ -49,8 +49,21 @@ class Crash:
     last: list[Decision]
 
 
+def swept_deg(xy: np.ndarray, centre: tuple[float, float]) -> float:
+    """Net angle the path turns around ``centre``, degrees (positive = anticlockwise seen from above)."""
+    a = np.unwrap(np.arctan2(xy[:, 1] - centre[1], xy[:, 0] - centre[0]))
+    return float(np.degrees(a[-1] - a[0]))
+
+
 def fly_until_crash(
-    env: gym.Env, actor: object, run: int, seed: int, cap_m: float, keep: int, actions: list[int]
+    env: gym.Env,
+    actor: object,
+    run: int,
+    seed: int,
+    cap_m: float,
+    keep: int,
+    actions: list[int],
+    path: list[tuple[float, float]],
 ) -> Crash | None:
     obs, info = env.reset(seed=seed, options={"start_index": run})
     start = tuple(float(v) for v in info["pose"])
@@ -63,6 +76,7 @@ def fly_until_crash(
         recent.append(Decision(view, int(action), float(np.max(probs)), free, tuple(info["pose"])))
         actions.append(int(action))
         obs, _, terminated, truncated, info = env.step(action)
+        path.append((float(info["pose"][0]), float(info["pose"][1])))
         steps += 1
         free = info["free_centre"]
         if terminated:
@@ -145,12 +159,17 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     crashes: list[Crash] = []
     actions: list[int] = []
+    swept: list[str] = []
     try:
+        x0, x1, y0, y1 = env.unwrapped.spec_arena.extent  # type: ignore[attr-defined]
+        centre = ((x0 + x1) / 2, (y0 + y1) / 2)
         for run in range(args.runs):
-            c = fly_until_crash(env, actor, run, args.seed + run, args.cap_m, args.last, actions)
-            log.info(
-                "run %d: %s", run, "no crash before the cap" if c is None else f"crash at {c.flown_m:.1f} m"
-            )
+            path: list[tuple[float, float]] = []
+            c = fly_until_crash(env, actor, run, args.seed + run, args.cap_m, args.last, actions, path)
+            what = "no crash before the cap" if c is None else f"crash at {c.flown_m:.1f} m"
+            log.info("run %d: %s", run, what)
+            turn = swept_deg(np.array(path), centre) if len(path) > 1 else 0.0
+            swept.append(f"{run}: {turn:+.0f}{'' if c is None else ' (crash)'}")
             if c is not None:
                 crashes.append(c)
     finally:
@@ -165,6 +184,10 @@ def main(argv: list[str] | None = None) -> int:
         f"All {len(yaw)} decisions: {np.mean(yaw < 0):.0%} turn left, {np.mean(yaw == 0):.0%} straight, "
         f"{np.mean(yaw > 0):.0%} right; {np.mean(yaw == yaw.min()):.0%} at the hardest left, "
         f"{np.mean(yaw == yaw.max()):.0%} at the hardest right."
+    )
+    turns += (
+        " Net angle each run's path turned around the arena's centre, degrees (+ = anticlockwise "
+        "seen from above): " + ", ".join(swept) + "."
     )
     md = f"{head}\n\n{turns}\n\n{table(crashes, grid)}\n" if crashes else f"{head}\n\n{turns}\n"
     (args.out / f"crashes_{args.arena}-{args.density}.md").write_text(md)
