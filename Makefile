@@ -45,10 +45,13 @@ EVAL := $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 5000 --seed 0 $(ARENA
 # Model selection on validation arenas, never on the held-out ones: fresh procedural `meta`
 # layouts (seeds 1000+, training draws its own), 40 runs, 1000 m cap, simulator depth. Pass the
 # checkpoints to compare, e.g. make select-checkpoint CKPTS="models/policy/dppo.pt runs/x/step_*.zip"
+# VAL_ENV sets the generator, e.g. VAL_ENV='{"meta": {"corridor_p": 0.4}}' VAL_OUT=docs/results/val-corridors
+# (the rooms-and-corridors validation of the stage-2 fine-tune).
 CKPTS ?= $(POLICY)
+VAL_OUT ?= docs/results/val-meta
 select-checkpoint: setup
 	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 40 --cap-m 1000 --seed 1000 --arena meta --depth sim-truth \
-	  $(foreach c,$(CKPTS),--policy $(c)) --no-plots --out docs/results/val-meta
+	  $(if $(VAL_ENV),--env-kwargs '$(VAL_ENV)') $(foreach c,$(CKPTS),--policy $(c)) --no-plots --out $(VAL_OUT)
 
 # MSF of the shipped policy and the baselines, simulator depth, step mode (10 runs, 5000 m cap).
 eval-sim-truth: setup
