@@ -84,7 +84,7 @@ table1: setup
 
 bench-all: setup
 	$(PY) bench/transport.py
-	$(PY) bench/sim.py
+	$(PY) bench/simulator.py
 	$(PY) bench/depth.py
 	$(PY) bench/pilot.py
 	$(PY) bench/train.py

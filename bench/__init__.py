@@ -1,2 +1,4 @@
-"""Benchmarks (scripts run as ``python bench/NAME.py``; a package only so mypy names ``bench.sim``
-apart from the ``sim`` package)."""
+"""Benchmarks (scripts run as ``python bench/NAME.py`` or ``python -m bench.NAME``).
+
+No module here may share a name with a top-level package (``sim``, ``gcs``, ``edge``, ``shared``):
+run as a script, ``bench/`` is first on ``sys.path`` and would shadow it."""

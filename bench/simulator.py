@@ -1,8 +1,8 @@
 """Simulator benchmark: env steps/s (one and two processes), render cost, a PyFlyt ratio.
 
-    .venv/bin/python bench/sim.py                 # everything (creates the PyFlyt venv once)
-    .venv/bin/python bench/sim.py --no-pyflyt     # skip the peer simulator
-    .venv/bin/python bench/sim.py --steps 3000 --arena hallway
+    .venv/bin/python bench/simulator.py                 # everything (creates the PyFlyt venv once)
+    .venv/bin/python bench/simulator.py --no-pyflyt     # skip the peer simulator
+    .venv/bin/python bench/simulator.py --steps 3000 --arena hallway
 
 What it measures, on this machine, with the load it has right now (printed: the box is shared):
 - ``MavNav-v0`` env steps per second at the policy view (128x96 render -> 128x128 uint8 view,
@@ -35,9 +35,6 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 REPO = Path(__file__).resolve().parents[1]
-# Run as a script, sys.path[0] is bench/ and "import sim" would find this file: the repo goes first.
-if sys.path[0] != str(REPO):
-    sys.path.insert(0, str(REPO))
 
 DEFAULT_PYFLYT_VENV = Path(os.environ.get("MAVNAV_CACHE", Path.home() / ".cache" / "mavnav")) / "venv-pyflyt"
 
