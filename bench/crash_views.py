@@ -19,11 +19,12 @@ import sys
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from gcs.evaluation.runner import EvalSpec, eval_contract, make_actor
+from gcs.evaluation.runner import Actor, EvalSpec, RunRecord, eval_contract, fly, make_actor, sim_truth_view
 from shared.grid import ActionGrid
 from shared.logs import setup_logging
 
@@ -55,34 +56,34 @@ def swept_deg(xy: np.ndarray, centre: tuple[float, float]) -> float:
     return float(np.degrees(a[-1] - a[0]))
 
 
-def fly_until_crash(
+def fly_run(
     env: gym.Env,
-    actor: object,
+    actor: Actor,
     run: int,
     seed: int,
     cap_m: float,
     keep: int,
     actions: list[int],
-    path: list[tuple[float, float]],
-) -> Crash | None:
-    obs, info = env.reset(seed=seed, options={"start_index": run})
-    start = tuple(float(v) for v in info["pose"])
-    free = info["free_centre"]
+    label: dict[str, Any],
+) -> tuple[RunRecord, Crash | None]:
+    """One evaluation run (the evaluator's own loop); the crash, if any, with its last decisions."""
     recent: deque[Decision] = deque(maxlen=keep)
-    steps = 0
-    while True:
-        view = np.asarray(obs)[0]
-        action, probs = actor.act(view)  # type: ignore[attr-defined]
-        recent.append(Decision(view, int(action), float(np.max(probs)), free, tuple(info["pose"])))
-        actions.append(int(action))
-        obs, _, terminated, truncated, info = env.step(action)
-        path.append((float(info["pose"][0]), float(info["pose"][1])))
-        steps += 1
-        free = info["free_centre"]
-        if terminated:
-            return Crash(run, start, float(info["safe_flight_m"]), steps, list(recent))  # type: ignore[arg-type]
-        if truncated or info["safe_flight_m"] >= cap_m:
-            return None
+    starts: list[tuple[float, float, float, float]] = []
+
+    def observe(view: np.ndarray, action: int, probs: np.ndarray, info: dict[str, Any]) -> None:
+        x, y, z, yaw = (float(v) for v in info["pose"])
+        pose = (x, y, z, yaw)
+        starts[:] = starts or [pose]
+        recent.append(Decision(view, action, float(np.max(probs)), info["free_centre"], pose))
+        actions.append(action)
+
+    rec = fly(
+        env, actor, sim_truth_view, seed=seed, start_index=run, cap_m=cap_m,
+        max_steps=int(cap_m / ActionGrid().step_m * 1.2) + 10, label={**label, "run": run}, observer=observe,
+    )  # fmt: skip
+    if not rec.collided:
+        return rec, None
+    return rec, Crash(run, starts[0], rec.safe_flight_m, rec.steps, list(recent))
 
 
 def table(crashes: list[Crash], grid: ActionGrid) -> str:
@@ -151,11 +152,19 @@ def main(argv: list[str] | None = None) -> int:
     spec = EvalSpec(
         arenas=[(args.arena, args.density)], policies=[args.policy], runs=args.runs, seed=args.seed
     )
-    label, actor = make_actor(args.policy, eval_contract(spec), args.seed)
+    name, actor = make_actor(args.policy, eval_contract(spec), args.seed)
+    label = {
+        "arena": args.arena,
+        "density": args.density,
+        "policy": name,
+        "depth": "sim-truth",
+        "mode": "step",
+    }
     grid = ActionGrid()
+    # As the evaluator makes it, so run i flies the same path as `gcs eval`'s run i.
     env = gym.make(
         spec.env_id, arena=args.arena, density=args.density, seed=args.seed, obs="depth", mode="step",
-        max_steps=int(args.cap_m / grid.step_m * 1.2) + 10, cap_m=5000.0,
+        max_steps=spec.steps_limit(), cap_m=spec.cap_m,
     )  # fmt: skip
     crashes: list[Crash] = []
     actions: list[int] = []
@@ -164,19 +173,19 @@ def main(argv: list[str] | None = None) -> int:
         x0, x1, y0, y1 = env.unwrapped.spec_arena.extent  # type: ignore[attr-defined]
         centre = ((x0 + x1) / 2, (y0 + y1) / 2)
         for run in range(args.runs):
-            path: list[tuple[float, float]] = []
-            c = fly_until_crash(env, actor, run, args.seed + run, args.cap_m, args.last, actions, path)
+            rec, c = fly_run(env, actor, run, args.seed + run, args.cap_m, args.last, actions, label)
             what = "no crash before the cap" if c is None else f"crash at {c.flown_m:.1f} m"
             log.info("run %d: %s", run, what)
-            turn = swept_deg(np.array(path), centre) if len(path) > 1 else 0.0
-            swept.append(f"{run}: {turn:+.0f}{'' if c is None else ' (crash)'}")
+            swept.append(
+                f"{run}: {swept_deg(np.array(rec.path), centre):+.0f}{'' if c is None else ' (crash)'}"
+            )
             if c is not None:
                 crashes.append(c)
     finally:
         env.close()
     args.out.mkdir(parents=True, exist_ok=True)
     head = (
-        f"{label} in {args.arena} ({args.density}), simulator depth, step mode: {len(crashes)} of "
+        f"{name} in {args.arena} ({args.density}), simulator depth, step mode: {len(crashes)} of "
         f"{args.runs} runs crash within {args.cap_m:g} m"
     )
     yaw = np.array([grid.decode(a).yaw_deg for a in actions])

@@ -134,6 +134,9 @@ class RunRecord:
 
 
 ViewFn = Callable[[Any, np.ndarray], np.ndarray]
+#: Called at every decision with (the view, the action, its probabilities, the info of the frame
+#: the view was made from: pose, free-space centre...), before the move is flown.
+StepObserver = Callable[[np.ndarray, int, np.ndarray, dict[str, Any]], None]
 
 
 def sim_truth_view(env: Any, obs: np.ndarray) -> np.ndarray:
@@ -161,6 +164,7 @@ def fly(
     cap_m: float,
     max_steps: int,
     label: dict[str, Any],
+    observer: StepObserver | None = None,
 ) -> RunRecord:
     """One run from start pose ``start_index`` until the first collision, the cap or ``max_steps``."""
     t0 = time.monotonic()
@@ -172,7 +176,10 @@ def fly(
     steps = 0
     collision: tuple[float, float] | None = None
     while steps < max_steps and not acc.done:
-        action, _ = actor.act(view_fn(env, obs))
+        view = view_fn(env, obs)
+        action, probs = actor.act(view)
+        if observer is not None:
+            observer(view, int(action), probs, info)
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         x, y = float(info["pose"][0]), float(info["pose"][1])

@@ -159,6 +159,24 @@ def build_model(cfg: TrainConfig, venv: VecEnv, writer_dir: Path | None = None) 
     )
 
 
+def _stop_local_workers(venv: Any) -> None:
+    """End a SubprocVecEnv's worker processes at once, after an interrupt (Ctrl-C, SIGTERM).
+
+    The interrupt can land inside ``step_wait()`` between two workers' replies. SB3's ``close()``
+    would then wait for a reply from a worker that has already given it, for ever (seen in CI).
+    The workers hold nothing a checkpoint needs, so they are terminated and the env marked closed.
+    Remote workers (Zenoh) have no processes here and close as usual.
+    """
+    procs = getattr(venv, "processes", None)
+    if not procs:
+        return
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.join(5)
+    venv.closed = True
+
+
 def load_init_weights(model: PPO, path: str) -> None:
     """Start from another run's weights (policy file or SB3 zip): trunk and heads, strictly."""
     p = Path(path)
@@ -336,6 +354,9 @@ def train(
                 },
             )
         return TrainResult(out, int(model.num_timesteps), monitor.episodes, wall, sps, last, policy_path)
+    except KeyboardInterrupt:
+        _stop_local_workers(venv)
+        raise
     finally:
         venv.close()
         if session is not None:

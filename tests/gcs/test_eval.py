@@ -103,6 +103,31 @@ def test_eval_feeds_rendered_rgb_through_the_depth_backend() -> None:
     assert maps["hallway:medium"] is not None
 
 
+def test_observer_sees_every_decision_and_the_frame_it_was_made_from() -> None:
+    import gymnasium as gym
+
+    from gcs.evaluation.runner import fly, make_actor, sim_truth_view
+
+    _, actor = make_actor("heuristic", None, 0)
+    seen: list[tuple[np.ndarray, int, np.ndarray, tuple[float, float]]] = []
+    env = gym.make("sim:MavNav-v0", arena="hallway", seed=0, obs="depth", mode="step", max_steps=200)
+    try:
+        rec = fly(
+            env, actor, sim_truth_view, seed=0, start_index=0, cap_m=6.0, max_steps=200,
+            label={"arena": "hallway", "density": "medium", "policy": "heuristic", "depth": "sim-truth",
+                   "mode": "step", "run": 0},
+            observer=lambda v, a, p, info: seen.append((v, a, p, (info["pose"][0], info["pose"][1]))),
+        )  # fmt: skip
+    finally:
+        env.close()
+    assert len(seen) == rec.steps > 0
+    # Decision k was made on the frame at path point k (the start, then after each move).
+    for k, (view, action, probs, xy) in enumerate(seen):
+        assert view.shape == (128, 128) and view.dtype == np.uint8
+        assert action == int(np.argmax(probs)) and probs.shape == (49,)
+        assert np.allclose(xy, rec.path[k], atol=1e-3)
+
+
 def test_return_curve_reads_csv_and_averages(tmp_path: Path) -> None:
     assert np.allclose(moving_average(np.array([0.0, 2.0, 4.0, 6.0]), 2), [0.0, 1.0, 3.0, 5.0])
     (tmp_path / "episodes.csv").write_text("episode,return_raw\n2,5\n1,3\n")
