@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from gcs.policy.files import ContractMismatchError, PolicyFileError, export_sb3, load_policy, save_policy
+    from gcs.policy.files import ContractMismatchError, PolicyFileError, load_policy, save_policy
 
     try:
         src = load_policy(args.checkpoint, expected_contract=None)
@@ -42,10 +42,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     meta = {**src.meta, "exported_from": args.checkpoint.name}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    if args.checkpoint.suffix == ".zip":
-        export_sb3(args.checkpoint, args.out, src.contract, meta, mirror_average=args.mirror_average)
-    else:
-        save_policy(args.out, src.net, src.contract, meta, mirror_average=args.mirror_average)
+    # load_policy already mapped a checkpoint's SB3 weights onto the network (as export_sb3 does).
+    save_policy(args.out, src.net, src.contract, meta, mirror_average=args.mirror_average)
     dst = load_policy(args.out, expected_contract=src.contract)
     obs = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (8, 1, 128, 128), dtype=np.uint8))
     with torch.no_grad():
