@@ -61,7 +61,7 @@ def fly_run(
     actor: Actor,
     run: int,
     seed: int,
-    cap_m: float,
+    spec: EvalSpec,
     keep: int,
     actions: list[int],
     label: dict[str, Any],
@@ -73,13 +73,14 @@ def fly_run(
     def observe(view: np.ndarray, action: int, probs: np.ndarray, info: dict[str, Any]) -> None:
         x, y, z, yaw = (float(v) for v in info["pose"])
         pose = (x, y, z, yaw)
-        starts[:] = starts or [pose]
+        if not starts:
+            starts.append(pose)
         recent.append(Decision(view, action, float(np.max(probs)), info["free_centre"], pose))
         actions.append(action)
 
     rec = fly(
-        env, actor, sim_truth_view, seed=seed, start_index=run, cap_m=cap_m,
-        max_steps=int(cap_m / ActionGrid().step_m * 1.2) + 10, label={**label, "run": run}, observer=observe,
+        env, actor, sim_truth_view, seed=seed, start_index=run, cap_m=spec.cap_m,
+        max_steps=spec.steps_limit(), label={**label, "run": run}, observer=observe,
     )  # fmt: skip
     if not rec.collided:
         return rec, None
@@ -150,7 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     setup_logging()
     spec = EvalSpec(
-        arenas=[(args.arena, args.density)], policies=[args.policy], runs=args.runs, seed=args.seed
+        arenas=[(args.arena, args.density)],
+        policies=[args.policy],
+        runs=args.runs,
+        seed=args.seed,
+        cap_m=args.cap_m,
     )
     name, actor = make_actor(args.policy, eval_contract(spec), args.seed)
     label = {
@@ -161,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         "mode": "step",
     }
     grid = ActionGrid()
-    # As the evaluator makes it, so run i flies the same path as `gcs eval`'s run i.
+    # As the evaluator makes it (caps only truncate), so run i flies `gcs eval`'s run i's path.
     env = gym.make(
         spec.env_id, arena=args.arena, density=args.density, seed=args.seed, obs="depth", mode="step",
         max_steps=spec.steps_limit(), cap_m=spec.cap_m,
@@ -173,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         x0, x1, y0, y1 = env.unwrapped.spec_arena.extent  # type: ignore[attr-defined]
         centre = ((x0 + x1) / 2, (y0 + y1) / 2)
         for run in range(args.runs):
-            rec, c = fly_run(env, actor, run, args.seed + run, args.cap_m, args.last, actions, label)
+            rec, c = fly_run(env, actor, run, args.seed + run, spec, args.last, actions, label)
             what = "no crash before the cap" if c is None else f"crash at {c.flown_m:.1f} m"
             log.info("run %d: %s", run, what)
             swept.append(
@@ -189,10 +194,11 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.runs} runs crash within {args.cap_m:g} m"
     )
     yaw = np.array([grid.decode(a).yaw_deg for a in actions])
+    hard = grid.decode(grid.steps - 1).yaw_deg  # the grid's hardest turn (last column), degrees
     turns = (
-        f"All {len(yaw)} decisions: {np.mean(yaw < 0):.0%} turn left, {np.mean(yaw == 0):.0%} straight, "
-        f"{np.mean(yaw > 0):.0%} right; {np.mean(yaw == yaw.min()):.0%} at the hardest left, "
-        f"{np.mean(yaw == yaw.max()):.0%} at the hardest right."
+        f"All {len(yaw)} decisions: {np.mean(yaw < 0):.1%} turn left, {np.mean(yaw == 0):.1%} straight, "
+        f"{np.mean(yaw > 0):.1%} right; {np.mean(yaw == -hard):.1%} at the hardest left ({-hard:+d} deg), "
+        f"{np.mean(yaw == hard):.1%} at the hardest right ({hard:+d} deg)."
     )
     turns += (
         " Net angle each run's path turned around the arena's centre, degrees (+ = anticlockwise "
