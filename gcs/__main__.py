@@ -13,6 +13,7 @@ from shared.logs import setup_logging
 COMMANDS: dict[str, tuple[str, str]] = {
     "fly": ("fly", "fly a vehicle (sim or drone) closed-loop: depth -> policy -> commands"),
     "train": ("train", "train the D-PPO policy with PPO on a simulator worker pool"),
+    "dagger": ("dagger", "distil the sim-truth policy into one that flies on estimated depth (DAgger)"),
     "eval": ("evaluate", "Mean Safe Flight over seeded runs, with baselines, tables and plots"),
     "depth-train": ("depth_train", "train the embedded student depth network on simulator data"),
     "depth-distill": ("depth_distill", "distil a teacher depth backend into the student on recorded frames"),

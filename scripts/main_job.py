@@ -6,10 +6,12 @@ also works where multicast is off), shows the pilot's live status line, and ends
 summary and the path plot. Exit status 0 only when both processes ran, the vehicle took off,
 flew and landed, and the summary was written.
 
-No flags are needed; ``--duration``, ``--arena``, ``--policy``, ``--depth``, ``--mode`` and
-``--out`` are there for the curious. Depth is the embedded student; while its weights are not
-shipped (``models/student/student.safetensors`` or ``$MAVNAV_STUDENT_MODEL``) the job says so and
-flies on the simulator's own depth (``sim-truth``, diagnosis only) instead of failing.
+No flags are needed; ``--duration``, ``--arena``, ``--seed``, ``--start-index`` (the simulator's
+layout seed and fixed start pose: the default 0/0 is run 0 of the held-out evaluation),
+``--policy``, ``--depth``, ``--mode`` and ``--out`` are there for the curious. Depth is the
+embedded student; while its weights are not shipped (``models/student/student.safetensors``
+or ``$MAVNAV_STUDENT_MODEL``) the job says so and flies on the simulator's own depth
+(``sim-truth``, diagnosis only) instead of failing.
 """
 
 from __future__ import annotations
@@ -127,6 +129,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="flight time after take-off (s)")
     ap.add_argument("--arena", default="hallway", help="simulator arena (default hallway)")
     ap.add_argument(
+        "--seed", type=int, default=0, help="arena layout seed, passed to python -m sim (default 0)"
+    )
+    ap.add_argument(
+        "--start-index",
+        type=int,
+        default=0,
+        help="fixed start pose, passed to python -m sim (default 0: held-out evaluation run 0)",
+    )
+    ap.add_argument(
         "--policy",
         default=str(REPO / "models" / "policy" / "dppo.pt"),
         help="policy file or 'heuristic' (default: the shipped D-PPO policy, models/policy/dppo.pt)",
@@ -152,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     py = sys.executable
 
-    sim_cmd = [py, "-m", "sim", "--arena", args.arena, *zflags, "--listen", endpoint]
+    sim_cmd = [py, "-m", "sim", "--arena", args.arena, "--seed", str(args.seed)]
+    sim_cmd += ["--start-index", str(args.start_index), *zflags, "--listen", endpoint]
     if depth == "sim-truth":
         sim_cmd.append("--publish-depth")
     pilot_cmd = [

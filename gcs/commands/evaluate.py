@@ -55,6 +55,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--frame-size", default="320x240", help="RGB render size for non-sim-truth depth (WxH)"
     )
+    parser.add_argument(
+        "--jpeg-quality",
+        type=int,
+        default=85,
+        help="JPEG quality of the rendered frame before a non-sim-truth depth backend, as the "
+        "simulator's camera stream sends it (default 85; 0 = no JPEG)",
+    )
     parser.add_argument("--env-id", default="sim:MavNav-v0", help="Gymnasium env id")
     parser.add_argument("--env-kwargs", default="{}", help="extra env kwargs as JSON (e.g. randomisation)")
     parser.add_argument(
@@ -95,8 +102,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         w, h = (int(v) for v in args.frame_size.lower().split("x"))
         env_kwargs = json.loads(args.env_kwargs)
+        if not 0 <= args.jpeg_quality <= 100:
+            raise ValueError(f"--jpeg-quality {args.jpeg_quality} is not 0..100")
     except ValueError as e:
-        log.error("bad --frame-size or --env-kwargs: %s", e)
+        log.error("bad --frame-size, --env-kwargs or --jpeg-quality: %s", e)
         return 2
     arenas = [(n, d or args.density) for n, d in map(_arena, args.arena or ["hallway"])]
     spec = EvalSpec(
@@ -108,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
         mode=args.mode,
         depth=args.depth,
         frame_size=(w, h),
+        jpeg_quality=args.jpeg_quality or None,
         env_id=args.env_id,
         env_kwargs=env_kwargs,
         max_steps=args.max_steps,
@@ -150,6 +160,8 @@ def run(args: argparse.Namespace) -> int:
         "seed": spec.seed,
         "mode": spec.mode,
         "depth": spec.depth,
+        "frame_size": list(spec.frame_size),
+        "jpeg_quality": spec.jpeg_quality,
         "arenas": [f"{a}:{d}" for a, d in spec.arenas],
         "policies": spec.policies,
         "wall_s": round(time.monotonic() - t0, 1),

@@ -7,8 +7,8 @@ first collision or the cap), the paper's MSF definition, with net progress besid
 
 The policy sees what the pilot would see: with ``depth="sim-truth"`` the env's own observation
 (metric depth -> the view contract); with any other backend, the rendered RGB frame at the
-current pose goes through ``gcs.depth.make_backend(name).estimate`` and
-:func:`shared.view.depth_to_view`, exactly as in ``gcs fly``.
+current pose goes through the camera JPEG (quality 85, the simulator's stream) and the pilot's own
+frame -> depth -> view function (:class:`gcs.train.estimated.PilotView`), exactly as in ``gcs fly``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ import numpy as np
 
 from shared.grid import ActionGrid
 from shared.msf import FlightAccount
-from shared.view import depth_to_view, view_to_uint8
 
 log = logging.getLogger(__name__)
 
@@ -143,13 +142,19 @@ def sim_truth_view(env: Any, obs: np.ndarray) -> np.ndarray:
     return np.asarray(obs)[0]
 
 
-def backend_view(backend: Any, frame_size: tuple[int, int]) -> ViewFn:
-    """A view function that renders RGB at the current pose and runs ``backend`` on it."""
+def backend_view(backend: Any, frame_size: tuple[int, int], jpeg_quality: int | None = 85) -> ViewFn:
+    """A view function that renders RGB at the current pose and makes the pilot's view of it.
+
+    The frame goes through the camera JPEG at ``jpeg_quality`` (the simulator's stream: 85) and
+    the pilot's own frame -> view function (:class:`gcs.train.estimated.PilotView`); None skips
+    the JPEG.
+    """
+    from gcs.train.estimated import PilotView
+
+    pv = PilotView(backend, frame_size, jpeg_quality)
 
     def view(env: Any, obs: np.ndarray) -> np.ndarray:
-        rgb, _ = env.unwrapped.render_rgbd(frame_size[0], frame_size[1])
-        depth = backend.estimate(rgb)
-        return view_to_uint8(depth_to_view(depth, kind=backend.kind, span_min=backend.span_min))
+        return pv.render(env)
 
     return view
 
@@ -220,6 +225,8 @@ class EvalSpec:
     mode: str = "step"
     depth: str = "sim-truth"
     frame_size: tuple[int, int] = (320, 240)
+    #: JPEG quality of the rendered frame before the depth backend (the camera stream's; None: raw).
+    jpeg_quality: int | None = 85
     env_id: str = DEFAULT_ENV_ID
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     max_steps: int | None = None
@@ -252,7 +259,7 @@ def evaluate(
     if backend is None or spec.depth == "sim-truth":
         view_fn: ViewFn = sim_truth_view
     else:
-        view_fn = backend_view(backend, spec.frame_size)
+        view_fn = backend_view(backend, spec.frame_size, spec.jpeg_quality)
     records: list[RunRecord] = []
     maps: dict[str, Any] = {}
     limit = spec.steps_limit()

@@ -143,32 +143,10 @@ class Pipeline:
 
     def decide(self, frame: Frame) -> Decided | None:
         t_start = time.monotonic_ns()
-        header: CameraHeader | None = None
-        if frame.attachment is not None:
-            try:
-                header = decode(frame.attachment, CameraHeader)
-            except MessageError as e:
-                self.drops.drop(f"header_{e.kind}", e.reason)
-                return None
-        try:
-            rgb = decode_jpeg(frame.payload, header)
-        except MessageError as e:
-            self.drops.drop(e.kind, e.reason)
+        made = frame_view(frame.payload, frame.attachment, self.depth, self.drops)
+        if made is None:
             return None
-        t_dec = time.monotonic_ns()
-        try:
-            depth = self.depth.estimate(rgb)
-        except Exception as e:  # any backend failure drops this frame, never the flight
-            kind = "depth_unavailable" if "Unavailable" in type(e).__name__ else "depth_error"
-            self.drops.drop(kind, f"{type(e).__name__}: {e}")
-            return None
-        t_depth = time.monotonic_ns()
-        try:
-            view = view_to_uint8(depth_to_view(depth, self.depth.kind, self.depth.span_min))
-        except ValueError as e:
-            self.drops.drop("view_error", str(e))
-            return None
-        t_view = time.monotonic_ns()
+        view, header, (t_dec, t_depth, t_view) = made
         action, probs = self.actor.act(view, self.rng)
         t_pol = time.monotonic_ns()
         self.processed += 1
@@ -182,9 +160,52 @@ class Pipeline:
         return Decided(action, probs, view, header.seq if header else 0, frame, lat)
 
 
+def frame_view(
+    payload: bytes, attachment: bytes | None, depth: Depth, drops: DropCounter
+) -> tuple[np.ndarray, CameraHeader | None, tuple[int, int, int]] | None:
+    """A camera sample -> the policy's (128, 128) uint8 view: the pilot's one path from frame to view.
+
+    Returns the view, the decoded header and the ``time.monotonic_ns()`` marks after decoding, depth
+    and view; None (the reason counted in ``drops``) for anything wrong with the input. Training and
+    evaluation on estimated depth call this too (``gcs.train.estimated``), so the policy learns on
+    exactly the view it will fly on.
+    """
+    header: CameraHeader | None = None
+    if attachment is not None:
+        try:
+            header = decode(attachment, CameraHeader)
+        except MessageError as e:
+            drops.drop(f"header_{e.kind}", e.reason)
+            return None
+    try:
+        rgb = decode_jpeg(payload, header)
+    except MessageError as e:
+        drops.drop(e.kind, e.reason)
+        return None
+    t_dec = time.monotonic_ns()
+    try:
+        raw = depth.estimate(rgb)
+    except Exception as e:  # any backend failure drops this frame, never the flight
+        kind = "depth_unavailable" if "Unavailable" in type(e).__name__ else "depth_error"
+        drops.drop(kind, f"{type(e).__name__}: {e}")
+        return None
+    t_depth = time.monotonic_ns()
+    try:
+        view = view_to_uint8(depth_to_view(raw, depth.kind, depth.span_min))
+    except ValueError as e:
+        drops.drop("view_error", str(e))
+        return None
+    return view, header, (t_dec, t_depth, time.monotonic_ns())
+
+
 def encode_view_png(view_u8: np.ndarray) -> bytes:
     """The ``depth`` key's payload: the 128x128 uint8 view as a grayscale PNG (255 = nearest)."""
     ok, buf = cv2.imencode(".png", view_u8)
     if not ok:
         raise ValueError("PNG encoding failed")
     return bytes(buf.tobytes())
+
+
+def view_of_rgb(rgb: np.ndarray, depth: Depth) -> np.ndarray:
+    """An RGB frame already in memory -> the policy view (no camera codec; raises on failure)."""
+    return view_to_uint8(depth_to_view(depth.estimate(rgb), depth.kind, depth.span_min))

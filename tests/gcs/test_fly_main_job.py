@@ -23,9 +23,11 @@ def _job(tmp_path: Path, *args: str, timeout: float = 150) -> subprocess.Complet
 
 
 def test_main_job_flies_lands_and_summarises(tmp_path: Path) -> None:
-    r = _job(tmp_path, "--duration", "4")
+    r = _job(tmp_path, "--duration", "4", "--seed", "3", "--start-index", "2")
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:]
+    # The start pose is the simulator's: the job passes it on.
+    assert "--seed 3 --start-index 2" in out
     assert "flight summary" in out and "path plot" in out
     assert "distance" in out  # the live status line was shown
     s = json.loads((tmp_path / "flight_summary.json").read_text())

@@ -1,0 +1,403 @@
+"""DAgger: distil the sim-truth policy (a privileged teacher) into a policy that flies on estimated depth.
+
+The teacher (the shipped PPO policy) sees the simulator's true depth; the student policy sees
+only what the pilot sees: the rendered frame through the camera JPEG and the student depth
+network (:class:`gcs.train.estimated.EstimatedDepthEnv`). Each iteration:
+
+1. *Collect* on the states the current student policy visits (DAgger, Ross et al. 2011; the
+   privileged-teacher scheme of Loquercio et al. 2021): ``workers`` spawned processes fly
+   ``steps_per_iter`` env steps in all; at each step the teacher labels the state with its action
+   probabilities and value on the true-depth view, and the student policy's view is kept. With
+   probability ``beta`` (``beta0`` in the first iteration, then ``beta0 * beta_decay**k``) the
+   teacher's own action is flown instead of the student's, so early data stays near good paths.
+2. *Aggregate* every iteration's samples.
+3. *Fit* the student policy on all of them: cross-entropy to the teacher's probabilities (soft
+   targets keep the teacher's second choices) plus ``value_coef`` x MSE to its value, so the
+   value head stays usable for a PPO fine-tune. Optionally (``mirror``) every view is also
+   seen flipped left-right with the mirrored target.
+
+The student policy starts from the teacher's weights: the view keeps its shape and contract, so
+the result is a drop-in ``.pt`` for ``gcs fly`` (its contract is the teacher's; ``meta`` says how
+it was made). No reward is used. Output directory: ``config.json``, ``iterations.jsonl`` (one
+line per iteration: data, rollout safe flight, fit loss and agreement), ``policy_iter<k>.pt``
+and ``policy.pt`` (the last).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import logging
+import math
+import multiprocessing as mp
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TEACHER = "models/policy/dppo.pt"
+
+
+@dataclass
+class DaggerConfig:
+    """Everything a DAgger run depends on; saved as the run's ``config.json``."""
+
+    #: The privileged teacher: a policy file flown on the simulator's true depth.
+    teacher: str = DEFAULT_TEACHER
+    #: Weights the student policy starts from (default: the teacher's).
+    init: str | None = None
+    #: Gymnasium id of the simulator env (reached through the registry).
+    env_id: str = "sim:MavNav-v0"
+    #: Extra env kwargs: arena, randomisation, meta generator... (obs and mode are fixed: depth, step).
+    env_kwargs: dict[str, Any] = field(
+        default_factory=lambda: {
+            "arena": "meta",
+            "meta": {"corridor_p": 0.4},
+            # Looks change every episode (what the depth network must not overfit); no per-frame
+            # jitter, which would render the teacher's and the student's views from different poses.
+            "randomisation": {
+                "appearance": True,
+                "lighting": True,
+                "camera_pitch_std_deg": 2.0,
+                "angle_noise_deg": 1.0,
+            },
+        }
+    )
+    #: Depth backend the student policy sees (a ``gcs.depth`` name) and its model file.
+    depth: str = "student"
+    depth_model: str | None = None
+    #: How the student depth network runs in the workers (onnxruntime is faster on a busy CPU).
+    depth_engine: str = "onnxruntime"
+    #: Rendered frame (WxH) and its camera JPEG quality: the simulator's stream, what the pilot sees.
+    frame_size: tuple[int, int] = (320, 240)
+    jpeg_quality: int = 85
+    #: DAgger iterations (collect, aggregate, fit).
+    iterations: int = 4
+    #: Env steps collected per iteration, all workers together.
+    steps_per_iter: int = 16384
+    #: Collection processes (spawn, one torch thread each).
+    workers: int = 2
+    #: Chance that the teacher's action is flown in iteration 0, multiplied by ``beta_decay`` each iteration.
+    beta0: float = 0.5
+    beta_decay: float = 0.0
+    #: Episode step limit while collecting (an episode also ends on collision).
+    max_episode_steps: int = 500
+    #: Epochs over the aggregated data per iteration, minibatch size, Adam learning rate.
+    epochs: int = 2
+    batch_size: int = 256
+    learning_rate: float = 1e-4
+    #: Weight of the value regression (teacher's value) beside the action cross-entropy.
+    value_coef: float = 0.02
+    #: Also fit every view flipped left-right with the mirrored target (left-right symmetry).
+    mirror: bool = False
+    #: Torch threads of the fitting process.
+    torch_threads: int = 2
+    #: Base seed (worker w of iteration k seeds its env with seed + 1000 k + w).
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["frame_size"] = list(self.frame_size)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DaggerConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown DAgger config keys {unknown}; known keys: {sorted(names)}")
+        d = dict(data)
+        if "frame_size" in d:
+            d["frame_size"] = tuple(int(v) for v in d["frame_size"])
+        cfg = cls(**d)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        if self.iterations < 1 or self.steps_per_iter < 1 or self.workers < 1:
+            raise ValueError("iterations, steps_per_iter and workers must be >= 1")
+        if self.epochs < 1 or self.batch_size < 2 or self.learning_rate <= 0:
+            raise ValueError("epochs must be >= 1, batch_size >= 2 and learning_rate > 0")
+        if not 0.0 <= self.beta0 <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
+            raise ValueError("beta0 and beta_decay must be in [0, 1]")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
+        if self.depth == "sim-truth":
+            raise ValueError("the student policy must see an estimator, not sim-truth")
+        if self.max_episode_steps < 1 or self.value_coef < 0:
+            raise ValueError("max_episode_steps must be >= 1 and value_coef >= 0")
+
+    def beta(self, iteration: int) -> float:
+        return float(self.beta0 * self.beta_decay**iteration) if iteration else float(self.beta0)
+
+
+@dataclass
+class Batch:
+    """One worker's samples: student views, teacher labels, and the rollouts' safe flight."""
+
+    views: np.ndarray  # (n, 128, 128) uint8
+    probs: np.ndarray  # (n, 49) float32, the teacher's
+    values: np.ndarray  # (n,) float32, the teacher's
+    student_agrees: int  # steps where the student's argmax equalled the teacher's
+    teacher_flown: int  # steps where the teacher's action was flown
+    episodes: list[float]  # safe flight (m) of each finished episode
+    collisions: int
+    wall_s: float
+
+
+#: Steps collected so far in this iteration, shared by the collection processes (set by _init_worker).
+_progress: Any = None
+
+
+def _init_worker(counter: Any) -> None:
+    global _progress
+    _progress = counter
+
+
+def _state_bytes(state: dict[str, Any]) -> bytes:
+    import torch
+
+    buf = io.BytesIO()
+    torch.save({k: v.detach().cpu() for k, v in state.items()}, buf)
+    return buf.getvalue()
+
+
+def _collect(cfg: DaggerConfig, student_state: bytes, n_steps: int, beta: float, seed: int) -> Batch:
+    """One collection process: fly ``n_steps`` with the student policy (teacher with chance ``beta``)."""
+    import gymnasium as gym
+    import torch
+
+    from gcs.depth import make_backend
+    from gcs.policy.files import load_policy
+    from gcs.policy.net import DPPONet
+    from gcs.train.estimated import EstimatedDepthEnv, PilotView
+
+    torch.set_num_threads(1)
+    t0 = time.monotonic()
+    teacher = load_policy(cfg.teacher, expected_contract=None)
+    student = DPPONet()
+    student.load_state_dict(torch.load(io.BytesIO(student_state), map_location="cpu", weights_only=True))
+    student.eval()
+    opts: dict[str, Any] = {"engine": cfg.depth_engine} if cfg.depth == "student" else {}
+    if cfg.depth == "student":
+        opts["threads"] = 1
+    depth = make_backend(cfg.depth, cfg.depth_model, **opts)
+    env = EstimatedDepthEnv(
+        gym.make(
+            cfg.env_id,
+            **{**cfg.env_kwargs, "obs": "depth", "mode": "step", "max_steps": cfg.max_episode_steps},
+            seed=seed,
+        ),
+        PilotView(depth, cfg.frame_size, cfg.jpeg_quality),
+    )
+    rng = np.random.default_rng(seed)
+    views = np.empty((n_steps, 128, 128), np.uint8)
+    probs = np.empty((n_steps, 49), np.float32)
+    values = np.empty(n_steps, np.float32)
+    agree = flown = collisions = 0
+    episodes: list[float] = []
+    obs, info = env.reset(seed=seed)
+    try:
+        with torch.inference_mode():
+            for i in range(n_steps):
+                truth = torch.from_numpy(np.ascontiguousarray(info["truth_obs"]))
+                t_logits, t_value = teacher.net(truth)
+                s_logits, _ = student(torch.from_numpy(np.ascontiguousarray(obs)))
+                views[i] = obs[0]
+                probs[i] = torch.softmax(t_logits[0], -1).numpy()
+                values[i] = float(t_value[0])
+                t_act, s_act = int(t_logits[0].argmax()), int(s_logits[0].argmax())
+                agree += t_act == s_act
+                use_teacher = rng.random() < beta
+                flown += use_teacher
+                obs, _, terminated, truncated, info = env.step(t_act if use_teacher else s_act)
+                if _progress is not None and i % 100 == 99:
+                    with _progress.get_lock():
+                        _progress.value += 100
+                if terminated or truncated:
+                    collisions += bool(terminated)
+                    episodes.append(float(info["safe_flight_m"]))
+                    obs, info = env.reset()
+    finally:
+        env.close()
+    return Batch(views, probs, values, agree, flown, episodes, collisions, time.monotonic() - t0)
+
+
+def _fit(
+    net: Any, views: np.ndarray, probs: np.ndarray, values: np.ndarray, cfg: DaggerConfig, seed: int
+) -> dict[str, float]:
+    """Epochs of soft-target cross-entropy (+ value MSE) over all the data; the last epoch's means."""
+    import torch
+    from torch.nn import functional as F
+
+    from gcs.policy.files import _mirror_index
+
+    torch.manual_seed(seed)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
+    net.train()
+    n = len(views)
+    mirror_idx = _mirror_index()
+    g = np.random.default_rng(seed)
+    stats: dict[str, float] = {}
+    for _epoch in range(cfg.epochs):
+        order = g.permutation(n)
+        tot = {"ce": 0.0, "value_mse": 0.0, "agree": 0.0, "n": 0.0}
+        for s in range(0, n, cfg.batch_size):
+            idx = np.sort(order[s : s + cfg.batch_size])
+            x = torch.from_numpy(views[idx])[:, None]
+            p = torch.from_numpy(probs[idx])
+            v = torch.from_numpy(values[idx])
+            if cfg.mirror:
+                x = torch.cat([x, torch.flip(x, dims=[3])])
+                p = torch.cat([p, p[:, mirror_idx]])
+                v = torch.cat([v, v])
+            logits, value = net(x)
+            ce = -(p * F.log_softmax(logits, -1)).sum(-1).mean()
+            vl = F.mse_loss(value, v)
+            loss = ce + cfg.value_coef * vl
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            opt.step()
+            b = len(x)
+            tot["ce"] += float(ce.detach()) * b
+            tot["value_mse"] += float(vl.detach()) * b
+            tot["agree"] += float((logits.argmax(-1) == p.argmax(-1)).float().sum())
+            tot["n"] += b
+        stats = {k: tot[k] / tot["n"] for k in ("ce", "value_mse", "agree")}
+        log.info(
+            "fit epoch %d/%d on %d samples: cross-entropy %.3f, value mse %.3f, argmax agreement %.1f %%",
+            _epoch + 1,
+            cfg.epochs,
+            n,
+            stats["ce"],
+            stats["value_mse"],
+            100 * stats["agree"],
+        )
+    net.eval()
+    return stats
+
+
+def run_dagger(cfg: DaggerConfig, out: Path) -> Path:
+    """The whole run (module docstring); returns the final policy file."""
+    import torch
+
+    from gcs.policy.files import load_policy, save_policy
+    from gcs.policy.net import DPPONet
+
+    cfg.validate()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
+    torch.set_num_threads(cfg.torch_threads)
+    teacher = load_policy(cfg.teacher, expected_contract=None)
+    if teacher.mirror_average:
+        raise ValueError(f"{cfg.teacher}: a mirror-averaged teacher is not supported (use its plain file)")
+    init = load_policy(cfg.init, expected_contract=teacher.contract) if cfg.init else teacher
+    net = DPPONet()
+    net.load_state_dict(init.net.state_dict())
+    net.eval()
+    pools: dict[str, list[np.ndarray]] = {"views": [], "probs": [], "values": []}
+    ctx = mp.get_context("spawn")  # never fork a pybullet or torch state
+    log_path = out / "iterations.jsonl"
+    t_run = time.monotonic()
+    final = out / "policy.pt"
+    per_worker = math.ceil(cfg.steps_per_iter / cfg.workers)
+    for k in range(cfg.iterations):
+        beta = cfg.beta(k)
+        t0 = time.monotonic()
+        state = _state_bytes(net.state_dict())
+        seeds = [cfg.seed + 1000 * k + w for w in range(cfg.workers)]
+        counter = ctx.Value("q", 0)
+        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(counter,)) as pool:
+            pending = pool.starmap_async(_collect, [(cfg, state, per_worker, beta, s) for s in seeds])
+            while not pending.ready():
+                pending.wait(30.0)
+                done, dt = int(counter.value), time.monotonic() - t0
+                if not pending.ready() and done:
+                    log.info(
+                        "iteration %d/%d: collecting, %d/%d steps, %.1f steps/s, about %.1f min to go",
+                        k + 1,
+                        cfg.iterations,
+                        done,
+                        per_worker * cfg.workers,
+                        done / dt,
+                        (per_worker * cfg.workers - done) / max(done / dt, 1e-9) / 60,
+                    )
+            batches = pending.get()
+        t_collect = time.monotonic() - t0
+        n_new = sum(len(b.views) for b in batches)
+        for b in batches:
+            pools["views"].append(b.views)
+            pools["probs"].append(b.probs)
+            pools["values"].append(b.values)
+        eps = [e for b in batches for e in b.episodes]
+        collisions = sum(b.collisions for b in batches)
+        agree = sum(b.student_agrees for b in batches) / max(n_new, 1)
+        log.info(
+            "iteration %d/%d: collected %d steps in %.0f s (%.0f steps/s), beta %.2f, %d episodes, "
+            "%d collisions, mean safe flight %.1f m, student agrees with teacher on %.1f %% of steps",
+            k + 1,
+            cfg.iterations,
+            n_new,
+            t_collect,
+            n_new / max(t_collect, 1e-9),
+            beta,
+            len(eps),
+            collisions,
+            float(np.mean(eps)) if eps else float("nan"),
+            100 * agree,
+        )
+        views = np.concatenate(pools["views"])
+        probs = np.concatenate(pools["probs"])
+        values = np.concatenate(pools["values"])
+        t1 = time.monotonic()
+        fit = _fit(net, views, probs, values, cfg, cfg.seed + k)
+        t_fit = time.monotonic() - t1
+        meta = {
+            "made_by": "gcs dagger",
+            "teacher": str(cfg.teacher),
+            "teacher_meta": teacher.meta,
+            "iteration": k + 1,
+            "samples": len(views),
+            "depth": cfg.depth,
+            "frame_size": list(cfg.frame_size),
+            "jpeg_quality": cfg.jpeg_quality,
+            "mirror": cfg.mirror,
+            "seed": cfg.seed,
+        }
+        path = save_policy(out / f"policy_iter{k + 1}.pt", net, teacher.contract, meta)
+        save_policy(final, net, teacher.contract, meta)
+        rec = {
+            "iteration": k + 1,
+            "beta": beta,
+            "new_steps": n_new,
+            "samples": len(views),
+            "collect_s": round(t_collect, 1),
+            "collect_steps_per_s": round(n_new / max(t_collect, 1e-9), 1),
+            "fit_s": round(t_fit, 1),
+            "episodes": len(eps),
+            "collisions": collisions,
+            "rollout_mean_safe_flight_m": round(float(np.mean(eps)), 2) if eps else None,
+            "rollout_student_agreement": round(agree, 4),
+            "teacher_flown": sum(b.teacher_flown for b in batches),
+            **{f"fit_{k2}": round(v2, 4) for k2, v2 in fit.items()},
+            "policy": path.name,
+        }
+        with log_path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+        elapsed = time.monotonic() - t_run
+        log.info(
+            "iteration %d/%d done: %s (fit %.0f s); %.1f min elapsed, about %.1f min to go",
+            k + 1,
+            cfg.iterations,
+            path,
+            t_fit,
+            elapsed / 60,
+            elapsed / (k + 1) * (cfg.iterations - k - 1) / 60,
+        )
+    return final

@@ -1,0 +1,158 @@
+"""Training and evaluation on estimated depth see the pilot's view; DAgger makes a flyable policy.
+
+Real parts: the registry's ``sim:MavNav-v0`` (pybullet), the shipped student depth network and
+policy, the pilot's own :class:`gcs.pilot.pipeline.Pipeline`.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from gcs.depth import make_backend
+from gcs.evaluation.runner import backend_view
+from gcs.pilot.pipeline import Frame, Pipeline
+from gcs.policy.files import load_policy
+from gcs.train.dagger import DaggerConfig, run_dagger
+from gcs.train.estimated import EstimatedDepthEnv, PilotView
+from shared.camera import encode_jpeg
+from tests.conftest import REPO
+
+POLICY = REPO / "models" / "policy" / "dppo.pt"
+
+
+@pytest.fixture(scope="module")
+def student() -> object:
+    return make_backend("student", threads=1)
+
+
+@pytest.fixture()
+def env() -> Iterator[gym.Env[Any, Any]]:
+    e = gym.make("sim:MavNav-v0", arena="hallway", seed=0, obs="depth", max_steps=50)
+    yield e
+    e.close()
+
+
+class _Still:
+    name = "still"
+
+    def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
+        return 0, np.full(49, 1 / 49, np.float32)
+
+
+def test_pilot_view_equals_the_pilots_view_of_the_same_frame(env: gym.Env[Any, Any], student: object) -> None:
+    env.reset(seed=0, options={"start_index": 1})
+    rgb, _ = env.unwrapped.render_rgbd(320, 240)  # type: ignore[attr-defined]
+    pilot = Pipeline(student, _Still())  # type: ignore[arg-type]
+    decided = pilot.decide(Frame(encode_jpeg(rgb, 85), None, 0, 1))
+    assert decided is not None
+    ours = PilotView(student)(rgb)  # type: ignore[arg-type]
+    assert ours.dtype == np.uint8 and ours.shape == (128, 128)
+    np.testing.assert_array_equal(ours, decided.view_u8)
+    # The JPEG is part of what the pilot sees: without it the view differs.
+    raw = PilotView(student, jpeg_quality=None)(rgb)  # type: ignore[arg-type]
+    assert not np.array_equal(raw, ours)
+
+
+def test_wrapper_observes_the_pilot_view_and_keeps_the_truth(env: gym.Env[Any, Any], student: object) -> None:
+    truth_env = gym.make("sim:MavNav-v0", arena="hallway", seed=0, obs="depth", max_steps=50)
+    try:
+        wrapped = EstimatedDepthEnv(env, PilotView(student))  # type: ignore[arg-type]
+        obs, info = wrapped.reset(seed=0, options={"start_index": 1})
+        t_obs, _ = truth_env.reset(seed=0, options={"start_index": 1})
+        assert obs.shape == (1, 128, 128) and obs.dtype == np.uint8
+        assert wrapped.observation_space.contains(obs)
+        np.testing.assert_array_equal(info["truth_obs"], t_obs)
+        rgb, _ = env.unwrapped.render_rgbd(320, 240)  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(obs[0], PilotView(student)(rgb))  # type: ignore[arg-type]
+        obs2, _, _, _, info2 = wrapped.step(24)
+        t2, *_ = truth_env.step(24)
+        np.testing.assert_array_equal(info2["truth_obs"], t2)
+        assert not np.array_equal(obs2, obs)
+    finally:
+        truth_env.close()
+
+
+def test_eval_backend_view_is_the_pilot_view(env: gym.Env[Any, Any], student: object) -> None:
+    obs, _ = env.reset(seed=0, options={"start_index": 2})
+    view = backend_view(student, (320, 240))(env, obs)
+    rgb, _ = env.unwrapped.render_rgbd(320, 240)  # type: ignore[attr-defined]
+    np.testing.assert_array_equal(view, PilotView(student)(rgb))  # type: ignore[arg-type]
+
+
+def test_pilot_view_refuses_a_bad_quality(student: object) -> None:
+    with pytest.raises(ValueError, match="jpeg_quality"):
+        PilotView(student, jpeg_quality=0)  # type: ignore[arg-type]
+
+
+def test_dagger_config_refuses_bad_settings() -> None:
+    with pytest.raises(ValueError, match="unknown DAgger config keys"):
+        DaggerConfig.from_dict({"iterationz": 2})
+    with pytest.raises(ValueError, match="sim-truth"):
+        DaggerConfig(depth="sim-truth").validate()
+    with pytest.raises(ValueError, match="beta0"):
+        DaggerConfig(beta0=1.5).validate()
+    assert DaggerConfig.from_dict({"frame_size": [160, 120]}).frame_size == (160, 120)
+
+
+def test_dagger_run_makes_a_policy_that_flies_with_the_teachers_contract(tmp_path: Path) -> None:
+    cfg = DaggerConfig(
+        teacher=str(POLICY),
+        iterations=2,
+        steps_per_iter=48,
+        workers=1,
+        epochs=1,
+        batch_size=16,
+        max_episode_steps=20,
+        frame_size=(160, 120),
+        torch_threads=1,
+        learning_rate=1e-3,
+    )
+    final = run_dagger(cfg, tmp_path)
+    teacher = load_policy(POLICY)
+    pol = load_policy(final, expected_contract=teacher.contract)
+    assert pol.meta["made_by"] == "gcs dagger" and pol.meta["iteration"] == 2
+    assert pol.meta["samples"] == 96
+    # It was fitted: the weights moved away from the teacher's.
+    moved = max(
+        float((a - b).abs().max())
+        for a, b in zip(pol.net.state_dict().values(), teacher.net.state_dict().values(), strict=True)
+    )
+    assert moved > 0
+    lines = [json.loads(x) for x in (tmp_path / "iterations.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in lines] == [1, 2]
+    assert lines[0]["beta"] == cfg.beta0 and lines[1]["beta"] == 0.0
+    assert lines[1]["samples"] == 96 and lines[0]["new_steps"] == 48
+    assert (tmp_path / "policy_iter1.pt").is_file()
+    action, probs = pol.act(np.zeros((128, 128), np.uint8))
+    assert 0 <= action < 49 and abs(float(probs.sum()) - 1) < 1e-4
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["steps_per_iter"] == 48 and saved["frame_size"] == [160, 120]
+
+
+def test_dagger_cli_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs", "dagger", "--out", str(tmp_path), "--teacher", "/nope.pt"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2
+    assert "policy file not found: /nope.pt" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs", "dagger", "--out", str(tmp_path), "--frame-size", "320by240"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "expected a size WxH such as 320x240" in r.stderr
