@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train the D-PPO policy with PPO on a simulator worker pool"),
     "dagger": ("dagger", "distil the sim-truth policy into one that flies on estimated depth (DAgger)"),
     "eval": ("evaluate", "Mean Safe Flight over seeded runs, with baselines, tables and plots"),
+    "eval-sitl": ("eval_sitl", "Mean Safe Flight through sim --tello -> edge -> gcs fly (real processes)"),
     "depth-train": ("depth_train", "train the embedded student depth network on simulator data"),
     "depth-distill": ("depth_distill", "distil a teacher depth backend into the student on recorded frames"),
     "depth-export": ("depth_export", "export a depth backend to ONNX"),

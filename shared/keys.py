@@ -79,6 +79,10 @@ class Keyspace:
         """Simulator only: ground-truth metric depth for the ``sim-truth`` diagnosis backend."""
         return f"{self.base}/sim/depth"
 
+    def truth_pose(self) -> str:
+        """Simulator only: the vehicle's true pose and collision count (evaluation's ground truth)."""
+        return f"{self.base}/sim/truth"
+
     def alive(self, role: Role) -> str:
         if role not in ROLES:
             raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")

@@ -125,6 +125,23 @@ class Heartbeat(Message, kw_only=True):
     """The pilot's pulse (>= 5 Hz while it is in command)."""
 
 
+class Truth(Message, kw_only=True):
+    """Simulator only (``sim/truth``): where the vehicle really is, for evaluation, never for flight.
+
+    The Tello emulator publishes it beside the UDP protocol so that an evaluation through the edge
+    measures distance and collisions from the simulator, not from the edge's estimate.
+    """
+
+    #: World position (m, z up) and heading (deg, positive = clockwise seen from above).
+    pose_m: Annotated[list[float], Meta(min_length=3, max_length=3)]
+    yaw_deg: float
+    flying: bool
+    #: Collisions since the simulator started (a count, so none is missed between samples).
+    collisions: NonNeg
+    #: Simulated time (s).
+    sim_time_s: float = 0.0
+
+
 class CameraHeader(Message, kw_only=True):
     """JSON attachment of a ``camera`` sample (the payload itself is raw JPEG bytes)."""
 

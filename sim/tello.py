@@ -167,9 +167,15 @@ class TelloEmulator:
     """The Tello SDK server around one vehicle and (optionally) its camera."""
 
     def __init__(
-        self, vehicle: EmulatedVehicle, render: Renderer | None = None, config: EmulatorConfig | None = None
+        self,
+        vehicle: EmulatedVehicle,
+        render: Renderer | None = None,
+        config: EmulatorConfig | None = None,
+        on_state: Callable[[EmulatedVehicle], None] | None = None,
     ) -> None:
         self.vehicle = vehicle
+        #: Called on the emulator thread at the state rate (e.g. to publish the true pose); must not block.
+        self.on_state = on_state
         self.render = render
         self.config = config or EmulatorConfig()
         self._sock: socket.socket | None = None
@@ -263,6 +269,11 @@ class TelloEmulator:
                 next_phys = now + dt
             if now >= next_state:
                 self._send_state()
+                if self.on_state is not None:
+                    try:
+                        self.on_state(self.vehicle)
+                    except Exception:
+                        log.exception("state hook failed")
                 next_state += 1.0 / cfg.state_hz
                 if next_state < now:
                     next_state = now + 1.0 / cfg.state_hz
@@ -573,6 +584,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--tello-render-fps", type=float, default=15.0, help="render rate (the stream repeats renders)"
     )
     g.add_argument(
+        "--publish-truth",
+        action="store_true",
+        help="publish the vehicle's true pose and collision count on <prefix>/<vid>/sim/truth over Zenoh "
+        "(evaluation's ground truth; the Tello itself has none)",
+    )
+    g.add_argument(
         "--tello-world",
         choices=["arena", "open"],
         default="arena",
@@ -605,11 +622,14 @@ def run(args: argparse.Namespace) -> int:
             int(getattr(args, "start_index", 0) or 0),
         )
         sink = None
+        if getattr(args, "publish_depth", False) or getattr(args, "publish_truth", False):
+            session = _zenoh_session(args)
         if getattr(args, "publish_depth", False):
-            session, sink = _truth_depth_publisher(args)
+            sink = _truth_depth_publisher(args, session)
         render = world_renderer(world, vehicle, cfg.render_size, sink)
+    on_state = _truth_publisher(args, session) if getattr(args, "publish_truth", False) else None
     stop = stop_on_signals("stopping the emulator")
-    emu = TelloEmulator(vehicle, render, cfg)
+    emu = TelloEmulator(vehicle, render, cfg, on_state)
     try:
         emu.start()
         while not stop.wait(0.5):
@@ -623,14 +643,51 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _truth_depth_publisher(args: argparse.Namespace) -> tuple[Any, DepthSink]:
+def _zenoh_session(args: argparse.Namespace) -> Any:
+    from shared.transport import ZenohOptions, open_session
+
+    return open_session(ZenohOptions.from_args(args))
+
+
+def _truth_publisher(args: argparse.Namespace, session: Any) -> Callable[[EmulatedVehicle], None]:
+    """The vehicle's true pose on ``sim/truth`` at the state rate, dropped (never queued) under congestion."""
+    import zenoh
+
+    from shared.messages import Sequencer, Truth, encode, now_ns
+    from shared.transport import keyspace_from_args
+
+    keys = keyspace_from_args(args)
+    pub = session.declare_publisher(
+        keys.truth_pose(),
+        encoding=zenoh.Encoding.APPLICATION_JSON,
+        congestion_control=zenoh.CongestionControl.DROP,
+    )
+    seq = Sequencer()
+
+    def publish(vehicle: Any) -> None:
+        x, y, z = (float(v) for v in vehicle.pos)
+        msg = Truth(
+            seq=seq.next(),
+            stamp_ns=now_ns(),
+            pose_m=[x, y, z],
+            yaw_deg=float(vehicle.yaw_deg),
+            flying=bool(vehicle.flying),
+            collisions=int(vehicle.collisions),
+            sim_time_s=float(vehicle.t),
+        )
+        pub.put(encode(msg))
+
+    log.info("publishing the true pose on %s (evaluation only)", keys.truth_pose())
+    return publish
+
+
+def _truth_depth_publisher(args: argparse.Namespace, session: Any) -> DepthSink:
     """Ground-truth depth on Zenoh beside the UDP protocol (diagnosis only: a Tello has none), so
     ``gcs fly --depth sim-truth`` can fly the emulator through the edge. Same format as the node's."""
     import zenoh
 
-    from shared.transport import ZenohOptions, keyspace_from_args, open_session
+    from shared.transport import keyspace_from_args
 
-    session = open_session(ZenohOptions.from_args(args))
     keys = keyspace_from_args(args)
     pub = session.declare_publisher(keys.truth_depth(), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
     dtype = getattr(args, "depth_dtype", "float16")
@@ -652,7 +709,7 @@ def _truth_depth_publisher(args: argparse.Namespace) -> tuple[Any, DepthSink]:
         )
 
     log.info("publishing ground-truth depth on %s (diagnosis only)", keys.truth_depth())
-    return session, sink
+    return sink
 
 
 def main(argv: list[str] | None = None) -> int:

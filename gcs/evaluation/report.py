@@ -49,6 +49,9 @@ def summary_rows(records: Sequence[RunRecord]) -> list[dict[str, Any]]:
             flights.append(f)
         s = summarise(flights).row()
         s["mean_area_m2"] = float(np.mean([r.area_m2 for r in recs]))
+        # Standard error of the mean (sample std / sqrt(n)): one long run moves a mean of ten a lot.
+        sf = np.array([r.safe_flight_m for r in recs])
+        s["se_m"] = float(sf.std(ddof=1) / np.sqrt(len(sf))) if len(sf) > 1 else float("nan")
         rows.append(
             {
                 "arena": arena,
@@ -66,19 +69,23 @@ def summary_rows(records: Sequence[RunRecord]) -> list[dict[str, Any]]:
 
 def markdown_table(rows: Sequence[dict[str, Any]], cap_m: float | None = None) -> str:
     head = (
-        "| arena | policy | depth | mode | runs | MSF mean (m) | max (m) | std (m) | collisions | "
-        "reach (m) | area (m²) |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| arena | policy | depth | mode | runs | MSF mean (m) | SE (m) | max (m) | std (m) | collisions | "
+        "reach (m) | area (m²) |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for r in rows:
         arena = r["arena"] if r["arena"] != "testbed" else f"testbed ({r['density']})"
         lines.append(
             f"| {arena} | {r['policy']} | {r['depth']} | {r['mode']} | {r['runs']} | {r['mean_m']:.1f} | "
+            f"{r.get('se_m', float('nan')):.1f} | "
             f"{r['max_m']:.1f} | {r['std_m']:.1f} | {r['collisions']}/{r['runs']} | "
             f"{r['mean_reach_m']:.1f} | {r['mean_area_m2']:.0f} |"
         )
     note = f"\nCap: {cap_m:g} m per run. " if cap_m is not None else "\n"
-    note += "MSF = horizontal path length until the first collision (or the cap), mean over the runs.\n"
+    note += (
+        "MSF = horizontal path length until the first collision (or the cap), mean over the runs; "
+        "SE = its standard error (sample std / sqrt(runs)).\n"
+    )
     return head + "\n".join(lines) + "\n" + note
 
 
