@@ -49,6 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="base seed: run i uses seed + i and start pose i")
     parser.add_argument("--cap-m", type=float, default=5000.0, help="distance cap per run, m (default 5000)")
     parser.add_argument(
+        "--start-yaw-offset",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="turn every start pose by DEG (180: each start flown the other way round; default 0)",
+    )
+    parser.add_argument(
         "--max-steps", type=int, default=None, help="step limit per run (default: from the cap)"
     )
     parser.add_argument("--mode", choices=["step", "rc"], default="step", help="motion mode (default step)")
@@ -118,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
         depth=args.depth,
         frame_size=(w, h),
         jpeg_quality=args.jpeg_quality or None,
+        start_yaw_offset_deg=args.start_yaw_offset,
         env_id=args.env_id,
         env_kwargs=env_kwargs,
         max_steps=args.max_steps,
@@ -162,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
         "depth": spec.depth,
         "frame_size": list(spec.frame_size),
         "jpeg_quality": spec.jpeg_quality,
+        "start_yaw_offset_deg": spec.start_yaw_offset_deg,
         "arenas": [f"{a}:{d}" for a, d in spec.arenas],
         "policies": spec.policies,
         "wall_s": round(time.monotonic() - t0, 1),

@@ -170,10 +170,18 @@ def fly(
     max_steps: int,
     label: dict[str, Any],
     observer: StepObserver | None = None,
+    start_yaw_offset_deg: float = 0.0,
 ) -> RunRecord:
-    """One run from start pose ``start_index`` until the first collision, the cap or ``max_steps``."""
+    """One run from start pose ``start_index`` until the first collision, the cap or ``max_steps``.
+
+    ``start_yaw_offset_deg`` turns the start pose (180: the same place, the other way round a loop).
+    """
     t0 = time.monotonic()
-    obs, info = env.reset(seed=seed, options={"start_index": start_index})
+    options: dict[str, Any] = {"start_index": start_index}
+    if start_yaw_offset_deg:
+        p = env.unwrapped.start_pose(start_index)
+        options = {"pose": (p.x, p.y, p.z, (p.yaw_deg + start_yaw_offset_deg) % 360.0)}
+    obs, info = env.reset(seed=seed, options=options)
     acc = FlightAccount(cap_m=cap_m)
     x, y = float(info["pose"][0]), float(info["pose"][1])
     acc.add(x, y)
@@ -231,6 +239,8 @@ class EvalSpec:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     max_steps: int | None = None
     step_m: float = 0.4
+    #: Turn every start pose by this much (deg; 180 flies each start the other way round).
+    start_yaw_offset_deg: float = 0.0
 
     def steps_limit(self) -> int:
         # Every action flies one step_m horizontally: the cap is reached in cap/step_m steps (+ margin).
@@ -287,6 +297,7 @@ def evaluate(
                         view_fn,
                         seed=spec.seed + i,
                         start_index=i,
+                        start_yaw_offset_deg=spec.start_yaw_offset_deg,
                         cap_m=spec.cap_m,
                         max_steps=limit,
                         label={

@@ -133,3 +133,17 @@ def test_return_curve_reads_csv_and_averages(tmp_path: Path) -> None:
     (tmp_path / "episodes.csv").write_text("episode,return_raw\n2,5\n1,3\n")
     assert list(read_returns(tmp_path)) == [3.0, 5.0]
     assert plot_return_curve(tmp_path, tmp_path / "c.png", window=2).is_file()
+
+
+def test_start_yaw_offset_flies_the_same_start_the_other_way() -> None:
+    def first_step(offset: float) -> tuple[np.ndarray, np.ndarray]:
+        spec = EvalSpec(arenas=[("hallway", "medium")], policies=["straight"], runs=1, cap_m=0.5)
+        spec.start_yaw_offset_deg = offset
+        (rec,), _ = evaluate(spec)
+        return np.array(rec.path[0]), np.array(rec.path[1]) - np.array(rec.path[0])
+
+    start0, step0 = first_step(0.0)
+    start180, step180 = first_step(180.0)
+    np.testing.assert_allclose(start0, start180, atol=1e-6)
+    # Straight ahead, turned round: the first step goes the opposite way.
+    assert float(np.dot(step0, step180)) < -0.9 * float(np.dot(step0, step0))
