@@ -19,6 +19,9 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
+#: The shipped policy, flown with the baselines when no --policy is given.
+DEFAULT_POLICY = Path(__file__).resolve().parents[2] / "models" / "policy" / "dppo.pt"
+
 
 def _arena(text: str) -> tuple[str, str | None]:
     name, _, density = text.partition(":")
@@ -32,7 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy",
         action="append",
         metavar="PATH|random|straight|heuristic",
-        help="policy to fly (repeatable; default: random, straight, heuristic); all share the start poses",
+        help="policy to fly (repeatable; default: the shipped policy models/policy/dppo.pt and the random, "
+        "straight and heuristic baselines); all share the start poses",
     )
     parser.add_argument(
         "--arena",
@@ -85,15 +89,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="processes flying (arena, policy) cells side by side; same records as 1 (default 1)",
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    add_depth_args(parser)
     # Evaluation's default input is the simulator's own depth; the pilot's backends are opt-in.
-    parser.set_defaults(depth="sim-truth")
+    add_depth_args(parser, default="sim-truth")
 
 
 def run(args: argparse.Namespace) -> int:
     from gcs.evaluation.report import plot_return_curve, write_outputs
-    from gcs.evaluation.runner import EvalSpec, evaluate, evaluate_parallel
+    from gcs.evaluation.runner import BASELINES, EvalSpec, evaluate, evaluate_parallel
+    from shared.dataclass_cli import parse_wxh
 
+    try:
+        w, h = parse_wxh(args.frame_size)
+        try:
+            env_kwargs = json.loads(args.env_kwargs)
+        except ValueError as e:
+            raise ValueError(f"--env-kwargs is not JSON ({e}): {args.env_kwargs!r}") from None
+        if not isinstance(env_kwargs, dict):
+            raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
+        if not 0 <= args.jpeg_quality <= 100:
+            raise ValueError(f"--jpeg-quality {args.jpeg_quality} is not 0..100")
+        if args.runs < 1:
+            raise ValueError(f"--runs {args.runs}: need at least one run")
+        if not args.cap_m > 0:
+            raise ValueError(f"--cap-m {args.cap_m}: the distance cap must be > 0")
+        if args.jobs < 1:
+            raise ValueError(f"--jobs {args.jobs}: need at least one process")
+    except ValueError as e:
+        log.error("%s", e)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for i, run_dir in enumerate(args.training_log or []):
@@ -106,18 +129,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
     if args.training_log and not args.policy and not args.arena:
         return 0
-    try:
-        w, h = (int(v) for v in args.frame_size.lower().split("x"))
-        env_kwargs = json.loads(args.env_kwargs)
-        if not 0 <= args.jpeg_quality <= 100:
-            raise ValueError(f"--jpeg-quality {args.jpeg_quality} is not 0..100")
-    except ValueError as e:
-        log.error("bad --frame-size, --env-kwargs or --jpeg-quality: %s", e)
-        return 2
     arenas = [(n, d or args.density) for n, d in map(_arena, args.arena or ["hallway"])]
     spec = EvalSpec(
         arenas=arenas,
-        policies=args.policy or ["random", "straight", "heuristic"],
+        policies=args.policy or [str(DEFAULT_POLICY), *BASELINES],
         runs=args.runs,
         seed=args.seed,
         cap_m=args.cap_m,
@@ -133,13 +148,17 @@ def run(args: argparse.Namespace) -> int:
     backend = None
     factory = None
     if args.depth != "sim-truth":
-        from gcs.depth import backend_from_args
+        from gcs.depth import DepthModelError, backend_from_args
 
         # Workers rebuild the backend from the flags (a loaded network does not cross processes);
         # the namespace loses the subcommand's module object, which does not pickle.
         flags = argparse.Namespace(**{k: v for k, v in vars(args).items() if not k.startswith("_")})
         factory = functools.partial(backend_from_args, flags)
-        backend = factory()  # here too, so a missing model file fails at start with its path
+        try:
+            backend = factory()  # here too, so a missing model file fails at start with its path
+        except (DepthModelError, FileNotFoundError, ValueError) as e:
+            log.error("%s", e)
+            return 2
     t0 = time.monotonic()
 
     def progress(rec: object) -> None:

@@ -102,14 +102,14 @@ def make_backend(
     return OnnxBackend(model_path, **opts)
 
 
-def add_depth_args(parser: argparse.ArgumentParser) -> None:
-    """The depth flags shared by ``gcs fly``, ``gcs eval`` and the depth tools."""
+def add_depth_args(parser: argparse.ArgumentParser, default: str = DEFAULT_BACKEND) -> None:
+    """The depth flags shared by ``gcs fly``, ``gcs eval`` and the depth tools (``default``: the backend)."""
     g = parser.add_argument_group("depth")
     g.add_argument(
         "--depth",
-        default=DEFAULT_BACKEND,
+        default=default,
         choices=BACKENDS,
-        help=f"depth backend (default: {DEFAULT_BACKEND})",
+        help=f"depth backend (default: {default})",
     )
     g.add_argument(
         "--depth-model",

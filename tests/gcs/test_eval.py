@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from gcs.__main__ import main
 from gcs.evaluation.report import moving_average, plot_return_curve, read_returns
@@ -147,3 +148,39 @@ def test_start_yaw_offset_flies_the_same_start_the_other_way() -> None:
     np.testing.assert_allclose(start0, start180, atol=1e-6)
     # Straight ahead, turned round: the first step goes the opposite way.
     assert float(np.dot(step0, step180)) < -0.9 * float(np.dot(step0, step0))
+
+
+def test_eval_help_states_the_real_defaults() -> None:
+    import argparse
+    import re
+
+    from gcs.commands import evaluate as ev
+
+    p = argparse.ArgumentParser()
+    ev.add_arguments(p)
+    args = p.parse_args(["--out", "x"])
+    text = re.sub(r"\s+", " ", p.format_help())
+    assert args.depth == "sim-truth" and "depth backend (default: sim-truth)" in text
+    assert "the shipped policy models/policy/dppo.pt" in text and ev.DEFAULT_POLICY.is_file()
+    assert args.jpeg_quality == 85 and "(default 85" in text
+
+
+@pytest.mark.parametrize(
+    ("flags", "says"),
+    [
+        (["--cap-m", "-5"], "--cap-m -5.0: the distance cap must be > 0"),
+        (["--runs", "0"], "--runs 0: need at least one run"),
+        (["--frame-size", "320by240"], "expected a size WxH"),
+        (["--env-kwargs", "{nope"], "--env-kwargs is not JSON"),
+        (["--depth", "student", "--depth-model", "/nope"], "/nope"),
+        (["--policy", "/nope.pt"], "/nope.pt"),
+    ],
+)
+def test_eval_refuses_bad_input_in_one_line(
+    tmp_path: Path, flags: list[str], says: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    out = str(tmp_path / "o")
+    rc = main(["eval", "--arena", "hallway", "--runs", "1", "--cap-m", "1", *flags, "--out", out])
+    assert rc == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and says in errors[0], errors
