@@ -11,7 +11,7 @@ import zenoh
 
 from edge.failsafe import FailsafeConfig
 from edge.relay import Edge, EdgeConfig
-from edge.tello import TelloConfig
+from edge.tello import PortInUseError, TelloConfig
 from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
 from shared.transport import (
@@ -116,7 +116,11 @@ def main(argv: list[str] | None = None) -> int:
     with session:
         if opts.connect:
             threading.Thread(target=_warn_without_peers, args=(session,), daemon=True).start()
-        edge = Edge(session, keyspace_from_args(args), cfg).start()
+        try:
+            edge = Edge(session, keyspace_from_args(args), cfg).start()
+        except PortInUseError as e:
+            log.error("%s", e.strerror)
+            return 2
         try:
             edge.run(stop)
         finally:

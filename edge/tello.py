@@ -21,6 +21,7 @@ Units are the SDK's: cm, degrees, cm/s, percent; the state's ``vgx..vgz`` are dm
 
 from __future__ import annotations
 
+import errno
 import logging
 import socket
 import threading
@@ -31,6 +32,27 @@ from dataclasses import dataclass, field
 from shared.messages import State
 
 log = logging.getLogger(__name__)
+
+
+class PortInUseError(OSError):
+    """A UDP port the edge needs is bound by another process: said plainly, never shared."""
+
+
+def bind_exclusive(s: socket.socket, ip: str, port: int, what: str) -> None:
+    """Bind without SO_REUSEADDR: on Linux two UDP sockets that both set it share a port, and the
+    second silently takes or interleaves the first one's datagrams (two SITL setups mixed video)."""
+    try:
+        s.bind((ip, port))
+    except OSError as e:
+        if e.errno == errno.EADDRINUSE:
+            s.close()
+            raise PortInUseError(
+                e.errno,
+                f"{what}: UDP port {port} on {ip} is already in use by another process (another edge or "
+                "Tello client?); stop it or choose another port",
+            ) from None
+        raise
+
 
 #: The SDK's video datagram size: a shorter datagram ends an access unit.
 VIDEO_DATAGRAM = 1460
@@ -129,7 +151,7 @@ class TelloClient:
         # A host name (a compose service) is resolved once: replies are matched by source address.
         self._ip = socket.gethostbyname(self.config.ip)
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind((self.config.local_ip, self.config.local_cmd_port))
+        bind_exclusive(s, self.config.local_ip, self.config.local_cmd_port, "Tello commands (local port)")
         s.settimeout(0.2)
         self._sock = s
         self._closing.clear()
@@ -410,8 +432,7 @@ class StateReceiver:
             # Only the drone's datagrams count (anyone on the Wi-Fi could send a fake "bat:100").
             self.drone_ip = socket.gethostbyname(self.drone_ip)
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        s.bind((self.bind_ip, self.port))
+        bind_exclusive(s, self.bind_ip, self.port, "Tello state (--tello-state-port)")
         s.settimeout(0.2)
         self._sock = s
         self._thread = threading.Thread(target=self._loop, name="tello-state", daemon=True)

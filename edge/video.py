@@ -23,7 +23,7 @@ import av
 import numpy as np
 from av.codec.context import Flags
 
-from edge.tello import VIDEO_DATAGRAM
+from edge.tello import VIDEO_DATAGRAM, bind_exclusive
 
 log = logging.getLogger(__name__)
 
@@ -125,10 +125,9 @@ class VideoReceiver:
 
     def start(self) -> VideoReceiver:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         # A keyframe is ~35 kB; a big receive buffer rides out a scheduling hiccup without loss.
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
-        s.bind((self.bind_ip, self.port))
+        bind_exclusive(s, self.bind_ip, self.port, "Tello video (--tello-video-port)")
         s.settimeout(0.2)
         self._sock = s
         if self.source_ip:

@@ -71,3 +71,29 @@ def test_malformed_flood_and_drone_link_cut_and_restored(procs: Procs, router: R
     finally:
         frames.close()
         pilot.close()
+
+
+def test_a_taken_video_port_is_refused_in_one_line_not_shared(router: Router) -> None:
+    import socket
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    from .conftest import udp_port
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    port = udp_port()
+    taken.bind(("127.0.0.1", port))  # another receiver holds it (no SO_REUSEADDR)
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "edge", "--tello-ip", "127.0.0.1", "--bind-ip", "127.0.0.1",
+             "--tello-cmd-port", str(udp_port()), "--tello-state-port", str(udp_port()),
+             "--tello-video-port", str(port), *router.flags()],
+            cwd=REPO, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    finally:
+        taken.close()
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert f"UDP port {port} on 127.0.0.1 is already in use" in r.stderr
+    assert "Traceback" not in r.stderr
