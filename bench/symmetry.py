@@ -91,8 +91,9 @@ def main() -> None:
     views = collect_views(args.policy[0], args.views, args.seed)
     print(f"left-right symmetry on {len(views)} held-out pilot views (load average {load:.2f})")
     print(
-        "| policy | max_x max_a abs(pi(flip x)[mirror a] - pi(x)[a]) | mean | mirrored move chosen | left turns | right turns |"
-    )  # noqa: E501
+        "| policy | max_x max_a abs(pi(flip x)[mirror a] - pi(x)[a]) | mean | mirrored move chosen "
+        "| left turns | right turns |"
+    )
     print("|---|---|---|---|---|---|")
     for path in args.policy:
         m = measure(path, views)

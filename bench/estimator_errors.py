@@ -1,0 +1,88 @@
+"""Are the student depth network's errors steady from frame to frame? (before modelling them in training)
+
+    .venv/bin/python bench/estimator_errors.py [--steps 300] [--arena hallway --arena warehouse]
+
+Flies the shipped policy on the simulator's true depth (so the path is a real flight, 0.4 m a
+step) through held-out arenas and, at every step, makes both views of the same frame: the
+simulator's (metric depth -> view) and the pilot's (320x240 render -> camera JPEG q85 -> the
+student -> view). The error is ``e_t = pilot view - true view`` (0..1 scale, 128x128). Printed
+per arena: the error's RMS, and the correlation of ``e_t`` with ``e_{t+k}`` for k = 1, 2, 5, 10
+steps (pixel-wise, pooled over the flight), and that of its per-frame mean (a global bias). An
+error model drawn independently per frame (as ``sim.env.EstimatorError`` is) has correlation 0
+at every lag; the student's shows what a faithful one needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+
+LAGS = (1, 2, 5, 10)
+
+
+def corr(a: np.ndarray, b: np.ndarray) -> float:
+    a = a - a.mean()
+    b = b - b.mean()
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument(
+        "--arena", action="append", help="arena[:density] (repeatable; default hallway, warehouse)"
+    )
+    ap.add_argument("--steps", type=int, default=300, help="steps per arena (default 300)")
+    ap.add_argument("--policy", default="models/policy/dppo.pt", help="policy that flies (on true depth)")
+    args = ap.parse_args()
+
+    import gymnasium as gym
+    import torch
+
+    from gcs.depth import make_backend
+    from gcs.policy.files import load_policy
+    from gcs.train.estimated import PilotView
+
+    torch.set_num_threads(1)
+    pol = load_policy(args.policy)
+    pv = PilotView(make_backend("student", engine="onnxruntime", threads=1))
+    load = os.getloadavg()[0]
+    rows = []
+    for spec in args.arena or ["hallway", "warehouse"]:
+        arena, _, density = spec.partition(":")
+        env = gym.make("sim:MavNav-v0", arena=arena, density=density or "medium", seed=0, obs="depth")
+        segments: list[list[np.ndarray]] = [[]]
+        start = 0
+        obs, _ = env.reset(seed=0, options={"start_index": start})
+        for _ in range(args.steps):
+            err = pv.render(env).astype(np.float32) / 255.0 - obs[0].astype(np.float32) / 255.0
+            segments[-1].append(err)
+            obs, _, terminated, truncated, _ = env.step(pol.act(obs[0])[0])
+            if terminated or truncated:
+                start += 1
+                obs, _ = env.reset(seed=start, options={"start_index": start})
+                segments.append([])
+        env.close()
+        errs = [np.stack(s) for s in segments if len(s) > max(LAGS)]
+        allerr = np.concatenate(errs)
+        row = {"arena": spec, "frames": len(allerr), "rms": float(np.sqrt((allerr**2).mean()))}
+        for k in LAGS:
+            a = np.concatenate([e[:-k] for e in errs])
+            b = np.concatenate([e[k:] for e in errs])
+            row[f"px{k}"] = corr(a, b)
+            row[f"mean{k}"] = corr(a.mean(axis=(1, 2)), b.mean(axis=(1, 2)))
+        rows.append(row)
+    print(f"student view error against the true view, frame to frame (load average {load:.2f})")
+    lag_cols = " | ".join(f"corr lag {k}" for k in LAGS)
+    print(f"| arena | frames | error RMS | {lag_cols} (pixels) | {lag_cols} (frame mean) |")
+    print("|---|---|---|" + "---|" * (2 * len(LAGS)))
+    for r in rows:
+        px = " | ".join(f"{r[f'px{k}']:.2f}" for k in LAGS)
+        mn = " | ".join(f"{r[f'mean{k}']:.2f}" for k in LAGS)
+        print(f"| {r['arena']} | {r['frames']} | {r['rms']:.3f} | {px} | {mn} |")
+
+
+if __name__ == "__main__":
+    main()
