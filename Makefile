@@ -40,7 +40,7 @@ JOBS ?= 2
 ARENAS := --arena hallway --arena testbed:low --arena testbed:medium --arena testbed:high --arena warehouse
 EVAL := $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 5000 --seed 0 $(ARENAS)
 
-.PHONY: results select-checkpoint eval-sim-truth eval-student eval-rc table1 bench-all
+.PHONY: results select-checkpoint eval-sim-truth eval-student eval-both-ways eval-rc eval-sitl dagger main-job-starts table1 bench-all
 
 # Model selection on validation arenas, never on the held-out ones: fresh procedural `meta`
 # layouts (seeds 1000+, training draws its own), 40 runs, 1000 m cap, simulator depth. Pass the
@@ -58,21 +58,52 @@ eval-sim-truth: setup
 	OMP_NUM_THREADS=1 $(EVAL) --policy $(POLICY) --policy random --policy straight --policy heuristic \
 	  --depth sim-truth --training-log models/policy --out docs/results/eval-sim-truth
 
-# The embedded student depth network in the loop (the pilot's real input): the RGB render goes
-# through the student, then the view. Rendering RGB costs 7-26 ms a frame on this CPU, so this
-# table uses a 500 m cap, 160x120 frames and three arenas; compare it with the sim-truth runs
-# capped at 500 m (the same seeds fly the same path until the cap).
+# The embedded student depth network in the loop (the pilot's real input), on the pilot's own path:
+# the 320x240 render through the camera JPEG (q85) and the student, then the view; 20 runs, 500 m
+# cap, three arenas, paired with simulator depth on the same seeds and cap (same paths until the
+# first difference in view). STUDENT_POLICIES adds policies to compare (e.g. the previous one).
+STUDENT_POLICIES ?=
+STUDENT_ARENAS := --arena hallway --arena testbed:medium --arena warehouse
 eval-student: setup
-	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 500 --seed 0 --arena hallway --arena testbed:medium \
-	  --arena warehouse --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime \
-	  --frame-size 160x120 --out docs/results/eval-student
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 500 --seed 0 $(STUDENT_ARENAS) \
+	  --policy $(POLICY) $(foreach p,$(STUDENT_POLICIES),--policy $(p)) --policy heuristic --depth student \
+	  --depth-engine onnxruntime --out docs/results/eval-student
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 500 --seed 0 $(STUDENT_ARENAS) \
+	  --policy $(POLICY) $(foreach p,$(STUDENT_POLICIES),--policy $(p)) --depth sim-truth \
+	  --out docs/results/eval-student-pair
 
-# rc mode (velocities held for one control period, with the vehicle's lags); the same 500 m cap
-# and arenas as the student table, for time.
+# The hallway with the student, each start pose flown both ways round the loop (the second time
+# turned 180 degrees): does any run collide within its first 50 m?
+eval-both-ways: setup
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 50 --seed 0 --arena hallway \
+	  --policy $(POLICY) --depth student --depth-engine onnxruntime --out docs/results/eval-both-ways/ahead
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 50 --seed 0 --arena hallway \
+	  --policy $(POLICY) --depth student --depth-engine onnxruntime --start-yaw-offset 180 \
+	  --out docs/results/eval-both-ways/turned
+
+# rc mode (velocities held for one control period, with the vehicle's lags) on the student's depth,
+# against the free-space heuristic on the same depth: 10 runs, 100 m cap (for time: rc mode
+# integrates the vehicle model and renders every period).
 eval-rc: setup
-	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 500 --seed 0 --arena hallway --arena testbed:medium \
-	  --arena warehouse --policy $(POLICY) --policy heuristic --depth sim-truth --mode rc \
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 100 --seed 0 $(STUDENT_ARENAS) \
+	  --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime --mode rc \
 	  --out docs/results/eval-rc
+
+# Software in the loop: sim --tello -> edge -> gcs fly, real processes in real time, 5 runs per
+# arena at a 50 m cap, beside the in-process student evaluation of the same start poses.
+eval-sitl: setup
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval-sitl --policy $(POLICY) --arena hallway --arena testbed:medium \
+	  --runs 5 --cap-m 50 --compare --out docs/results/eval-sitl
+
+# DAgger: the shipped policy (simulator depth) teaches a copy of itself that sees the student's
+# depth on the pilot's path (docs/results.md, "Flying on estimated depth").
+dagger: setup
+	OMP_NUM_THREADS=1 $(PY) -m gcs dagger --iterations 2 --steps-per-iter 12000 --epochs 1 --batch-size 128 \
+	  --learning-rate 2e-4 --out runs/dagger-a
+
+# The main job from its default start (held-out run 0) and five others.
+main-job-starts: setup
+	for i in 0 1 2 3 4 5; do $(PY) scripts/main_job.py --start-index $$i --out runs/main_job/start-$$i || exit 1; done
 
 # Table I in spirit: depth view vs RGB view, same config, per seed pair (seed 0: 184k steps each;
 # seed 1: 80k steps each, side by side at low priority; seed 2: 120k each, side by side). The training logs are committed under models/policy.

@@ -161,14 +161,24 @@ def run(args: argparse.Namespace) -> int:
             return 2
     t0 = time.monotonic()
 
+    total = len(spec.arenas) * len(spec.policies) * spec.runs
+    done = [0]
+
     def progress(rec: object) -> None:
+        # One line per run with the rate and an estimate of the rest (runs differ a lot in length).
+        done[0] += 1
+        elapsed = time.monotonic() - t0
         log.info(
-            "%s %s run %d: %.1f m%s",
+            "run %d/%d %s %s #%d: %.1f m%s; %.1f min elapsed, about %.1f min to go",
+            done[0],
+            total,
             getattr(rec, "arena", ""),
             getattr(rec, "policy", ""),
             getattr(rec, "run", -1),
             getattr(rec, "safe_flight_m", 0.0),
             " (collision)" if getattr(rec, "collided", False) else "",
+            elapsed / 60,
+            elapsed / done[0] * (total - done[0]) / 60,
         )
 
     try:
