@@ -25,6 +25,11 @@ class TrainConfig:
     env_kwargs: dict[str, Any] = field(default_factory=lambda: {"arena": "meta", "mode": "step"})
     #: Policy input: ``depth`` (the 1x128x128 view) or ``rgb`` (the paper's slow baseline).
     obs: str = "depth"
+    #: Train on estimated depth: each worker turns the rendered frame into the pilot's view
+    #: (camera JPEG -> depth backend -> view), e.g. ``{"depth": "student", "engine": "onnxruntime",
+    #: "frame_size": [320, 240], "jpeg_quality": 85}`` (``gcs.train.estimated``); None = the
+    #: simulator's own depth. Local workers only.
+    estimator: dict[str, Any] | None = None
     #: Environment steps to train for, counted over all workers.
     total_steps: int = 200_000
     #: Local simulator processes (spawn start method, one torch thread each).
@@ -139,6 +144,14 @@ class TrainConfig:
             raise ValueError("keep_checkpoints must be >= 0 (0 keeps every checkpoint)")
         if self.worker_timeout_s <= 0:
             raise ValueError("worker_timeout_s must be > 0")
+        if self.estimator is not None:
+            if self.obs != "depth":
+                raise ValueError("estimator needs obs 'depth' (it makes the depth view from the render)")
+            if self.remote_workers > 0:
+                raise ValueError("estimator runs in local workers only (remote ones ship sim depth)")
+            from gcs.train.estimated import check_estimator_spec
+
+            check_estimator_spec(self.estimator)
 
     def env_make_kwargs(self) -> dict[str, Any]:
         """What ``gymnasium.make(env_id, ...)`` gets (the obs kind joins the config's env kwargs)."""

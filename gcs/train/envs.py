@@ -16,9 +16,11 @@ log = logging.getLogger(__name__)
 class EnvFactory:
     """A picklable env constructor for spawned workers (a lambda would not survive ``spawn``)."""
 
-    def __init__(self, env_id: str, kwargs: dict[str, Any]) -> None:
+    def __init__(self, env_id: str, kwargs: dict[str, Any], estimator: dict[str, Any] | None = None) -> None:
         self.env_id = env_id
         self.kwargs = dict(kwargs)
+        #: When set, the env observes the pilot's view of its render (``gcs.train.estimated``).
+        self.estimator = dict(estimator) if estimator is not None else None
 
     def __call__(self) -> gym.Env[Any, Any]:
         # One thread per worker: the box has 2 cores and the trainer needs one of them.
@@ -28,7 +30,12 @@ class EnvFactory:
             torch.set_num_threads(1)
         except ImportError:  # pragma: no cover - torch is a dependency
             pass
-        return gym.make(self.env_id, **self.kwargs)
+        env = gym.make(self.env_id, **self.kwargs)
+        if self.estimator is None:
+            return env
+        from gcs.train.estimated import make_estimated_env
+
+        return make_estimated_env(env, self.estimator)
 
 
 @contextmanager
@@ -48,11 +55,17 @@ def _single_thread_children() -> Iterator[None]:
                 os.environ[n] = v
 
 
-def make_local_vec_env(env_id: str, kwargs: dict[str, Any], n: int, in_process: bool = False) -> Any:
+def make_local_vec_env(
+    env_id: str,
+    kwargs: dict[str, Any],
+    n: int,
+    in_process: bool = False,
+    estimator: dict[str, Any] | None = None,
+) -> Any:
     """``n`` local envs as an SB3 VecEnv: SubprocVecEnv (spawn) or, with ``in_process``, DummyVecEnv."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    fns: list[Callable[[], gym.Env[Any, Any]]] = [EnvFactory(env_id, kwargs) for _ in range(n)]
+    fns: list[Callable[[], gym.Env[Any, Any]]] = [EnvFactory(env_id, kwargs, estimator) for _ in range(n)]
     if in_process:
         return DummyVecEnv(fns)
     with _single_thread_children():

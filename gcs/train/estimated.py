@@ -101,3 +101,44 @@ class EstimatedDepthEnv(gym.Wrapper[np.ndarray, Any, np.ndarray, Any]):
         obs, reward, terminated, truncated, info = self.env.step(action)
         view, info = self._swap(obs, info)
         return view, reward, terminated, truncated, info
+
+
+#: Keys of an estimator spec (``TrainConfig.estimator``, :func:`make_estimated_env`) and their defaults.
+ESTIMATOR_DEFAULTS: dict[str, Any] = {
+    "depth": "student",
+    "model": None,
+    "engine": "onnxruntime",
+    "frame_size": list(PILOT_FRAME_SIZE),
+    "jpeg_quality": PILOT_JPEG_QUALITY,
+}
+
+
+def check_estimator_spec(spec: dict[str, Any]) -> dict[str, Any]:
+    """The spec with its defaults filled in; ValueError naming what is wrong (before any worker starts)."""
+    unknown = sorted(set(spec) - set(ESTIMATOR_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown estimator keys {unknown}; known: {sorted(ESTIMATOR_DEFAULTS)}")
+    out = {**ESTIMATOR_DEFAULTS, **spec}
+    from gcs.depth import BACKENDS
+
+    if out["depth"] not in BACKENDS or out["depth"] == "sim-truth":
+        raise ValueError(f"estimator depth must be one of {[b for b in BACKENDS if b != 'sim-truth']}")
+    fs = out["frame_size"]
+    if not (isinstance(fs, list | tuple) and len(fs) == 2 and all(isinstance(v, int) and v > 0 for v in fs)):
+        raise ValueError(f"estimator frame_size must be [width, height], got {fs!r}")
+    q = out["jpeg_quality"]
+    if q is not None and not (isinstance(q, int) and 1 <= q <= 100):
+        raise ValueError(f"estimator jpeg_quality must be 1..100 or null, got {q!r}")
+    return out
+
+
+def make_estimated_env(env: gym.Env[np.ndarray, Any], spec: dict[str, Any]) -> EstimatedDepthEnv:
+    """Wrap ``env`` so it observes the pilot's view through the estimator ``spec`` describes."""
+    from gcs.depth import make_backend
+
+    s = check_estimator_spec(spec)
+    opts: dict[str, Any] = {"threads": 1}
+    if s["depth"] == "student":
+        opts["engine"] = s["engine"]
+    depth = make_backend(s["depth"], s["model"], **opts)
+    return EstimatedDepthEnv(env, PilotView(depth, tuple(s["frame_size"]), s["jpeg_quality"]))

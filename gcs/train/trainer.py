@@ -121,7 +121,10 @@ def make_vec_env(
                 "remote workers run env kwargs %s; this config says %s", theirs, cfg.env_make_kwargs()
             )
         return venv, session
-    return make_local_vec_env(cfg.env_id, cfg.env_make_kwargs(), cfg.workers, in_process=in_process), None
+    venv = make_local_vec_env(
+        cfg.env_id, cfg.env_make_kwargs(), cfg.workers, in_process=in_process, estimator=cfg.estimator
+    )
+    return venv, None
 
 
 def _lr(cfg: TrainConfig) -> Any:

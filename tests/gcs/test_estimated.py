@@ -156,3 +156,59 @@ def test_dagger_cli_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
         timeout=60,
     )
     assert r.returncode == 2 and "expected a size WxH such as 320x240" in r.stderr
+
+
+def test_training_envs_observe_the_pilot_view_when_an_estimator_is_set() -> None:
+    from gcs.train.envs import EnvFactory
+    from gcs.train.estimated import check_estimator_spec
+
+    spec = {"depth": "student", "engine": "torch", "frame_size": [160, 120]}
+    env = EnvFactory("sim:MavNav-v0", {"arena": "hallway", "max_steps": 20}, spec)()
+    try:
+        obs, info = env.reset(seed=0, options={"start_index": 1})
+        assert obs.shape == (1, 128, 128) and "truth_obs" in info
+        rgb, _ = env.unwrapped.render_rgbd(160, 120)  # type: ignore[attr-defined]
+        pv = PilotView(make_backend("student", threads=1), (160, 120), 85)
+        np.testing.assert_array_equal(obs[0], pv(rgb))
+    finally:
+        env.close()
+    assert check_estimator_spec({})["frame_size"] == [320, 240]
+    for bad, says in (
+        ({"depth": "sim-truth"}, "estimator depth"),
+        ({"frame_size": [320]}, "frame_size"),
+        ({"jpeg_quality": 0}, "jpeg_quality"),
+        ({"colour": 1}, "unknown estimator keys"),
+    ):
+        with pytest.raises(ValueError, match=says):
+            check_estimator_spec(bad)
+
+
+def test_train_config_refuses_an_estimator_it_cannot_run() -> None:
+    from gcs.train.config import TrainConfig
+
+    with pytest.raises(ValueError, match="obs 'depth'"):
+        TrainConfig.from_dict({"obs": "rgb", "estimator": {}})
+    with pytest.raises(ValueError, match="local workers only"):
+        TrainConfig.from_dict({"remote_workers": 2, "estimator": {}})
+    assert TrainConfig.from_dict({"estimator": {"depth": "student"}}).estimator == {"depth": "student"}
+
+
+def test_ppo_trains_on_the_pilot_view(tmp_path: Path) -> None:
+    from gcs.train.config import TrainConfig
+    from gcs.train.trainer import train
+
+    cfg = TrainConfig(
+        env_kwargs={"arena": "hallway", "max_steps": 20},
+        workers=1,
+        n_steps=32,
+        batch_size=32,
+        n_epochs=1,
+        total_steps=64,
+        checkpoint_every=64,
+        target_kl=None,
+        estimator={"depth": "student", "engine": "torch", "frame_size": [160, 120]},
+    )
+    res = train(cfg, tmp_path, progress=False, in_process=True)
+    assert res.steps >= 64 and res.policy is not None and res.policy.is_file()
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["estimator"]["depth"] == "student"
