@@ -106,11 +106,11 @@ def show_summary(s: dict[str, Any], out: IO[str]) -> None:
         ("flight time", f"{s.get('flight_s') or 0:.1f} s ({s['exit_reason']})"),
         ("distance flown", m(s.get("distance_m"))),
         ("safe flight (to 1st collision)", m(s.get("safe_flight_m"))),
-        ("net progress (max reach)", m(s.get("progress_m"))),
+        ("net progress to 1st collision (max reach)", m(s.get("progress_m"))),
         ("collisions", str(s["collisions"])),
         ("decisions / commands", f"{s['decisions']} / {s['commands']}"),
         (
-            "frames received / processed / bad / stale",
+            "frames received / used / bad / skipped (older or mid-move)",
             " / ".join(str(fr.get(k)) for k in ("received", "processed", "dropped_bad", "skipped_stale")),
         ),
         ("latency frame->command p50 / p99", f"{lat.get('p50')} / {lat.get('p99')} ms"),

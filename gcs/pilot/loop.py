@@ -513,27 +513,30 @@ class Pilot:
 
     def _status(self) -> None:
         now = time.monotonic()
-        t0, dec0, fr0 = self._status_marks
+        t0, _, fr0 = self._status_marks
         dt = max(now - t0, 1e-6)
         fps = (self.slot.received - fr0) / dt
-        dps = (self.decisions - dec0) / dt
         self._status_marks = (now, self.decisions, self.slot.received)
         self._status_at = now
         tot = list(self.latency.get("total", ()))[-50:]
         p = percentiles(tot)
         rec = self.watch.latest()
-        st = "no state" if rec is None else ("flying" if rec.state.flying else "on ground")
+        st = "no state" if rec is None else ("flying" if rec.state.flying else "landed")
         holds = ",".join(self._holds) or "-"
-        lat = "-" if p["p50"] is None else f"{p['p50']:.0f}/{p['p99']:.0f} ms"
+        lat = "-" if p["p50"] is None else f"{p['p50']:.0f}/{p['p99']:.0f}ms"
+        # Fits 80 columns after "status: ". Decisions are counted since take-off: in step mode one
+        # decision waits for its move (1-2 s), so a per-second rate would flicker between 0 and 1.
+        flown = max(now - self.t_fly, 1e-6) if self.t_fly is not None else None
+        rate = "" if flown is None else f" ({self.decisions / flown:.1f}/s)"
+        dist = self.watch.total_m if rec is not None and rec.state.pose_m is not None else self.estimate_m
         log.info(
-            "status: t=%.0fs camera %.1f fps, %.2f decisions/s, latency p50/p99 %s, distance %.2f m, "
-            "progress %.2f m, collisions %d, dropped %d, %s, hold %s",
+            "status: t=%.0fs %.0ffps dec %d%s lat %s dist %.1fm coll %d drop %d %s hold %s",
             now - self.t_start,
             fps,
-            dps,
+            self.decisions,
+            rate,
             lat,
-            self.watch.total_m if rec is not None and rec.state.pose_m is not None else self.estimate_m,
-            self.watch.account.max_reach_m,
+            dist,
             self.watch.collisions,
             self.frame_drops.total,
             st,

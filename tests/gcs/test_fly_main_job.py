@@ -29,7 +29,14 @@ def test_main_job_flies_lands_and_summarises(tmp_path: Path) -> None:
     # The start pose is the simulator's: the job passes it on.
     assert "--seed 3 --start-index 2" in out
     assert "flight summary" in out and "path plot" in out
-    assert "distance" in out  # the live status line was shown
+    statuses = [
+        line.split("status: ", 1)[1]
+        for line in (tmp_path / "pilot.log").read_text().splitlines()
+        if "status: " in line
+    ]
+    assert statuses, "the pilot showed no status line"
+    # A person reads it in an 80-column terminal: every field fits.
+    assert all(len(st) <= 80 and " hold " in st for st in statuses), statuses
     s = json.loads((tmp_path / "flight_summary.json").read_text())
     assert s["took_off"] and s["landed"] and s["decisions"] >= 1
     assert Path(s["plot"]).is_file()
