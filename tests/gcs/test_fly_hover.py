@@ -291,6 +291,10 @@ class Flight:
     out: Path
     session: zenoh.Session
     keys: Keyspace
+    #: The hold reasons the tests have caused so far, and the bad-frame drop kinds they sent:
+    #: what the flight summary must show at the end, whichever tests ran before (or none).
+    triggered: set[str] = field(default_factory=set)
+    bad_kinds: set[str] = field(default_factory=set)
 
 
 @pytest.fixture(scope="module")
@@ -352,6 +356,7 @@ def test_hover_when_frames_stop(flight: Flight) -> None:
     f = flight
     t = time.monotonic()
     f.vehicle.frames_on = False
+    f.triggered.add("no_frame")
     try:
         assert wait_until(lambda: f.rec.hover_event("no_frame", t) is not None, 5), Procs.output(f.pilot)[
             -2000:
@@ -370,6 +375,7 @@ def test_hover_on_collision(flight: Flight) -> None:
     f = flight
     t = time.monotonic()
     f.vehicle.collide()
+    f.triggered.add("collision")
     assert wait_until(lambda: f.rec.hover_event("collision", t) is not None, 5), Procs.output(f.pilot)[-2000:]
     assert f.rec.stop_after(t)
     t_hold = time.monotonic()
@@ -384,6 +390,7 @@ def test_hover_when_vehicle_gone(flight: Flight) -> None:
     f = flight
     t = time.monotonic()
     f.vehicle.go_away()
+    f.triggered.add("vehicle_gone")
     try:
         assert wait_until(lambda: f.rec.hover_event("vehicle_gone", t) is not None, 5), Procs.output(f.pilot)[
             -2000:
@@ -403,6 +410,7 @@ def test_operator_takes_over_and_releases(flight: Flight) -> None:
     seq = Sequencer(start=1000)
     t = time.monotonic()
     pub.put(encode(seq.stamp(StopCmd(source="operator"))))
+    f.triggered.add("operator")
     assert wait_until(lambda: f.rec.hover_event("operator", t) is not None, 5), Procs.output(f.pilot)[-2000:]
     t_hold = time.monotonic()
     assert wait_until(lambda: time.monotonic() - t_hold > 1.5, 3)
@@ -417,6 +425,9 @@ def test_bad_frames_are_dropped_and_flight_continues(flight: Flight, kind: str) 
     f = flight
     n0 = len(f.rec.decisions)
     f.vehicle.bad_frames = kind
+    if kind != "gray":
+        f.triggered.add("bad_frames")
+        f.bad_kinds.add({"corrupt": "corrupt_jpeg", "wrong_size": "wrong_size", "huge": "too_large"}[kind])
     t = time.monotonic()
     try:
         if kind == "gray":
@@ -445,14 +456,16 @@ def test_sigterm_lands_and_writes_summary(flight: Flight) -> None:
     s = json.loads((f.out / "flight_summary.json").read_text())
     assert s["landed"] is True and s["took_off"] is True
     assert s["exit_reason"] == "signal"
-    assert s["distance_m"] > 0.5 and s["progress_m"] > 0.3
-    assert s["collisions"] >= 1
-    assert s["frames"]["dropped_bad"] > 0
-    for kind in ("corrupt_jpeg", "wrong_size", "too_large"):
+    # The fixture flew at least two moves before any test ran.
+    assert s["distance_m"] > 0.2 and s["progress_m"] > 0.1
+    # Whatever the other tests did to this flight (nothing when this test runs alone) is counted.
+    assert s["collisions"] >= ("collision" in f.triggered)
+    assert s["frames"]["dropped_bad"] >= len(f.bad_kinds)
+    for kind in f.bad_kinds:
         assert s["frames"]["dropped_by_kind"].get(kind, 0) > 0, s["frames"]
     assert s["latency_ms"]["total"]["p50"] is not None
     reasons = {h["reason"] for h in s["holds"]}
-    assert {"no_frame", "collision", "vehicle_gone", "operator", "bad_frames"} <= reasons
+    assert f.triggered <= reasons, (f.triggered, reasons)
     assert (f.out / "flight_path.png").stat().st_size > 1000
 
 
