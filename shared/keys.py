@@ -18,6 +18,35 @@ TRAIN_PREFIX = "train"
 Role = Literal["edge", "sim", "pilot", "gcs", "operator"]
 ROLES: tuple[str, ...] = get_args(Role)
 
+_KIB = 1024
+_MIB = 1024 * _KIB
+#: The largest payload a receiver accepts on each key (by the part after ``<prefix>/<vehicle>/``),
+#: in bytes. Checked on the sample's length before it is copied or decoded, so a 5 MB message on a
+#: small key costs nothing but a counted drop. Each is many times what our own senders produce.
+PAYLOAD_LIMITS: dict[str, int] = {
+    "camera": 4 * _MIB,  # a JPEG: 960x720 is 50-150 KB
+    "state": 16 * _KIB,  # ~0.5 KB of JSON (the edge's extras included)
+    "cmd": 4 * _KIB,  # ~0.2 KB
+    "event": 16 * _KIB,  # a reason is one sentence
+    "depth": 256 * _KIB,  # the 128x128 uint8 view as PNG: <= 20 KB
+    "decision": 16 * _KIB,  # 49 probabilities and a few latencies: ~1.5 KB
+    "heartbeat": 1 * _KIB,  # {v, seq, stamp_ns}
+    "sim/depth": 16 * _MIB,  # raw float16/float32 metric depth: 320x240 float32 is 300 KB
+    "sim/map": 1 * _MIB,
+}
+#: For a key not in the table (future keys, other prefixes under a wildcard subscription).
+DEFAULT_PAYLOAD_LIMIT = 256 * _KIB
+#: Attachments (camera and depth headers, JSON) are at most this many bytes.
+ATTACHMENT_LIMIT = 4 * _KIB
+
+
+def payload_limit(key: str) -> int:
+    """The payload limit of a concrete key such as ``mav/mav0/camera`` (see ``PAYLOAD_LIMITS``)."""
+    parts = key.split("/", 2)
+    leaf = parts[2] if len(parts) == 3 else ""
+    return PAYLOAD_LIMITS.get(leaf, DEFAULT_PAYLOAD_LIMIT)
+
+
 # A key chunk may not hold Zenoh's wildcard or separator characters.
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 

@@ -4,6 +4,12 @@ Every message carries ``v`` (schema version), ``seq`` and ``stamp_ns``. Decoding
 ranges, required fields and the schema version, and raises :class:`MessageError` with a reason a
 person can read; receivers count and drop such messages (see :class:`DropCounter`).
 
+Nothing a sender writes can crash the decoder: the size is checked first (per key, see
+``shared.keys.PAYLOAD_LIMITS``), then the nesting depth by a scan that does not recurse (msgspec
+itself recurses, and 1000 levels raise ``RecursionError``), then msgspec validates with every
+integer inside the signed 64-bit range (``seq`` and ``stamp_ns`` tighter still), and any exception
+left, of any type, becomes a :class:`MessageError`.
+
 Commands speak the Tello SDK's own terms and ranges (cm, degrees, -100..100 sticks) so the edge
 stays a thin relay and the simulator obeys the same semantics.
 """
@@ -11,6 +17,7 @@ stays a thin relay and the simulator obeys the same semantics.
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 from collections import Counter
@@ -19,15 +26,29 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 import msgspec
 from msgspec import Meta, Struct
 
+from shared.keys import PAYLOAD_LIMITS
+
 log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 #: Anything bigger is refused before parsing: no JSON message of ours comes near it.
 MAX_MESSAGE_BYTES = 256 * 1024
+#: Deeper JSON is refused before msgspec sees it; our messages nest 2 levels (a list in an object).
+MAX_JSON_DEPTH = 16
+INT64_MIN = -(2**63)
+INT64_MAX = 2**63 - 1
+#: The largest ``seq``: exact as a JSON double, and a counter started from the wall clock in
+#: microseconds (the pilot's) reaches it only in the year 2255; a bigger one is no counter of ours.
+MAX_SEQ = 2**53
 
 Stick = Annotated[int, Meta(ge=-100, le=100)]
 Source = Literal["pilot", "operator"]
-NonNeg = Annotated[int, Meta(ge=0)]
+#: msgspec accepts integers of any size (2**64 would decode): every integer field is bounded.
+Int64 = Annotated[int, Meta(ge=INT64_MIN, le=INT64_MAX)]
+NonNeg = Annotated[int, Meta(ge=0, le=INT64_MAX)]
+Seq = Annotated[int, Meta(ge=0, le=MAX_SEQ)]
+#: Nanoseconds since the epoch (0: unset); int64 holds them until 2262.
+StampNs = Annotated[int, Meta(ge=0, le=INT64_MAX)]
 
 MOVE_LINEAR_OPS = ("forward", "back", "left", "right", "up", "down")
 MOVE_TURN_OPS = ("cw", "ccw")
@@ -51,9 +72,9 @@ def now_ns() -> int:
 class Message(Struct, kw_only=True, forbid_unknown_fields=False):
     """Fields every message carries."""
 
-    v: int = SCHEMA_VERSION
-    seq: NonNeg = 0
-    stamp_ns: NonNeg = 0
+    v: Int64 = SCHEMA_VERSION
+    seq: Seq = 0
+    stamp_ns: StampNs = 0
 
     def __post_init__(self) -> None:
         if self.v != SCHEMA_VERSION:
@@ -113,11 +134,11 @@ def acked_sdk(reason: str) -> str | None:
 class Decision(Message, kw_only=True):
     """One pilot decision: the action, the 49 probabilities, and where the time went (ms)."""
 
-    action: Annotated[int, Meta(ge=0)]
+    action: NonNeg
     probs: list[float]
     latency_ms: dict[str, float]
     mode: Literal["step", "rc"] = "step"
-    frame_seq: NonNeg = 0
+    frame_seq: Seq = 0
     policy: str = ""
 
 
@@ -169,8 +190,8 @@ class MoveCmd(Command, kw_only=True, tag="move"):
     """Tello ``forward|back|left|right|up|down cm`` (20..500) or ``cw|ccw deg`` (1..360)."""
 
     op: MoveOp
-    cm: int | None = None
-    deg: int | None = None
+    cm: Int64 | None = None
+    deg: Int64 | None = None
 
     KIND: ClassVar[str] = "move"
 
@@ -292,29 +313,68 @@ def _as_bytes(data: bytes | bytearray | memoryview | str) -> bytes:
     return bytes(data)
 
 
-def decode(data: bytes | bytearray | memoryview | str, type_: type[T]) -> T:
-    """Decode and validate one message of a known type; raises :class:`MessageError`."""
-    raw = _as_bytes(data)
-    if len(raw) > MAX_MESSAGE_BYTES:
-        raise MessageError(
-            "too_large", f"{len(raw)} bytes is over the {MAX_MESSAGE_BYTES}-byte message limit"
-        )
+# A JSON string (escapes included), linear: the two alternatives never match the same text.
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+
+
+def json_depth_over(raw: bytes, limit: int = MAX_JSON_DEPTH) -> bool:
+    """True when ``raw`` nests arrays/objects deeper than ``limit`` (brackets in strings ignored).
+
+    A loop, not a recursion, and cheap: a message with at most ``limit`` opening brackets (all of
+    ours) is passed on two ``bytes.count`` calls; only others are scanned, stopping at the first
+    level past the limit. Unbalanced input is left to the JSON decoder to refuse.
+    """
+    if raw.count(b"[") + raw.count(b"{") <= limit:
+        return False
+    brackets = _JSON_STRING.sub(b"", raw).translate(None, _NOT_BRACKETS)
+    depth = 0
+    for c in brackets:
+        if c in b"[{":
+            depth += 1
+            if depth > limit:
+                return True
+        else:
+            depth -= 1
+    return False
+
+
+def decode(
+    data: bytes | bytearray | memoryview | str, type_: type[T], max_bytes: int = MAX_MESSAGE_BYTES
+) -> T:
+    """Decode and validate one message of a known type; raises :class:`MessageError` and nothing
+    else, whatever the bytes (``max_bytes``: the key's limit, see ``shared.keys.PAYLOAD_LIMITS``)."""
+    if isinstance(data, str):
+        data = data.encode()
+    n = len(data)
+    if n > max_bytes:
+        raise MessageError("too_large", f"{n} bytes is over the {max_bytes}-byte message limit")
+    name = getattr(type_, "__name__", "command")
     try:
+        raw = _as_bytes(data)
+        if json_depth_over(raw):
+            raise MessageError("too_deep", f"{name} nested deeper than {MAX_JSON_DEPTH} levels")
         return _decoder(type_).decode(raw)  # type: ignore[no-any-return,unused-ignore]
+    except MessageError:
+        raise
     except msgspec.ValidationError as e:
-        raise MessageError(_classify(e), f"invalid {getattr(type_, '__name__', 'command')}: {e}") from None
+        raise MessageError(_classify(e), f"invalid {name}: {e}") from None
     except msgspec.DecodeError as e:
         raise MessageError("malformed", f"not valid JSON: {e}") from None
+    except RecursionError:
+        raise MessageError("too_deep", f"{name} nested too deep to decode") from None
+    except Exception as e:
+        raise MessageError("invalid", f"undecodable {name}: {type(e).__name__}: {e}") from None
 
 
 def decode_command(data: bytes | bytearray | memoryview | str) -> AnyCommand:
     """Decode any command (dispatch on its ``kind``); raises :class:`MessageError`."""
-    return decode(data, AnyCommand)  # type: ignore[arg-type]
+    return decode(data, AnyCommand, PAYLOAD_LIMITS["cmd"])  # type: ignore[arg-type]
 
 
 def decode_heartbeat(data: bytes | bytearray | memoryview | str) -> Heartbeat:
     """Decode a pilot heartbeat (for a :class:`shared.transport.MessageInbox`)."""
-    return decode(data, Heartbeat)
+    return decode(data, Heartbeat, PAYLOAD_LIMITS["heartbeat"])
 
 
 def to_dict(msg: Message) -> dict[str, Any]:

@@ -12,15 +12,17 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import zenoh
 
-from shared.keys import DEFAULT_PREFIX, DEFAULT_VEHICLE, Keyspace, Role
+from shared.keys import ATTACHMENT_LIMIT, DEFAULT_PREFIX, DEFAULT_VEHICLE, Keyspace, Role, payload_limit
+from shared.messages import DropCounter, MessageError, json_depth_over
 
 log = logging.getLogger(__name__)
 
@@ -167,6 +169,173 @@ def declare_control_publisher(session: zenoh.Session, key: str) -> zenoh.Publish
     )
 
 
+def declare_telemetry_publisher(
+    session: zenoh.Session, key: str, encoding: zenoh.Encoding | None = None
+) -> zenoh.Publisher:
+    """A publisher for telemetry (camera, state, depth): under congestion a sample is dropped, on
+    purpose, and only towards the congested subscriber: the next one supersedes it anyway, and a
+    put that waited would stall the thread that also runs the vehicle's rules."""
+    return session.declare_publisher(
+        key, encoding=encoding, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA
+    )
+
+
+class Putter(Protocol):
+    """What :class:`EventSender` needs of a publisher (a Zenoh one, or a fake in tests)."""
+
+    def put(self, payload: bytes) -> Any: ...
+
+
+class EventSender:
+    """Publishes a vehicle's events from its own thread, so a safety path never waits on Zenoh.
+
+    ``send`` only appends to a bounded queue and returns; when the queue is full the oldest event
+    is dropped and counted (``dropped``), never the caller delayed. Measured with one subscriber
+    frozen (SIGSTOP) behind a full TCP buffer: a BLOCK put waited 5.0 s (Zenoh's close timeout)
+    and stalled everything behind it; the publisher of :func:`declare_event_sender` (DROP,
+    interactive-high priority, express) returned at once and every event still reached a healthy
+    subscriber: the frozen one loses its copies, nobody else does.
+    """
+
+    def __init__(self, publisher: Putter, name: str = "events", maxlen: int = 256) -> None:
+        self._pub = publisher
+        self.name = name
+        self.maxlen = maxlen
+        self._q: deque[bytes] = deque()
+        self._cond = threading.Condition()
+        self._closing = False
+        self._busy = False
+        self.dropped = 0
+        self.sent = 0
+        self.failed = 0
+        self._thread = threading.Thread(target=self._loop, name=f"{name}-sender", daemon=True)
+        self._thread.start()
+
+    def send(self, payload: bytes) -> None:
+        """Queue ``payload``; never blocks (beyond a lock held only to append and pop)."""
+        with self._cond:
+            if self._closing:
+                self.dropped += 1
+                return
+            if len(self._q) >= self.maxlen:
+                self._q.popleft()
+                self.dropped += 1
+                if self.dropped == 1:
+                    log.warning(
+                        "%s: send queue full, dropping the oldest; further drops are counted", self.name
+                    )
+            self._q.append(payload)
+            self._cond.notify()
+
+    @property
+    def pending(self) -> int:
+        with self._cond:
+            return len(self._q) + int(self._busy)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._q and not self._closing:
+                    self._cond.wait()
+                if not self._q:
+                    return
+                payload = self._q.popleft()
+                self._busy = True
+            try:
+                self._pub.put(payload)
+                self.sent += 1
+            except Exception as e:
+                self.failed += 1
+                log.debug("%s: event not published: %s", self.name, e)
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def flush(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the queue to drain; True when it did."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._q or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Send what is queued (for up to ``timeout_s``), then stop; later sends are dropped."""
+        self.flush(timeout_s)
+        with self._cond:
+            self._closing = True
+            self._q.clear()
+            self._cond.notify_all()
+        self._thread.join(max(0.1, timeout_s))
+        undeclare = getattr(self._pub, "undeclare", None)
+        if undeclare is not None and not self._thread.is_alive():
+            try:
+                undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+
+
+def declare_event_sender(session: zenoh.Session, key: str, name: str = "events") -> EventSender:
+    """An :class:`EventSender` on ``key``: DROP towards a congested subscriber only, ahead of video
+    (interactive-high priority) and without batching delay (express)."""
+    pub = session.declare_publisher(
+        key,
+        encoding=zenoh.Encoding.APPLICATION_JSON,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.INTERACTIVE_HIGH,
+        express=True,
+    )
+    return EventSender(pub, name)
+
+
+def safe_callback(
+    handler: Callable[[zenoh.Sample], None],
+    drops: DropCounter,
+    prefix: str = "",
+    max_bytes: int | None = None,
+    max_attachment: int = ATTACHMENT_LIMIT,
+) -> Callable[[zenoh.Sample], None]:
+    """A Zenoh subscriber callback that nothing can make raise into Zenoh.
+
+    Before ``handler`` runs, the payload is checked against its key's limit (``max_bytes``, or
+    ``shared.keys.payload_limit`` of the sample's key: wildcard subscriptions get each key's own)
+    and the attachment against ``max_attachment``, on their lengths, before anything is copied.
+    A :class:`MessageError` from ``handler`` is a drop of its kind; any other exception is
+    counted as ``callback_error_<type>``, logged once per type without a traceback (poison input
+    must not flood or scare the log; the traceback is at debug level for whoever hunts a bug).
+    """
+
+    def on(sample: zenoh.Sample) -> None:
+        try:
+            limit = max_bytes if max_bytes is not None else payload_limit(str(sample.key_expr))
+            n = len(sample.payload)
+            if n > limit:
+                drops.drop(
+                    prefix + "too_large", f"{n} bytes on {sample.key_expr}, over its {limit}-byte limit"
+                )
+                return
+            att = sample.attachment
+            if att is not None and len(att) > max_attachment:
+                drops.drop(
+                    prefix + "attachment_too_large",
+                    f"attachment of {len(att)} bytes on {sample.key_expr}, over {max_attachment}",
+                )
+                return
+            handler(sample)
+        except MessageError as e:
+            drops.drop(prefix + e.kind, e.reason)
+        except Exception as e:
+            kind = f"callback_error_{type(e).__name__}"
+            drops.drop(prefix + kind, f"{type(e).__name__}: {e}")
+            log.debug("callback for %s failed", getattr(sample, "key_expr", "?"), exc_info=True)
+
+    return on
+
+
 def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     """Wait until a subscriber matches ``publisher`` (early puts are lost while routes form)."""
     deadline = time.monotonic() + timeout_s
@@ -269,12 +438,16 @@ class Presence:
 
 
 def attachment_json(sample: zenoh.Sample) -> dict[str, Any] | None:
+    """The attachment as a JSON object, or None when absent, too large, too deep or not an object."""
     att = sample.attachment
-    if att is None:
+    if att is None or len(att) > ATTACHMENT_LIMIT:
         return None
     try:
-        out = json.loads(att.to_bytes())
-    except ValueError:
+        raw = att.to_bytes()
+        if json_depth_over(raw):
+            return None
+        out = json.loads(raw)
+    except (ValueError, RecursionError):
         return None
     return out if isinstance(out, dict) else None
 
@@ -304,8 +477,10 @@ class MessageInbox:
 
     ``decoder`` turns payload bytes into a message (e.g. ``decode_command`` or
     ``functools.partial(decode, type_=State)``) and raises :class:`shared.messages.MessageError`;
-    ``handler(msg, sample)`` runs on a Zenoh thread for each valid one (keep it short). A handler
-    that raises is logged and counted, never allowed to kill the subscription.
+    ``handler(msg, sample)`` runs on a Zenoh thread for each valid one (keep it short). Payloads
+    over the key's limit (``shared.keys.PAYLOAD_LIMITS``) are dropped before decoding; a decoder
+    or handler that raises anything is counted (see :func:`safe_callback`), never allowed to
+    kill the subscription or raise into Zenoh.
     """
 
     def __init__(
@@ -317,29 +492,23 @@ class MessageInbox:
         drops: Any | None = None,
         drop_prefix: str = "",
     ) -> None:
-        from shared.messages import DropCounter, MessageError
-
-        self._error_type = MessageError
-        self.drops = drops if drops is not None else DropCounter(f"inbox {key}")
+        self.drops = drops if drops is not None else DropCounter(f"inbox {key}", log)
         # A shared counter tells its inboxes apart by prefix (e.g. "heartbeat_" + the error kind).
         self._prefix = drop_prefix
         self.accepted = 0
         self._decoder = decoder
         self._handler = handler
-        self._sub = session.declare_subscriber(key, self._on)
+        self._sub = session.declare_subscriber(key, safe_callback(self._on, self.drops, drop_prefix))
 
     def _on(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = self._decoder(sample.payload.to_bytes())
-        except self._error_type as e:
-            self.drops.drop(self._prefix + e.kind, e.reason)
-            return
+        # Decode errors propagate to safe_callback, which counts them by kind.
+        msg = self._decoder(sample.payload.to_bytes())
         self.accepted += 1
         try:
             self._handler(msg, sample)
-        except Exception as e:  # a bug in one handler must not kill the subscription
-            self.drops.drop(self._prefix + "handler_error", repr(e))
-            log.exception("handler for %s failed", self._sub.key_expr)
+        except Exception as e:
+            self.drops.drop(self._prefix + "handler_error", f"{type(e).__name__}: {e}")
+            log.debug("handler for %s failed", self._sub.key_expr, exc_info=True)
 
     def close(self) -> None:
         self._sub.undeclare()
