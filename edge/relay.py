@@ -11,6 +11,10 @@ Threads (none blocks a Zenoh callback):
 - :meth:`Edge.run` ticks the periodic rules at 20 Hz (pilot presence, rc ttl, keep-alive, flight time).
 
 All safety timing uses this host's monotonic clock (time since arrival), never a remote wall clock.
+No safety path waits on Zenoh: a failsafe acts on the drone first and announces after; events
+leave through an ``EventSender`` (its own thread, a bounded queue), and state and video are
+published with DROP congestion control, so a frozen subscriber (a recorder on a sleeping laptop)
+costs only itself. Every Zenoh callback is wrapped by ``shared.transport.safe_callback``.
 A move, turn or go the Tello answers ``ok`` is announced as an ``info`` event ``ok <sdk command>``
 (``shared.messages.ack_reason``, the simulator's wording), so the pilot ends a step on it.
 """
@@ -65,7 +69,15 @@ from shared.messages import (
     decode_heartbeat,
     encode,
 )
-from shared.transport import MessageInbox, declare_alive, sample_sent_ns
+from shared.transport import (
+    EventSender,
+    MessageInbox,
+    declare_alive,
+    declare_event_sender,
+    declare_telemetry_publisher,
+    safe_callback,
+    sample_sent_ns,
+)
 
 log = logging.getLogger(__name__)
 
@@ -188,17 +200,19 @@ class Edge:
         self._subs: list[zenoh.Subscriber] = []
         self._hb_inbox: MessageInbox | None = None
         self._token: zenoh.LivelinessToken | None = None
+        self._events: EventSender | None = None
 
     # ------------------------------------------------------------ lifecycle
 
     def start(self) -> Edge:
         s = self.session
-        self._pub_state = s.declare_publisher(self.keys.state())
-        # Events are rare and matter: block rather than drop them under congestion.
-        self._pub_event = s.declare_publisher(
-            self.keys.event(), congestion_control=zenoh.CongestionControl.BLOCK
+        self._pub_state = declare_telemetry_publisher(s, self.keys.state(), zenoh.Encoding.APPLICATION_JSON)
+        # Events leave from their own thread: a BLOCK put from the state thread once delayed the
+        # failsafe's rc 0 0 0 0 by up to 5 s behind a frozen subscriber.
+        self._events = declare_event_sender(s, self.keys.event(), "edge events")
+        self._pub_camera = declare_telemetry_publisher(
+            s, self.keys.camera(), zenoh.Encoding.IMAGE_JPEG, express=True
         )
-        self._pub_camera = s.declare_publisher(self.keys.camera(), express=True)
         self.client.open()
         self.state_rx.callbacks.append(self._on_state)
         self.state_rx.start()
@@ -212,12 +226,14 @@ class Edge:
             self.video_rx.start()
         self._urgent.start()
         self._normal.start()
-        self._subs.append(s.declare_subscriber(self.keys.cmd(), self._on_cmd))
+        self._subs.append(s.declare_subscriber(self.keys.cmd(), safe_callback(self._on_cmd, self.drops)))
         self._hb_inbox = MessageInbox(
             s, self.keys.heartbeat(), decode_heartbeat, self._on_heartbeat, self.drops, "heartbeat_"
         )
         self._subs.append(
-            s.liveliness().declare_subscriber(self.keys.alive_any(), self._on_alive, history=True)
+            s.liveliness().declare_subscriber(
+                self.keys.alive_any(), safe_callback(self._on_alive, self.drops, "alive_"), history=True
+            )
         )
         self._token = declare_alive(s, self.keys, "edge")
         self._keeper = threading.Thread(target=self._keep_link, name="edge-link", daemon=True)
@@ -236,11 +252,16 @@ class Edge:
         self._stop.set()
         if self._flying:
             # Leaving while flying: land rather than let the drone drift until its 15 s auto-land.
+            # Queued, not published here: the event never delays the land, which waits for its
+            # reply below (announcing after that would tell observers 5 s late).
             self._event("failsafe", "edge shutting down while flying -> land")
             try:
                 self.client.command("land", 5.0, urgent=True)
             except (TelloError, TelloTimeoutError, SupersededError, OSError) as e:
                 log.warning("land on shutdown: %s", e)
+        if self._events is not None:
+            # The last events (the landing above) get a second to leave, never more.
+            self._events.close(1.0)
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()
@@ -274,10 +295,9 @@ class Edge:
         ev = self._seq_event.stamp(Event(kind=kind, reason=reason, origin="edge"))
         lvl = logging.WARNING if kind in ("failsafe", "error", "collision") else logging.INFO
         log.log(lvl, "event %s: %s", kind, reason)
-        try:
-            self._pub_event.put(encode(ev))
-        except zenoh.ZError as e:  # the session may be closing
-            log.debug("event not published: %s", e)
+        if self._events is not None:
+            # Never blocks: a full queue drops its oldest event (counted), not this thread's time.
+            self._events.send(encode(ev))
 
     def _reject(self, kind: str, reason: str) -> None:
         self.drops.drop(kind, reason)
@@ -425,7 +445,11 @@ class Edge:
             self._rc_sticks = (lr, fb, ud, yaw)
 
     def hover(self, reason: str) -> None:
-        """Stop commanded motion now: ``rc 0 0 0 0`` (no reply to wait for)."""
+        """Stop commanded motion now: ``rc 0 0 0 0`` (no reply to wait for), then say so."""
+        self._hover_now()
+        self._event("hover", reason)
+
+    def _hover_now(self) -> None:
         with self._lock:
             self._rc_nonzero = False
             self._rc_deadline = None
@@ -437,7 +461,6 @@ class Edge:
         if self.client.busy:
             # Sticks may not interrupt an SDK move on the drone; "stop" does ("works at any time").
             self._urgent.submit(StopCmd(source="operator"))
-        self._event("hover", reason)
 
     def land(self, reason: str) -> None:
         self._urgent.submit(LandCmd(source="operator"))
@@ -556,18 +579,19 @@ class Edge:
         if self._flying:
             extra["flight_s"] = round(now - self.rules.takeoff_at, 2)
         st.extra = extra
+        accel = None
+        if all(k in extra for k in ("agx", "agy", "agz")):
+            accel = (extra["agx"], extra["agy"], extra["agz"])
+        # The rules (battery, envelope, collision) act before the state is published.
+        with self._lock:
+            verdict = self.rules.on_state(now, st.battery_pct, st.height_cm, st.pitch_deg, st.roll_deg, accel)
+            self._track_ground(now, st.height_cm, st.tof_cm)
+        self._apply(verdict)
         self._seq_state.stamp(st)
         try:
             self._pub_state.put(encode(st))
         except zenoh.ZError as e:
             log.debug("state not published: %s", e)
-        accel = None
-        if all(k in extra for k in ("agx", "agy", "agz")):
-            accel = (extra["agx"], extra["agy"], extra["agz"])
-        with self._lock:
-            verdict = self.rules.on_state(now, st.battery_pct, st.height_cm, st.pitch_deg, st.roll_deg, accel)
-            self._track_ground(now, st.height_cm, st.tof_cm)
-        self._apply(verdict)
 
     def _track_ground(self, now: float, h: float, tof: float) -> None:
         """Keep ``flying`` true to the drone: on the floor for 2 s while we think it flies, it has
@@ -603,10 +627,9 @@ class Edge:
             self._event("landed", "the drone is on the ground (landed by itself or restarted)")
 
     def _apply(self, verdict: Verdict) -> None:
-        for kind, reason in verdict.events:
-            self._event(kind, reason)  # type: ignore[arg-type]
+        # Act first, announce after: the drone hears rc 0 0 0 0 (or land) whatever the events do.
         if verdict.action is Action.HOVER:
-            self.hover("failsafe hover: " + "; ".join(r for _, r in verdict.events))
+            self._hover_now()
         elif verdict.action is Action.LAND:
             with self._lock:
                 self._rc_nonzero = False
@@ -614,6 +637,10 @@ class Edge:
             with contextlib.suppress(OSError):
                 self.client.rc(0, 0, 0, 0)
             self.land("; ".join(r for _, r in verdict.events))
+        for kind, reason in verdict.events:
+            self._event(kind, reason)  # type: ignore[arg-type]
+        if verdict.action is Action.HOVER:
+            self._event("hover", "failsafe hover: " + "; ".join(r for _, r in verdict.events))
 
     # ------------------------------------------------------------ periodic
 
@@ -624,8 +651,9 @@ class Edge:
             if deadline is not None and now >= deadline:
                 self._rc_deadline = None
         if deadline is not None and now >= deadline and nonzero:
+            self._hover_now()
             self._event("failsafe", "rc ttl expired -> hover")
-            self.hover("rc ttl expired: rc 0 0 0 0")
+            self._event("hover", "rc ttl expired: rc 0 0 0 0")
         with self._lock:
             verdict = self.rules.tick(now, not self._operator_latched, self.state_rx.age_s())
         self._apply(verdict)

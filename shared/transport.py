@@ -170,13 +170,17 @@ def declare_control_publisher(session: zenoh.Session, key: str) -> zenoh.Publish
 
 
 def declare_telemetry_publisher(
-    session: zenoh.Session, key: str, encoding: zenoh.Encoding | None = None
+    session: zenoh.Session, key: str, encoding: zenoh.Encoding | None = None, express: bool = False
 ) -> zenoh.Publisher:
     """A publisher for telemetry (camera, state, depth): under congestion a sample is dropped, on
     purpose, and only towards the congested subscriber: the next one supersedes it anyway, and a
     put that waited would stall the thread that also runs the vehicle's rules."""
     return session.declare_publisher(
-        key, encoding=encoding, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA
+        key,
+        encoding=encoding,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.DATA,
+        express=express,
     )
 
 
