@@ -31,7 +31,13 @@ so a plain script flying the simulator without heartbeats is not landed under it
 Subscribes to ``cmd``: each payload is decoded with ``decode_command``; ``Freshness`` drops stale
 or replayed commands; an operator command latches the pilot out until ``release``. Rejected input
 is counted (``DropCounter``) and reported as events, rate-limited so a flood cannot flood back;
-nothing a sender does can crash the node. Commands are handed from Zenoh's callback thread to the
+nothing a sender does can crash the node (payloads over the key's limit are dropped in the Zenoh
+callback before they are copied; see ``shared.transport.safe_callback``).
+
+Nothing on the simulation thread waits on Zenoh: camera, state and depth are published with
+DROP congestion control (a frozen subscriber loses its own samples), events go through an
+``EventSender`` (its own thread, a bounded queue), and a failsafe acts on the vehicle before its
+event is even queued. Commands are handed from Zenoh's callback thread to the
 simulation thread through a bounded queue (the vehicle and pybullet are touched by one thread).
 
 The vehicle starts landed at the arena's fixed start pose ``--start-index`` (``--airborne`` starts
@@ -76,8 +82,11 @@ from shared.transport import (
     ZenohOptions,
     add_zenoh_args,
     declare_alive,
+    declare_event_sender,
+    declare_telemetry_publisher,
     keyspace_from_args,
     open_session,
+    safe_callback,
     sample_sent_ns,
 )
 from sim.arenas import ARENAS, DENSITIES, StartSampler, build_arena
@@ -193,27 +202,18 @@ class SimNode:
         self.seq_frame = Sequencer()
         self._reject_tokens = MAX_REJECT_EVENTS_S
         self._reject_t = time.monotonic()
-        cc = zenoh.CongestionControl.DROP
-        self.pub_camera = session.declare_publisher(
-            keys.camera(), encoding=zenoh.Encoding.IMAGE_JPEG, congestion_control=cc
-        )
-        self.pub_state = session.declare_publisher(
-            keys.state(), encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=cc
-        )
-        # Events are rare and matter (collisions, refusals): never dropped on congestion.
-        self.pub_event = session.declare_publisher(
-            keys.event(),
-            encoding=zenoh.Encoding.APPLICATION_JSON,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
+        # Telemetry drops under congestion (DROP), so a frozen subscriber never stalls this thread.
+        self.pub_camera = declare_telemetry_publisher(session, keys.camera(), zenoh.Encoding.IMAGE_JPEG)
+        self.pub_state = declare_telemetry_publisher(session, keys.state(), zenoh.Encoding.APPLICATION_JSON)
+        # Events (collisions, failsafes, refusals) leave from their own thread: a BLOCK put here
+        # once held the whole loop, failsafe included, for Zenoh's 5 s close timeout.
+        self.events = declare_event_sender(session, keys.event(), "sim events")
         self.pub_depth = (
-            session.declare_publisher(
-                keys.truth_depth(), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM, congestion_control=cc
-            )
+            declare_telemetry_publisher(session, keys.truth_depth(), zenoh.Encoding.APPLICATION_OCTET_STREAM)
             if args.publish_depth
             else None
         )
-        self.sub_cmd = session.declare_subscriber(keys.cmd(), self._on_cmd)
+        self.sub_cmd = session.declare_subscriber(keys.cmd(), safe_callback(self._on_cmd, self.drops))
         # The pilot's pulse, read on the simulation thread; heartbeat arrivals come from Zenoh's.
         self.pilot_loss = PilotLoss(args.pilot_hover_s, args.pilot_land_s, require_seen=True)
         self._pilot_lock = threading.Lock()
@@ -256,7 +256,7 @@ class SimNode:
             self._reject_tokens -= 1.0
         else:
             log.info("event %s: %s", kind, reason)
-        self.pub_event.put(encode(msg))
+        self.events.send(encode(msg))
 
     def publish_state(self) -> None:
         self.pub_state.put(encode(self.seq_state.stamp(self.vehicle.state_msg())))
@@ -346,15 +346,16 @@ class SimNode:
                 return
             self._pilot_tick = now
             verdict = rule.tick(now, not self.operator_latched)
+        # Act first, announce after: the vehicle stops whatever happens to the event.
+        if verdict.action is not None:
+            hover = verdict.action is Action.HOVER
+            cmd = StopCmd(source="operator") if hover else LandCmd(source="operator")
+            why = self.vehicle.apply(cmd)
+            if why is not None:
+                # E.g. a hover while still climbing out of a take-off (it ends hovering anyway).
+                log.warning("pilot-loss %s not applied: %s", cmd.KIND, why)
         for kind, reason in verdict.events:
             self.event(kind, reason)
-        if verdict.action is None:
-            return
-        cmd = StopCmd(source="operator") if verdict.action is Action.HOVER else LandCmd(source="operator")
-        why = self.vehicle.apply(cmd)
-        if why is not None:
-            # E.g. a hover while still climbing out of a take-off (it ends hovering anyway).
-            log.warning("pilot-loss %s not applied: %s", cmd.KIND, why)
 
     # ------------------------------------------------------------ loop
 
@@ -382,7 +383,11 @@ class SimNode:
                     item = self.inbox.get_nowait()
                 except queue.Empty:
                     break
-                self.handle(item)
+                try:
+                    self.handle(item)
+                except Exception as e:  # a command must never end the simulation (or its failsafe)
+                    self.drops.drop(f"handler_error_{type(e).__name__}", f"{type(e).__name__}: {e}")
+                    log.debug("command handling failed", exc_info=True)
             self.check_pilot()
             self.vehicle.step(dt)
             sim_t += dt
@@ -405,6 +410,8 @@ class SimNode:
                     wall0 = time.monotonic() - sim_t
 
     def close(self) -> None:
+        # The last events (a landing, the shutdown) get a second to leave, never more.
+        self.events.close(1.0)
         self.pilot_presence.close()
         self.hb_inbox.close()
         for ent in (
@@ -412,7 +419,6 @@ class SimNode:
             self.token,
             self.pub_camera,
             self.pub_state,
-            self.pub_event,
             self.pub_depth,
         ):
             if ent is None:
