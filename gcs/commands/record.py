@@ -3,6 +3,10 @@
 Stops at ``--duration``, at the ``--max-mb`` size cap, or on SIGINT/SIGTERM, and then writes the
 file's summary and footer. Chunks are flushed every ``--flush-s``, so even SIGKILL leaves a
 readable file (``python -m gcs replay`` and :func:`gcs.recording.read_recording` read it).
+
+A sample over its key's size limit (``shared.keys.PAYLOAD_LIMITS``) is dropped and counted before
+it is copied, and at most ``MAX_QUEUED_BYTES`` wait for the writer: a flood (or a slow disk)
+costs dropped samples, never unbounded memory.
 """
 
 from __future__ import annotations
@@ -16,6 +20,9 @@ from shared.lifecycle import exit_watchdog, stop_on_signals
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
+
+#: Samples waiting for the writer, in payload bytes; beyond it new ones are dropped (counted).
+MAX_QUEUED_BYTES = 64 * 1024 * 1024
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,12 +43,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
     import queue
+    import threading
 
     import zenoh
     from tqdm import tqdm
 
     from gcs.recording import Recorder
-    from shared.transport import ZenohOptions, declare_alive, keyspace_from_args, open_session, sample_sent_ns
+    from shared.messages import DropCounter
+    from shared.transport import (
+        ZenohOptions,
+        declare_alive,
+        keyspace_from_args,
+        open_session,
+        safe_callback,
+        sample_sent_ns,
+    )
 
     keys = keyspace_from_args(args)
     stop = stop_on_signals("closing the recording")
@@ -49,8 +65,17 @@ def run(args: argparse.Namespace) -> int:
 
     # The Zenoh callback only queues: writing (and compressing) happens on this thread.
     q: queue.SimpleQueue[tuple[str, bytes, str, bytes | None, int, int | None]] = queue.SimpleQueue()
+    drops = DropCounter("record", log)
+    queued = [0]  # payload bytes in q
+    queued_lock = threading.Lock()
 
     def on_sample(s: zenoh.Sample) -> None:
+        n = len(s.payload)
+        with queued_lock:
+            if queued[0] + n > MAX_QUEUED_BYTES:
+                drops.drop("backlog", f"writer {queued[0]} bytes behind: sample on {s.key_expr} dropped")
+                return
+            queued[0] += n
         att = s.attachment
         q.put(
             (
@@ -63,6 +88,11 @@ def run(args: argparse.Namespace) -> int:
             )
         )
 
+    def take(item: tuple[str, bytes, str, bytes | None, int, int | None]) -> None:
+        with queued_lock:
+            queued[0] -= len(item[1])
+        rec.add(*item)
+
     meta = {
         "keyspace": json.dumps({"base": keys.base, "prefix": keys.prefix, "vehicle": keys.vehicle}),
         "recorder": "python -m gcs record",
@@ -71,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     cap = int(args.max_mb * 1024 * 1024)
     with open_session(ZenohOptions.from_args(args)) as session:
         token = declare_alive(session, keys, "gcs")
-        sub = session.declare_subscriber(keys.all(), on_sample)
+        sub = session.declare_subscriber(keys.all(), safe_callback(on_sample, drops))
         log.info("recording %s to %s", keys.all(), args.out)
         rec = Recorder(args.out, meta, flush_s=args.flush_s)
         t0 = time.monotonic()
@@ -90,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
                 except queue.Empty:
                     rec.maybe_flush()
                     continue
-                rec.add(*item)
+                take(item)
                 bar.update(1)
                 if rec.count % 50 == 0:
                     bar.set_postfix(MB=f"{rec.bytes_written / 1e6:.1f}")
@@ -101,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
             # What is queued now is written; what arrives later only fills a queue nobody reads.
             while True:
                 try:
-                    rec.add(*q.get_nowait())
+                    take(q.get_nowait())
                 except queue.Empty:
                     break
             rec.close()
@@ -113,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
                 args.out.stat().st_size / 1e6,
                 args.out,
             )
+            if drops.total:
+                log.warning("dropped samples: %s", dict(drops.counts))
             # Nothing is left to lose: a teardown that stalls (seen once on a loaded CI machine,
             # cause unknown) must not keep the recorder running; the watchdog says so and exits.
             exit_watchdog(10.0, int(failed), "the recording is complete")

@@ -11,6 +11,11 @@ Payloads understood by :func:`decode_truth_depth`:
   ``uint16`` (then millimetres, or ``"scale"`` metres per unit); ``seq`` is the camera frame's
   header ``seq``, kept as :attr:`SimTruthBackend.seq` so the pilot can pair truth and frame;
 - ``.npy`` bytes (``numpy.save`` of a float16/float32 (H, W) array in metres).
+
+Nothing in a payload is trusted before it is checked: the key's size limit
+(``shared.keys.PAYLOAD_LIMITS``) in the Zenoh callback, the attachment's size and nesting, and
+the stated shape (attachment or ``.npy`` header) against ``_MAX_PIXELS`` and the payload's
+length, before any array is made (``np.load`` would allocate what a forged header claims).
 """
 
 from __future__ import annotations
@@ -25,6 +30,9 @@ from typing import Any
 import numpy as np
 
 from gcs.depth.base import DepthOutput
+from shared.keys import ATTACHMENT_LIMIT
+from shared.messages import DropCounter, json_depth_over
+from shared.transport import safe_callback
 from shared.view import METRIC_SPAN_MIN
 
 log = logging.getLogger(__name__)
@@ -44,20 +52,14 @@ class TruthUnavailableError(RuntimeError):
 def decode_truth_depth(payload: bytes, attachment: bytes | str | dict[str, Any] | None = None) -> np.ndarray:
     """Metric depth (float32, metres, (H, W)) from a simulator truth-depth payload."""
     if payload[:6] == _NPY_MAGIC:
-        try:
-            arr = np.load(io.BytesIO(payload), allow_pickle=False)
-        except ValueError as e:
-            raise TruthDepthError(f"bad .npy truth depth: {e}") from e
-        if arr.ndim != 2:
-            raise TruthDepthError(f"truth depth must be 2-D, got shape {arr.shape}")
-        return arr.astype(np.float32, copy=False)
+        return _decode_npy(payload)
     if attachment is None:
         raise TruthDepthError("raw truth depth needs a JSON attachment {width, height, dtype}")
-    head = attachment if isinstance(attachment, dict) else json.loads(attachment)
+    head = attachment if isinstance(attachment, dict) else _attachment_dict(attachment)
     try:
         w, h, dtype = int(head["width"]), int(head["height"]), str(head.get("dtype", "float32"))
-    except (KeyError, TypeError, ValueError) as e:
-        raise TruthDepthError(f"bad truth-depth header {head!r}: {e}") from e
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
+        raise TruthDepthError(f"bad truth-depth header {str(head)[:200]}: {e}") from e
     if not (0 < w * h <= _MAX_PIXELS):
         raise TruthDepthError(f"bad truth-depth size {w}x{h}")
     if dtype not in ("float32", "float16", "uint16"):
@@ -67,8 +69,52 @@ def decode_truth_depth(payload: bytes, attachment: bytes | str | dict[str, Any] 
         raise TruthDepthError(f"truth depth of {len(payload)} bytes does not match {w}x{h} {dtype}")
     arr = np.frombuffer(payload, dtype=np_dtype).reshape(h, w).astype(np.float32)
     if dtype == "uint16":
-        arr *= float(head.get("scale", 0.001))
+        try:
+            arr *= float(head.get("scale", 0.001))
+        except (TypeError, ValueError, OverflowError) as e:
+            raise TruthDepthError(f"bad truth-depth scale: {e}") from e
     return arr
+
+
+def _attachment_dict(attachment: bytes | str) -> dict[str, Any]:
+    raw = attachment.encode() if isinstance(attachment, str) else bytes(attachment)
+    if len(raw) > ATTACHMENT_LIMIT or json_depth_over(raw):
+        raise TruthDepthError(f"truth-depth attachment of {len(raw)} bytes is too large or too deep")
+    try:
+        head = json.loads(raw)
+    except (ValueError, RecursionError) as e:
+        raise TruthDepthError(f"truth-depth attachment is not JSON: {e}") from e
+    if not isinstance(head, dict):
+        raise TruthDepthError("truth-depth attachment is not a JSON object")
+    return head
+
+
+def _decode_npy(payload: bytes) -> np.ndarray:
+    """A 2-D float16/float32 ``.npy`` array, its header checked before any array is allocated."""
+    fmt = np.lib.format
+    f = io.BytesIO(payload)
+    try:
+        version = fmt.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = fmt.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, fortran, dtype = fmt.read_array_header_2_0(f)
+        else:
+            raise TruthDepthError(f".npy version {version} not supported")
+    except (ValueError, SyntaxError, TypeError) as e:
+        raise TruthDepthError(f"bad .npy truth depth header: {e}") from e
+    if len(shape) != 2:
+        raise TruthDepthError(f"truth depth must be 2-D, got shape {shape}")
+    h, w = int(shape[0]), int(shape[1])
+    if not (0 < w * h <= _MAX_PIXELS):
+        raise TruthDepthError(f"bad truth-depth size {w}x{h}")
+    if dtype not in (np.dtype("<f2"), np.dtype("<f4"), np.dtype(">f2"), np.dtype(">f4")):
+        raise TruthDepthError(f"unsupported .npy truth-depth dtype {dtype}")
+    start = f.tell()
+    if len(payload) - start != w * h * dtype.itemsize:
+        raise TruthDepthError(f".npy truth depth of {len(payload)} bytes does not match {w}x{h} {dtype}")
+    arr = np.frombuffer(payload, dtype=dtype, offset=start).reshape((h, w), order="F" if fortran else "C")
+    return arr.astype(np.float32)
 
 
 class SimTruthBackend:
@@ -90,6 +136,7 @@ class SimTruthBackend:
         self.seq: int | None = None
         self.received = 0
         self.dropped = 0
+        self.drops = DropCounter("sim-truth depth", log)
 
     def set_truth(self, depth_m: np.ndarray, seq: int | None = None) -> None:
         """Store the newest truth depth (metres, (H, W)); ``seq``: its camera frame's seq."""
@@ -121,20 +168,21 @@ class SimTruthBackend:
         def on_sample(sample: Any) -> None:
             att = None if sample.attachment is None else sample.attachment.to_bytes()
             try:
-                depth = decode_truth_depth(sample.payload.to_bytes(), att)
+                head = _attachment_dict(att) if att else None
+                depth = decode_truth_depth(sample.payload.to_bytes(), head)
                 seq = None
-                if att:
-                    head = json.loads(att)
-                    seq = int(head["seq"]) if isinstance(head, dict) and "seq" in head else None
+                if head is not None and "seq" in head:
+                    seq = int(head["seq"])
                 self.set_truth(depth, seq)
-            except (TruthDepthError, ValueError, TypeError) as e:
+            except (TruthDepthError, ValueError, TypeError, OverflowError) as e:
                 self.dropped += 1
-                if self.dropped == 1:
-                    log.warning("dropping bad truth depth on %s: %s", key, e)
+                self.drops.drop("bad_truth", str(e))
 
         # On Zenoh's receive thread (not a separate Python thread): the simulator publishes each
         # depth just before its frame, and this keeps the depth set before that frame is handled.
-        self._sub = session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+        # safe_callback: the key's size limit first, and nothing raises into Zenoh.
+        guarded = safe_callback(on_sample, self.drops)
+        self._sub = session.declare_subscriber(key, zenoh.handlers.Callback(guarded, indirect=False))
 
     def close(self) -> None:
         if self._sub is not None:

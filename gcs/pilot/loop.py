@@ -150,7 +150,7 @@ class Pilot:
         self._pub_depth = session.declare_publisher(keys.depth())
         self._pub_decision = session.declare_publisher(keys.decision())
         self._pub_hb = declare_control_publisher(session, keys.heartbeat())
-        self.slot = FrameSlot(session, keys.camera())
+        self.slot = FrameSlot(session, keys.camera(), self.frame_drops)
         self.watch = VehicleWatch(session, keys)
         #: Declared once no other pilot is seen (our own token would show in our own Presence).
         self._token: zenoh.LivelinessToken | None = None

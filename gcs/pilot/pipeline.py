@@ -24,7 +24,9 @@ import numpy as np
 import zenoh
 
 from shared.camera import decode_jpeg
+from shared.keys import ATTACHMENT_LIMIT
 from shared.messages import CameraHeader, DropCounter, MessageError, decode
+from shared.transport import safe_callback
 from shared.view import depth_to_view, view_to_uint8
 
 log = logging.getLogger(__name__)
@@ -66,14 +68,16 @@ class Frame:
 class FrameSlot:
     """Newest camera sample only; ``wait_newer`` blocks until one newer than a given index arrives."""
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, drops: DropCounter | None = None) -> None:
         self._cond = threading.Condition()
         self._frame: Frame | None = None
         self._taken_index = 0
         self.received = 0
         #: Samples replaced before anyone took them (stale frames dropped, never queued).
         self.overwritten = 0
-        self._sub = session.declare_subscriber(key, self._on)
+        #: Samples refused in the callback (over the camera key's size limit, attachment too big).
+        self.drops = drops or DropCounter("pilot frames", log)
+        self._sub = session.declare_subscriber(key, safe_callback(self._on, self.drops))
 
     def _on(self, sample: zenoh.Sample) -> None:
         # Runs on a Zenoh thread: copy out and return, never block.
@@ -146,7 +150,7 @@ class Pipeline:
         header: CameraHeader | None = None
         if frame.attachment is not None:
             try:
-                header = decode(frame.attachment, CameraHeader)
+                header = decode(frame.attachment, CameraHeader, ATTACHMENT_LIMIT)
             except MessageError as e:
                 self.drops.drop(f"header_{e.kind}", e.reason)
                 return None

@@ -47,7 +47,7 @@ from shared.messages import (
     decode_command,
 )
 from shared.msf import FlightAccount
-from shared.transport import Presence
+from shared.transport import Presence, safe_callback
 
 log = logging.getLogger(__name__)
 
@@ -90,10 +90,15 @@ class VehicleWatch:
         self._outcomes: deque[tuple[float, bool, str]] = deque(maxlen=64)
         self._takeoffs: deque[float] = deque(maxlen=8)
         self._acks_seen = 0
+        # safe_callback: each key's size limit before decoding, and nothing raises into Zenoh.
         self._subs = [
-            self.session.declare_subscriber(self.keys.state(), self._on_state),
-            self.session.declare_subscriber(self.keys.event(), self._on_event),
-            self.session.declare_subscriber(self.keys.cmd(), self._on_cmd),
+            self.session.declare_subscriber(
+                self.keys.state(), safe_callback(self._on_state, self.drops, "state_")
+            ),
+            self.session.declare_subscriber(
+                self.keys.event(), safe_callback(self._on_event, self.drops, "event_")
+            ),
+            self.session.declare_subscriber(self.keys.cmd(), safe_callback(self._on_cmd, self.drops, "cmd_")),
         ]
         self.presence = Presence(self.session, self.keys.alive_any())
         self._ever_alive = False
