@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 from shared.camera import decode_jpeg
-from shared.keys import ATTACHMENT_LIMIT
+from shared.keys import ATTACHMENT_LIMIT, payload_limit
 from shared.messages import CameraHeader, DropCounter, MessageError, decode
 from shared.transport import safe_callback
 from shared.view import depth_to_view, view_to_uint8
@@ -63,6 +63,9 @@ class Frame:
     arrival_ns: int
     #: Arrival count (1, 2, ...), for "is this a newer frame than the one I used".
     index: int
+    #: Set (``(kind, reason)``) when the sample was refused on arrival, before it was copied (over
+    #: the key's size limit): it still counts as a frame that arrived, unusable (``bad_frames``).
+    refused: tuple[str, str] | None = None
 
 
 class FrameSlot:
@@ -75,20 +78,33 @@ class FrameSlot:
         self.received = 0
         #: Samples replaced before anyone took them (stale frames dropped, never queued).
         self.overwritten = 0
-        #: Samples refused in the callback (over the camera key's size limit, attachment too big).
+        self._limit = payload_limit(key)
+        #: What the callback itself failed on (the size refusals go to the pipeline, with the frame).
         self.drops = drops or DropCounter("pilot frames", log)
-        self._sub = session.declare_subscriber(key, safe_callback(self._on, self.drops))
+        # The size checks are done here, not by safe_callback, so that a refused sample still
+        # shows as an arrival (the pilot then holds for "bad frames", not "no frame").
+        big = 1 << 62
+        self._sub = session.declare_subscriber(
+            key, safe_callback(self._on, self.drops, max_bytes=big, max_attachment=big)
+        )
 
     def _on(self, sample: zenoh.Sample) -> None:
         # Runs on a Zenoh thread: copy out and return, never block.
         arrival = time.monotonic_ns()
         att = sample.attachment
-        payload = sample.payload.to_bytes()
+        n, n_att = len(sample.payload), 0 if att is None else len(att)
+        refused: tuple[str, str] | None = None
+        if n > self._limit:
+            refused = ("too_large", f"camera payload of {n} bytes is over its {self._limit}-byte limit")
+        elif n_att > ATTACHMENT_LIMIT:
+            refused = ("attachment_too_large", f"camera attachment of {n_att} bytes, over {ATTACHMENT_LIMIT}")
+        payload = b"" if refused else sample.payload.to_bytes()
+        attachment = None if att is None or refused else att.to_bytes()
         with self._cond:
             self.received += 1
             if self._frame is not None and self._frame.index > self._taken_index:
                 self.overwritten += 1
-            self._frame = Frame(payload, None if att is None else att.to_bytes(), arrival, self.received)
+            self._frame = Frame(payload, attachment, arrival, self.received, refused)
             self._cond.notify_all()
 
     def latest(self) -> Frame | None:
@@ -147,6 +163,9 @@ class Pipeline:
 
     def decide(self, frame: Frame) -> Decided | None:
         t_start = time.monotonic_ns()
+        if frame.refused is not None:
+            self.drops.drop(*frame.refused)
+            return None
         header: CameraHeader | None = None
         if frame.attachment is not None:
             try:

@@ -107,11 +107,17 @@ def test_pilot_subscriptions_count_poison(
     dep.put(forged_npy((100_000, 100_000)))
     dep.put(b"\x00" * 64, attachment=DEEP)
     assert wait_until(lambda: watch.drops.total == 12, 10.0), dict(watch.drops.counts)
-    assert wait_until(lambda: slot.drops.total == 2 and truth.drops.total == 3, 10.0), (
-        dict(slot.drops.counts),
+    assert wait_until(lambda: slot.received == 2 and truth.drops.total == 3, 10.0), (
+        slot.received,
         dict(truth.drops.counts),
     )
-    assert slot.received == 0 and truth.received == 0
+    assert truth.received == 0
+    # Refused on arrival, not copied: the pipeline counts them (the pilot holds for bad frames).
+    frame = slot.latest()
+    assert frame is not None and frame.payload == b"" and frame.refused is not None
+    assert frame.refused[0] == "attachment_too_large"
+    pipe = Pipeline(_Depth(), _Actor())
+    assert pipe.decide(frame) is None and pipe.drops.counts == {"attachment_too_large": 1}
     assert {"state_too_large", "event_too_deep", "cmd_malformed"} <= set(watch.drops.counts)
     assert "Traceback" not in caplog.text
     watch.close()
