@@ -39,8 +39,9 @@ from typing import IO, Any
 
 from gcs.evaluation.runner import RunRecord
 from shared.keys import Keyspace
-from shared.messages import DropCounter, MessageError, Truth, decode
+from shared.messages import DropCounter, Truth, decode
 from shared.msf import FlightAccount
+from shared.transport import safe_callback
 
 log = logging.getLogger(__name__)
 
@@ -93,16 +94,12 @@ class _TruthWatch:
         self.decisions = 0
         self.drops = DropCounter("sitl truth", log)
         self._subs = [
-            session.declare_subscriber(keys.truth_pose(), self._on_truth),
-            session.declare_subscriber(keys.decision(), self._on_decision),
+            session.declare_subscriber(keys.truth_pose(), safe_callback(self._on_truth, self.drops)),
+            session.declare_subscriber(keys.decision(), safe_callback(self._on_decision, self.drops)),
         ]
 
     def _on_truth(self, sample: Any) -> None:
-        try:
-            t = decode(sample.payload.to_bytes(), Truth)
-        except MessageError as e:
-            self.drops.drop(e.kind, e.reason)
-            return
+        t = decode(sample.payload.to_bytes(), Truth)  # a MessageError is a counted drop (safe_callback)
         with self.cond:
             self.samples += 1
             self.newest = t

@@ -24,7 +24,9 @@ import numpy as np
 import zenoh
 
 from shared.camera import decode_jpeg
+from shared.keys import ATTACHMENT_LIMIT, payload_limit
 from shared.messages import CameraHeader, DropCounter, MessageError, decode
+from shared.transport import safe_callback
 from shared.view import depth_to_view, view_to_uint8
 
 log = logging.getLogger(__name__)
@@ -61,30 +63,48 @@ class Frame:
     arrival_ns: int
     #: Arrival count (1, 2, ...), for "is this a newer frame than the one I used".
     index: int
+    #: Set (``(kind, reason)``) when the sample was refused on arrival, before it was copied (over
+    #: the key's size limit): it still counts as a frame that arrived, unusable (``bad_frames``).
+    refused: tuple[str, str] | None = None
 
 
 class FrameSlot:
     """Newest camera sample only; ``wait_newer`` blocks until one newer than a given index arrives."""
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, drops: DropCounter | None = None) -> None:
         self._cond = threading.Condition()
         self._frame: Frame | None = None
         self._taken_index = 0
         self.received = 0
         #: Samples replaced before anyone took them (stale frames dropped, never queued).
         self.overwritten = 0
-        self._sub = session.declare_subscriber(key, self._on)
+        self._limit = payload_limit(key)
+        #: What the callback itself failed on (the size refusals go to the pipeline, with the frame).
+        self.drops = drops or DropCounter("pilot frames", log)
+        # The size checks are done here, not by safe_callback, so that a refused sample still
+        # shows as an arrival (the pilot then holds for "bad frames", not "no frame").
+        big = 1 << 62
+        self._sub = session.declare_subscriber(
+            key, safe_callback(self._on, self.drops, max_bytes=big, max_attachment=big)
+        )
 
     def _on(self, sample: zenoh.Sample) -> None:
         # Runs on a Zenoh thread: copy out and return, never block.
         arrival = time.monotonic_ns()
         att = sample.attachment
-        payload = sample.payload.to_bytes()
+        n, n_att = len(sample.payload), 0 if att is None else len(att)
+        refused: tuple[str, str] | None = None
+        if n > self._limit:
+            refused = ("too_large", f"camera payload of {n} bytes is over its {self._limit}-byte limit")
+        elif n_att > ATTACHMENT_LIMIT:
+            refused = ("attachment_too_large", f"camera attachment of {n_att} bytes, over {ATTACHMENT_LIMIT}")
+        payload = b"" if refused else sample.payload.to_bytes()
+        attachment = None if att is None or refused else att.to_bytes()
         with self._cond:
             self.received += 1
             if self._frame is not None and self._frame.index > self._taken_index:
                 self.overwritten += 1
-            self._frame = Frame(payload, None if att is None else att.to_bytes(), arrival, self.received)
+            self._frame = Frame(payload, attachment, arrival, self.received, refused)
             self._cond.notify_all()
 
     def latest(self) -> Frame | None:
@@ -143,6 +163,9 @@ class Pipeline:
 
     def decide(self, frame: Frame) -> Decided | None:
         t_start = time.monotonic_ns()
+        if frame.refused is not None:
+            self.drops.drop(*frame.refused)
+            return None
         made = frame_view(frame.payload, frame.attachment, self.depth, self.drops)
         if made is None:
             return None
@@ -173,7 +196,7 @@ def frame_view(
     header: CameraHeader | None = None
     if attachment is not None:
         try:
-            header = decode(attachment, CameraHeader)
+            header = decode(attachment, CameraHeader, ATTACHMENT_LIMIT)
         except MessageError as e:
             drops.drop(f"header_{e.kind}", e.reason)
             return None
