@@ -25,8 +25,8 @@ raises :class:`DepthModelError` at construction, naming the path and the files e
   ``model_path`` or ``$MAVNAV_DEPTH_MODEL``. Loading is strict (missing or unexpected tensors fail).
   Options: ``input_size`` (short side, a multiple of 14; default: the model's
   ``preprocessor_config.json``, 518 for V2, about 1.5-2 s a frame on a 2-core CPU: fly with 252 or
-  126), ``bf16`` (True/False/None = auto: on where the CPU has AMX/AVX512-BF16; 1.6-3x faster
-  here), ``threads``, ``span_min``.
+  126, or on a GPU), ``bf16`` (True/False/None = auto: on a CPU, bf16 where it has AMX/AVX512-BF16,
+  1.6-3x faster here; on CUDA, fp16), ``threads``, ``span_min``.
 - ``onnx``: an ONNX export (``python -m gcs depth-export``, or a third-party Depth Anything export)
   through onnxruntime; ``model_path`` or ``$MAVNAV_DEPTH_ONNX``. Preprocessing comes from the
   file's metadata when it was written by depth-export; otherwise Depth Anything's (ImageNet
@@ -41,8 +41,13 @@ raises :class:`DepthModelError` at construction, naming the path and the files e
   the camera ``seq`` it belongs to) and raises :class:`~gcs.depth.sim_truth.TruthUnavailableError`
   before the first one (or when older than ``max_age_s``).
 
+Every backend but ``sim-truth`` takes ``device`` (a ``torch.device`` or ``"cpu"``, ``"cuda:0"``;
+default the CPU): the torch backends run there, onnxruntime picks its CUDA provider for a CUDA
+device when it has one (:mod:`gcs.device`).
+
 ``add_depth_args(parser)`` gives the common flags (``--depth``, ``--depth-model``, ``--depth-size``,
-``--depth-bf16``, ``--depth-engine``) and ``backend_from_args(args)`` builds from them.
+``--depth-bf16``, ``--depth-engine``) and ``backend_from_args(args)`` builds from them, on the
+device of ``args.device`` (``--device``, :func:`gcs.device.add_device_arg`) when it has one.
 """
 
 from __future__ import annotations
@@ -124,7 +129,8 @@ def add_depth_args(parser: argparse.ArgumentParser) -> None:
         "--depth-bf16",
         choices=["auto", "on", "off"],
         default="auto",
-        help="bf16 autocast for depth-anything (default: auto, on where the CPU supports it)",
+        help="reduced precision for depth-anything: on = bf16 autocast, off = fp32 (default: auto: "
+        "bf16 where the CPU supports it, fp16 autocast on CUDA)",
     )
     g.add_argument(
         "--depth-engine",
@@ -143,4 +149,8 @@ def backend_from_args(args: argparse.Namespace, **extra: Any) -> DepthBackend:
         opts["bf16"] = {"auto": None, "on": True, "off": False}[getattr(args, "depth_bf16", "auto")]
     if args.depth == "student" and getattr(args, "depth_engine", "torch") != "torch":
         opts["engine"] = args.depth_engine
+    if args.depth != "sim-truth" and getattr(args, "device", None):
+        from gcs.device import resolve_device
+
+        opts["device"] = resolve_device(args.device)
     return make_backend(args.depth, getattr(args, "depth_model", None), **opts)

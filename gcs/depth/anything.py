@@ -30,6 +30,9 @@ import torch
 from gcs.depth.base import DepthModelError, DepthOutput, check_rgb
 from gcs.depth.da_keys import infer_config_dict, original_to_hf, v2_small_config_dict
 from gcs.depth.preprocess import HfPreprocessorConfig, multiple_size, to_tensor_array
+from gcs.device import autocast_dtype, cpu_has_bf16
+
+__all__ = ["DepthAnythingBackend", "cpu_has_bf16", "load_depth_anything", "random_model", "save_random_model"]
 
 log = logging.getLogger(__name__)
 
@@ -47,15 +50,6 @@ HOW = "Name it with --depth-model PATH or $MAVNAV_DEPTH_MODEL (weights cannot be
 
 class StrictLoadError(ValueError):
     """A checkpoint whose tensors do not match the architecture exactly."""
-
-
-def cpu_has_bf16() -> bool:
-    """True where the CPU has native bf16 matrix instructions (AVX512-BF16 or AMX)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def _read_state(path: Path) -> dict[str, torch.Tensor]:
@@ -145,7 +139,11 @@ def load_depth_anything(path: str | Path | None) -> tuple[Any, HfPreprocessorCon
 
 
 class DepthAnythingBackend:
-    """Depth Anything V2 on the CPU (or wherever torch runs), returning relative inverse depth."""
+    """Depth Anything V2 on ``device`` (the CPU or a CUDA GPU), returning relative inverse depth.
+
+    ``bf16``: reduced-precision autocast, True (bf16), False (fp32) or None (auto: bf16 on a CPU
+    with bf16 instructions, fp16 on CUDA; :func:`gcs.device.autocast_dtype`).
+    """
 
     name = "depth-anything"
     kind: DepthOutput = "inverse"
@@ -158,25 +156,32 @@ class DepthAnythingBackend:
         bf16: bool | None = None,
         threads: int | None = None,
         span_min: float = DA_SPAN_MIN,
+        device: torch.device | str = "cpu",
     ) -> None:
         t0 = time.perf_counter()
         if threads:
             torch.set_num_threads(int(threads))
-        self.model, self.pre = load_depth_anything(model_path)
+        self.device = torch.device(device)
+        model, self.pre = load_depth_anything(model_path)
+        # Loaded on the CPU (strict checks), then moved: weights stay fp32, autocast casts per op.
+        self.model = model.to(self.device)
         #: Input short side in pixels (a multiple of the patch size, 14).
         self.input_size = int(input_size or self.pre.short_side)
         if self.input_size <= 0 or self.input_size % self.pre.multiple:
             raise ValueError(
                 f"input_size must be a positive multiple of {self.pre.multiple}, got {self.input_size}"
             )
-        self.bf16 = cpu_has_bf16() if bf16 is None else bool(bf16)
+        #: The autocast dtype (None: fp32).
+        self.amp = autocast_dtype(self.device, bf16)
+        self.bf16 = self.amp == torch.bfloat16
         self.span_min = float(span_min)
         log.info(
-            "depth-anything loaded from %s in %.1f s (short side %d, bf16 %s)",
+            "depth-anything loaded from %s in %.1f s (short side %d, %s, %s)",
             model_path,
             time.perf_counter() - t0,
             self.input_size,
-            self.bf16,
+            self.device,
+            "fp32" if self.amp is None else f"{str(self.amp).removeprefix('torch.')} autocast",
         )
 
     def input_hw(self, h: int, w: int) -> tuple[int, int]:
@@ -186,9 +191,15 @@ class DepthAnythingBackend:
         check_rgb(rgb)
         h, w = self.input_hw(*rgb.shape[:2])
         x = torch.from_numpy(to_tensor_array(rgb, h, w, self.pre.mean, self.pre.std, self.pre.interpolation))
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+        x = x.to(self.device, non_blocking=True)
+        amp = self.amp
+        with (
+            torch.inference_mode(),
+            torch.autocast(self.device.type, dtype=amp or torch.bfloat16, enabled=amp is not None),
+        ):
             out = self.model(pixel_values=x).predicted_depth
-        return out[0].float().numpy()
+        # .cpu() waits for the GPU: the frame's time includes the compute, and errors surface here.
+        return out[0].float().cpu().numpy()
 
 
 def random_model(config: dict[str, Any], seed: int = 0) -> Any:

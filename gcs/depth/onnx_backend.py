@@ -1,4 +1,8 @@
-"""``onnx``: a depth network exported to ONNX, run by onnxruntime on the CPU.
+"""``onnx``: a depth network exported to ONNX, run by onnxruntime (CUDA provider or CPU).
+
+On ``device="cuda[:N]"`` the session uses onnxruntime's ``CUDAExecutionProvider`` when the
+installed build has it (``onnxruntime-gpu``), else the CPU provider, and says which in the log
+(:func:`gcs.device.onnx_providers`).
 
 Files written by ``python -m gcs depth-export`` carry their preprocessing, output kind and span in
 the model's metadata (``mavnav_depth``: JSON). Other exports (e.g. a Depth Anything ONNX from
@@ -40,8 +44,11 @@ class OnnxBackend:
         threads: int | None = None,
         span_min: float | None = None,
         kind: DepthOutput | None = None,
+        device: Any = "cpu",
     ) -> None:
         import onnxruntime as ort
+
+        from gcs.device import onnx_providers, provider_note
 
         how = (
             "Export one (`python -m gcs depth-export`) and name it with --depth-model or $MAVNAV_DEPTH_ONNX."
@@ -54,8 +61,10 @@ class OnnxBackend:
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads or os.environ.get("OMP_NUM_THREADS") or 0)
         so.log_severity_level = 3
+        available = ort.get_available_providers()
+        providers = onnx_providers(available, device)
         try:
-            self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(self.path), so, providers=providers)
         except Exception as e:  # onnxruntime raises its own untyped errors for bad files
             raise DepthModelError(
                 "onnx", self.path, ["a valid ONNX model"], f"{how} (onnxruntime: {e})"
@@ -82,7 +91,16 @@ class OnnxBackend:
         self.fixed_hw: tuple[int, int] | None = (int(shape[2]), int(shape[3])) if fixed else None
         self.input_size = int(input_size or meta.get("short_side", 518))
         self.multiple = int(meta.get("multiple", 14))
-        log.info("onnx depth %s: input %r %s, kind %s", self.path, self.input_name, shape, self.kind)
+        #: The providers the session really uses (onnxruntime drops those it cannot start).
+        self.providers = list(self.session.get_providers())
+        log.info(
+            "onnx depth %s: input %r %s, kind %s; %s",
+            self.path,
+            self.input_name,
+            shape,
+            self.kind,
+            provider_note(available, device, self.providers),
+        )
 
     def input_hw(self, h: int, w: int) -> tuple[int, int]:
         if self.fixed_hw is not None:

@@ -174,11 +174,14 @@ def load_student(path: str | Path | None = None) -> tuple[StudentNet, StudentMet
 
 
 class StudentBackend:
-    """``student``: the shipped (or a given) student network on the CPU.
+    """``student``: the shipped (or a given) student network, on the CPU or a CUDA ``device``.
 
     ``engine``: ``"torch"`` (eager, default) or ``"onnxruntime"`` (the same network exported in
     memory at load, about 1 s more to start; measured 1.2 ms against 5.9 ms a frame on this
-    2-core machine under load, with a much shorter tail).
+    2-core machine under load, with a much shorter tail; on CUDA it uses onnxruntime's CUDA
+    provider when the installed onnxruntime has one). ``amp``: ``"fp16"`` or ``"bf16"`` autocast
+    for the torch engine (default None: fp32; the network is small enough that a GPU runs it
+    launch-bound, and ``bench/gpu.py`` measures both with the output error against fp32).
     """
 
     name = "student"
@@ -186,15 +189,25 @@ class StudentBackend:
     diagnosis_only = False
 
     def __init__(
-        self, model_path: str | Path | None = None, threads: int | None = None, engine: str = "torch"
+        self,
+        model_path: str | Path | None = None,
+        threads: int | None = None,
+        engine: str = "torch",
+        device: torch.device | str = "cpu",
+        amp: str | None = None,
     ) -> None:
         t0 = time.perf_counter()
         if engine not in ("torch", "onnxruntime"):
             raise ValueError(f"student engine must be 'torch' or 'onnxruntime', got {engine!r}")
+        if amp not in (None, "fp16", "bf16"):
+            raise ValueError(f"student amp must be None, 'fp16' or 'bf16', got {amp!r}")
         net, self.meta = load_student(model_path)
         self.path = Path(model_path) if model_path is not None else DEFAULT_STUDENT
         if threads:
             torch.set_num_threads(int(threads))
+        self.device = torch.device(device)
+        self.amp = {None: None, "fp16": torch.float16, "bf16": torch.bfloat16}[amp]
+        # BatchNorm is folded on the CPU (the file's fp32 weights), then the network moves.
         self.net = fold_batchnorm(net)
         self.engine = engine
         self.span_min = float(self.meta.span_min)
@@ -203,9 +216,16 @@ class StudentBackend:
         self._mean, self._std = cfg.mean, cfg.std
         self._session: Any = None
         if engine == "onnxruntime":
-            self._session = _onnx_session(self.net, self._hw, threads)
+            self._session = _onnx_session(self.net, self._hw, threads, self.device)
+        else:
+            self.net.to(self.device)
+        where = f"{self.device}" + ("" if self.amp is None else f", {amp} autocast")
         log.info(
-            "student depth %s loaded in %.0f ms (%s)", self.path, 1e3 * (time.perf_counter() - t0), engine
+            "student depth %s loaded in %.0f ms (%s, %s)",
+            self.path,
+            1e3 * (time.perf_counter() - t0),
+            engine,
+            where,
         )
 
     def estimate(self, rgb: np.ndarray) -> np.ndarray:
@@ -214,12 +234,19 @@ class StudentBackend:
         if self._session is not None:
             (y,) = self._session.run(None, {"image": x})
             return np.asarray(y[0, 0], dtype=np.float32)
-        with torch.inference_mode():
-            out = self.net(torch.from_numpy(x))
-        return out[0, 0].numpy()
+        amp = self.amp
+        with (
+            torch.inference_mode(),
+            torch.autocast(self.device.type, dtype=amp or torch.bfloat16, enabled=amp is not None),
+        ):
+            out = self.net(torch.from_numpy(x).to(self.device, non_blocking=True))
+        # .cpu() waits for the GPU: device errors surface here, inside the pilot's per-frame guard.
+        return out[0, 0].float().cpu().numpy()
 
 
-def _onnx_session(net: nn.Module, hw: tuple[int, int], threads: int | None) -> Any:
+def _onnx_session(
+    net: nn.Module, hw: tuple[int, int], threads: int | None, device: torch.device | str = "cpu"
+) -> Any:
     import tempfile
     import warnings
 
@@ -239,7 +266,13 @@ def _onnx_session(net: nn.Module, hw: tuple[int, int], threads: int | None) -> A
                 dynamo=False,
             )
         model = path.read_bytes()
+    from gcs.device import onnx_providers, provider_note
+
     so = ort.SessionOptions()
     so.intra_op_num_threads = int(threads or 1)
     so.log_severity_level = 3
-    return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+    available = ort.get_available_providers()
+    providers = onnx_providers(available, device)
+    session = ort.InferenceSession(model, so, providers=providers)
+    log.info("student: %s", provider_note(available, device, session.get_providers()))
+    return session

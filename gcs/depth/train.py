@@ -69,7 +69,7 @@ def ssi_loss(
     mf = mask.float()
     denom = mf.sum().clamp_min(1.0)
     l1 = ((p - t).abs() * mf).sum() / denom
-    g = torch.zeros((), dtype=pred.dtype)
+    g = torch.zeros((), dtype=pred.dtype, device=pred.device)
     if grad_weight > 0:
         d, mm = (p - t) * mf, mf
         for _ in range(scales):
@@ -83,10 +83,10 @@ def ssi_loss(
 
 
 def _to_input(rgb: torch.Tensor, cfg: StudentConfig) -> torch.Tensor:
-    """uint8 (N, H, W, 3) -> normalised float (N, 3, H, W)."""
+    """uint8 (N, H, W, 3) -> normalised float (N, 3, H, W), on ``rgb``'s device."""
     x = rgb.permute(0, 3, 1, 2).float() / 255.0
-    mean = torch.tensor(cfg.mean).view(1, 3, 1, 1)
-    std = torch.tensor(cfg.std).view(1, 3, 1, 1)
+    mean = torch.tensor(cfg.mean, device=rgb.device).view(1, 3, 1, 1)
+    std = torch.tensor(cfg.std, device=rgb.device).view(1, 3, 1, 1)
     return (x - mean) / std
 
 
@@ -133,8 +133,15 @@ def train_student(
     net: StudentNet | None = None,
     progress: bool = True,
     on_step: Callable[[int, dict[str, float]], None] | None = None,
+    device: torch.device | str = "cpu",
 ) -> tuple[StudentNet, list[dict[str, float]]]:
-    """Train on uint8 RGB (N, H, W, 3) and inverse-depth targets (N, H/2, W/2) with masks."""
+    """Train on uint8 RGB (N, H, W, 3) and inverse-depth targets (N, H/2, W/2) with masks.
+
+    The network trains on ``device``; batches are drawn and augmented on the CPU (one seeded
+    generator, so a seed gives the same batches on any device) and then moved. The returned
+    network is back on the CPU, in eval mode.
+    """
+    device = torch.device(device)
     from tqdm import tqdm
 
     # --- seeding
@@ -142,7 +149,7 @@ def train_student(
     gen = torch.Generator().manual_seed(tc.seed)
     rng = np.random.default_rng(tc.seed)
 
-    net = net or StudentNet()
+    net = (net or StudentNet()).to(device)
     cfg = net.config
     net.train()
     opt = torch.optim.AdamW(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
@@ -174,9 +181,10 @@ def train_student(
             x[flip] = x[flip].flip(-1)
             y[flip] = y[flip].flip(-1)
             m[flip] = m[flip].flip(-1)
-            x = augment(x, gen)
-            mean = torch.tensor(cfg.mean).view(1, 3, 1, 1)
-            std = torch.tensor(cfg.std).view(1, 3, 1, 1)
+            x = augment(x, gen).to(device, non_blocking=True)
+            y, m = y.to(device, non_blocking=True), m.to(device, non_blocking=True)
+            mean = torch.tensor(cfg.mean, device=device).view(1, 3, 1, 1)
+            std = torch.tensor(cfg.std, device=device).view(1, 3, 1, 1)
             pred = net((x - mean) / std)[:, 0]
             if pred.shape[-2:] != y.shape[-2:]:
                 pred = F.interpolate(pred[:, None], size=y.shape[-2:], mode="bilinear", align_corners=False)[
@@ -202,17 +210,25 @@ def train_student(
     finally:
         bar.close()
     net.eval()
-    return net, history
+    return net.cpu(), history
 
 
-def predict(net: StudentNet, rgb: np.ndarray, batch: int = 64) -> np.ndarray:
-    """Raw student output (N, h, w) for uint8 RGB (N, H, W, 3) at the network's input size."""
+def predict(
+    net: StudentNet, rgb: np.ndarray, batch: int = 64, device: torch.device | str | None = None
+) -> np.ndarray:
+    """Raw student output (N, h, w) for uint8 RGB (N, H, W, 3) at the network's input size.
+
+    Runs where ``net`` is, or on ``device`` (the network is moved there and stays).
+    """
     net.eval()
+    if device is not None:
+        net.to(device)
+    dev = next(net.parameters()).device
     outs = []
     with torch.inference_mode():
         for i in range(0, rgb.shape[0], batch):
-            x = _to_input(torch.from_numpy(rgb[i : i + batch]), net.config)
-            outs.append(net(x)[:, 0].numpy())
+            x = _to_input(torch.from_numpy(rgb[i : i + batch]).to(dev), net.config)
+            outs.append(net(x)[:, 0].float().cpu().numpy())
     return np.concatenate(outs) if outs else np.zeros((0, 1, 1), np.float32)
 
 

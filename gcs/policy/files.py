@@ -174,16 +174,23 @@ class Policy:
     def name(self) -> str:
         return Path(self.path).name if self.path else "dppo"
 
+    @property
+    def device(self) -> torch.device:
+        """Where the network's weights are (``load_policy(device=...)``)."""
+        return next(self.net.parameters()).device
+
     @torch.inference_mode()
     def probs(self, view_u8: np.ndarray) -> np.ndarray:
         """The 49 action probabilities (float32) for one (128, 128) uint8 view."""
+        dev = self.device
         if not self.mirror_average:
-            logits, _ = self.net(torch.from_numpy(np.ascontiguousarray(view_u8)))
-            return torch.softmax(logits[0], dim=-1).numpy().astype(np.float32)
+            logits, _ = self.net(torch.from_numpy(np.ascontiguousarray(view_u8)).to(dev))
+            return torch.softmax(logits[0], dim=-1).cpu().numpy().astype(np.float32)
         v = np.asarray(view_u8).reshape(VIEW_SIZE, VIEW_SIZE)
-        logits, _ = self.net(torch.from_numpy(np.ascontiguousarray(np.stack([v, v[:, ::-1]])[:, None])))
-        mean = (logits[0] + logits[1][_mirror_index()]) / 2
-        return torch.softmax(mean, dim=-1).numpy().astype(np.float32)
+        x = torch.from_numpy(np.ascontiguousarray(np.stack([v, v[:, ::-1]])[:, None])).to(dev)
+        logits, _ = self.net(x)
+        mean = (logits[0] + logits[1][_mirror_index().to(dev)]) / 2
+        return torch.softmax(mean, dim=-1).cpu().numpy().astype(np.float32)
 
     def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
         """(action, probs): the most likely action, or a sample when ``rng`` is given."""
@@ -296,6 +303,7 @@ def _read_sb3_zip(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any] |
         names = zf.namelist()
         if "policy.pth" not in names:
             raise PolicyFileError(f"{path}: a zip without policy.pth is not an SB3 checkpoint")
+        # SB3 saves the tensors where they were (cuda:0 for a GPU run): map them to the CPU first.
         sd = torch.load(io.BytesIO(zf.read("policy.pth")), map_location="cpu", weights_only=True)
         stamp = json.loads(zf.read(CONTRACT_MEMBER)) if CONTRACT_MEMBER in names else None
         data = zf.read("data") if "data" in names else None
@@ -331,11 +339,13 @@ def load_policy(
     *,
     bf16: bool = False,
     channels_last: bool = False,
+    device: torch.device | str = "cpu",
 ) -> Policy:
-    """Load a ``.pt`` policy file or an SB3 PPO checkpoint zip.
+    """Load a ``.pt`` policy file or an SB3 PPO checkpoint zip, its network on ``device``.
 
     Refuses (``ContractMismatchError``) a contract other than ``expected_contract``, naming each
-    difference; ``expected_contract=None`` skips the check (inspection tools only).
+    difference; ``expected_contract=None`` skips the check (inspection tools only). Tensors are
+    read with ``map_location="cpu"`` whatever device wrote them, checked there, then moved.
     """
     path = Path(path)
     if not path.is_file():
@@ -376,7 +386,7 @@ def load_policy(
         diffs = contract_diff(expected_contract, contract)
         if diffs:
             raise ContractMismatchError(where, diffs)
-    net = _net_from_state_dict(sd, where, bf16, channels_last)
+    net = _net_from_state_dict(sd, where, bf16, channels_last).to(torch.device(device))
     return Policy(net=net, contract=dict(contract), meta=meta, path=where, mirror_average=mirror)
 
 
