@@ -7,6 +7,11 @@ Hold conditions, all judged on this machine's monotonic clock:
 
 - ``no_frame``: no camera sample arrived for ``frame_timeout_s`` (0.5 s);
 - ``bad_frames``: samples arrive but none was usable (corrupt, wrong size, no depth) for 0.5 s;
+- ``device_error``: depth or policy failed on the device (a CUDA error, out of memory) on the
+  latest frame, at once (no 0.5 s wait): the frame is dropped, the vehicle told to stop, and the
+  next frames are tried; the first one that goes through clears it. A CUDA error that does not
+  clear keeps the vehicle hovering (stop repeated every ``keepalive_s``) until the operator or
+  Ctrl-C lands it: never a crash mid-air;
 - ``collision``: the vehicle reports a collision (the rising edge of the state's ``collided``, or
   a ``collision`` event), for ``collision_clear_s`` after the latest report, then the policy
   steers away (``--end-on-collision`` lands instead);
@@ -29,6 +34,10 @@ taken for replays of the previous run's):
   not ticked for ``loop_stall_s`` (a hung pilot must look absent to the edge's failsafe);
 - ``event`` (origin ``pilot``): ``hover`` with the hold reason, ``info`` on resume, take-off, exit;
 - the liveliness token ``alive/pilot`` (declared only after checking that no other pilot is alive).
+
+Before waiting for the vehicle, :meth:`Pilot.run` runs depth and policy on ``warmup_frames``
+dummy frames (:meth:`gcs.pilot.pipeline.Pipeline.warm_up`), so a GPU's one-off start-up costs are
+paid on the ground; a failure there ends the run before take-off (exit reason ``warmup_failed``).
 
 ``step`` mode: ``cw``/``ccw`` then ``go``, each waiting for completion (see
 :mod:`gcs.pilot.vehicle`); the next decision uses a frame that arrived after the last move
@@ -77,6 +86,8 @@ log = logging.getLogger(__name__)
 Motion = Literal["step", "rc"]
 #: A command older than this on arrival is dropped by the vehicle (no flying a stale burst).
 MOVE_TTL_MS = 1000
+#: Holds that stop motion but not decoding: only a frame that goes through can clear them.
+DECODING_HOLDS = frozenset({"bad_frames", "device_error"})
 
 
 @dataclass
@@ -108,6 +119,8 @@ class PilotConfig:
     status_period_s: float = 1.0
     #: Repeat a stop this often while holding in the air (the Tello lands after 15 s of silence).
     keepalive_s: float = 5.0
+    #: Dummy frames through depth and policy before take-off (GPU warm-up); 0 = none.
+    warmup_frames: int = 3
 
 
 @dataclass
@@ -227,6 +240,8 @@ class Pilot:
                 f"no usable camera frame for {now - self._last_good:.2f} s "
                 f"({self.frame_drops.total} dropped so far: {dict(self.frame_drops.counts)})"
             )
+        if self.pipeline.device_error is not None:
+            out["device_error"] = self.pipeline.device_error
         if self.watch.in_collision(now, cfg.collision_clear_s):
             out["collision"] = "the vehicle reports a collision"
         if not self.watch.vehicle_alive():
@@ -395,8 +410,8 @@ class Pilot:
     def _decide_loop(self) -> Decided | None:
         while not self._time_up():
             self.tick()
-            # bad_frames holds motion but not decoding: only a usable frame can clear it.
-            if self._update_holds() - {"bad_frames"}:
+            # bad_frames and device_error hold motion but not decoding: only a usable frame clears them.
+            if self._update_holds() - DECODING_HOLDS:
                 # Not decoding while held: the bad-frame clock must not run, and the decision
                 # after the hold must use a frame that arrived after it ended.
                 self._last_good = time.monotonic()
@@ -419,9 +434,9 @@ class Pilot:
             d = self.pipeline.decide(frame)
             if d is not None:
                 self._last_good = time.monotonic()
-                if self._holds.keys() - {"bad_frames"}:
+                if self._holds.keys() - DECODING_HOLDS:
                     continue  # a hold began while this frame was decoded
-                if "bad_frames" in self._holds:
+                if self._holds.keys() & DECODING_HOLDS:
                     self._update_holds()  # announces the resume before the next command
                 return d
         return None
@@ -612,11 +627,26 @@ class Pilot:
             )
             self._hb_thread.start()
 
+    def warm_up(self) -> bool:
+        """Depth and policy on dummy frames before anything flies (see the module doc)."""
+        if self.cfg.warmup_frames <= 0:
+            return True
+        try:
+            ms = self.pipeline.warm_up(self.cfg.warmup_frames)
+        except Exception as e:
+            log.error("warm-up failed, not flying: %s: %s", type(e).__name__, e)
+            self._finish("warmup_failed")
+            return False
+        log.info("warm-up: %d dummy frames through depth and policy in %.0f ms", self.cfg.warmup_frames, ms)
+        return True
+
     def run(self) -> int:
+        # Before the heartbeat starts: a long first GPU call must not read as a stalled loop.
+        warm = self.warm_up()
         self.start_heartbeat()
         assert self._hb_thread is not None
         try:
-            if self._wait_vehicle():
+            if warm and self._wait_vehicle():
                 if self.cfg.takeoff:
                     self._takeoff()
                 if not self.stop.is_set():

@@ -9,6 +9,9 @@ arrival instead of polling.
 :class:`Pipeline` turns a :class:`Frame` into a :class:`Decided`; anything wrong with the input
 (corrupt JPEG, wrong size, bad header, a depth backend that cannot answer) is dropped and counted
 in a :class:`shared.messages.DropCounter`, never raised: the flight goes on with the next frame.
+A device failure (a CUDA error or out of memory, :func:`gcs.device.is_device_error`) in depth or
+in the policy drops the frame the same way and is kept in :attr:`Pipeline.device_error` until a
+frame goes through again: the pilot hovers on it at once and says why (hold ``device_error``).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import cv2
 import numpy as np
 import zenoh
 
+from gcs.device import is_device_error
 from shared.camera import decode_jpeg
 from shared.messages import CameraHeader, DropCounter, MessageError, decode
 from shared.view import depth_to_view, view_to_uint8
@@ -140,6 +144,42 @@ class Pipeline:
         self.processed = 0
         #: Set to sample actions (seeded) instead of taking the most likely one.
         self.rng: np.random.Generator | None = None
+        #: The latest device failure (``"policy: RuntimeError: CUDA error: ..."``) while no frame
+        #: has gone through since; None when the last frame decided cleanly.
+        self.device_error: str | None = None
+
+    def _failed(self, stage: str, e: Exception) -> str:
+        """The drop kind of a depth or policy failure; a device failure is also kept for the pilot."""
+        text = f"{type(e).__name__}: {e}"
+        if is_device_error(e):
+            self.device_error = f"{stage}: {text}"[:300]
+            return f"{stage}_device_error"
+        if stage == "depth" and "Unavailable" in type(e).__name__:
+            return "depth_unavailable"
+        return f"{stage}_error"
+
+    def warm_up(self, frames: int = 3, hw: tuple[int, int] = (720, 960)) -> float:
+        """Run depth and policy on ``frames`` dummy frames (the Tello's 960x720 by default); ms taken.
+
+        The first calls on a GPU pay for the CUDA context, cuDNN's kernel choice and the allocator
+        (hundreds of ms): paid here, before take-off, not on the first decision in the air. A
+        backend that has nothing to compute before its first input (``sim-truth``, which raises
+        ``TruthUnavailableError``) is skipped; any other failure is raised.
+        """
+        t0 = time.perf_counter()
+        rgb = np.full((*hw, 3), 128, np.uint8)
+        view = np.full((128, 128), 128, np.uint8)
+        skip_depth = False
+        for _ in range(frames):
+            if not skip_depth:
+                try:
+                    self.depth.estimate(rgb)
+                except Exception as e:
+                    if "Unavailable" not in type(e).__name__:
+                        raise
+                    skip_depth = True
+            self.actor.act(view)
+        return 1e3 * (time.perf_counter() - t0)
 
     def decide(self, frame: Frame) -> Decided | None:
         t_start = time.monotonic_ns()
@@ -159,8 +199,7 @@ class Pipeline:
         try:
             depth = self.depth.estimate(rgb)
         except Exception as e:  # any backend failure drops this frame, never the flight
-            kind = "depth_unavailable" if "Unavailable" in type(e).__name__ else "depth_error"
-            self.drops.drop(kind, f"{type(e).__name__}: {e}")
+            self.drops.drop(self._failed("depth", e), f"{type(e).__name__}: {e}")
             return None
         t_depth = time.monotonic_ns()
         try:
@@ -169,9 +208,16 @@ class Pipeline:
             self.drops.drop("view_error", str(e))
             return None
         t_view = time.monotonic_ns()
-        action, probs = self.actor.act(view, self.rng)
+        try:
+            action, probs = self.actor.act(view, self.rng)
+        except RuntimeError as e:
+            # torch reports CUDA failures (and its other run-time failures) as RuntimeError: drop
+            # the frame and let the pilot hover, never crash mid-air. Other types are bugs: raised.
+            self.drops.drop(self._failed("policy", e), f"{type(e).__name__}: {e}")
+            return None
         t_pol = time.monotonic_ns()
         self.processed += 1
+        self.device_error = None
         lat = {
             "wait": _ms(frame.arrival_ns, t_start),
             "decode": _ms(t_start, t_dec),
