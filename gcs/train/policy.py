@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import re
 from typing import Any
@@ -46,12 +47,23 @@ class FastCnnPolicy(ActorCriticPolicy):
         extractor = self.features_extractor if features_extractor is None else features_extractor
         if self.channels_last and obs.ndim == 4:
             obs = obs.contiguous(memory_format=torch.channels_last)
-        if self.bf16:
+        if self.bf16 and _bf16_native(obs.device):
             dev = obs.device.type if obs.device.type in ("cpu", "cuda") else "cpu"
             with torch.autocast(device_type=dev, dtype=torch.bfloat16):
                 f = super().extract_features(obs, extractor)  # type: ignore[arg-type]
             return f.float()  # type: ignore[union-attr]
         return super().extract_features(obs, extractor)  # type: ignore[arg-type,return-value]
+
+
+@functools.cache
+def _bf16_native(device: torch.device) -> bool:
+    """bf16 autocast where the device does bf16 (a GPU before Ampere does not: fp32 there, said once)."""
+    from gcs.device import bf16_supported
+
+    ok = bf16_supported(device)
+    if not ok:
+        log.warning("%s has no native bf16: the trunk runs in fp32 (config bf16=true ignored here)", device)
+    return ok
 
 
 class Float32RolloutBuffer(RolloutBuffer):

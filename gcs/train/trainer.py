@@ -4,6 +4,11 @@
 call it too. The run directory holds ``config.json``, ``run.json`` (git commit, host, torch),
 ``tb/`` (TensorBoard events), ``episodes.csv``, ``checkpoints/`` and, at the end,
 ``policy.pt`` (a policy file with its contract, for ``gcs fly`` and ``gcs eval``).
+
+The learner (rollout forward passes and the PPO update) runs on ``device`` (``--device``; a
+CUDA GPU when there is one); the simulator workers stay CPU processes. The device is a property
+of the machine, not of the run: it is not in the config, so a run started on a GPU resumes on a
+CPU (checkpoints are loaded with ``map_location`` set to this machine's device) and the other way round.
 """
 
 from __future__ import annotations
@@ -124,6 +129,38 @@ def make_vec_env(
     return make_local_vec_env(cfg.env_id, cfg.env_make_kwargs(), cfg.workers, in_process=in_process), None
 
 
+def to_cpu(obj: Any) -> Any:
+    """``obj`` with every tensor in it (nested dicts, lists, tuples) detached and copied to the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(to_cpu(v) for v in obj)
+    return obj
+
+
+class LearnerPPO(PPO):
+    """SB3's PPO whose saved checkpoints hold CPU tensors, wherever the learner runs.
+
+    SB3 saves the policy's and Adam's state dicts as they are, on the learner's device; a
+    checkpoint of a GPU run would then need ``map_location`` in every reader. Mapping them to the
+    CPU at save time makes the file the same whatever device wrote it (readers still map
+    explicitly: :func:`load_checkpoint`, :func:`gcs.policy.files.load_policy`).
+    """
+
+    def get_parameters(self) -> dict[str, dict[str, Any]]:
+        return {name: to_cpu(sd) for name, sd in super().get_parameters().items()}
+
+
+def load_checkpoint(path: Path, env: VecEnv, device: torch.device | str) -> PPO:
+    """A training checkpoint, its tensors mapped to ``device`` (any device may have written it)."""
+    # Loading with the env rebuilds the rollout buffer for this many workers and drops the
+    # stale last observation (the envs are reset at the start of learn()). SB3 passes ``device``
+    # to torch.load as map_location.
+    return LearnerPPO.load(path, env=env, device=device, force_reset=True)
+
+
 def _lr(cfg: TrainConfig) -> Any:
     if cfg.lr_schedule == "linear":
         lr0 = cfg.learning_rate
@@ -135,9 +172,11 @@ def _lr(cfg: TrainConfig) -> Any:
     return cfg.learning_rate
 
 
-def build_model(cfg: TrainConfig, venv: VecEnv, writer_dir: Path | None = None) -> PPO:
+def build_model(
+    cfg: TrainConfig, venv: VecEnv, writer_dir: Path | None = None, device: torch.device | str = "cpu"
+) -> PPO:
     buffer_cls: type[RolloutBuffer] = RolloutBuffer if cfg.uint8_buffer else Float32RolloutBuffer
-    return PPO(
+    return LearnerPPO(
         FastCnnPolicy,
         venv,
         learning_rate=_lr(cfg),
@@ -154,7 +193,7 @@ def build_model(cfg: TrainConfig, venv: VecEnv, writer_dir: Path | None = None) 
         rollout_buffer_class=buffer_cls,
         policy_kwargs=policy_kwargs(cfg.bf16, cfg.channels_last),
         seed=cfg.seed,
-        device="cpu",
+        device=device,
         verbose=0,
     )
 
@@ -182,7 +221,7 @@ def load_init_weights(model: PPO, path: str) -> None:
     p = Path(path)
     if not p.is_file():
         raise TrainError(f"--init {p}: no such file (a policy .pt or an SB3 checkpoint .zip)")
-    pol = load_policy(p, expected_contract=None)
+    pol = load_policy(p, expected_contract=None)  # read on the CPU; load_state_dict copies to the device
     sd = {
         "features_extractor.trunk." + k[len("trunk.") :] if k.startswith("trunk.") else k: v
         for k, v in pol.net.state_dict().items()
@@ -225,8 +264,13 @@ def train(
     zenoh_opts: ZenohOptions | None = None,
     progress: bool = True,
     in_process: bool = False,
+    device: torch.device | str = "cpu",
 ) -> TrainResult:
-    """Train (or resume) a run in ``out``; returns what was done. Raises TrainError / WorkerLostError."""
+    """Train (or resume) a run in ``out``; returns what was done. Raises TrainError / WorkerLostError.
+
+    ``device``: where the learner runs (a resolved device, :func:`gcs.device.resolve_device`).
+    """
+    device = torch.device(device)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
@@ -253,9 +297,7 @@ def train(
     try:
         monitor = ScaledRewardMonitor(venv, cfg.reward_scale)
         if ckpt is not None:
-            # Loading with the env rebuilds the rollout buffer for this many workers and drops the
-            # stale last observation (the envs are reset at the start of learn()).
-            model = PPO.load(ckpt, env=monitor, device="cpu", force_reset=True)
+            model = load_checkpoint(ckpt, monitor, device)
             meta_prev = getattr(model, "mavnav_train", {}) or {}
             monitor.steps = int(model.num_timesteps)
             monitor.episodes = int(meta_prev.get("episodes", 0))
@@ -264,7 +306,7 @@ def train(
             _trim_episodes(out / "episodes.csv", int(model.num_timesteps))
             log.info("resuming %s at step %d (episode %d)", ckpt, model.num_timesteps, monitor.episodes)
         else:
-            model = build_model(cfg, monitor)
+            model = build_model(cfg, monitor, device=device)
             if cfg.init:
                 load_init_weights(model, cfg.init)
         apply_train_layers(model.policy, cfg.train_layers)
@@ -277,6 +319,7 @@ def train(
             "host": socket.gethostname(),
             "platform": platform.platform(),
             "torch": torch.__version__,
+            "device": str(model.device),
             "n_envs": cfg.n_envs,
             "started_at_step": steps0,
             "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
