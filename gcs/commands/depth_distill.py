@@ -15,6 +15,8 @@ import sys
 import time
 from pathlib import Path
 
+from gcs.device import add_device_arg
+
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
@@ -52,6 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", type=Path, help="write a JSON report here")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_device_arg(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -70,8 +73,14 @@ def run(args: argparse.Namespace) -> int:
     )
     from gcs.depth.student import StudentMeta, StudentNet, load_student, save_student
     from gcs.depth.train import TrainConfig, train_student
+    from gcs.device import DeviceError, device_from_args
 
     torch.set_num_threads(args.threads)
+    try:
+        device = device_from_args(args, "teacher and student")
+    except DeviceError as e:
+        log.error("%s", e)
+        return 2
     t0 = time.monotonic()
     missing = [str(f) for f in args.files if not f.is_file()]
     if missing:
@@ -81,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     if args.depth_size and args.teacher != "student":
         opts["input_size"] = args.depth_size
     try:
-        teacher = make_backend(args.teacher, args.depth_model, **opts)
+        teacher = make_backend(args.teacher, args.depth_model, device=device, **opts)
         if args.init == "scratch":
             net = StudentNet()
         else:
@@ -105,7 +114,9 @@ def run(args: argparse.Namespace) -> int:
     t_data = time.monotonic()
     tc = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed)
     mask = np.ones(tr.target.shape, bool)
-    net, history = train_student(tr.rgb, tr.target, mask, tc, net, progress=not args.no_progress)
+    net, history = train_student(
+        tr.rgb, tr.target, mask, tc, net, progress=not args.no_progress, device=device
+    )
     after, train_after = distill_loss(net, val), distill_loss(net, tr)
     span_min = span_min_from_teacher(net, tr, teacher.span_min)
     command = "python -m gcs depth-distill " + " ".join(shlex.quote(a) for a in sys.argv[2:])

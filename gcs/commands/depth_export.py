@@ -1,10 +1,17 @@
-"""``python -m gcs depth-export``: write a depth backend (student or Depth Anything) as ONNX."""
+"""``python -m gcs depth-export``: write a depth backend (student or Depth Anything) as ONNX.
+
+The export itself runs on the CPU (an ONNX file does not depend on a device); ``--device`` is
+where ``--check`` runs the torch reference and the exported file (onnxruntime's CUDA provider
+when it has one).
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
 from pathlib import Path
+
+from gcs.device import add_device_arg
 
 log = logging.getLogger(__name__)
 
@@ -24,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--check", action="store_true", help="run the export once through onnxruntime and compare"
     )
+    add_device_arg(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,7 +39,13 @@ def run(args: argparse.Namespace) -> int:
 
     from gcs.depth import DepthModelError, make_backend
     from gcs.depth.export import export_onnx
+    from gcs.device import DeviceError, device_from_args
 
+    try:
+        device = device_from_args(args, "the check")
+    except DeviceError as e:
+        log.error("%s", e)
+        return 2
     try:
         meta = export_onnx(
             args.depth, args.depth_model, args.out, input_size=args.depth_size, opset=args.opset
@@ -44,9 +58,12 @@ def run(args: argparse.Namespace) -> int:
         rng = np.random.default_rng(0)
         rgb = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
         ref = make_backend(
-            args.depth, args.depth_model, **({"bf16": False} if args.depth != "student" else {})
+            args.depth,
+            args.depth_model,
+            device=device,
+            **({"bf16": False} if args.depth != "student" else {}),
         )
-        got = make_backend("onnx", args.out)
+        got = make_backend("onnx", args.out, device=device)
         a, b = ref.estimate(rgb), got.estimate(rgb)
         if a.shape != b.shape:
             log.error("onnx output %s differs in shape from %s", b.shape, a.shape)

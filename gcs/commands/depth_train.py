@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from gcs.depth.data import FrameSet
 
+from gcs.device import add_device_arg
+
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
@@ -70,6 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--cache", type=Path, help="directory to keep/reuse collected frames (.npz)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_device_arg(parser)
 
 
 def _collect(
@@ -103,9 +106,15 @@ def run(args: argparse.Namespace) -> int:
     from gcs.depth.error_model import fit_error_model
     from gcs.depth.student import StudentBackend, StudentMeta, StudentNet, save_student
     from gcs.depth.train import TrainConfig, constant_prior, evaluate, predict, span_min_for, train_student
+    from gcs.device import DeviceError, device_from_args
     from shared.view import METRIC_SPAN_MIN
 
     torch.set_num_threads(args.threads)
+    try:
+        device = device_from_args(args, "student training")
+    except DeviceError as e:
+        log.error("%s", e)
+        return 2
     t_start = time.monotonic()
     # --- data
     train_kw: dict[str, object] = {
@@ -134,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         steps=args.steps, batch=args.batch, lr=args.lr, time_budget_s=args.train_budget_s, seed=args.seed
     )
     net, history = train_student(
-        train.rgb, train.inv, train.mask, tc, StudentNet(), progress=not args.no_progress
+        train.rgb, train.inv, train.mask, tc, StudentNet(), progress=not args.no_progress, device=device
     )
     t_train = time.monotonic()
 
@@ -143,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     results: dict[str, dict[str, dict[str, float]]] = {}
     held_preds, held_depth = [], []
     for name, fs in evals.items():
-        preds = predict(net, fs.rgb)
+        preds = predict(net, fs.rgb, device=device)
         s = evaluate(preds, fs.depth)
         b = evaluate(np.repeat(prior[None], len(fs), axis=0), fs.depth)
         results[name] = {"student": vars(s), "prior": vars(b)}
@@ -159,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
             held_preds.append(preds)
             held_depth.append(fs.depth)
     sub = slice(0, min(len(train), 600))
-    span_min = span_min_for(predict(net, train.rgb[sub]), train.depth[sub], METRIC_SPAN_MIN)
+    span_min = span_min_for(predict(net, train.rgb[sub], device=device), train.depth[sub], METRIC_SPAN_MIN)
     em = fit_error_model(np.concatenate(held_preds), np.concatenate(held_depth), seed=args.seed)
     t_eval = time.monotonic()
 
@@ -178,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     em.save(args.error_model, source=f"student {args.out.name}, held-out {', '.join(HELD_OUT)}")
 
     # Latency as the pilot will see it (a 320x240 frame, preprocessing included).
-    backend = StudentBackend(args.out)
+    backend = StudentBackend(args.out, device=device)
     frame = np.ascontiguousarray(np.repeat(np.repeat(evals["hallway"].rgb[0], 2, 0), 2, 1)[:240, :320])
     frame = np.ascontiguousarray(
         np.pad(frame, ((0, max(0, 240 - frame.shape[0])), (0, max(0, 320 - frame.shape[1])), (0, 0)))
@@ -193,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
         "command": command,
         "machine": machine(),
         "threads": args.threads,
+        "device": str(device),
         "params": int(sum(p.numel() for p in net.parameters())),
         "file_kb": args.out.stat().st_size / 1024,
         "input_hw": list(net.config.input_hw),

@@ -27,6 +27,7 @@ def _arena(text: str) -> tuple[str, str | None]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from gcs.depth import add_depth_args
+    from gcs.device import add_device_arg
 
     parser.add_argument(
         "--policy",
@@ -71,15 +72,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="processes flying (arena, policy) cells side by side; same records as 1 (default 1)",
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    add_device_arg(parser)
     add_depth_args(parser)
     # Evaluation's default input is the simulator's own depth; the pilot's backends are opt-in.
     parser.set_defaults(depth="sim-truth")
 
 
 def run(args: argparse.Namespace) -> int:
+    from gcs.device import DeviceError, cuda_contexts_note, device_from_args
     from gcs.evaluation.report import plot_return_curve, write_outputs
     from gcs.evaluation.runner import EvalSpec, evaluate, evaluate_parallel
 
+    try:
+        device = device_from_args(args, "policies and depth")
+    except DeviceError as e:
+        log.error("%s", e)
+        return 2
+    # Resolved once, as a string: worker processes get the same device through the spec and flags.
+    args.device = str(device)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for i, run_dir in enumerate(args.training_log or []):
@@ -111,7 +121,11 @@ def run(args: argparse.Namespace) -> int:
         env_id=args.env_id,
         env_kwargs=env_kwargs,
         max_steps=args.max_steps,
+        device=args.device,
     )
+    note = cuda_contexts_note(args.device, args.jobs, len(spec.arenas) * len(spec.policies))
+    if note:
+        log.info("%s", note)
     backend = None
     factory = None
     if args.depth != "sim-truth":
@@ -141,6 +155,11 @@ def run(args: argparse.Namespace) -> int:
             )
         else:
             records, maps = evaluate(spec, backend, progress=progress)
+            from gcs.device import cuda_memory, format_cuda_memory
+
+            mem = format_cuda_memory("eval", cuda_memory(args.device))
+            if mem:
+                log.info("%s", mem)
     except (FileNotFoundError, ValueError) as e:
         log.error("%s", e)
         return 2

@@ -8,8 +8,11 @@ Examples::
 
 On exit (``--duration``, Ctrl-C, SIGTERM) it lands the vehicle and writes ``flight_summary.json``
 and ``flight_path.png`` (when the vehicle reports its pose) into ``--out``.
-Exit status: 0 flew as asked; 1 the flight failed (no vehicle, take-off failed, error);
-2 bad configuration (policy or depth model missing, contract mismatch).
+Depth and policy run on ``--device`` (default ``auto``: the GPU when torch sees one); they are
+warmed up on dummy frames before take-off, and a device error in flight holds the vehicle in a
+hover with an event (``device_error``), never a crash.
+Exit status: 0 flew as asked; 1 the flight failed (no vehicle, take-off failed, warm-up failed,
+error); 2 bad configuration (policy or depth model missing, contract mismatch, no such device).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import threading
 from pathlib import Path
 from types import FrameType
 
+from gcs.device import add_device_arg
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
@@ -67,6 +71,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--bf16", action="store_true", help="policy trunk under bf16 autocast (logits stay fp32)"
     )
+    parser.add_argument(
+        "--warmup-frames",
+        type=int,
+        default=3,
+        metavar="N",
+        help="dummy frames through depth and policy before take-off (GPU warm-up; default 3)",
+    )
+    add_device_arg(parser)
     add_depth_args(parser)
     add_zenoh_args(parser)
 
@@ -76,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from gcs.depth import DepthModelError, backend_from_args
+    from gcs.device import DeviceError, device_from_args
     from gcs.pilot.heuristic import HeuristicPolicy
     from gcs.pilot.loop import Pilot, PilotConfig
     from gcs.pilot.pipeline import Actor
@@ -84,6 +97,12 @@ def run(args: argparse.Namespace) -> int:
     from shared.transport import ZenohOptions, keyspace_from_args, open_session
 
     torch.set_num_threads(max(1, args.threads))
+    try:
+        device = device_from_args(args, "depth and policy")
+    except DeviceError as e:
+        log.error("%s", e)
+        return 2
+    args.device = str(device)  # resolved once: the depth backend gets the same device
     grid = ActionGrid()
     calib = RcCalibration()
     if args.mode == "rc":
@@ -104,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
                 rc_period_s=args.rc_period if args.mode == "rc" else None,
                 rc_calibration=calib,
             )
-            actor = load_policy(args.policy, contract, bf16=args.bf16, channels_last=True)
+            actor = load_policy(args.policy, contract, bf16=args.bf16, channels_last=True, device=device)
         depth = backend_from_args(args, **({"threads": args.threads} if args.depth == "student" else {}))
     except (FileNotFoundError, DepthModelError, ContractMismatchError, PolicyFileError) as e:
         log.error("%s", e)
@@ -121,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         rc_calibration=calib,
         end_on_collision=args.end_on_collision,
         vehicle_wait_s=args.vehicle_wait,
+        warmup_frames=args.warmup_frames,
     )
     stop = threading.Event()
     keys = keyspace_from_args(args)

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from types import FrameType
 
+from gcs.device import add_device_arg  # light: no torch until called
 from gcs.train.config import TrainConfig  # light: a dataclass, no torch
 from shared.transport import add_zenoh_args
 
@@ -72,6 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="any config field, e.g. --set bf16=false",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    # Not a config field: the device is the machine's, so a GPU run can resume on a CPU.
+    add_device_arg(parser)
     add_zenoh_args(parser)
 
 
@@ -134,10 +137,16 @@ def _interrupt_on_signals() -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gcs.device import DeviceError, device_from_args
     from gcs.train.remote import WorkerError, WorkerLostError
     from gcs.train.trainer import TrainError, train
     from shared.transport import ZenohOptions
 
+    try:
+        device = device_from_args(args, "the learner (simulator workers stay on the CPU)")
+    except DeviceError as e:
+        log.error("%s", e)
+        return 2
     try:
         cfg = build_config(args)
     except (ValueError, FileNotFoundError, TypeError) as e:
@@ -158,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume,
             zenoh_opts=ZenohOptions.from_args(args),
             progress=not args.no_progress,
+            device=device,
         )
     except (TrainError, WorkerLostError, WorkerError) as e:
         log.error("%s", e)

@@ -66,8 +66,10 @@ class StraightActor:
         return a, p
 
 
-def make_actor(spec: str, contract: dict[str, Any] | None, seed: int) -> tuple[str, Actor]:
-    """``random`` | ``straight`` | ``heuristic`` | a policy path -> (label, actor)."""
+def make_actor(
+    spec: str, contract: dict[str, Any] | None, seed: int, device: str = "cpu"
+) -> tuple[str, Actor]:
+    """``random`` | ``straight`` | ``heuristic`` | a policy path -> (label, actor); a policy on ``device``."""
     if spec == "random":
         return "random", RandomActor(seed)
     if spec == "straight":
@@ -81,7 +83,7 @@ def make_actor(spec: str, contract: dict[str, Any] | None, seed: int) -> tuple[s
 
     from gcs.policy.files import ContractMismatchError, contract_diff, load_policy
 
-    pol = load_policy(spec, expected_contract=None)
+    pol = load_policy(spec, expected_contract=None, device=device)
     if contract is not None:
         diffs = contract_diff(contract, pol.contract)
         # A step-trained policy may be flown in rc mode on purpose (issue 7 measures that transfer);
@@ -224,6 +226,8 @@ class EvalSpec:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     max_steps: int | None = None
     step_m: float = 0.4
+    #: Where learnt policies run (a resolved ``gcs.device`` string: ``cpu``, ``cuda:0``).
+    device: str = "cpu"
 
     def steps_limit(self) -> int:
         # Every action flies one step_m horizontally: the cap is reached in cap/step_m steps (+ margin).
@@ -248,7 +252,7 @@ def evaluate(
     ``spec.depth == "sim-truth"`` uses the env's own observation.
     """
     contract = eval_contract(spec)
-    actors = [make_actor(p, contract, spec.seed) for p in spec.policies]
+    actors = [make_actor(p, contract, spec.seed, spec.device) for p in spec.policies]
     if backend is None or spec.depth == "sim-truth":
         view_fn: ViewFn = sim_truth_view
     else:
@@ -303,12 +307,19 @@ def evaluate(
 
 def _eval_cell(
     spec: EvalSpec, backend_factory: Callable[[], Any] | None
-) -> tuple[list[RunRecord], dict[str, Any]]:
-    """One (arena, policy) cell in a worker process: its own env, actor and depth backend."""
+) -> tuple[list[RunRecord], dict[str, Any], dict[str, float]]:
+    """One (arena, policy) cell in a worker process: its own env, actor and depth backend.
+
+    Also returns this process's CUDA memory figures (empty on the CPU): each worker on a GPU
+    holds its own CUDA context, and the parent logs what each one took.
+    """
     import torch
 
+    from gcs.device import cuda_memory
+
     torch.set_num_threads(1)  # one process per core: the cells are the parallelism
-    return evaluate(spec, backend_factory() if backend_factory is not None else None)
+    records, maps = evaluate(spec, backend_factory() if backend_factory is not None else None)
+    return records, maps, cuda_memory(spec.device)
 
 
 def evaluate_parallel(
@@ -328,7 +339,9 @@ def evaluate_parallel(
     if jobs <= 1 or len(cells) == 1:
         backend = backend_factory() if backend_factory is not None else None
         return evaluate(spec, backend)
-    results: dict[int, tuple[list[RunRecord], dict[str, Any]]] = {}
+    from gcs.device import format_cuda_memory
+
+    results: dict[int, tuple[list[RunRecord], dict[str, Any], dict[str, float]]] = {}
     t0 = time.monotonic()
     # spawn: a forked pybullet or torch state is not safe to reuse in a child.
     with ProcessPoolExecutor(min(jobs, len(cells)), mp_context=mp.get_context("spawn")) as ex:
@@ -346,10 +359,13 @@ def evaluate_parallel(
                     f"MSF {mean:.1f} m; {elapsed / 60:.1f} min elapsed, about "
                     f"{elapsed / done * (len(cells) - done) / 60:.1f} min to go"
                 )
+                mem = format_cuda_memory(f"cell {done}/{len(cells)} worker", results[i][2])
+                if mem:
+                    progress(mem)
     records: list[RunRecord] = []
     maps: dict[str, Any] = {}
     for i in range(len(cells)):
-        recs, cell_maps = results[i]
+        recs, cell_maps, _ = results[i]
         records += recs
         for k, v in cell_maps.items():
             maps.setdefault(k, v)
