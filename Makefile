@@ -6,10 +6,14 @@ PY := $(VENV)/bin/python
 DJT_VENV ?= .venv-djitellopy
 DJT := $(DJT_VENV)/bin/python
 
-.PHONY: setup run test lint bench clean
+# The torch build: cpu (the pinned CPU wheel, download-light) or cuda (`make setup TORCH=cuda`:
+# the registry's default Linux wheel, the CUDA build; docs/deployment.md, "GCS with a GPU").
+TORCH ?= cpu
+
+.PHONY: setup run test lint bench bench-gpu clean
 
 setup:
-	bash scripts/setup.sh
+	TORCH=$(TORCH) bash scripts/setup.sh
 
 run: setup
 	$(PY) scripts/main_job.py
@@ -29,6 +33,11 @@ test: lint $(DJT)
 
 bench: setup
 	$(PY) bench/transport.py
+
+# Depth, pilot and PPO-update timings on the GPU when there is one (CPU rows always); needs only
+# torch and numpy besides the repository, so a GPU machine with its own torch can run it as is.
+bench-gpu: setup
+	$(PY) bench/gpu.py
 
 clean:
 	rm -rf $(VENV) $(DJT_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
