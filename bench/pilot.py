@@ -15,7 +15,11 @@ Targets (issue 5) on the 2-core CPU: ``student`` + policy p50 <= 20 ms, p99 <= 5
 student's trained weights are not shipped, an untrained student of the same architecture is used
 (same compute) and the table says so.
 
-    .venv/bin/python bench/pilot.py [--seconds 10] [--json out.json]
+With a CUDA device (``--device``, default ``auto``) both parts also run with depth and policy
+on it (the pilot's ``--device``); without one the CUDA rows are skipped and the output says so.
+Depth Anything in the loop on 960x720 frames is measured by ``bench/gpu.py``.
+
+    .venv/bin/python bench/pilot.py [--seconds 10] [--json out.json] [--device cuda:0]
 """
 
 from __future__ import annotations
@@ -96,22 +100,24 @@ def publisher(endpoint: str, fps: float, seconds: float, truth: bool) -> None:
         print(f"published {n}", flush=True)
 
 
-def make_depth(name: str, tmp: Path) -> tuple[Any, str]:
+def make_depth(name: str, tmp: Path, device: str = "cpu") -> tuple[Any, str]:
     from gcs.depth import DepthModelError, make_backend
 
     if name != "student":
         return make_backend(name), ""
     try:
-        return make_backend("student", threads=1), ""
+        return make_backend("student", threads=1, device=device), ""
     except DepthModelError:
         from gcs.depth.student import StudentMeta, StudentNet, save_student
 
         path = tmp / "student_untrained.safetensors"
         save_student(path, StudentNet(), StudentMeta())
-        return make_backend("student", path, threads=1), "untrained weights (same compute)"
+        return make_backend("student", path, threads=1, device=device), "untrained weights (same compute)"
 
 
-def run_pipeline(depth_name: str, fps: float, seconds: float, tmp: Path) -> dict[str, Any]:
+def run_pipeline(
+    depth_name: str, fps: float, seconds: float, tmp: Path, device: str = "cpu"
+) -> dict[str, Any]:
     import torch
 
     from gcs.pilot.pipeline import FrameSlot, Pipeline
@@ -122,8 +128,9 @@ def run_pipeline(depth_name: str, fps: float, seconds: float, tmp: Path) -> dict
     from shared.transport import ZenohOptions, open_session
 
     torch.set_num_threads(1)
-    depth, note = make_depth(depth_name, tmp)
-    policy = Policy(DPPONet(channels_last=True).eval(), make_contract(), path="dppo-untrained")
+    depth, note = make_depth(depth_name, tmp, device)
+    net = DPPONet(channels_last=True).eval().to(device)
+    policy = Policy(net, make_contract(), path="dppo-untrained")
     grid = ActionGrid()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     lat: list[float] = []
@@ -175,6 +182,7 @@ def run_pipeline(depth_name: str, fps: float, seconds: float, tmp: Path) -> dict
     arr = np.asarray(lat)
     return {
         "depth": depth_name,
+        "device": device,
         "fps_in": fps,
         "decisions": len(arr),
         "frames": received,
@@ -187,28 +195,32 @@ def run_pipeline(depth_name: str, fps: float, seconds: float, tmp: Path) -> dict
     }
 
 
-def forward_bench(iters: int) -> list[dict[str, Any]]:
+def forward_bench(iters: int, device: str = "cpu") -> list[dict[str, Any]]:
     import torch
 
     from gcs.policy.net import DPPONet
 
     torch.set_num_threads(1)
     x = torch.randint(0, 256, (1, 1, 128, 128), dtype=torch.uint8)
+    cuda = device.startswith("cuda")
     rows = []
     for bf16 in (False, True):
         for cl in (False, True):
-            net = DPPONet(channels_last=cl, bf16=bf16).eval()
+            net = DPPONet(channels_last=cl, bf16=bf16).eval().to(device)
             with torch.inference_mode():
                 for _ in range(20):
-                    net(x)
+                    net(x.to(device))
                 ts = []
                 for _ in range(iters):
                     t0 = time.perf_counter_ns()
-                    logits, _ = net(x)
+                    # As the pilot does: the view goes to the device, the logits come back.
+                    logits, _ = net(x.to(device))
+                    logits = logits.cpu()
                     ts.append((time.perf_counter_ns() - t0) / 1e6)
             assert logits.dtype == torch.float32
             rows.append(
                 {
+                    "device": device + ("" if cuda else ", 1 thread"),
                     "precision": "bf16 autocast" if bf16 else "fp32",
                     "layout": "channels_last" if cl else "contiguous",
                     "p50_ms": float(np.percentile(ts, 50)),
@@ -241,37 +253,51 @@ def main() -> int:
     ap.add_argument("--depth", nargs="+", default=["student", "sim-truth"])
     ap.add_argument("--fps", nargs="+", type=float, default=[15.0, 30.0])
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--device", default="auto", help="the GPU for the CUDA rows (default: auto)")
     args = ap.parse_args()
+    from gcs.device import describe_device, resolve_device
+
+    gpu = resolve_device(args.device)
+    devices = ["cpu"] + ([str(gpu)] if gpu.type == "cuda" else [])
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     load0 = os.getloadavg()
     print(f"# bench/pilot.py  commit {commit or '?'}  cpus {os.cpu_count()}  {cpu_flags()}")
     print(f"# load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} (the machine is shared)")
+    print(
+        f"# device: {describe_device(gpu)}" if gpu.type == "cuda" else "# no CUDA device: CUDA rows skipped"
+    )
     results: dict[str, Any] = {"commit": commit, "load_before": load0, "pipeline": [], "forward": []}
     with tempfile.TemporaryDirectory() as td:
-        for depth in args.depth:
-            for fps in args.fps:
-                r = run_pipeline(depth, fps, args.seconds, Path(td))
-                results["pipeline"].append(r)
+        for device in devices:
+            for depth in args.depth:
+                for fps in args.fps:
+                    # sim-truth computes nothing on a device: its row would repeat the CPU one.
+                    if device != "cpu" and depth == "sim-truth":
+                        continue
+                    r = run_pipeline(depth, fps, args.seconds, Path(td), device)
+                    results["pipeline"].append(r)
     print("\n## frame received -> command published (decode + depth + view + policy + put), 1 torch thread")
     cols = (
-        "depth | fps in | decisions | frames | dropped (stale) | bad | p50 ms | p99 ms | stage p50 ms | note"
+        "depth | device | fps in | decisions | frames | dropped (stale) | bad | p50 ms | p99 ms "
+        "| stage p50 ms | note"
     )
     print(f"| {cols} |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results["pipeline"]:
         st = ", ".join(f"{k} {v}" for k, v in r["stages_p50_ms"].items() if k != "wait")
         print(
-            f"| {r['depth']} | {r['fps_in']:.0f} | {r['decisions']} | {r['frames']} | {r['dropped']} "
-            f"| {r['bad']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {st} | {r['note']} |"
+            f"| {r['depth']} | {r['device']} | {r['fps_in']:.0f} | {r['decisions']} | {r['frames']} "
+            f"| {r['dropped']} | {r['bad']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {st} | {r['note']} |"
         )
-    results["forward"] = forward_bench(args.iters)
-    print("\n## D-PPO policy forward alone, batch 1, 1 torch thread (logits fp32 in every case)")
-    print("| precision | layout | p50 ms | p99 ms |")
-    print("|---|---|---|---|")
+    for device in devices:
+        results["forward"] += forward_bench(args.iters, device)
+    print("\n## D-PPO policy forward alone, batch 1 (logits fp32 in every case)")
+    print("| device | precision | layout | p50 ms | p99 ms |")
+    print("|---|---|---|---|---|")
     for r in results["forward"]:
-        print(f"| {r['precision']} | {r['layout']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} |")
+        print(f"| {r['device']} | {r['precision']} | {r['layout']} | {r['p50_ms']:.3f} | {r['p99_ms']:.3f} |")
     load1 = os.getloadavg()
     results["load_after"] = load1
     print(f"\n# load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")

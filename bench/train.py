@@ -15,6 +15,11 @@ Also measured in isolation: one PPO epoch over a 512-sample rollout (forward + b
 Adam) for bf16 / channels-last on and off, and the rollout buffer's observation memory.
 The machine is shared: the load average is printed with the figures.
 Target (issue 6): >= 40 env steps/s end to end on this 2-core CPU.
+
+With a CUDA device (``--device``, default ``auto``) the micro-benchmark also runs there, and the
+end-to-end "ours" row is repeated with the learner on the GPU (``gcs train --device``; the
+simulator workers stay CPU processes); the GPU issue wants that row >= the CPU one on the same
+machine. Without one the CUDA rows are skipped and the output says so.
 """
 
 from __future__ import annotations
@@ -64,7 +69,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def run_train(setting: str, opts: dict[str, Any], steps: int, arena: str, seed: int) -> dict[str, Any]:
+def run_train(
+    setting: str, opts: dict[str, Any], steps: int, arena: str, seed: int, device: str = "cpu"
+) -> dict[str, Any]:
     from gcs.train.config import TrainConfig
     from gcs.train.trainer import train
     from shared.transport import ZenohOptions
@@ -99,7 +106,7 @@ def run_train(setting: str, opts: dict[str, Any], steps: int, arena: str, seed: 
     try:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.monotonic()
-            res = train(TrainConfig(**base), Path(tmp), progress=False, zenoh_opts=zopts)
+            res = train(TrainConfig(**base), Path(tmp), progress=False, zenoh_opts=zopts, device=device)
             total = time.monotonic() - t0
     finally:
         for w in workers:
@@ -112,7 +119,7 @@ def run_train(setting: str, opts: dict[str, Any], steps: int, arena: str, seed: 
     return {"setting": setting, "sps": res.sps, "learn_s": res.wall_s, "total_s": total, "steps": res.steps}
 
 
-def micro_update(samples: int = 512, reps: int = 3) -> list[dict[str, Any]]:
+def micro_update(samples: int = 512, reps: int = 3, device: str = "cpu") -> list[dict[str, Any]]:
     """One PPO epoch (minibatches of 256) over ``samples`` uint8 views: forward, backward, Adam step."""
     import gymnasium as gym
     import numpy as np
@@ -123,14 +130,17 @@ def micro_update(samples: int = 512, reps: int = 3) -> list[dict[str, Any]]:
     torch.set_num_threads(1)
     obs_space = gym.spaces.Box(0, 255, (1, 128, 128), np.uint8)
     rng = np.random.default_rng(0)
-    obs = torch.from_numpy(rng.integers(0, 256, (samples, 1, 128, 128), dtype=np.uint8))
-    acts = torch.from_numpy(rng.integers(0, 49, samples))
+    obs = torch.from_numpy(rng.integers(0, 256, (samples, 1, 128, 128), dtype=np.uint8)).to(device)
+    acts = torch.from_numpy(rng.integers(0, 49, samples)).to(device)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     rows = []
     for bf16 in (False, True):
         for cl in (False, True):
             pol = FastCnnPolicy(obs_space, gym.spaces.Discrete(49), lambda _: 3e-4, **policy_kwargs(bf16, cl))
+            pol.to(device)
             best = float("inf")
             for _ in range(reps + 1):
+                sync()
                 t0 = time.perf_counter()
                 for i in range(0, samples, 256):
                     values, logp, ent = pol.evaluate_actions(obs[i : i + 256], acts[i : i + 256])
@@ -138,13 +148,23 @@ def micro_update(samples: int = 512, reps: int = 3) -> list[dict[str, Any]]:
                     pol.optimizer.zero_grad()
                     loss.backward()
                     pol.optimizer.step()
+                sync()
                 best = min(best, time.perf_counter() - t0)
             with torch.no_grad():
                 t0 = time.perf_counter()
                 for _ in range(50):
                     pol(obs[:2])
+                sync()
                 fwd = (time.perf_counter() - t0) / 50
-            rows.append({"bf16": bf16, "channels_last": cl, "epoch_s": best, "rollout_forward_ms": fwd * 1e3})
+            rows.append(
+                {
+                    "device": device,
+                    "bf16": bf16,
+                    "channels_last": cl,
+                    "epoch_s": best,
+                    "rollout_forward_ms": fwd * 1e3,
+                }
+            )
     return rows
 
 
@@ -179,11 +199,17 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="only ours vs SB3 defaults, 2 local workers")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--device", default="auto", help="the GPU for the CUDA rows (default: auto)")
     args = ap.parse_args()
     import logging
 
     logging.basicConfig(level=logging.WARNING)
     import torch
+
+    from gcs.device import describe_device, resolve_device
+
+    gpu = resolve_device(args.device)
+    devices = ["cpu"] + ([str(gpu)] if gpu.type == "cuda" else [])
 
     print(
         f"# bench/train.py  commit {git_commit()}  {platform.node()}  "
@@ -192,6 +218,11 @@ def main() -> int:
     print(
         f"# torch {torch.__version__}, {os.cpu_count()} CPUs, load average at start {load()}, "
         f"{args.steps} steps each"
+    )
+    print(
+        f"# learner device: {describe_device(gpu)}"
+        if gpu.type == "cuda"
+        else "# no CUDA device: CUDA rows skipped"
     )
     results: dict[str, Any] = {"commit": git_commit(), "load_start": load(), "steps": args.steps, "runs": []}
 
@@ -205,12 +236,14 @@ def main() -> int:
         print(
             "\nOne PPO epoch over 512 samples (minibatch 256, 1 thread), and the rollout forward (2 views):"
         )
-        print("| bf16 | channels_last | epoch (s) | rollout forward (ms) |\n|---|---|---|---|")
-        for r in micro_update():
-            print(
-                f"| {r['bf16']} | {r['channels_last']} | {r['epoch_s']:.3f} | {r['rollout_forward_ms']:.2f} |"
-            )
-            results.setdefault("micro", []).append(r)
+        print("| device | bf16 | channels_last | epoch (s) | rollout forward (ms) |\n|---|---|---|---|---|")
+        for device in devices:
+            for r in micro_update(device=device):
+                print(
+                    f"| {r['device']} | {r['bf16']} | {r['channels_last']} | {r['epoch_s']:.3f} "
+                    f"| {r['rollout_forward_ms']:.2f} |"
+                )
+                results.setdefault("micro", []).append(r)
 
     plan: list[tuple[str, str, dict[str, Any]]] = []
     if args.quick:
@@ -220,10 +253,16 @@ def main() -> int:
         plan += [("2 local", "SB3 defaults", SB3_DEFAULTS)]
         for setting in ("1 local", "2 remote"):
             plan += [(setting, "ours", {}), (setting, "SB3 defaults", SB3_DEFAULTS)]
+    # The same "ours" run with the learner on the GPU, right after the CPU one.
+    gpu_plan: list[tuple[str, str, dict[str, Any]]] = [
+        ("2 local", f"ours, learner on {d}", {"_device": d}) for d in devices[1:]
+    ]
     print(f"\nEnd-to-end training (real MavNav-v0, arena {args.arena}):")
     print("| workers | configuration | env steps/s | learn (s) | load avg |\n|---|---|---|---|---|")
-    for setting, name, opts in plan:
-        r = run_train(setting, opts, args.steps, args.arena, args.seed)
+    for setting, name, opts in plan[:1] + gpu_plan + plan[1:]:
+        opts = dict(opts)
+        device = opts.pop("_device", "cpu")
+        r = run_train(setting, opts, args.steps, args.arena, args.seed, device)
         r.update(config=name, load=load())
         results["runs"].append(r)
         print(f"| {setting} | {name} | {r['sps']:.1f} | {r['learn_s']:.1f} | {r['load']} |", flush=True)
