@@ -107,8 +107,7 @@ eval-sitl: setup
 # DAgger: the shipped policy (simulator depth) teaches a copy of itself that sees the student's
 # depth on the pilot's path (docs/results.md, "Flying on estimated depth").
 dagger: setup
-	OMP_NUM_THREADS=1 $(PY) -m gcs dagger --iterations 2 --steps-per-iter 12000 --epochs 1 --batch-size 128 \
-	  --learning-rate 2e-4 --out runs/dagger-a
+	OMP_NUM_THREADS=1 $(PY) -m gcs dagger --out runs/dagger-a
 
 # The main job from its default start (held-out run 0) and five others.
 main-job-starts: setup

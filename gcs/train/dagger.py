@@ -19,7 +19,8 @@ network (:class:`gcs.train.estimated.EstimatedDepthEnv`). Each iteration:
 The student policy starts from the teacher's weights: the view keeps its shape and contract, so
 the result is a drop-in ``.pt`` for ``gcs fly`` (its contract is the teacher's; ``meta`` says how
 it was made). No reward is used. Output directory: ``config.json``, ``iterations.jsonl`` (one
-line per iteration: data, rollout safe flight, fit loss and agreement), ``policy_iter<k>.pt``
+line per iteration: data, rollout safe flight, fit loss and agreement), ``data_iter<k>.npz``
+(that iteration's labelled samples: views, teacher probabilities and values), ``policy_iter<k>.pt``
 and ``policy.pt`` (the last).
 """
 
@@ -77,9 +78,9 @@ class DaggerConfig:
     frame_size: tuple[int, int] = (320, 240)
     jpeg_quality: int = 85
     #: DAgger iterations (collect, aggregate, fit).
-    iterations: int = 4
+    iterations: int = 2
     #: Env steps collected per iteration, all workers together.
-    steps_per_iter: int = 16384
+    steps_per_iter: int = 10000
     #: Collection processes (spawn, one torch thread each).
     workers: int = 2
     #: Chance that the teacher's action is flown in iteration 0, multiplied by ``beta_decay`` each iteration.
@@ -88,16 +89,17 @@ class DaggerConfig:
     #: Episode step limit while collecting (an episode also ends on collision).
     max_episode_steps: int = 500
     #: Epochs over the aggregated data per iteration, minibatch size, Adam learning rate.
-    epochs: int = 2
-    batch_size: int = 256
-    learning_rate: float = 1e-4
+    epochs: int = 3
+    batch_size: int = 128
+    learning_rate: float = 3e-4
     #: Weight of the value regression (teacher's value) beside the action cross-entropy.
     value_coef: float = 0.02
     #: Also fit every view flipped left-right with the mirrored target (left-right symmetry).
     mirror: bool = False
     #: Torch threads of the fitting process.
     torch_threads: int = 2
-    #: Base seed (worker w of iteration k seeds its env with seed + 1000 k + w).
+    #: Base seed: worker w of iteration k seeds its env with seed + 100000 k + w (clear of the
+    #: validation seeds 1000-1039 of make select-checkpoint).
     seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
@@ -311,7 +313,7 @@ def run_dagger(cfg: DaggerConfig, out: Path) -> Path:
         beta = cfg.beta(k)
         t0 = time.monotonic()
         state = _state_bytes(net.state_dict())
-        seeds = [cfg.seed + 1000 * k + w for w in range(cfg.workers)]
+        seeds = [cfg.seed + 100_000 * k + w for w in range(cfg.workers)]
         counter = ctx.Value("q", 0)
         with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(counter,)) as pool:
             pending = pool.starmap_async(_collect, [(cfg, state, per_worker, beta, s) for s in seeds])
@@ -335,6 +337,13 @@ def run_dagger(cfg: DaggerConfig, out: Path) -> Path:
             pools["views"].append(b.views)
             pools["probs"].append(b.probs)
             pools["values"].append(b.values)
+        # Kept on disk (about 16 KB a sample), so a later fit can reuse the labelled states.
+        np.savez(
+            out / f"data_iter{k + 1}.npz",
+            views=np.concatenate([b.views for b in batches]),
+            probs=np.concatenate([b.probs for b in batches]),
+            values=np.concatenate([b.values for b in batches]),
+        )
         eps = [e for b in batches for e in b.episodes]
         collisions = sum(b.collisions for b in batches)
         agree = sum(b.student_agrees for b in batches) / max(n_new, 1)

@@ -132,6 +132,9 @@ def test_dagger_run_makes_a_policy_that_flies_with_the_teachers_contract(tmp_pat
     assert lines[0]["beta"] == cfg.beta0 and lines[1]["beta"] == 0.0
     assert lines[1]["samples"] == 96 and lines[0]["new_steps"] == 48
     assert (tmp_path / "policy_iter1.pt").is_file()
+    data = np.load(tmp_path / "data_iter2.npz")
+    assert data["views"].shape == (48, 128, 128) and data["probs"].shape == (48, 49)
+    np.testing.assert_allclose(data["probs"].sum(axis=1), 1.0, atol=1e-4)
     action, probs = pol.act(np.zeros((128, 128), np.uint8))
     assert 0 <= action < 49 and abs(float(probs.sum()) - 1) < 1e-4
     saved = json.loads((tmp_path / "config.json").read_text())
