@@ -154,16 +154,17 @@ def wait_for_peers(session: zenoh.Session, timeout_s: float, what: str = "a peer
 
 
 def declare_control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for what must not be dropped silently: commands, heartbeats, events.
+    """A publisher for the pilot's commands, heartbeats and events.
 
-    Zenoh's default congestion control drops a put when the send queue is full (fine for camera
-    frames: newest wins). Control traffic blocks instead, goes out at once (express) and ahead of
-    video (high priority). If the link stalls the put blocks: the heartbeat then stops and the
-    edge's pilot-loss rule hovers the vehicle, and commands queued meanwhile die of their ttl.
+    Control traffic goes out at once (express) and ahead of video (high priority). Under congestion
+    a put is dropped, never waited on: Zenoh drops it only towards the congested subscriber, so a
+    frozen recorder (a laptop asleep) cannot stall the pilot's heartbeat and make the edge hover a
+    healthy flight (a blocking put waited 5 s there). Towards a congested vehicle link a lost
+    heartbeat or command is safe by the vehicle's own rules: it hovers when they stop.
     """
     return session.declare_publisher(
         key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
+        congestion_control=zenoh.CongestionControl.DROP,
         priority=zenoh.Priority.INTERACTIVE_HIGH,
         express=True,
     )
