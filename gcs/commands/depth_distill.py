@@ -15,11 +15,10 @@ import sys
 import time
 from pathlib import Path
 
+from gcs.assets import shipped_student
 from gcs.device import add_device_arg
 
 log = logging.getLogger(__name__)
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out",
         type=Path,
-        default=REPO / "models" / "student" / "distilled.safetensors",
+        default=shipped_student().with_name("distilled.safetensors"),
         help="student file to write (default: models/student/distilled.safetensors)",
     )
     parser.add_argument("--steps", type=int, default=2000, help="optimiser steps (default: 2000)")

@@ -20,12 +20,13 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from gcs.depth.data import FrameSet
 
+from gcs.assets import shipped_student
 from gcs.device import add_device_arg
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[2]
-STUDENT_DIR = REPO / "models" / "student"
+#: Where the files it writes go by default: beside the shipped student, which they replace.
+STUDENT_DIR = shipped_student().parent
 HELD_OUT = ("hallway", "testbed", "warehouse")
 
 

@@ -20,9 +20,11 @@ import logging
 import time
 from pathlib import Path
 
+from gcs.assets import shipped_policy
+
 log = logging.getLogger(__name__)
 
-DEFAULT_POLICY = "models/policy/dppo.pt"
+DEFAULT_POLICY = str(shipped_policy())
 
 
 def _arena(text: str) -> tuple[str, str | None]:

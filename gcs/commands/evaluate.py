@@ -17,10 +17,12 @@ import logging
 import time
 from pathlib import Path
 
+from gcs.assets import shipped_policy
+
 log = logging.getLogger(__name__)
 
 #: The shipped policy, flown with the baselines when no --policy is given.
-DEFAULT_POLICY = Path(__file__).resolve().parents[2] / "models" / "policy" / "dppo.pt"
+DEFAULT_POLICY = shipped_policy()
 
 
 def _arena(text: str) -> tuple[str, str | None]:

@@ -25,13 +25,14 @@ import threading
 from pathlib import Path
 from types import FrameType
 
+from gcs.assets import shipped_policy
 from gcs.device import add_device_arg
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
 
 #: The D-PPO policy this repository ships (models/policy/MODEL_CARD.md), flown unless --policy says otherwise.
-DEFAULT_POLICY = Path(__file__).resolve().parents[2] / "models" / "policy" / "dppo.pt"
+DEFAULT_POLICY = shipped_policy()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -124,6 +125,8 @@ def run(args: argparse.Namespace) -> int:
                 rc_calibration=calib,
             )
             actor = load_policy(args.policy, contract, bf16=args.bf16, channels_last=True, device=device)
+            # Which file flies, in full: the default depends on where mavnav is installed (gcs/assets.py).
+            log.info("policy %s loaded", Path(args.policy).resolve())
         depth = backend_from_args(args, **({"threads": args.threads} if args.depth == "student" else {}))
     except (FileNotFoundError, DepthModelError, ContractMismatchError, PolicyFileError) as e:
         log.error("%s", e)

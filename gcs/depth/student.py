@@ -21,13 +21,13 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from gcs.assets import shipped_student
 from gcs.depth.base import DepthModelError, DepthOutput, check_rgb
 from gcs.depth.preprocess import IMAGENET_MEAN, IMAGENET_STD, to_tensor_array
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[2]
-DEFAULT_STUDENT = REPO / "models" / "student" / "student.safetensors"
+DEFAULT_STUDENT = shipped_student()
 META_KEY = "mavnav_student"
 FORMAT_VERSION = 1
 

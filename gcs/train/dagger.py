@@ -39,9 +39,12 @@ from typing import Any
 
 import numpy as np
 
+from gcs.assets import shipped_policy
+
 log = logging.getLogger(__name__)
 
-DEFAULT_TEACHER = "models/policy/dppo.pt"
+#: The shipped policy, as an absolute path: the run does not depend on the directory it starts in.
+DEFAULT_TEACHER = str(shipped_policy())
 
 
 @dataclass
