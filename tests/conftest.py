@@ -66,7 +66,7 @@ class Procs:
         self.procs: list[subprocess.Popen[bytes]] = []
 
     def start(
-        self, *args: str, env: dict[str, str] | None = None, name: str = "proc"
+        self, *args: str, env: dict[str, str] | None = None, name: str = "proc", cwd: Path = REPO
     ) -> subprocess.Popen[bytes]:
         log = open(self.tmp / f"{name}-{len(self.procs)}.log", "wb")  # noqa: SIM115 - closed with the process
         # PYTHONFAULTHANDLER: a child that hangs can be made to print every thread's stack (wait_exit).
@@ -78,7 +78,7 @@ class Procs:
             **(env or {}),
         }
         p = subprocess.Popen(
-            [sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=full_env
+            [sys.executable, *args], cwd=cwd, stdout=log, stderr=subprocess.STDOUT, env=full_env
         )
         p.log_path = log.name  # type: ignore[attr-defined]
         self.procs.append(p)
