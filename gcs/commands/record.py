@@ -116,9 +116,14 @@ def run(args: argparse.Namespace) -> int:
                     reason = f"size cap of {args.max_mb:g} MB"
                     break
                 try:
-                    item = q.get(timeout=0.05)
+                    # Never a blocking get with a timeout here, in the thread signals land in: a
+                    # lock wait with a timeout that a signal handler interrupts late can resume
+                    # with a negative remaining timeout, which CPython 3.11 reads as "for ever" (the
+                    # recorder hung after SIGINT, 1 in 7 tries). time.sleep recomputes and returns.
+                    item = q.get_nowait()
                 except queue.Empty:
                     rec.maybe_flush()
+                    time.sleep(0.02)
                     continue
                 take(item)
                 bar.update(1)

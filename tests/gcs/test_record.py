@@ -236,3 +236,40 @@ def test_recorder_stops_at_size_cap_and_duration(
     timed = _start_recorder(procs, zenoh_endpoint, tmp_path / "timed.mcap", "--duration", "1")
     assert Procs.wait_exit(timed, 30) == 0, Procs.output(timed)
     assert "duration" in Procs.output(timed)
+
+
+def _started(out: Path) -> bool:
+    return out.is_file() and out.stat().st_size > 0
+
+
+def test_sigint_at_random_moments_always_ends_with_a_complete_file(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs, tmp_path: Path
+) -> None:
+    """The recorder used to hang after SIGINT (1 in 7 tries): a signal landing in a timed queue wait."""
+    import functools
+    import random
+    import threading
+
+    pub = hub.declare_publisher(KEYS.state())
+    stop = threading.Event()
+
+    def stream() -> None:
+        while not stop.wait(0.005):  # ~200 messages/s while the recorders start and stop
+            pub.put(b'{"v":1}')
+
+    t = threading.Thread(target=stream, daemon=True)
+    t.start()
+    rng = random.Random(7)
+    try:
+        for i in range(6):
+            out = tmp_path / f"r{i}.mcap"
+            rec = _start_recorder(procs, zenoh_endpoint, out)
+            assert wait_until(functools.partial(_started, out), 30.0, 0.05), Procs.output(rec)
+            time.sleep(rng.uniform(0.0, 1.0))
+            rec.send_signal(signal.SIGINT)
+            assert Procs.wait_exit(rec, 15) == 0, Procs.output(rec)
+            assert recording_info(out)["complete"], f"try {i}: the file was not finished"
+    finally:
+        stop.set()
+        t.join(2)
+        pub.undeclare()
