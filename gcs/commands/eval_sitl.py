@@ -71,7 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs.evaluation.report import markdown_table, summary_rows, write_outputs
+    from gcs.evaluation.report import RunProgress, markdown_table, summary_rows, write_outputs
+    from gcs.evaluation.runner import RunRecord
     from gcs.evaluation.sitl import SitlSpec, evaluate_sitl
 
     if args.runs < 1 or not args.cap_m > 0 or (args.time_limit_s is not None and args.time_limit_s <= 0):
@@ -95,24 +96,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    total = len(arenas) * args.runs
-    done = [0]
+    runs = RunProgress(len(arenas) * args.runs)
 
-    def progress(rec: object, why: str) -> None:
-        done[0] += 1
-        el = time.monotonic() - t0
-        log.info(
-            "run %d/%d %s:%s #%d: %.1f m, ended: %s; %.1f min elapsed, about %.1f min to go",
-            done[0],
-            total,
-            getattr(rec, "arena", ""),
-            getattr(rec, "density", ""),
-            getattr(rec, "run", -1),
-            getattr(rec, "safe_flight_m", 0.0),
-            why,
-            el / 60,
-            el / done[0] * (total - done[0]) / 60,
-        )
+    def progress(rec: RunRecord, why: str) -> None:
+        log.info("%s", runs.line(rec, f", ended: {why}"))
 
     records, ends = evaluate_sitl(spec, out, progress)
     maps = _maps(arenas, args.seed) if not args.no_plots else {}

@@ -99,8 +99,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from gcs.device import DeviceError, cuda_contexts_note, device_from_args
-    from gcs.evaluation.report import plot_return_curve, write_outputs
-    from gcs.evaluation.runner import BASELINES, EvalSpec, evaluate, evaluate_parallel
+    from gcs.evaluation.report import RunProgress, plot_return_curve, write_outputs
+    from gcs.evaluation.runner import BASELINES, EvalSpec, RunRecord, evaluate, evaluate_parallel
     from shared.dataclass_cli import parse_wxh
 
     try:
@@ -177,25 +177,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
     t0 = time.monotonic()
 
-    total = len(spec.arenas) * len(spec.policies) * spec.runs
-    done = [0]
+    runs = RunProgress(len(spec.arenas) * len(spec.policies) * spec.runs)
 
-    def progress(rec: object) -> None:
-        # One line per run with the rate and an estimate of the rest (runs differ a lot in length).
-        done[0] += 1
-        elapsed = time.monotonic() - t0
-        log.info(
-            "run %d/%d %s %s #%d: %.1f m%s; %.1f min elapsed, about %.1f min to go",
-            done[0],
-            total,
-            getattr(rec, "arena", ""),
-            getattr(rec, "policy", ""),
-            getattr(rec, "run", -1),
-            getattr(rec, "safe_flight_m", 0.0),
-            " (collision)" if getattr(rec, "collided", False) else "",
-            elapsed / 60,
-            elapsed / done[0] * (total - done[0]) / 60,
-        )
+    def progress(rec: RunRecord) -> None:
+        log.info("%s", runs.line(rec, " (collision)" if rec.collided else ""))
 
     try:
         if args.jobs > 1:

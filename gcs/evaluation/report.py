@@ -210,3 +210,29 @@ def write_outputs(
             title = f"{arena} ({density}), {policy}, depth={recs[0].depth}, mode={recs[0].mode}"
             written[name] = plot_paths(recs, maps.get(f"{arena}:{density}"), out / name, title)
     return written
+
+
+class RunProgress:
+    """One progress line per finished run, with the time so far and an estimate of the rest.
+
+    Runs differ a lot in length (a collision at 5 m, a flight to the cap), so the estimate is the
+    mean time per finished run times the runs left: rough, and said as such ("about").
+    """
+
+    def __init__(self, total: int) -> None:
+        import time
+
+        self.total = total
+        self.done = 0
+        self._clock = time.monotonic
+        self.t0 = self._clock()
+
+    def line(self, rec: RunRecord, note: str = "") -> str:
+        self.done += 1
+        elapsed = self._clock() - self.t0
+        left = elapsed / self.done * (self.total - self.done)
+        return (
+            f"run {self.done}/{self.total} {rec.arena}:{rec.density} {rec.policy} #{rec.run}: "
+            f"{rec.safe_flight_m:.1f} m{note}; {elapsed / 60:.1f} min elapsed, "
+            f"about {left / 60:.1f} min to go"
+        )
