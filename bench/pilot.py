@@ -140,7 +140,7 @@ def run_pipeline(
             depth.attach(s, KEYS.truth_depth())
         slot = FrameSlot(s, KEYS.camera())
         pipe = Pipeline(depth, policy)
-        cmd = s.declare_publisher(KEYS.cmd())
+        cmd = s.declare_publisher(KEYS.cmd("pilot"))
         seq = Sequencer()
         pub = subprocess.Popen(
             [sys.executable, __file__, "--publisher", endpoint, str(fps), str(seconds + 1.0),

@@ -115,10 +115,10 @@ class Failsafes:
         if c.link_timeout_s > 0:
             silent = state_age_s > c.link_timeout_s
             if silent and not self.link_silent and self._link_seen:
-                v.add("error", f"drone link silent: no state for {state_age_s:.1f} s; still trying")
+                v.add("link_lost", f"drone link silent: no state for {state_age_s:.1f} s; still trying")
             elif not silent and self.link_silent:
                 v.add(
-                    "info",
+                    "link_up",
                     "drone link back: state arriving again" if self._link_seen else "drone state arriving",
                 )
                 self._link_seen = True
@@ -129,7 +129,7 @@ class Failsafes:
         if c.max_flight_s > 0 and not self._time_fired and now - self.takeoff_at >= c.max_flight_s:
             self._time_fired = True
             v.escalate(Action.LAND)
-            v.add("failsafe", f"maximum flight time {c.max_flight_s:.0f} s reached -> land")
+            v.add("land", f"maximum flight time {c.max_flight_s:.0f} s reached -> land", "flight_time")
         return v
 
     def pilot_missing(self, now: float) -> bool:
@@ -154,21 +154,22 @@ class Failsafes:
         if c.battery_land_pct > 0 and battery_pct <= c.battery_land_pct and not self._battery_fired:
             self._battery_fired = True
             v.escalate(Action.LAND)
-            v.add("failsafe", f"battery {battery_pct:.0f} % <= {c.battery_land_pct:.0f} % -> land")
+            v.add("land", f"battery {battery_pct:.0f} % <= {c.battery_land_pct:.0f} % -> land", "battery")
         if c.max_height_cm > 0:
             above = height_cm > c.max_height_cm
             if above and not self._above_ceiling:
                 v.escalate(Action.HOVER)
                 v.add(
-                    "failsafe",
+                    "hover",
                     f"height {height_cm:.0f} cm above the {c.max_height_cm:.0f} cm envelope -> hover",
+                    "envelope",
                 )
             self._above_ceiling = above
         hit = self._collision(pitch_deg, roll_deg, accel_mg)
         if hit and now - self._last_collision > 1.0:
             self._last_collision = now
             v.escalate(Action.HOVER)
-            v.add("collision", f"{hit} -> hover")
+            v.add("collision", f"{hit} -> hover", "collision")
         return v
 
     def _collision(

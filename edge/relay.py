@@ -1,4 +1,4 @@
-"""The edge relay: Zenoh ``cmd`` -> validated Tello commands; Tello state/video -> Zenoh; failsafes.
+"""The edge relay: Zenoh ``cmd/<source>`` -> validated Tello commands; Tello state/video -> Zenoh; failsafes.
 
 Threads (none blocks a Zenoh callback):
 - Zenoh callbacks decode and validate commands, then send ``rc`` and ``emergency`` at once and hand
@@ -15,8 +15,13 @@ No safety path waits on Zenoh: a failsafe acts on the drone first and announces 
 leave through an ``EventSender`` (its own thread, a bounded queue), and state and video are
 published with DROP congestion control, so a frozen subscriber (a recorder on a sleeping laptop)
 costs only itself. Every Zenoh callback is wrapped by ``shared.transport.safe_callback``.
-A move, turn or go the Tello answers ``ok`` is announced as an ``info`` event ``ok <sdk command>``
-(``shared.messages.ack_reason``, the simulator's wording), so the pilot ends a step on it.
+Events are typed (``shared.events``) and the same as the simulator's for the same situations:
+``accepted`` when a command is sent to the drone (not for ``rc``), ``completed`` when the Tello says
+``ok`` (for take-off, landing and moves only when they end), ``refused`` with a cause (the Tello's
+error replies mapped by ``shared.events.tello_cause``), ``interrupted``; each names the command
+it answers by source, session and seq, so the pilot ends a step on its own move's answer.
+Admission (source = key, freshness, seq per session, the operator latch) is
+``shared.arbiter.CommandGate``, as in the simulator.
 """
 
 from __future__ import annotations
@@ -43,7 +48,9 @@ from edge.tello import (
     state_from_fields,
 )
 from edge.video import AccessUnit, VideoReceiver
+from shared.arbiter import CommandGate
 from shared.camera import encode_jpeg
+from shared.events import Cause, EventCode, Note, RateLimit, tello_cause
 from shared.keys import Keyspace
 from shared.messages import (
     AnyCommand,
@@ -51,9 +58,6 @@ from shared.messages import (
     Command,
     DropCounter,
     EmergencyCmd,
-    Event,
-    EventKind,
-    Freshness,
     GoCmd,
     Heartbeat,
     LandCmd,
@@ -64,10 +68,10 @@ from shared.messages import (
     Sequencer,
     StopCmd,
     TakeoffCmd,
-    ack_reason,
     decode_command,
     decode_heartbeat,
     encode,
+    event_of,
 )
 from shared.transport import (
     EventSender,
@@ -174,17 +178,16 @@ class Edge:
         self.rules = Failsafes(self.config.failsafe)
         self.distance = DistanceEstimate()
         self.drops = DropCounter("edge cmd", log)
-        self.freshness = Freshness()
+        self.gate = CommandGate()
         self._seq_state = Sequencer()
         self._seq_event = Sequencer()
         self._lock = threading.RLock()
-        self._operator_latched = False
         self._rc_deadline: float | None = None
         self._rc_nonzero = False
         self._flying = False
         self._sdk_ready = threading.Event()
         self._stop = threading.Event()
-        self._reject_times: list[float] = []
+        self._refusals = RateLimit(self.config.max_reject_events_hz)
         self._ground_since: float | None = None
         self._rc_sticks: tuple[int, int, int, int] = (0, 0, 0, 0)
         self._air_since: float | None = None
@@ -209,7 +212,7 @@ class Edge:
         self._pub_state = declare_telemetry_publisher(s, self.keys.state(), zenoh.Encoding.APPLICATION_JSON)
         # Events leave from their own thread: a BLOCK put from the state thread once delayed the
         # failsafe's rc 0 0 0 0 by up to 5 s behind a frozen subscriber.
-        self._events = declare_event_sender(s, self.keys.event(), "edge events")
+        self._events = declare_event_sender(s, self.keys.event("edge"), "edge events")
         self._pub_camera = declare_telemetry_publisher(
             s, self.keys.camera(), zenoh.Encoding.IMAGE_JPEG, express=True
         )
@@ -226,7 +229,7 @@ class Edge:
             self.video_rx.start()
         self._urgent.start()
         self._normal.start()
-        self._subs.append(s.declare_subscriber(self.keys.cmd(), safe_callback(self._on_cmd, self.drops)))
+        self._subs.append(s.declare_subscriber(self.keys.cmd_any(), safe_callback(self._on_cmd, self.drops)))
         self._hb_inbox = MessageInbox(
             s, self.keys.heartbeat(), decode_heartbeat, self._on_heartbeat, self.drops, "heartbeat_"
         )
@@ -254,7 +257,7 @@ class Edge:
             # Leaving while flying: land rather than let the drone drift until its 15 s auto-land.
             # Queued, not published here: the event never delays the land, which waits for its
             # reply below (announcing after that would tell observers 5 s late).
-            self._event("failsafe", "edge shutting down while flying -> land")
+            self._event("land", "edge shutting down while flying -> land", "shutdown")
             try:
                 self.client.command("land", 5.0, urgent=True)
             except (TelloError, TelloTimeoutError, SupersededError, OSError) as e:
@@ -291,26 +294,28 @@ class Edge:
 
     # ------------------------------------------------------------ events
 
-    def _event(self, kind: EventKind, reason: str) -> None:
-        ev = self._seq_event.stamp(Event(kind=kind, reason=reason, origin="edge"))
-        lvl = logging.WARNING if kind in ("failsafe", "error", "collision") else logging.INFO
-        log.log(lvl, "event %s: %s", kind, reason)
+    def _event(
+        self, code: EventCode, text: str, cause: Cause | None = None, cmd: Command | None = None
+    ) -> None:
+        self._announce(Note(code, text, cause), cmd)
+
+    def _announce(self, note: Note, cmd: Command | None = None) -> None:
+        # Internal commands (a failsafe's stop or land) have no source: nobody to answer.
+        ev = self._seq_event.stamp(event_of(note, "edge", cmd if cmd is not None and cmd.source else None))
+        warn = note.code in ("hover", "land", "emergency", "error", "collision", "link_lost", "interrupted")
+        log.log(logging.WARNING if warn else logging.INFO, "event %s: %s", note.code, note.text)
         if self._events is not None:
             # Never blocks: a full queue drops its oldest event (counted), not this thread's time.
             self._events.send(encode(ev))
 
-    def _reject(self, kind: str, reason: str) -> None:
-        self.drops.drop(kind, reason)
-        now = time.monotonic()
-        with self._lock:
-            self._reject_times = [t for t in self._reject_times if now - t < 1.0]
-            if len(self._reject_times) >= self.config.max_reject_events_hz:
-                return
-            self._reject_times.append(now)
-        self._event("rejected", reason)
+    def _reject(self, cause: Cause, text: str, cmd: Command | None = None) -> None:
+        """Count a refusal and announce it (rate-limited: a flood must not flood events back)."""
+        self.drops.drop(cause, text)
+        if self._refusals.allow():
+            self._event("refused", text, cause, cmd)
 
     def _replaced(self, old: AnyCommand) -> None:
-        self._reject("superseded", f"{old.KIND} dropped: a newer command arrived before it was sent")
+        self._reject("superseded", f"{old.KIND} dropped: a newer command arrived before it was sent", old)
 
     # ------------------------------------------------------------ Zenoh inputs
 
@@ -322,10 +327,6 @@ class Edge:
             return
         alive = sample.kind == zenoh.SampleKind.PUT
         now = time.monotonic()
-        if role in ("pilot", "operator") and alive:
-            # A (re)started process counts seq from 1 again.
-            with self._lock:
-                self.freshness.forget(role)
         if role == "pilot":
             with self._lock:
                 self.rules.pilot.set_alive(alive, now)
@@ -337,38 +338,49 @@ class Edge:
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         arrival = time.time_ns()
+        source = self.keys.cmd_source(str(sample.key_expr))
+        if source is None:
+            self.drops.drop("unknown_source", f"command on {sample.key_expr}")
+            return
         try:
             cmd = decode_command(sample.payload.to_bytes())
         except MessageError as e:
-            self._reject(e.kind, f"invalid command: {e.reason}")
+            self._reject(e.kind, f"invalid command on cmd/{source}: {e.reason}")  # type: ignore[arg-type]
             return
-        except Exception as e:  # never let a payload kill the callback thread
-            self._reject("invalid", f"undecodable command: {e}")
-            return
-        self.handle(cmd, arrival, sample_sent_ns(sample))
+        self.handle(cmd, source, arrival, sample_sent_ns(sample))
 
-    def handle(self, cmd: AnyCommand, arrival_ns: int, sent_ns: int | None = None) -> None:
-        """Validate, arbitrate and dispatch one decoded command."""
-        with self._lock:
-            why = self.freshness.check(cmd, arrival_ns, sent_ns)
-        if why is not None:
-            self._reject("stale", f"{cmd.KIND} from {cmd.source} dropped: {why}")
+    def handle(self, cmd: AnyCommand, source: str, arrival_ns: int, sent_ns: int | None = None) -> None:
+        """Admit, arbitrate and dispatch one decoded command that came on ``cmd/<source>``."""
+        adm = self.gate.admit(cmd, source, arrival_ns, sent_ns)
+        cmd.source = source  # type: ignore[assignment]  # answers name the key's source
+        for note in adm.notes:
+            self._announce(note)
+        if not adm.ok:
+            assert adm.cause is not None
+            self._reject(adm.cause, adm.text, cmd)
             return
+        if adm.released:
+            with self._lock:
+                # The pilot takes over from now: its silence before this does not count.
+                self.rules.pilot_loss.released(time.monotonic())
         if isinstance(cmd, EmergencyCmd):
-            # Any source, ahead of everything: motors off now.
+            # Any source, ahead of everything: motors off now, announced after.
             self.client.emergency()
             self._set_flying(False)
-            self._event("info", f"emergency from {cmd.source}: motors stopped")
-            return
-        if not self._arbitrate(cmd):
+            self._event("emergency", f"emergency from {source}: motors stopped")
+            self._event("accepted", "emergency sent", cmd=cmd)
+            self._event("completed", "ok emergency", cmd=cmd)
             return
         if isinstance(cmd, ReleaseCmd):
+            self._event("accepted", "release accepted", cmd=cmd)
+            self._event("completed", "ok release", cmd=cmd)
             return
         if not self._sdk_ready.is_set() and not isinstance(cmd, LandCmd):
-            self._reject("link_down", f"{cmd.KIND} refused: the drone link is down")
+            self._reject("link_down", f"{cmd.KIND} refused: the drone link is down", cmd)
             return
         if self.rules.above_ceiling and _climb_cm(cmd) > 0:
-            self._reject("envelope", f"{cmd.KIND} refused: above the height envelope, climbing not allowed")
+            why = f"{cmd.KIND} refused: above the height envelope, climbing not allowed"
+            self._reject("envelope", why, cmd)
             return
         ceiling = self.config.failsafe.max_height_cm
         if ceiling > 0 and isinstance(cmd, MoveCmd | GoCmd) and _climb_cm(cmd) > 0:
@@ -376,52 +388,30 @@ class Edge:
             if h is not None and h + _climb_cm(cmd) > ceiling:
                 to = h + _climb_cm(cmd)
                 why = f"{cmd.KIND} refused: would climb to {to:.0f} cm, envelope {ceiling:.0f} cm"
-                self._reject("envelope", why)
+                self._reject("envelope", why, cmd)
                 return
         if isinstance(cmd, RcCmd):
             self._send_rc(cmd)
-        elif isinstance(cmd, LandCmd | StopCmd):
-            self._urgent.submit(cmd)
-        elif isinstance(cmd, TakeoffCmd):
+            return
+        if isinstance(cmd, TakeoffCmd):
             reasons = self.preflight()
             if reasons:
-                self._event("preflight", "takeoff refused: " + "; ".join(reasons))
+                # Not rate-limited: an operator must always hear why the drone will not take off.
+                self.drops.drop("preflight", "; ".join(reasons))
+                self._event("refused", "takeoff refused: " + "; ".join(reasons), "preflight", cmd)
                 return
-            self._normal.submit(cmd)
+        elif not isinstance(cmd, LandCmd | StopCmd) and not self._flying:
+            self._reject("not_flying", f"{cmd.KIND} refused: not flying", cmd)
+            return
+        self._event("accepted", f"{cmd.KIND} accepted", cmd=cmd)
+        if isinstance(cmd, LandCmd | StopCmd):
+            self._urgent.submit(cmd)
         else:
-            if not self._flying:
-                self._reject("not_flying", f"{cmd.KIND} refused: not flying")
-                return
             self._normal.submit(cmd)
-
-    def _arbitrate(self, cmd: Command) -> bool:
-        """Operator commands pre-empt and latch out the pilot until the operator's ``release``."""
-        with self._lock:
-            if cmd.source == "operator":
-                if isinstance(cmd, ReleaseCmd):
-                    was = self._operator_latched
-                    self._operator_latched = False
-                    # The pilot takes over from now: its silence before this does not count.
-                    self.rules.pilot_loss.released(time.monotonic())
-                    if was:
-                        self._event("info", "operator released control to the pilot")
-                    return True
-                if not self._operator_latched:
-                    self._operator_latched = True
-                    why = f"operator took control ({cmd.KIND}); pilot latched out until release"
-                    self._event("info", why)
-                return True
-            if isinstance(cmd, ReleaseCmd):
-                self._reject("release", "release is an operator command; ignored from the pilot")
-                return False
-            if self._operator_latched:
-                self._reject("latched", f"pilot {cmd.KIND} refused: the operator has control")
-                return False
-            return True
 
     @property
     def operator_latched(self) -> bool:
-        return self._operator_latched
+        return self.gate.operator_latched
 
     # ------------------------------------------------------------ commands to the drone
 
@@ -433,21 +423,23 @@ class Edge:
             if now - self._scaled_said > 5.0:
                 self._scaled_said = now
                 lim = self.config.failsafe.rc_max
-                self._event("info", f"rc ({cmd.lr}, {cmd.fb}, {cmd.ud}, {cmd.yaw}) scaled to |stick| <={lim}")
+                self._event(
+                    "rc_scaled", f"rc ({cmd.lr}, {cmd.fb}, {cmd.ud}, {cmd.yaw}) scaled to |stick| <={lim}"
+                )
         try:
             self.client.rc(lr, fb, ud, yaw)
         except OSError as e:
-            self._reject("send", f"rc not sent: {e}")
+            self._reject("send_failed", f"rc not sent: {e}", cmd)
             return
         with self._lock:
             self._rc_nonzero = any((lr, fb, ud, yaw))
             self._rc_deadline = time.monotonic() + (cmd.ttl_ms or 500) / 1000.0
             self._rc_sticks = (lr, fb, ud, yaw)
 
-    def hover(self, reason: str) -> None:
+    def hover(self, reason: str, cause: Cause | None = None) -> None:
         """Stop commanded motion now: ``rc 0 0 0 0`` (no reply to wait for), then say so."""
         self._hover_now()
-        self._event("hover", reason)
+        self._event("hover", reason, cause)
 
     def _hover_now(self) -> None:
         with self._lock:
@@ -460,10 +452,10 @@ class Edge:
             log.warning("hover not sent: %s", e)
         if self.client.busy:
             # Sticks may not interrupt an SDK move on the drone; "stop" does ("works at any time").
-            self._urgent.submit(StopCmd(source="operator"))
+            self._urgent.submit(StopCmd())
 
     def land(self, reason: str) -> None:
-        self._urgent.submit(LandCmd(source="operator"))
+        self._urgent.submit(LandCmd())
         log.warning("landing: %s", reason)
 
     def _set_flying(self, flying: bool) -> None:
@@ -502,20 +494,21 @@ class Edge:
         try:
             self.client.command(text, timeout, urgent=urgent)
         except TelloError as e:
-            self._event("error", f"{text!r} refused by the drone: {e.reply}")
+            self._event("refused", f"{text!r} refused by the drone: {e.reply}", tello_cause(e.reply), cmd)
             return
         except TelloTimeoutError:
-            self._event("error", f"no reply to {text!r} in {timeout:.0f} s (not re-sent)")
+            why = f"no reply to {text!r} in {timeout:.0f} s (not re-sent)"
+            self._event("interrupted", why, "timeout", cmd)
             if isinstance(cmd, TakeoffCmd):
                 h = self._height_cm()
                 if h is not None and h > 20:
                     self._set_flying(True)
             return
         except SupersededError:
-            self._event("info", f"{text!r} interrupted by an urgent command")
+            self._event("interrupted", f"{text!r} interrupted by an urgent command", "superseded", cmd)
             return
         except OSError as e:
-            self._event("error", f"{text!r} not sent: {e}")
+            self._event("refused", f"{text!r} not sent: {e}", "send_failed", cmd)
             return
         finally:
             if isinstance(cmd, TakeoffCmd):
@@ -523,7 +516,7 @@ class Edge:
         dt = time.monotonic() - t0
         if isinstance(cmd, TakeoffCmd):
             self._set_flying(True)
-            self._event("takeoff", f"took off ({dt:.1f} s)")
+            self._event("took_off", f"took off ({dt:.1f} s)")
         elif isinstance(cmd, LandCmd):
             self._set_flying(False)
             self._event(
@@ -531,15 +524,12 @@ class Edge:
                 f"landed; estimated distance {self.distance.integrated_m:.1f} m (integrated velocity), "
                 f"{self.distance.acknowledged_m:.1f} m (acknowledged moves): estimates",
             )
-        else:
-            if isinstance(cmd, MoveCmd) and cmd.op in ("forward", "back", "left", "right"):
-                self.distance.on_move(float(cmd.cm or 0))
-            elif isinstance(cmd, GoCmd):
-                self.distance.on_move((cmd.x**2 + cmd.y**2) ** 0.5)
-            if isinstance(cmd, MoveCmd | GoCmd):
-                # The Tello's "ok": announced in the simulator's words, so the pilot's step mode ends
-                # the move on acknowledgement on the real drone too.
-                self._event("info", ack_reason(text))
+        elif isinstance(cmd, MoveCmd) and cmd.op in ("forward", "back", "left", "right"):
+            self.distance.on_move(float(cmd.cm or 0))
+        elif isinstance(cmd, GoCmd):
+            self.distance.on_move((cmd.x**2 + cmd.y**2) ** 0.5)
+        # The Tello's "ok", as the simulator says it: the pilot's step mode ends a move on it.
+        self._event("completed", f"ok {text}", cmd=cmd)
 
     def preflight(self) -> list[str]:
         fields = self.state_rx.newest()
@@ -608,7 +598,7 @@ class Edge:
                 self._air_since = None
                 self._set_flying(True)
                 self._event(
-                    "info", f"the drone is airborne ({h:.0f} cm) without our takeoff: failsafes armed"
+                    "airborne", f"the drone is airborne ({h:.0f} cm) without our takeoff: failsafes armed"
                 )
             return
         if now - self.rules.takeoff_at < 3.0:
@@ -636,11 +626,13 @@ class Edge:
                 self._rc_deadline = None
             with contextlib.suppress(OSError):
                 self.client.rc(0, 0, 0, 0)
-            self.land("; ".join(r for _, r in verdict.events))
-        for kind, reason in verdict.events:
-            self._event(kind, reason)  # type: ignore[arg-type]
-        if verdict.action is Action.HOVER:
-            self._event("hover", "failsafe hover: " + "; ".join(r for _, r in verdict.events))
+            self.land("; ".join(n.text for n in verdict.events))
+        for note in verdict.events:
+            self._announce(note)
+        if verdict.action is Action.HOVER and not verdict.has("hover"):
+            # E.g. a suspected collision: the event says what, this one what the edge did.
+            first = verdict.events[0] if verdict.events else Note("hover", "")
+            self._event("hover", "failsafe hover: " + first.text, first.cause)
 
     # ------------------------------------------------------------ periodic
 
@@ -652,12 +644,11 @@ class Edge:
                 self._rc_deadline = None
         if deadline is not None and now >= deadline and nonzero:
             self._hover_now()
-            self._event("failsafe", "rc ttl expired -> hover")
-            self._event("hover", "rc ttl expired: rc 0 0 0 0")
+            self._event("hover", "rc ttl expired: rc 0 0 0 0", "rc_ttl")
         with self._lock:
-            verdict = self.rules.tick(now, not self._operator_latched, self.state_rx.age_s())
+            verdict = self.rules.tick(now, not self.gate.operator_latched, self.state_rx.age_s())
         self._apply(verdict)
-        if verdict.events and any("link silent" in r for _, r in verdict.events):
+        if verdict.has("link_lost"):
             self._sdk_ready.clear()
         # Keep-alive: the Tello lands by itself 15 s after the last command.
         ka = self.config.failsafe.keepalive_s
@@ -691,13 +682,13 @@ class Edge:
                     return
                 if not announced:
                     where = f"{self.config.tello.ip}:{self.config.tello.cmd_port}"
-                    self._event("error", f"drone not answering at {where} ({e}); retrying")
+                    self._event("error", f"drone not answering at {where} ({e}); retrying", "link_down")
                     announced = True
                 self._stop.wait(1.0)
                 continue
             self._sdk_ready.set()
             announced = False
-            self._event("info", "drone link up: SDK mode" + (", video on" if self.config.video else ""))
+            self._event("link_up", "drone link up: SDK mode" + (", video on" if self.config.video else ""))
 
     # ------------------------------------------------------------ video out
 

@@ -22,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import Enum
 
+from shared.events import Cause, EventCode, Note
+
 __all__ = ["Action", "PilotLoss", "PilotWatch", "Stage", "Verdict"]
 
 
@@ -32,13 +34,17 @@ class Action(Enum):
 
 @dataclass
 class Verdict:
-    """What to do now (at most one action) and the events ``(kind, reason)`` to announce."""
+    """What to do now (at most one action) and the events to announce (``shared.events.Note``):
+    a rule that hovers says ``hover`` and one that lands says ``land``, with its ``cause``."""
 
     action: Action | None = None
-    events: list[tuple[str, str]] = field(default_factory=list)
+    events: list[Note] = field(default_factory=list)
 
-    def add(self, kind: str, reason: str) -> None:
-        self.events.append((kind, reason))
+    def add(self, code: EventCode, text: str, cause: Cause | None = None) -> None:
+        self.events.append(Note(code, text, cause))
+
+    def has(self, code: EventCode) -> bool:
+        return any(n.code == code for n in self.events)
 
     def escalate(self, action: Action) -> None:
         # Landing outranks hovering.
@@ -157,14 +163,14 @@ class PilotLoss:
         if self.land_s > 0 and gap >= self.land_s and self.stage is not Stage.LANDING:
             self.stage = Stage.LANDING
             v.escalate(Action.LAND)
-            v.add("failsafe", f"{why} for {gap:.1f} s -> land")
+            v.add("land", f"{why} for {gap:.1f} s -> land", "pilot_lost")
         elif self.hover_s > 0 and gap >= self.hover_s and self.stage is Stage.OK:
             self.stage = Stage.HOVERED
             v.escalate(Action.HOVER)
-            v.add("failsafe", f"{why} for {gap:.1f} s -> hover")
+            v.add("hover", f"{why} for {gap:.1f} s -> hover", "pilot_lost")
         elif gap < max(self.hover_s, 0.2) / 2 and self.stage is Stage.HOVERED:
             self.stage = Stage.OK
-            v.add("info", "pilot back: heartbeat and liveliness present")
+            v.add("pilot_back", "pilot back: heartbeat and liveliness present")
         return v
 
     def missing(self, now: float) -> bool:

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 
 from shared.camera import HFOV_DEG, VFOV_DEG
-from shared.messages import Command, GoCmd, MoveCmd, RcCmd
+from shared.messages import RC_TTL_MAX_MS, Command, GoCmd, MoveCmd, RcCmd
 
 STRAIGHT_ACTION = 24
 
@@ -127,7 +127,7 @@ class ActionGrid:
         """An ``rc`` held for ``period_s`` that covers the same displacement as one step.
 
         Raises ValueError when the period is too short for the sticks to reach (never clamps
-        into a different manoeuvre).
+        into a different manoeuvre), or so long that its ttl would pass ``RC_TTL_MAX_MS``.
         """
         calib = calib or RcCalibration()
         if period_s <= 0:
@@ -143,4 +143,9 @@ class ActionGrid:
                     "lengthen the control period or recalibrate"
                 )
         ttl = ttl_ms if ttl_ms is not None else max(1, round(period_s * 1000 * 1.5))
+        if ttl > RC_TTL_MAX_MS:
+            raise ValueError(
+                f"rc ttl {ttl} ms (1.5 x the {period_s} s period) is over the wire's {RC_TTL_MAX_MS} ms "
+                f"limit: use a control period of at most {RC_TTL_MAX_MS / 1500:.3f} s"
+            )
         return RcCmd(lr=0, fb=round(fb), ud=round(ud), yaw=round(yaw), ttl_ms=ttl)

@@ -1,6 +1,9 @@
 """The Zenoh keyspace. Every key string in the project is built here and nowhere else.
 
-Layout (see the design): ``<prefix>/<vehicle>/{camera,state,cmd,event,depth,decision,heartbeat}``,
+Layout (see the design): ``<prefix>/<vehicle>/{camera,state,depth,decision,heartbeat}``, commands
+on one key per source ``<prefix>/<vehicle>/cmd/<source>`` (``pilot``, ``operator``) and events on one
+key per origin ``<prefix>/<vehicle>/event/<role>``, so a router's access control can say who may
+send what (version 1 had one ``cmd`` and one ``event`` key; nothing listens there now),
 liveliness ``<prefix>/<vehicle>/alive/<role>``, and the training pool
 ``train/<pool>/worker/<n>/{reset,step,info}`` with liveliness ``train/<pool>/alive/<n>``.
 """
@@ -17,6 +20,8 @@ TRAIN_PREFIX = "train"
 
 Role = Literal["edge", "sim", "pilot", "gcs", "operator"]
 ROLES: tuple[str, ...] = get_args(Role)
+#: Command sources (``shared.messages.Source``): each has its own key ``cmd/<source>``.
+SOURCES: tuple[str, ...] = ("pilot", "operator")
 
 _KIB = 1024
 _MIB = 1024 * _KIB
@@ -42,10 +47,16 @@ ATTACHMENT_LIMIT = 4 * _KIB
 
 
 def payload_limit(key: str) -> int:
-    """The payload limit of a concrete key such as ``mav/mav0/camera`` (see ``PAYLOAD_LIMITS``)."""
+    """The payload limit of a concrete key such as ``mav/mav0/camera`` (see ``PAYLOAD_LIMITS``);
+    ``cmd/<source>`` and ``event/<role>`` take the limit of ``cmd`` and ``event``."""
     parts = key.split("/", 2)
     leaf = parts[2] if len(parts) == 3 else ""
-    return PAYLOAD_LIMITS.get(leaf, DEFAULT_PAYLOAD_LIMIT)
+    if leaf in PAYLOAD_LIMITS:
+        return PAYLOAD_LIMITS[leaf]
+    head = leaf.split("/", 1)[0]
+    if head in ("cmd", "event"):
+        return PAYLOAD_LIMITS[head]
+    return DEFAULT_PAYLOAD_LIMIT
 
 
 # A key chunk may not hold Zenoh's wildcard or separator characters.
@@ -90,11 +101,34 @@ class Keyspace:
     def state(self) -> str:
         return f"{self.base}/state"
 
-    def cmd(self) -> str:
-        return f"{self.base}/cmd"
+    def cmd(self, source: str) -> str:
+        """The command key of one source (``pilot``, ``operator``)."""
+        if source not in SOURCES:
+            raise ValueError(f"unknown command source {source!r}; expected one of {SOURCES}")
+        return f"{self.base}/cmd/{source}"
 
-    def event(self) -> str:
-        return f"{self.base}/event"
+    def cmd_any(self) -> str:
+        """Every source's commands (what a vehicle subscribes to)."""
+        return f"{self.base}/cmd/*"
+
+    def cmd_source(self, key: str) -> str | None:
+        """The source a command key names (``mav/mav0/cmd/pilot`` -> ``pilot``), or None."""
+        head = f"{self.base}/cmd/"
+        return key[len(head) :] if key.startswith(head) and "/" not in key[len(head) :] else None
+
+    def event(self, role: Role) -> str:
+        """The event key of one origin (``edge``, ``sim``, ``pilot``, ``gcs``, ``operator``)."""
+        if role not in ROLES:
+            raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")
+        return f"{self.base}/event/{role}"
+
+    def event_any(self) -> str:
+        return f"{self.base}/event/*"
+
+    def event_origin(self, key: str) -> str | None:
+        """The origin an event key names (``mav/mav0/event/sim`` -> ``sim``), or None."""
+        head = f"{self.base}/event/"
+        return key[len(head) :] if key.startswith(head) and "/" not in key[len(head) :] else None
 
     def depth(self) -> str:
         return f"{self.base}/depth"

@@ -1,8 +1,11 @@
 """Typed, versioned messages and their one codec (JSON on the wire, validated at decode).
 
-Every message carries ``v`` (schema version), ``seq`` and ``stamp_ns``. Decoding checks types,
-ranges, required fields and the schema version, and raises :class:`MessageError` with a reason a
-person can read; receivers count and drop such messages (see :class:`DropCounter`).
+Every message carries ``v`` (its type's schema version), ``seq`` and ``stamp_ns``. Each message
+type is versioned on its own (``VERSION``; table in docs/shared-api.md): bumping the event or
+command contract leaves camera headers, state and heartbeats readable, so old recordings replay.
+Decoding checks types, ranges, required fields and the schema version, and raises
+:class:`MessageError` with a reason a person can read; receivers count and drop such messages
+(see :class:`DropCounter`).
 
 Nothing a sender writes can crash the decoder: the size is checked first (per key, see
 ``shared.keys.PAYLOAD_LIMITS``), then the nesting depth by a scan that does not recurse (msgspec
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import re
+import secrets
 import threading
 import time
 from collections import Counter
@@ -26,10 +30,13 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 import msgspec
 from msgspec import Meta, Struct
 
+from shared.events import Cause, EventCode, Note
 from shared.keys import PAYLOAD_LIMITS
 
 log = logging.getLogger(__name__)
 
+#: The version of message types that have never changed (state, camera header, decision, ...);
+#: a type that changed says its own (``Event.VERSION``, ``Command.VERSION``).
 SCHEMA_VERSION = 1
 #: Anything bigger is refused before parsing: no JSON message of ours comes near it.
 MAX_MESSAGE_BYTES = 256 * 1024
@@ -42,7 +49,15 @@ INT64_MAX = 2**63 - 1
 MAX_SEQ = 2**53
 
 Stick = Annotated[int, Meta(ge=-100, le=100)]
+#: Who may command a vehicle; each has its own key, ``cmd/<source>`` (``shared.keys``).
 Source = Literal["pilot", "operator"]
+#: The longest ``ttl_ms`` an ``rc`` on the wire may carry: the dead-man time of a command that
+#: nobody renews. (The Tello emulator's internal "hold until the next rc" is not a wire command.)
+RC_TTL_MAX_MS = 1000
+#: A sender's session: its seq space. Random per process (``new_session_id``); a restarted sender
+#: or a stale high seq therefore never locks a sender out, and a replay within a session is dropped.
+SessionId = Annotated[str, Meta(max_length=64, pattern=r"^[A-Za-z0-9_.\-]*$")]
+CommandKind = Literal["rc", "move", "go", "takeoff", "land", "stop", "emergency", "release"]
 #: msgspec accepts integers of any size (2**64 would decode): every integer field is bounded.
 Int64 = Annotated[int, Meta(ge=INT64_MIN, le=INT64_MAX)]
 NonNeg = Annotated[int, Meta(ge=0, le=INT64_MAX)]
@@ -69,16 +84,27 @@ def now_ns() -> int:
     return time.time_ns()
 
 
+def new_session_id() -> str:
+    """A fresh sender session id (64 random bits, hex)."""
+    return secrets.token_hex(8)
+
+
 class Message(Struct, kw_only=True, forbid_unknown_fields=False):
-    """Fields every message carries."""
+    """Fields every message carries. A subclass that changes its contract sets both ``v``'s
+    default and ``VERSION`` to its new version."""
 
     v: Int64 = SCHEMA_VERSION
     seq: Seq = 0
     stamp_ns: StampNs = 0
 
+    VERSION: ClassVar[int] = SCHEMA_VERSION
+
     def __post_init__(self) -> None:
-        if self.v != SCHEMA_VERSION:
-            raise ValueError(f"unsupported schema version {self.v} (this build speaks {SCHEMA_VERSION})")
+        if self.v != self.VERSION:
+            name = type(self).__name__
+            raise ValueError(
+                f"unsupported schema version {self.v} of {name} (this build speaks {self.VERSION})"
+            )
 
 
 # ---------------------------------------------------------------- telemetry, events, pilot output
@@ -102,33 +128,36 @@ class State(Message, kw_only=True):
     extra: dict[str, float] | None = None
 
 
-EventKind = Literal[
-    "takeoff", "landed", "collision", "failsafe", "error", "rejected", "hover", "info", "preflight"
-]
-
-
 class Event(Message, kw_only=True):
-    kind: EventKind
-    reason: str
-    #: The role that raised it (edge, sim, pilot, gcs, operator).
+    """Something a process wants others to know, on ``event/<origin>`` (``shared.keys``).
+
+    Version 2: a typed ``code`` (``shared.events``) replaced version 1's free ``kind``/``reason``;
+    ``text`` is for people only. An event answering a command names it by ``cmd_*``.
+    """
+
+    v: Int64 = 2
+    code: EventCode
+    text: str = ""
+    #: The role that raised it (edge, sim, pilot, gcs, operator); the key names it too.
     origin: str = ""
+    #: For ``refused``, ``interrupted``, ``failsafe`` and ``error``: why, as a code.
+    cause: Cause | None = None
+    #: The command this event answers (``accepted``, ``completed``, ``refused``, ``interrupted``).
+    cmd_source: Source | None = None
+    cmd_session: SessionId | None = None
+    cmd_seq: Seq | None = None
+    cmd_kind: CommandKind | None = None
 
+    VERSION: ClassVar[int] = 2
 
-#: An ``info`` event with this reason prefix is the vehicle's acknowledgement of an SDK command.
-ACK_PREFIX = "ok "
-
-
-def ack_reason(sdk_text: str) -> str:
-    """The ``info`` event reason a vehicle (simulator or edge) publishes when an SDK move, turn or
-    go completes (the Tello's ``ok``): ``"ok " + sdk_text``, e.g. ``ok forward 50``, where
-    ``sdk_text`` is the command's :meth:`MoveCmd.sdk` / :meth:`GoCmd.sdk`."""
-    return ACK_PREFIX + sdk_text
-
-
-def acked_sdk(reason: str) -> str | None:
-    """The SDK command text an acknowledgement reason names (``ok forward 50`` -> ``forward 50``),
-    or None when ``reason`` is not an acknowledgement."""
-    return reason[len(ACK_PREFIX) :] if reason.startswith(ACK_PREFIX) else None
+    def answers(self, cmd: Command, source: str) -> bool:
+        """True when this event answers ``cmd`` as sent by ``source`` (same session and seq)."""
+        return (
+            self.cmd_seq == cmd.seq
+            and self.cmd_source == source
+            and self.cmd_session == cmd.session
+            and self.cmd_kind == cmd.KIND
+        )
 
 
 class Decision(Message, kw_only=True):
@@ -176,10 +205,16 @@ class CameraHeader(Message, kw_only=True):
 
 
 class Command(Message, kw_only=True, tag_field="kind"):
-    source: Source = "pilot"
+    """Version 2: the source is the key (``cmd/<source>``; a ``source`` field, where present, must
+    match it), ``session`` names the sender's seq space, ``rc`` carries ``ttl_ms`` <= 1000."""
+
+    v: Int64 = 2
+    source: Source | None = None
+    session: SessionId = ""
     #: Commands older than this on arrival are dropped; for ``rc`` it is also the dead-man time.
     ttl_ms: Annotated[int, Meta(ge=1, le=60_000)] | None = None
 
+    VERSION: ClassVar[int] = 2
     KIND: ClassVar[str] = ""
 
 
@@ -190,7 +225,7 @@ class RcCmd(Command, kw_only=True, tag="rc"):
     fb: Stick = 0
     ud: Stick = 0
     yaw: Stick = 0
-    ttl_ms: Annotated[int, Meta(ge=1, le=60_000)] | None = 500
+    ttl_ms: Annotated[int, Meta(ge=1, le=RC_TTL_MAX_MS)] | None = 500
 
     KIND: ClassVar[str] = "rc"
 
@@ -286,6 +321,19 @@ COMMAND_TYPES: tuple[type[Command], ...] = (
     ReleaseCmd,
 )
 
+
+def event_of(note: Note, origin: str, cmd: Command | None = None) -> Event:
+    """The event announcing ``note`` from ``origin``, answering ``cmd`` (its source must be set:
+    receivers set it from the key once the command is admitted) where it answers one."""
+    ev = Event(code=note.code, text=note.text, origin=origin, cause=note.cause)
+    if cmd is not None:
+        ev.cmd_source = cmd.source
+        ev.cmd_session = cmd.session
+        ev.cmd_seq = cmd.seq
+        ev.cmd_kind = cmd.KIND  # type: ignore[assignment]
+    return ev
+
+
 # ---------------------------------------------------------------- codec
 
 _encoder = msgspec.json.Encoder()
@@ -356,6 +404,23 @@ def json_depth_over(raw: bytes, limit: int = MAX_JSON_DEPTH) -> bool:
     return False
 
 
+class _VersionOnly(Struct, forbid_unknown_fields=False):
+    v: Int64 | None = None
+
+
+def _other_version(raw: bytes, type_: Any) -> str | None:
+    """Why ``raw`` is not this build's version of ``type_`` (None: same version, or unreadable)."""
+    want = getattr(type_, "VERSION", Command.VERSION)  # the command union speaks Command's
+    try:
+        got = msgspec.json.decode(raw, type=_VersionOnly).v
+    except Exception:
+        return None
+    if got is None or got == want:
+        return None  # no version claimed: the type's default is this build's
+    name = getattr(type_, "__name__", "command")
+    return f"unsupported schema version {got} of {name} (this build speaks {want})"
+
+
 def decode(
     data: bytes | bytearray | memoryview | str, type_: type[T], max_bytes: int = MAX_MESSAGE_BYTES
 ) -> T:
@@ -375,6 +440,10 @@ def decode(
     except MessageError:
         raise
     except msgspec.ValidationError as e:
+        wrong = _other_version(raw, type_)
+        if wrong is not None:
+            # An older sender (or recording) of a type that changed: say so, not "missing code".
+            raise MessageError("version", wrong) from None
         raise MessageError(_classify(e), f"invalid {name}: {e}") from None
     except msgspec.DecodeError as e:
         raise MessageError("malformed", f"not valid JSON: {e}") from None
@@ -440,33 +509,3 @@ class DropCounter:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
-
-
-class Freshness:
-    """Drops stale commands: older than their ``ttl_ms`` on arrival, or a ``seq`` not newer than
-    one already applied from the same source (no flying a burst queued during a Wi-Fi stall).
-
-    Age uses the sender's ``stamp_ns`` against this host's clock, so it is only meaningful on one
-    host or with synchronised (Zenoh HLC) timestamps; callers pass ``sent_ns`` from the Zenoh
-    timestamp where there is one. A negative age (clock skew) is not used to drop anything.
-    """
-
-    def __init__(self) -> None:
-        self._last_seq: dict[str, int] = {}
-
-    def check(self, cmd: Command, arrival_ns: int, sent_ns: int | None = None) -> str | None:
-        """The reason to drop ``cmd``, or None to accept it (and remember its seq)."""
-        sent = sent_ns if sent_ns is not None else cmd.stamp_ns
-        if cmd.ttl_ms is not None and sent > 0:
-            age_ms = (arrival_ns - sent) / 1e6
-            if age_ms > cmd.ttl_ms:
-                return f"stale: {age_ms:.0f} ms old on arrival, ttl {cmd.ttl_ms} ms"
-        last = self._last_seq.get(cmd.source)
-        if last is not None and cmd.seq <= last:
-            return f"replayed or reordered: seq {cmd.seq} <= last applied {last} from {cmd.source}"
-        self._last_seq[cmd.source] = cmd.seq
-        return None
-
-    def forget(self, source: str) -> None:
-        """Forget a source's seq (e.g. when its process restarts and counts from 1 again)."""
-        self._last_seq.pop(source, None)

@@ -7,11 +7,13 @@ Publishes (keys from ``shared.keys.Keyspace``):
   ``height``).
 - ``state``: the shared ``State`` as JSON at ``--state-rate`` Hz (default 20), with the
   simulator's ``pose_m`` [x, y, z] (m, world, z up) and ``collided``.
-- ``event``: ``Event`` JSON (origin ``sim``): ``takeoff``, ``landed``, ``collision``, ``failsafe``
-  (auto-land, emergency, battery), ``hover`` (rc ttl expired), ``info`` with reason
-  ``ok <sdk command>`` when an SDK move/turn/go completes (the Tello's ``ok``), and ``rejected``
-  with the reason for every command not executed (malformed, out of range, stale, replayed,
-  pilot locked out by an operator, or refused by the vehicle: ``error Not flying``, ``error busy``).
+- ``event/sim``: ``Event`` JSON with a typed code (``shared.events``): ``accepted`` for every
+  admitted command but ``rc``, ``completed`` when it ends (take-off, landing, move, turn, go: the
+  Tello's ``ok``; stop, emergency and release at once), ``refused`` with a ``cause`` for every
+  command not executed (malformed, out of range, stale, replayed, wrong source, pilot latched out,
+  or refused by the vehicle: ``not_flying``, ``busy``, ``envelope``), ``interrupted``; situations
+  ``took_off``, ``landed``, ``collision``, ``hover``/``land`` (failsafes, with their cause),
+  ``emergency``, ``operator_latched``/``operator_released``, ``sender_session``, ``pilot_back``.
 - with ``--publish-depth``, ``truth_depth()`` (``<prefix>/<vid>/sim/depth``): ground-truth metric
   z-depth of the same render as each camera frame. Payload: raw little-endian float16 (or float32
   with ``--depth-dtype float32``), row-major, ``height`` x ``width`` values in metres (encoding
@@ -28,17 +30,20 @@ command, no ``heartbeat`` OR no pilot liveliness (``alive/pilot``) for ``--pilot
 flight only once a pilot is seen (present at take-off, or a heartbeat or token during the flight),
 so a plain script flying the simulator without heartbeats is not landed under it.
 
-Subscribes to ``cmd``: each payload is decoded with ``decode_command``; ``Freshness`` drops stale
-or replayed commands; an operator command latches the pilot out until ``release``. Rejected input
-is counted (``DropCounter``) and reported as events, rate-limited so a flood cannot flood back;
-nothing a sender does can crash the node (payloads over the key's limit are dropped in the Zenoh
-callback before they are copied; see ``shared.transport.safe_callback``).
+Subscribes to ``cmd/*`` (the source is the key): each payload is decoded in Zenoh's callback with
+``decode_command``, so garbage is counted and never queued; valid commands wait in per-source lanes
+with priority (``shared.arbiter.CommandLanes``: emergency, operator, pilot); ``CommandGate``
+checks the source, drops stale or replayed commands (seq per sender session) and keeps the
+operator latch. Rejected input is counted (``DropCounter``) and reported as events, rate-limited
+(``shared.events.RateLimit``) so a flood cannot flood back; nothing a sender does can crash the node
+(payloads over the key's limit are dropped in the Zenoh callback before they are copied; see
+``shared.transport.safe_callback``).
 
 Nothing on the simulation thread waits on Zenoh: camera, state and depth are published with
 DROP congestion control (a frozen subscriber loses its own samples), events go through an
 ``EventSender`` (its own thread, a bounded queue), and a failsafe acts on the vehicle before its
 event is even queued. Commands are handed from Zenoh's callback thread to the
-simulation thread through a bounded queue (the vehicle and pybullet are touched by one thread).
+simulation thread through the lanes (the vehicle and pybullet are touched by one thread).
 
 The vehicle starts landed at the arena's fixed start pose ``--start-index`` (``--airborne`` starts
 it hovering at 1 m). ``--no-realtime`` runs simulated time as fast as the CPU allows.
@@ -49,7 +54,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -57,24 +61,29 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from shared.arbiter import CommandGate, CommandLanes, lane_of
 from shared.camera import encode_jpeg
+from shared.events import Note, RateLimit
 from shared.failsafe import Action, PilotLoss
 from shared.keys import Keyspace
 from shared.lifecycle import stop_on_signals
 from shared.messages import (
+    AnyCommand,
     CameraHeader,
+    Command,
     DropCounter,
-    Event,
-    Freshness,
+    EmergencyCmd,
     Heartbeat,
     LandCmd,
     MessageError,
+    RcCmd,
     ReleaseCmd,
     Sequencer,
     StopCmd,
     decode_command,
     decode_heartbeat,
     encode,
+    event_of,
 )
 from shared.transport import (
     MessageInbox,
@@ -169,7 +178,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass
 class _Inbox:
-    payload: bytes
+    cmd: AnyCommand
+    source: str
     arrival_ns: int
     sent_ns: int | None
 
@@ -193,27 +203,25 @@ class SimNode:
         pose = StartSampler(spec).fixed(args.start_index, seed=args.seed)
         self.vehicle.reset((pose.x, pose.y, pose.z), pose.yaw_deg, flying=bool(args.airborne))
         self.stop = stop or threading.Event()
-        self.inbox: queue.Queue[_Inbox] = queue.Queue(maxsize=256)
+        self.lanes: CommandLanes[_Inbox] = CommandLanes(per_lane=64)
         self.drops = DropCounter("sim cmd", log)
-        self.fresh = Freshness()
-        self.operator_latched = False
+        self.gate = CommandGate()
         self.seq_state = Sequencer()
         self.seq_event = Sequencer()
         self.seq_frame = Sequencer()
-        self._reject_tokens = MAX_REJECT_EVENTS_S
-        self._reject_t = time.monotonic()
+        self._refusals = RateLimit(MAX_REJECT_EVENTS_S)
         # Telemetry drops under congestion (DROP), so a frozen subscriber never stalls this thread.
         self.pub_camera = declare_telemetry_publisher(session, keys.camera(), zenoh.Encoding.IMAGE_JPEG)
         self.pub_state = declare_telemetry_publisher(session, keys.state(), zenoh.Encoding.APPLICATION_JSON)
         # Events (collisions, failsafes, refusals) leave from their own thread: a BLOCK put here
         # once held the whole loop, failsafe included, for Zenoh's 5 s close timeout.
-        self.events = declare_event_sender(session, keys.event(), "sim events")
+        self.events = declare_event_sender(session, keys.event("sim"), "sim events")
         self.pub_depth = (
             declare_telemetry_publisher(session, keys.truth_depth(), zenoh.Encoding.APPLICATION_OCTET_STREAM)
             if args.publish_depth
             else None
         )
-        self.sub_cmd = session.declare_subscriber(keys.cmd(), safe_callback(self._on_cmd, self.drops))
+        self.sub_cmd = session.declare_subscriber(keys.cmd_any(), safe_callback(self._on_cmd, self.drops))
         # The pilot's pulse, read on the simulation thread; heartbeat arrivals come from Zenoh's.
         self.pilot_loss = PilotLoss(args.pilot_hover_s, args.pilot_land_s, require_seen=True)
         self._pilot_lock = threading.Lock()
@@ -231,11 +239,22 @@ class SimNode:
     # ------------------------------------------------------------ input (Zenoh thread)
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
-        item = _Inbox(sample.payload.to_bytes(), time.time_ns(), sample_sent_ns(sample))
+        arrival = time.time_ns()
+        source = self.keys.cmd_source(str(sample.key_expr))
+        if source is None:
+            self.drops.drop("unknown_source", f"command on {sample.key_expr}")
+            return
+        # Decoded here, not on the simulation thread: garbage is counted and never takes a place
+        # in a queue that a valid command needs.
         try:
-            self.inbox.put_nowait(item)
-        except queue.Full:
-            self.drops.drop("overflow", "command queue full (sender faster than the simulation)")
+            cmd = decode_command(sample.payload.to_bytes())
+        except MessageError as e:
+            self.drops.drop(e.kind, e.reason)
+            self.event("refused", f"invalid command on cmd/{source}: {e.reason}", e.kind)
+            return
+        item = _Inbox(cmd, source, arrival, sample_sent_ns(sample))
+        if not self.lanes.put(lane_of(cmd, source), item):
+            self.drops.drop("overflow", f"{source} command lane full: its oldest command dropped")
 
     def _on_heartbeat(self, _beat: Heartbeat, _sample: zenoh.Sample) -> None:
         with self._pilot_lock:
@@ -243,20 +262,22 @@ class SimNode:
 
     # ------------------------------------------------------------ output
 
-    def event(self, kind: str, reason: str) -> None:
-        msg = self.seq_event.stamp(Event(kind=kind, reason=reason, origin="sim"))  # type: ignore[arg-type]
-        if kind == "rejected":
-            now = time.monotonic()
-            self._reject_tokens = min(
-                MAX_REJECT_EVENTS_S, self._reject_tokens + (now - self._reject_t) * MAX_REJECT_EVENTS_S
-            )
-            self._reject_t = now
-            if self._reject_tokens < 1.0:
+    def event(self, code: str, text: str, cause: str | None = None, cmd: Command | None = None) -> None:
+        """Announce (never blocks); refusals are rate-limited so a flood cannot flood back."""
+        self.announce(Note(code, text, cause), cmd)  # type: ignore[arg-type]
+
+    def announce(self, note: Note, cmd: Command | None = None) -> None:
+        if note.code == "refused":
+            if not self._refusals.allow():
                 return
-            self._reject_tokens -= 1.0
+            log.debug("refused (%s): %s", note.cause, note.text)
         else:
-            log.info("event %s: %s", kind, reason)
-        self.events.send(encode(msg))
+            log.info("event %s: %s", note.code, note.text)
+        self.events.send(encode(self.seq_event.stamp(event_of(note, "sim", cmd))))
+
+    @property
+    def operator_latched(self) -> bool:
+        return self.gate.operator_latched
 
     def publish_state(self) -> None:
         self.pub_state.put(encode(self.seq_state.stamp(self.vehicle.state_msg())))
@@ -289,41 +310,30 @@ class SimNode:
     # ------------------------------------------------------------ commands (simulation thread)
 
     def handle(self, item: _Inbox) -> None:
-        try:
-            cmd = decode_command(item.payload)
-        except MessageError as e:
-            self.drops.drop(e.kind, e.reason)
-            self.event("rejected", f"{e.kind}: {e.reason}")
+        cmd = item.cmd
+        adm = self.gate.admit(cmd, item.source, item.arrival_ns, item.sent_ns)
+        # Answers name the command by the key's source (the field may be absent).
+        cmd.source = item.source  # type: ignore[assignment]
+        for note in adm.notes:
+            self.announce(note)
+        if not adm.ok:
+            assert adm.cause is not None
+            self.drops.drop(adm.cause, adm.text)
+            self.event("refused", adm.text, adm.cause, cmd)
             return
-        why = self.fresh.check(cmd, item.arrival_ns, item.sent_ns)
-        if why is not None:
-            self.drops.drop("stale", why)
-            self.event("rejected", f"{cmd.KIND}: {why}")
+        if adm.released:
+            with self._pilot_lock:
+                self.pilot_loss.released(time.monotonic())
+        refusal = None if isinstance(cmd, ReleaseCmd) else self.vehicle.apply(cmd)
+        if refusal is not None:
+            self.drops.drop(refusal.cause or "refused", refusal.text)
+            self.announce(refusal, cmd)
             return
-        if isinstance(cmd, ReleaseCmd):
-            if cmd.source != "operator":
-                self.event("rejected", "release is an operator command")
-                return
-            if self.operator_latched:
-                self.operator_latched = False
-                with self._pilot_lock:
-                    self.pilot_loss.released(time.monotonic())
-                self.event("info", "operator released control to the pilot")
-            return
-        if cmd.source == "operator":
-            if not self.operator_latched:
-                self.operator_latched = True
-                self.event("info", "operator has control: pilot commands are refused until release")
-        elif self.operator_latched:
-            self.drops.drop("locked_out", "pilot command while an operator holds control")
-            self.event(
-                "rejected", f"{cmd.KIND}: pilot locked out, operator has control (operator sends release)"
-            )
-            return
-        reason = self.vehicle.apply(cmd)
-        if reason is not None:
-            self.drops.drop("refused", reason)
-            self.event("rejected", f"{cmd.KIND}: {reason}")
+        if isinstance(cmd, RcCmd):
+            return  # 10-20 Hz: answered only when refused
+        self.event("accepted", f"{cmd.KIND} accepted", cmd=cmd)
+        if isinstance(cmd, StopCmd | EmergencyCmd | ReleaseCmd):
+            self.event("completed", f"ok {cmd.KIND}", cmd=cmd)
 
     # ------------------------------------------------------------ pilot-loss rule (simulation thread)
 
@@ -349,13 +359,13 @@ class SimNode:
         # Act first, announce after: the vehicle stops whatever happens to the event.
         if verdict.action is not None:
             hover = verdict.action is Action.HOVER
-            cmd = StopCmd(source="operator") if hover else LandCmd(source="operator")
+            cmd = StopCmd() if hover else LandCmd()
             why = self.vehicle.apply(cmd)
             if why is not None:
                 # E.g. a hover while still climbing out of a take-off (it ends hovering anyway).
-                log.warning("pilot-loss %s not applied: %s", cmd.KIND, why)
-        for kind, reason in verdict.events:
-            self.event(kind, reason)
+                log.warning("pilot-loss %s not applied: %s", cmd.KIND, why.text)
+        for note in verdict.events:
+            self.announce(note)
 
     # ------------------------------------------------------------ loop
 
@@ -379,9 +389,8 @@ class SimNode:
         )
         while not self.stop.is_set():
             for _ in range(64):
-                try:
-                    item = self.inbox.get_nowait()
-                except queue.Empty:
+                item = self.lanes.pop()
+                if item is None:
                     break
                 try:
                     self.handle(item)
@@ -391,8 +400,9 @@ class SimNode:
             self.check_pilot()
             self.vehicle.step(dt)
             sim_t += dt
-            for kind, reason in self.vehicle.pop_events():
-                self.event(kind, reason)
+            for note, answered in self.vehicle.pop_events():
+                # Internal commands (a failsafe's stop or land) have no source: nobody to answer.
+                self.announce(note, answered if answered is not None and answered.source else None)
             if sim_t >= next_state:
                 self.publish_state()
                 next_state += state_dt

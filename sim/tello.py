@@ -39,6 +39,7 @@ from typing import Any, Protocol
 import av
 import numpy as np
 
+from shared.events import Note
 from shared.lifecycle import stop_on_signals
 from shared.messages import (
     AnyCommand,
@@ -67,13 +68,13 @@ class EmulatedVehicle(Protocol):
     t: float
     last_cmd_s: float
 
-    def apply(self, cmd: Any) -> str | None: ...
+    def apply(self, cmd: Any) -> Note | None: ...
 
     def step(self, dt: float) -> None: ...
 
     def state_msg(self) -> State: ...
 
-    def pop_events(self) -> list[tuple[str, str]]: ...
+    def pop_events(self) -> list[tuple[Note, Any]]: ...
 
     @property
     def busy(self) -> bool: ...
@@ -366,7 +367,8 @@ class TelloEmulator:
                 self._pending = None  # the sticks took over from the move: no ok for it
             return
         if refusal is not None:
-            self._reply(addr, refusal if refusal.startswith("error") else f"error {refusal}")
+            text = refusal.text
+            self._reply(addr, text if text.startswith("error") else f"error {text}")
             return
         if urgent:
             self._pending = None  # a move interrupted by stop/land/emergency never gets its ok
@@ -392,7 +394,7 @@ class TelloEmulator:
                 body = {"kind": "go", "x": x, "y": y, "z": z, "speed": sp}
             elif verb == "rc":
                 a, b, c, d = (int(v) for v in args[:4])
-                body = {"kind": "rc", "lr": a, "fb": b, "ud": c, "yaw": d, "ttl_ms": RC_HOLD_MS}
+                body = {"kind": "rc", "lr": a, "fb": b, "ud": c, "yaw": d}
             elif verb in ("flip", "curve", "wifi", "mon", "moff", "mdirection", "ap"):
                 return None, f"error {verb} not supported by the emulator"
             else:
@@ -400,7 +402,12 @@ class TelloEmulator:
         except (IndexError, ValueError):
             return None, f"error bad arguments for {verb}"
         try:
-            return decode_command(json.dumps(body)), None
+            cmd = decode_command(json.dumps(body))
+            if isinstance(cmd, RcCmd):
+                # The Tello holds sticks until the next rc: not a wire command, so not bound by
+                # the wire's rc ttl limit (the edge applies its own dead-man rule upstream).
+                cmd.ttl_ms = RC_HOLD_MS
+            return cmd, None
         except MessageError as e:
             return None, f"error {e.reason}"
 
@@ -427,12 +434,12 @@ class TelloEmulator:
         return 40.0 + min(self._motor_s / 60.0, 20.0)
 
     def _after_step(self) -> None:
-        for kind, reason in self.vehicle.pop_events():
-            if kind == "collision":
+        for note, _cmd in self.vehicle.pop_events():
+            if note.code == "collision":
                 self._jolt = True
-            if kind == "rejected" and reason.startswith("error"):
-                self._abort = reason
-            log.debug("vehicle event %s: %s", kind, reason)
+            if note.code == "interrupted" and note.cause in ("collision", "timeout"):
+                self._abort = note.text
+            log.debug("vehicle event %s: %s", note.code, note.text)
         if self._pending is not None and not self.vehicle.busy:
             addr, _ = self._pending
             self._pending = None

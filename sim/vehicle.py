@@ -8,14 +8,16 @@ Model (constants in :class:`VehicleConfig`):
 - velocity follows its set point with a first-order lag (``tau_vel_s`` = 0.25 s), the yaw rate
   with ``tau_yaw_s`` = 0.15 s; moves and ``go`` ease into their target (``tau_pos_s``);
 - ``rc`` sets body velocities (RcCalibration: cm/s and deg/s per stick unit) for ``ttl_ms``,
-  after which the vehicle hovers (the dead-man rule, event ``hover``);
+  after which the vehicle hovers (the dead-man rule, event ``hover``, cause ``rc_ttl``);
 - SDK moves at ``move_speed_cm_s`` (the Tello's ``speed``, default 100 cm/s), turns at
   ``yaw_speed_deg_s``; ``go`` at its own speed; ``takeoff`` climbs to ``takeoff_m`` (about 1 m);
   ``land`` descends to the ground; ``stop`` hovers; ``emergency`` cuts the motors (it falls);
-- refusals in the Tello's words (``error Not flying``), plus ``busy`` while a move is running
-  (the Tello executes one SDK command at a time) and the height envelope;
-- 15 s without any command: auto-land (event ``failsafe``); battery drains (faster in flight);
-  at ``battery_land_pct`` it lands by itself;
+- refusals in the Tello's words (``error Not flying``) with their typed cause
+  (``shared.events``), plus ``busy`` while a move is running (the Tello executes one SDK command at
+  a time) and the height envelope; a finished take-off, landing, move, turn or go raises
+  ``completed`` naming its command (the Tello's ``ok``), one cut short ``interrupted``;
+- 15 s without any command: auto-land (event ``land``, cause ``auto_land``); battery drains
+  (faster in flight); at ``battery_land_pct`` it lands by itself;
 - collision: the body (10 x 10 x 4 cm plus ``margin_m``) is swept along every motion segment; on
   contact it stops just short, hovers, sets ``collided`` (latched until the next take-off or
   reset) and raises event ``collision``.
@@ -35,6 +37,7 @@ from typing import Protocol
 
 import numpy as np
 
+from shared.events import Cause, EventCode, Note
 from shared.grid import RcCalibration
 from shared.messages import (
     MOVE_TURN_OPS,
@@ -48,8 +51,10 @@ from shared.messages import (
     State,
     StopCmd,
     TakeoffCmd,
-    ack_reason,
 )
+
+#: One vehicle event: what to announce, and the command it answers (None: a situation).
+VehicleEvent = tuple[Note, Command | None]
 
 GRAVITY = 9.81
 
@@ -122,6 +127,12 @@ class _Task:
     yaw_target: float | None
     speed: float
     deadline_s: float
+    #: The command that started it (answered by ``completed`` or ``interrupted``).
+    cmd: Command | None = None
+
+
+def _refusal(text: str, cause: Cause) -> Note:
+    return Note("refused", text, cause)
 
 
 def wrap_deg(a: float) -> float:
@@ -139,7 +150,8 @@ class Vehicle:
         self.world = world
         self.cfg = cfg
         world.set_inflation(*cfg.grow_m)
-        self.events: deque[tuple[str, str]] = deque(maxlen=256)
+        self.events: deque[VehicleEvent] = deque(maxlen=256)
+        self._land_cmd: Command | None = None
         self.reset((0.0, 0.0, 0.0), 0.0, flying=False)
 
     # ------------------------------------------------------------ lifecycle
@@ -165,13 +177,16 @@ class Vehicle:
         self.battery_pct = float(battery_pct)
         self.collided = False
         self.collisions = 0
+        self._land_cmd = None
         self.events.clear()
 
-    def _event(self, kind: str, reason: str) -> None:
-        self.events.append((kind, reason))
+    def _event(
+        self, code: EventCode, text: str, cause: Cause | None = None, cmd: Command | None = None
+    ) -> None:
+        self.events.append((Note(code, text, cause), cmd))
 
-    def pop_events(self) -> list[tuple[str, str]]:
-        """Events since the last call, oldest first: (kind, reason) with kinds from shared Event."""
+    def pop_events(self) -> list[VehicleEvent]:
+        """Events since the last call, oldest first: (note, the command it answers or None)."""
         out = list(self.events)
         self.events.clear()
         return out
@@ -211,8 +226,9 @@ class Vehicle:
 
     # ------------------------------------------------------------ commands
 
-    def apply(self, cmd: Command) -> str | None:
-        """Start executing a decoded command; returns the refusal reason, or None if accepted.
+    def apply(self, cmd: Command) -> Note | None:
+        """Start executing a decoded command; returns the refusal (code ``refused``, the Tello's
+        words as text, a typed cause), or None if accepted.
 
         Freshness, source pre-emption and decoding are the caller's business (they belong to
         the link, not the airframe). Any accepted command resets the auto-land timer.
@@ -222,22 +238,23 @@ class Vehicle:
             self.last_cmd_s = self.t
         return reason
 
-    def _apply(self, cmd: Command) -> str | None:
+    def _apply(self, cmd: Command) -> Note | None:
         c = self.cfg
         if isinstance(cmd, EmergencyCmd):
             if self.phase != Phase.LANDED:
+                self._interrupt(cmd.KIND)
                 self.phase = Phase.FALLING
                 self.task = None
                 self.rc_until_s = None
-                self._event("failsafe", "emergency: motors stopped, falling")
+                self._event("emergency", "emergency: motors stopped, falling")
             return None
         if isinstance(cmd, ReleaseCmd):
             return None
         if isinstance(cmd, TakeoffCmd):
             if self.phase != Phase.LANDED:
-                return "error already flying"
+                return _refusal("error already flying", "already_flying")
             if self.battery_pct < c.battery_takeoff_pct:
-                return f"error battery low ({self.battery_pct:.0f} %)"
+                return _refusal(f"error battery low ({self.battery_pct:.0f} %)", "battery")
             ground = self.ground_m()
             target = min(ground + c.takeoff_m, c.max_height_m)
             self.phase = Phase.TAKING_OFF
@@ -248,16 +265,18 @@ class Vehicle:
                 None,
                 c.climb_speed_m_s,
                 self.t + 10.0,
+                cmd,
             )
             return None
         if isinstance(cmd, RcCmd):
             if not self.flying:
                 # The Tello ignores sticks on the ground; a zero rc is a keep-alive, not an error.
-                return None if cmd.is_zero() else "error Not flying"
+                return None if cmd.is_zero() else _refusal("error Not flying", "not_flying")
             if self.busy:
                 # Sticks take over from a running SDK move (as on the Tello's joystick mode).
                 if self.phase != Phase.FLYING:
-                    return f"error busy: {self.phase.value}"
+                    return _refusal(f"error busy: {self.phase.value}", "busy")
+                self._interrupt(cmd.KIND)
                 self.task = None
             k = c.rc.cm_s_per_unit / 100.0
             self.v_set = np.array([cmd.fb * k, -cmd.lr * k, cmd.ud * k])
@@ -268,10 +287,12 @@ class Vehicle:
         if not self.flying:
             if isinstance(cmd, StopCmd):
                 return None
-            return "error Not flying"
+            return _refusal("error Not flying", "not_flying")
         if isinstance(cmd, LandCmd):
             if self.phase == Phase.LANDING:
                 return None
+            self._interrupt(cmd.KIND)
+            self._land_cmd = cmd
             self.task = None
             self.rc_until_s = None
             self.v_set[:] = 0.0
@@ -280,20 +301,28 @@ class Vehicle:
             return None
         if isinstance(cmd, StopCmd):
             if self.phase != Phase.FLYING:
-                return f"error busy: {self.phase.value}"
+                return _refusal(f"error busy: {self.phase.value}", "busy")
+            self._interrupt(cmd.KIND)
             self._hover()
             return None
         if self.busy:
             label = self.task.label if self.task else self.phase.value
-            return f"error busy: {label} in progress"
+            return _refusal(f"error busy: {label} in progress", "busy")
         if isinstance(cmd, MoveCmd):
             return self._start_move(cmd)
         if isinstance(cmd, GoCmd):
             delta = self.body_to_world((cmd.x / 100.0, cmd.y / 100.0, cmd.z / 100.0))
-            return self._start_linear(cmd.sdk(), delta, cmd.speed / 100.0)
-        return f"error unknown command {type(cmd).__name__}"
+            return self._start_linear(cmd.sdk(), delta, cmd.speed / 100.0, cmd)
+        return _refusal(f"error unknown command {type(cmd).__name__}", "invalid")
 
-    def _start_move(self, cmd: MoveCmd) -> str | None:
+    def _interrupt(self, by: str, cause: Cause = "superseded") -> None:
+        """A running move cut short by ``by`` (stop, land, emergency, sticks, a failsafe): say so,
+        naming it, so its sender stops waiting for its ``completed``."""
+        t = self.task
+        if t is not None and t.cmd is not None and not isinstance(t.cmd, TakeoffCmd):
+            self._event("interrupted", f"{t.label} interrupted by {by}", cause, t.cmd)
+
+    def _start_move(self, cmd: MoveCmd) -> Note | None:
         c = self.cfg
         if cmd.op in MOVE_TURN_OPS:
             assert cmd.deg is not None
@@ -302,7 +331,12 @@ class Vehicle:
             self.v_set[:] = 0.0
             duration = cmd.deg / c.yaw_speed_deg_s
             self.task = _Task(
-                cmd.sdk(), None, self.yaw_deg + sign * cmd.deg, c.yaw_speed_deg_s, self.t + 2 * duration + 3.0
+                cmd.sdk(),
+                None,
+                self.yaw_deg + sign * cmd.deg,
+                c.yaw_speed_deg_s,
+                self.t + 2 * duration + 3.0,
+                cmd,
             )
             return None
         assert cmd.cm is not None
@@ -315,20 +349,21 @@ class Vehicle:
             "up": (0.0, 0.0, d),
             "down": (0.0, 0.0, -d),
         }[cmd.op]
-        return self._start_linear(cmd.sdk(), self.body_to_world(body), c.move_speed_cm_s / 100.0)
+        return self._start_linear(cmd.sdk(), self.body_to_world(body), c.move_speed_cm_s / 100.0, cmd)
 
-    def _start_linear(self, label: str, delta: np.ndarray, speed: float) -> str | None:
+    def _start_linear(self, label: str, delta: np.ndarray, speed: float, cmd: Command) -> Note | None:
         c = self.cfg
         target = self.pos + delta
         if not c.min_height_m - 1e-6 <= target[2] <= c.max_height_m + 1e-6:
-            return (
+            return _refusal(
                 f"error out of height envelope: {label} would end at {target[2]:.2f} m, "
-                f"allowed {c.min_height_m:.2f}..{c.max_height_m:.2f} m"
+                f"allowed {c.min_height_m:.2f}..{c.max_height_m:.2f} m",
+                "envelope",
             )
         self.rc_until_s = None
         self.yaw_rate_set = 0.0
         duration = float(np.linalg.norm(delta)) / speed
-        self.task = _Task(label, target, None, speed, self.t + 2 * duration + 3.0)
+        self.task = _Task(label, target, None, speed, self.t + 2 * duration + 3.0, cmd)
         return None
 
     def _hover(self) -> None:
@@ -356,18 +391,20 @@ class Vehicle:
         # Safety timers: the Tello's 15 s rule and a low battery land it.
         if self.phase == Phase.FLYING:
             if self.t - self.last_cmd_s >= c.auto_land_s:
+                self._interrupt("auto-land", "auto_land")
                 self._hover()
                 self.phase = Phase.LANDING
-                self._event("failsafe", f"auto-land: no command for {c.auto_land_s:.0f} s")
+                self._event("land", f"auto-land: no command for {c.auto_land_s:.0f} s", "auto_land")
             elif self.battery_pct <= c.battery_land_pct:
+                self._interrupt("a low battery", "battery")
                 self._hover()
                 self.phase = Phase.LANDING
-                self._event("failsafe", f"battery {self.battery_pct:.0f} %: landing")
+                self._event("land", f"battery {self.battery_pct:.0f} %: landing", "battery")
         if self.rc_until_s is not None and self.t >= self.rc_until_s:
             self.rc_until_s = None
             self.v_set[:] = 0.0
             self.yaw_rate_set = 0.0
-            self._event("hover", "rc ttl expired: hovering")
+            self._event("hover", "rc ttl expired: hovering", "rc_ttl")
         v_world_set = self._velocity_set_point()
         a_v = 1.0 - math.exp(-dt / c.tau_vel_s)
         a_y = 1.0 - math.exp(-dt / c.tau_yaw_s)
@@ -448,13 +485,16 @@ class Vehicle:
         self.collided = True
         self.collisions += 1
         self._event(
-            "collision", f"hit an obstacle at ({self.pos[0]:.2f}, {self.pos[1]:.2f}, {self.pos[2]:.2f}) m"
+            "collision",
+            f"hit an obstacle at ({self.pos[0]:.2f}, {self.pos[1]:.2f}, {self.pos[2]:.2f}) m",
+            "collision",
         )
         if self.phase == Phase.FALLING:
             self._landed("landed")
         else:
             if self.task is not None:
-                self._event("rejected", f"error {self.task.label} aborted: collision")
+                t = self.task
+                self._event("interrupted", f"error {t.label} aborted: collision", "collision", t.cmd)
             self._hover()
             if self.phase == Phase.TAKING_OFF:
                 self.phase = Phase.FLYING
@@ -482,6 +522,9 @@ class Vehicle:
         self._hover()
         reason = "emergency: fell to the ground" if was == Phase.FALLING else "landed"
         self._event("landed", reason if why == "landed" else why)
+        land, self._land_cmd = self._land_cmd, None
+        if land is not None and was == Phase.LANDING:
+            self._event("completed", "ok land", cmd=land)
 
     def _finish_tasks(self) -> None:
         t = self.task
@@ -491,7 +534,9 @@ class Vehicle:
                 self.phase = Phase.FLYING
                 self.vel[:] = 0.0
                 self.acc[:] = 0.0
-                self._event("takeoff", f"hovering at {self.pos[2]:.2f} m")
+                self._event("took_off", f"hovering at {self.pos[2]:.2f} m")
+                if t.cmd is not None:
+                    self._event("completed", "ok takeoff", cmd=t.cmd)
             return
         if t is None:
             return
@@ -508,7 +553,10 @@ class Vehicle:
             self.vel[:] = 0.0
             self.acc[:] = 0.0
             self.yaw_rate = 0.0
-            self._event("info", ack_reason(t.label) if done else f"error {t.label} timed out")
+            if done:
+                self._event("completed", f"ok {t.label}", cmd=t.cmd)
+            else:
+                self._event("interrupted", f"error {t.label} timed out", "timeout", t.cmd)
 
     # ------------------------------------------------------------ teleport (the env's step mode)
 

@@ -2,7 +2,7 @@
 
 Safe by construction: the pilot commands motion only while every hold condition is clear, and
 the moment one appears it sends a ``stop`` (and, in ``rc`` mode, a zero ``rc``) and announces it
-in an ``event`` (kind ``hover``) with the reason; it resumes when all clear (event kind ``info``).
+in an event (code ``pilot_hold``) with the reason; it resumes when all clear (``pilot_resume``).
 Hold conditions, all judged on this machine's monotonic clock:
 
 - ``no_frame``: no camera sample arrived for ``frame_timeout_s`` (0.5 s);
@@ -16,14 +16,15 @@ Hold conditions, all judged on this machine's monotonic clock:
   a ``collision`` event), for ``collision_clear_s`` after the latest report, then the policy
   steers away (``--end-on-collision`` lands instead);
 - ``vehicle_gone``: neither the ``sim`` nor the ``edge`` liveliness token is alive;
-- ``operator``: an operator command was seen on ``cmd``; until the operator's ``release``. The
-  pilot sends nothing then (the operator is flying; the vehicle ignores the pilot anyway).
+- ``operator``: an operator command was seen on ``cmd/operator``, or the vehicle said
+  ``operator_latched``; until the operator's ``release``. The pilot sends nothing then (the
+  operator is flying; the vehicle ignores the pilot anyway).
 
-Publishes (keys from :class:`shared.keys.Keyspace`; every message stamped by one ``Sequencer``
-whose ``seq`` starts at the wall clock in microseconds, so a restarted pilot's commands are never
-taken for replays of the previous run's):
+Publishes (keys from :class:`shared.keys.Keyspace`; every message stamped by one ``Sequencer``;
+commands carry this run's random ``session``, so a restarted pilot's seq counts afresh and is
+never taken for a replay of the previous run's):
 
-- ``cmd``: commands with ``source = "pilot"``; moves and ``stop`` carry ``ttl_ms = 1000``;
+- ``cmd/pilot``: commands (the key is the source); moves and ``stop`` carry ``ttl_ms = 1000``;
 - ``decision``: :class:`shared.messages.Decision` per decision: ``action``, the 49 ``probs``,
   ``latency_ms`` with ``wait`` (frame arrival to processing start), ``decode``, ``depth``,
   ``view``, ``policy``, ``publish`` and ``total`` (frame arrival to command ``put``), ``mode``,
@@ -32,7 +33,8 @@ taken for replays of the previous run's):
   nearest), attachment JSON ``{"v": 1, "width": 128, "height": 128, "frame_seq": n}``;
 - ``heartbeat`` at ``heartbeat_hz`` (10 Hz) from its own thread, withheld when the fly loop has
   not ticked for ``loop_stall_s`` (a hung pilot must look absent to the edge's failsafe);
-- ``event`` (origin ``pilot``): ``hover`` with the hold reason, ``info`` on resume, take-off, exit;
+- ``event/pilot``: ``pilot_hold`` with the hold reason, ``pilot_resume``, ``pilot_start`` (take-off),
+  ``pilot_exit``;
 - the liveliness token ``alive/pilot`` (declared only after checking that no other pilot is alive).
 
 Before waiting for the vehicle, :meth:`Pilot.run` runs depth and policy on ``warmup_frames``
@@ -62,6 +64,7 @@ import zenoh
 from gcs.pilot.pipeline import Actor, Decided, Depth, FrameSlot, Pipeline, encode_view_png
 from gcs.pilot.summary import PLOT_NAME, percentiles, plot_path, write_summary
 from gcs.pilot.vehicle import MoveTracker, VehicleWatch
+from shared.events import EventCode
 from shared.grid import ActionGrid, RcCalibration
 from shared.keys import Keyspace
 from shared.messages import (
@@ -69,7 +72,6 @@ from shared.messages import (
     Decision,
     DropCounter,
     Event,
-    EventKind,
     GoCmd,
     Heartbeat,
     LandCmd,
@@ -78,6 +80,7 @@ from shared.messages import (
     StopCmd,
     TakeoffCmd,
     encode,
+    new_session_id,
 )
 from shared.transport import declare_alive, declare_control_publisher
 
@@ -154,12 +157,13 @@ class Pilot:
         #: A second Ctrl-C: stop waiting for the landing too (the land command has been sent).
         self.abort = threading.Event()
         self.exit_reason = ""
-        # Seq from the wall clock (us): a restarted pilot is never taken for a replay of the old one.
-        self.seq = Sequencer(start=time.time_ns() // 1_000)
+        # A session per run: the vehicle counts our seq afresh, so a restart is never a replay.
+        self.session_id = new_session_id()
+        self.seq = Sequencer()
         self.frame_drops = DropCounter("pilot frames", log)
         self.pipeline = Pipeline(depth, actor, self.frame_drops)
-        self._pub_cmd = declare_control_publisher(session, keys.cmd())
-        self._pub_event = declare_control_publisher(session, keys.event())
+        self._pub_cmd = declare_control_publisher(session, keys.cmd("pilot"))
+        self._pub_event = declare_control_publisher(session, keys.event("pilot"))
         self._pub_depth = session.declare_publisher(keys.depth())
         self._pub_decision = session.declare_publisher(keys.decision())
         self._pub_hb = declare_control_publisher(session, keys.heartbeat())
@@ -193,13 +197,13 @@ class Pilot:
     # ------------------------------------------------------------------ publishing
 
     def _send(self, cmd: Command) -> None:
-        cmd.source = "pilot"
+        cmd.session = self.session_id
         self._pub_cmd.put(encode(self.seq.stamp(cmd)))
         self.commands += 1
 
-    def _event(self, kind: EventKind, reason: str) -> None:
-        self._pub_event.put(encode(self.seq.stamp(Event(kind=kind, reason=reason, origin="pilot"))))
-        log.info("event %s: %s", kind, reason)
+    def _event(self, code: EventCode, text: str) -> None:
+        self._pub_event.put(encode(self.seq.stamp(Event(code=code, text=text, origin="pilot"))))
+        log.info("event %s: %s", code, text)
 
     def _heartbeat_loop(self) -> None:
         period = 1.0 / self.cfg.heartbeat_hz
@@ -264,12 +268,12 @@ class Pilot:
             h = Hold(r, current[r], now - self.t_start)
             self._holds[r] = h
             self.hold_log.append(h)
-            self._event("hover", f"{r}: {current[r]}")
+            self._event("pilot_hold", f"{r}: {current[r]}")
         cleared = [r for r in self._holds if r not in current]
         for r in cleared:
             self._holds.pop(r).cleared = now - self.t_start
         if cleared and not current:
-            self._event("info", f"resuming: {', '.join(cleared)} cleared")
+            self._event("pilot_resume", f"resuming: {', '.join(cleared)} cleared")
             self._last_good = now  # frames were not decoded while holding: don't count that as bad
         if "collision" in new and self.cfg.end_on_collision:
             self._finish("collision")
@@ -348,7 +352,7 @@ class Pilot:
         if self.watch.flying():
             log.info("the vehicle is already flying: no take-off")
             return True
-        self._event("info", "take-off")
+        self._event("pilot_start", "take-off")
         self._send(TakeoffCmd(ttl_ms=3000))
         if not self._wait_settled(self.cfg.takeoff_timeout_s, True):
             if not self.stop.is_set():
@@ -458,7 +462,7 @@ class Pilot:
                 return False
             if self._update_holds():
                 return False
-            outcome = self.watch.outcome_since(sent, cmd)
+            outcome = self.watch.outcome(cmd)
             if outcome is not None:
                 ok, why = outcome
                 if not ok:
@@ -670,7 +674,7 @@ class Pilot:
         finally:
             self._land()
             self._status()
-            self._event("info", f"pilot exiting: {self.exit_reason or 'stopped'}")
+            self._event("pilot_exit", f"pilot exiting: {self.exit_reason or 'stopped'}")
             self._hb_stop.set()
             self._hb_thread.join(2.0)
         return 0 if self.exit_reason in ("duration", "signal", "stopped", "", "collision") else 1

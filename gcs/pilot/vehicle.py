@@ -5,10 +5,10 @@ hold decisions use this machine's monotonic clock (time since arrival), never th
 
 Move completion (``step`` mode), first signal wins:
 
-1. the vehicle's acknowledgement: an ``info`` event ``ok <command>`` naming this command (the
-   simulator publishes the Tello's ``ok`` when a move, turn or go ends); an ``error`` or
-   ``rejected`` event naming it ends the move as failed. Once a vehicle has acknowledged one
-   move, only acknowledgements end moves (state-based guesses could end one early and make the
+1. the vehicle's answer to this very command, matched by session and ``seq`` (typed events,
+   ``shared.events``): ``completed`` (the Tello's ``ok`` when a move, turn or go ends) ends it
+   done; ``refused`` or ``interrupted`` ends it failed. Once a vehicle has completed one
+   move, only answers end moves (state-based guesses could end one early and make the
    next command arrive while the vehicle is still busy);
 2. otherwise the state stream, so the rule also works where no acknowledgement is published
    (the edge relays the Tello's ``ok`` only as the absence of an error): among the states that arrived
@@ -20,6 +20,9 @@ Move completion (``step`` mode), first signal wins:
 
 Collisions: the simulator's ``collided`` flag is sticky (set until the next take-off), so a
 collision is its rising edge or a ``collision`` event; the hold lasts ``clear_s`` after the latest.
+
+The operator latch is read from the vehicle's ``operator_latched`` / ``operator_released`` codes
+(and from the operator's own commands on ``cmd/operator``), never from an event's text.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import logging
 import math
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import zenoh
@@ -38,11 +41,8 @@ from shared.messages import (
     Command,
     DropCounter,
     Event,
-    GoCmd,
     MessageError,
-    MoveCmd,
     State,
-    acked_sdk,
     decode,
     decode_command,
 )
@@ -63,7 +63,7 @@ class StateRecord:
 
 @dataclass
 class VehicleWatch:
-    """Subscriptions on state, event, cmd and liveliness for one vehicle."""
+    """Subscriptions on state, the vehicle's events, the operator's commands and liveliness."""
 
     session: zenoh.Session
     keys: Keyspace
@@ -85,9 +85,8 @@ class VehicleWatch:
         self._last_collision_at: float | None = None
         self.operator_latched = False
         self.operator_reason = ""
-        self._released_at = -math.inf
-        #: Move acknowledgements and refusals: (arrival, ok, reason).
-        self._outcomes: deque[tuple[float, bool, str]] = deque(maxlen=64)
+        #: The vehicle's answers to pilot commands, by (session, seq, kind): (ok, text).
+        self._answers: OrderedDict[tuple[str, int, str], tuple[bool, str]] = OrderedDict()
         self._takeoffs: deque[float] = deque(maxlen=8)
         self._acks_seen = 0
         # safe_callback: each key's size limit before decoding, and nothing raises into Zenoh.
@@ -96,9 +95,11 @@ class VehicleWatch:
                 self.keys.state(), safe_callback(self._on_state, self.drops, "state_")
             ),
             self.session.declare_subscriber(
-                self.keys.event(), safe_callback(self._on_event, self.drops, "event_")
+                self.keys.event_any(), safe_callback(self._on_event, self.drops, "event_")
             ),
-            self.session.declare_subscriber(self.keys.cmd(), safe_callback(self._on_cmd, self.drops, "cmd_")),
+            self.session.declare_subscriber(
+                self.keys.cmd("operator"), safe_callback(self._on_cmd, self.drops, "cmd_")
+            ),
         ]
         self.presence = Presence(self.session, self.keys.alive_any())
         self._ever_alive = False
@@ -147,41 +148,33 @@ class VehicleWatch:
         except MessageError as e:
             self.drops.drop(f"event_{e.kind}", e.reason)
             return
-        if ev.origin == "pilot":
-            return  # our own announcements
-        self._mirror_latch(ev, now)
+        origin = self.keys.event_origin(str(sample.key_expr))
+        if origin not in VEHICLE_ROLES:
+            return  # the pilot's own, an operator's or a viewer's: not the vehicle speaking
         with self._lock:
-            if ev.kind == "collision":
+            code = ev.code
+            if code == "collision":
                 self._register_collision(now, None)
                 self._last_collision_at = now
-            elif ev.kind == "takeoff":
+            elif code == "took_off":
                 self._takeoffs.append(now)
-            elif ev.kind in ("rejected", "error") or (ev.kind == "info" and ev.reason.startswith("error ")):
-                self._outcomes.append((now, False, ev.reason))
-            elif ev.kind == "info" and acked_sdk(ev.reason) is not None:
-                self._outcomes.append((now, True, ev.reason))
-                self._acks_seen += 1
-        if ev.kind in ("rejected", "failsafe", "error"):
-            log.warning("vehicle %s: %s (%s)", ev.kind, ev.reason, ev.origin or "?")
-
-    def _mirror_latch(self, ev: Event, now: float) -> None:
-        """Follow the vehicle's own operator latch, as its events word it (simulator and edge).
-
-        Covers an operator who took control before this pilot started (the pilot never saw that
-        command). A latch is not taken from an event within a second of a release: a refusal of a
-        command sent just before the release must not latch the pilot out for good.
-        """
-        text = ev.reason
-        with self._lock:
-            if "released control" in text:
-                self.operator_latched = False
-                self._released_at = now
-            elif ("operator has control" in text or "operator took control" in text) and (
-                now - self._released_at > 1.0
-            ):
+            elif code == "operator_latched":
+                # Covers an operator who took control before this pilot started.
                 if not self.operator_latched:
-                    self.operator_reason = f"the vehicle says: {text}"
+                    self.operator_reason = f"the vehicle says: {ev.text}"
                 self.operator_latched = True
+            elif code == "operator_released":
+                self.operator_latched = False
+            elif code in ("completed", "refused", "interrupted") and ev.cmd_source == "pilot":
+                if ev.cmd_seq is not None and ev.cmd_kind is not None:
+                    key = (ev.cmd_session or "", ev.cmd_seq, ev.cmd_kind)
+                    self._answers[key] = (code == "completed", ev.text)
+                    while len(self._answers) > 256:
+                        self._answers.popitem(last=False)
+                if code == "completed":
+                    self._acks_seen += 1
+        if code in ("refused", "interrupted", "hover", "land", "emergency", "error"):
+            log.warning("vehicle %s (%s): %s [%s]", code, ev.cause or "-", ev.text, origin)
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         try:
@@ -194,7 +187,6 @@ class VehicleWatch:
         with self._lock:
             if cmd.KIND == "release":
                 self.operator_latched = False
-                self._released_at = time.monotonic()
             else:
                 self.operator_latched = True
                 self.operator_reason = f"operator sent {cmd.KIND}"
@@ -216,24 +208,16 @@ class VehicleWatch:
 
     @property
     def acknowledges(self) -> bool:
-        """This vehicle publishes ``ok <command>`` events (then they, not the states, end a move)."""
+        """This vehicle answers ``completed`` (then answers, not the states, end a move)."""
         with self._lock:
             return self._acks_seen > 0
 
-    def outcome_since(self, t: float, cmd: Command) -> tuple[bool, str] | None:
-        """The vehicle's acknowledgement (True, reason) or refusal (False, reason) of ``cmd``,
-        arrived after ``t``. Only events naming the command count: a late ``ok`` of the previous
-        move, or a refusal of somebody else's command, must not end this one."""
-        sdk = cmd.sdk() if isinstance(cmd, MoveCmd | GoCmd) else cmd.KIND
+    def outcome(self, cmd: Command) -> tuple[bool, str] | None:
+        """The vehicle's answer to this pilot command: (True, text) when ``completed``, (False,
+        text) when ``refused`` or ``interrupted``, None while none came. Matched by session, seq
+        and kind: a late answer to the previous move, or somebody else's, never ends this one."""
         with self._lock:
-            for at, ok, reason in self._outcomes:
-                if at < t:
-                    continue
-                if ok and acked_sdk(reason) == sdk:
-                    return True, reason
-                if not ok and (reason.startswith(f"{cmd.KIND}:") or sdk in reason):
-                    return False, reason
-        return None
+            return self._answers.get((cmd.session, cmd.seq, cmd.KIND))
 
     def took_off_since(self, t: float) -> bool:
         """The vehicle announced a completed take-off (event ``takeoff``) after ``t``."""

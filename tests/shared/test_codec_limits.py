@@ -95,7 +95,7 @@ def test_poison_commands_are_message_errors(payload: bytes, kind: str) -> None:
 
 
 def test_bounds_accept_what_we_send() -> None:
-    # The pilot's seq starts at the wall clock in microseconds: well inside MAX_SEQ.
+    # A seq from the wall clock in microseconds (as the pilot's once was): well inside MAX_SEQ.
     cmd = LandCmd(seq=time.time_ns() // 1000, stamp_ns=time.time_ns())
     assert decode_command(encode(cmd)) == cmd
     assert decode_command(b'{"kind": "land", "seq": ' + str(MAX_SEQ).encode() + b"}").seq == MAX_SEQ
@@ -104,7 +104,7 @@ def test_bounds_accept_what_we_send() -> None:
         == INT64_MAX
     )
     # Brackets inside strings are text, not nesting.
-    ev = Event(kind="info", reason="[" * 200 + "{" * 200 + '"\\', origin="sim")
+    ev = Event(code="info", text="[" * 200 + "{" * 200 + '"\\', origin="sim")
     assert decode(encode(ev), Event) == ev
     # Exactly at the depth limit is fine; one more is not.
     ok = b'{"kind": "land", "x": ' + b"[" * (MAX_JSON_DEPTH - 1) + b"]" * (MAX_JSON_DEPTH - 1) + b"}"
@@ -124,7 +124,7 @@ def test_depth_scan_is_a_loop_and_cheap() -> None:
 
 def test_fuzzed_bytes_never_raise_anything_but_message_error() -> None:
     rng = np.random.default_rng(7)
-    seeds = [encode(m) for m in (StopCmd(), Heartbeat(), Event(kind="info", reason="x"))]
+    seeds = [encode(m) for m in (StopCmd(), Heartbeat(), Event(code="info", text="x"))]
     types: list[Any] = [State, Event, Decision, Heartbeat, CameraHeader]
     for i in range(3000):
         base = bytearray(seeds[i % len(seeds)])
@@ -224,12 +224,13 @@ def test_png_dimensions_come_from_ihdr() -> None:
 
 
 def test_payload_limits_table() -> None:
-    assert payload_limit(KEYS.cmd()) == PAYLOAD_LIMITS["cmd"]
+    assert payload_limit(KEYS.cmd("pilot")) == payload_limit(KEYS.cmd("operator")) == PAYLOAD_LIMITS["cmd"]
+    assert payload_limit(KEYS.event("edge")) == PAYLOAD_LIMITS["event"]
     assert payload_limit(KEYS.camera()) == PAYLOAD_LIMITS["camera"]
     assert payload_limit(KEYS.truth_depth()) == PAYLOAD_LIMITS["sim/depth"]
     assert payload_limit("mav/x/unknown/leaf") < PAYLOAD_LIMITS["camera"]
     # Every leaf the keyspace builds has its limit.
-    for leaf in ("camera", "state", "cmd", "event", "depth", "decision", "heartbeat"):
+    for leaf in ("camera", "state", "depth", "decision", "heartbeat"):
         assert KEYS.leaf(getattr(KEYS, leaf)()) in PAYLOAD_LIMITS
 
 
@@ -241,7 +242,7 @@ def test_poison_on_a_real_subscription_is_counted_never_raised(
 ) -> None:
     a, b = zenoh_pair
     good: list[Any] = []
-    inbox = MessageInbox(b, KEYS.cmd(), decode_command, lambda m, _s: good.append(m))
+    inbox = MessageInbox(b, KEYS.cmd("pilot"), decode_command, lambda m, _s: good.append(m))
     drops = DropCounter("frames")
     frames: list[np.ndarray] = []
 
@@ -251,7 +252,7 @@ def test_poison_on_a_real_subscription_is_counted_never_raised(
 
     sub = b.declare_subscriber(KEYS.camera(), safe_callback(on_frame, drops))
     # BLOCK: every poison sample must really reach the receiver (the receiver is under test).
-    cmd = a.declare_publisher(KEYS.cmd(), congestion_control=zenoh.CongestionControl.BLOCK)
+    cmd = a.declare_publisher(KEYS.cmd("pilot"), congestion_control=zenoh.CongestionControl.BLOCK)
     cam = a.declare_publisher(KEYS.camera(), congestion_control=zenoh.CongestionControl.BLOCK)
     assert wait_matching(cmd, 5.0) and wait_matching(cam, 5.0)
     poison_cmds = [deep_command(), b'{"kind": "land", "seq": 18446744073709551616}', bytes(5_000_000),
@@ -374,11 +375,11 @@ def test_declared_event_sender_delivers(zenoh_pair: tuple[zenoh.Session, zenoh.S
 
     a, b = zenoh_pair
     got: list[Event] = []
-    inbox = MessageInbox(b, KEYS.event(), partial(decode, type_=Event), lambda m, _s: got.append(m))
-    sender = declare_event_sender(a, KEYS.event())
+    inbox = MessageInbox(b, KEYS.event("sim"), partial(decode, type_=Event), lambda m, _s: got.append(m))
+    sender = declare_event_sender(a, KEYS.event("sim"))
     assert wait_matching(sender._pub, 5.0)  # type: ignore[arg-type]
     for i in range(1, 21):
-        sender.send(encode(Event(kind="info", reason=f"n{i}", seq=i)))
+        sender.send(encode(Event(code="info", text=f"n{i}", seq=i)))
     assert wait_until(lambda: len(got) == 20, 5.0)
     assert [e.seq for e in got] == list(range(1, 21))
     sender.close()

@@ -1,12 +1,11 @@
-"""The shared pilot-loss rule on explicit times, in both arming modes (edge and simulator), and the
-one acknowledgement wording every vehicle and the pilot use."""
+"""The shared pilot-loss rule on explicit times, in both arming modes (edge and simulator)."""
 
 from __future__ import annotations
 
 import pytest
 
+from shared.events import Note
 from shared.failsafe import Action, PilotLoss, Stage
-from shared.messages import GoCmd, MoveCmd, ack_reason, acked_sdk
 
 
 def _run(rule: PilotLoss, times: list[float], beat_until: float | None = None) -> list[tuple[float, Action]]:
@@ -78,12 +77,14 @@ def test_liveliness_loss_counts_even_with_heartbeats_and_pilot_back_is_said() ->
         assert rule.tick(t, True).action is None
     rule.watch.heartbeat(2.0)
     v = rule.tick(2.0, True)
-    assert v.action is Action.HOVER and "no pilot liveliness" in v.events[0][1]
-    assert v.events[0][0] == "failsafe"
+    assert v.action is Action.HOVER and "no pilot liveliness" in v.events[0].text
+    assert (v.events[0].code, v.events[0].cause) == ("hover", "pilot_lost")
     rule.watch.set_alive(True, 2.1)
     rule.watch.heartbeat(2.1)
     v = rule.tick(2.1, True)
-    assert v.action is None and v.events == [("info", "pilot back: heartbeat and liveliness present")]
+    assert v.action is None and v.events == [
+        Note("pilot_back", "pilot back: heartbeat and liveliness present")
+    ]
 
 
 def test_operator_in_command_suspends_the_rule_and_release_restarts_the_count() -> None:
@@ -114,12 +115,3 @@ def test_missing_on_the_ground_and_in_flight() -> None:
     assert not rule.missing(10.0)  # on the ground: measured from now
     rule.takeoff(10.0)
     assert not rule.missing(10.5) and rule.missing(11.0)
-
-
-def test_acknowledgement_wording_round_trips() -> None:
-    for cmd in (MoveCmd(op="forward", cm=50), MoveCmd(op="cw", deg=15), GoCmd(x=40, y=0, z=-10, speed=50)):
-        reason = ack_reason(cmd.sdk())
-        assert acked_sdk(reason) == cmd.sdk()
-    assert ack_reason("forward 50") == "ok forward 50"
-    assert ack_reason(GoCmd(x=40, y=0, z=12, speed=60).sdk()) == "ok go 40 0 12 60"
-    assert acked_sdk("error forward 50 timed out") is None and acked_sdk("okay") is None

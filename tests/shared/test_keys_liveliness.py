@@ -13,7 +13,12 @@ from tests.conftest import Procs
 
 def test_keyspace_defaults_and_configurable() -> None:
     k = Keyspace()
-    assert k.camera() == "mav/mav0/camera" and k.cmd() == "mav/mav0/cmd"
+    assert k.camera() == "mav/mav0/camera" and k.cmd("pilot") == "mav/mav0/cmd/pilot"
+    assert k.cmd("operator") == "mav/mav0/cmd/operator" and k.event("edge") == "mav/mav0/event/edge"
+    assert k.cmd_source("mav/mav0/cmd/operator") == "operator" and k.cmd_source("mav/mav0/cmd") is None
+    assert k.event_origin("mav/mav0/event/sim") == "sim" and k.event_origin("mav/mav1/event/sim") is None
+    with pytest.raises(ValueError):
+        k.cmd("hacker")
     assert k.heartbeat() == "mav/mav0/heartbeat" and k.alive("pilot") == "mav/mav0/alive/pilot"
     assert Keyspace(vehicle="tello7", prefix="lab").state() == "lab/tello7/state"
     assert set(ROLES) == {"edge", "sim", "pilot", "gcs", "operator"}

@@ -58,7 +58,11 @@ def _state() -> State:
 
 ALL_MESSAGES: list[tuple[str, Message]] = [
     ("state", _state()),
-    ("event", Event(kind="collision", reason="wall ahead", origin="sim")),
+    ("event", Event(code="collision", text="wall ahead", origin="sim", cause="collision")),
+    (
+        "event",
+        Event(code="completed", text="ok land", origin="sim", cmd_source="pilot", cmd_seq=3, cmd_kind="land"),
+    ),
     ("decision", Decision(action=24, probs=[1 / 49] * 49, latency_ms={"depth": 3.1, "policy": 2.0})),
     ("heartbeat", Heartbeat()),
     ("cmd", RcCmd(lr=-10, fb=80, ud=5, yaw=-30, ttl_ms=250)),
@@ -79,6 +83,13 @@ DECODERS: dict[str, Any] = {
     "heartbeat": partial(decode, type_=Heartbeat),
     "cmd": decode_command,
 }
+KEY_OF: dict[str, str] = {
+    "state": KEYS.state(),
+    "event": KEYS.event("sim"),
+    "decision": KEYS.decision(),
+    "heartbeat": KEYS.heartbeat(),
+    "cmd": KEYS.cmd("pilot"),
+}
 
 
 def test_every_message_kind_round_trips(zenoh_pair: tuple[zenoh.Session, zenoh.Session]) -> None:
@@ -92,8 +103,8 @@ def test_every_message_kind_round_trips(zenoh_pair: tuple[zenoh.Session, zenoh.S
             got.append(msg)
 
     leaves = sorted(set(k for k, _ in ALL_MESSAGES))
-    inboxes = [MessageInbox(b, getattr(KEYS, leaf)(), DECODERS[leaf], on) for leaf in leaves]
-    pubs = {leaf: a.declare_publisher(getattr(KEYS, leaf)()) for leaf in leaves}
+    inboxes = [MessageInbox(b, KEY_OF[leaf], DECODERS[leaf], on) for leaf in leaves]
+    pubs = {leaf: a.declare_publisher(KEY_OF[leaf]) for leaf in leaves}
     for p in pubs.values():
         assert wait_matching(p, 5.0)
     sent = []
@@ -145,6 +156,8 @@ BAD_COMMANDS: list[tuple[bytes, str]] = [
     (b'{"kind": "go", "x": 10, "y": 10, "z": 10}', "out_of_range"),
     (b'{"kind": "rc", "fb": "fast", "ttl_ms": 100}', "bad_type"),
     (b'{"kind": "warp"}', "bad_value"),
+    (b'{"kind": "rc", "fb": 10, "ttl_ms": 1001}', "out_of_range"),  # rc on the wire: ttl <= 1000
+    (b'{"v": 1, "kind": "land"}', "version"),  # commands are at version 2
     (b"x" * (50 * 1024 * 1024), "too_large"),
 ]
 
@@ -162,10 +175,10 @@ def test_bad_command_has_a_clear_reason(payload: bytes, kind: str) -> None:
 def test_receiver_counts_bad_input_and_keeps_working(zenoh_pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = zenoh_pair
     good: list[Any] = []
-    inbox = MessageInbox(b, KEYS.cmd(), decode_command, lambda m, _s: good.append(m))
+    inbox = MessageInbox(b, KEYS.cmd("pilot"), decode_command, lambda m, _s: good.append(m))
     # BLOCK, so that the 50 MB payload really reaches the receiver instead of being dropped by
     # Zenoh's congestion control: the receiver, not the transport, must be what rejects it.
-    pub = a.declare_publisher(KEYS.cmd(), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = a.declare_publisher(KEYS.cmd("pilot"), congestion_control=zenoh.CongestionControl.BLOCK)
     assert wait_matching(pub, 5.0)
     for payload, _ in BAD_COMMANDS:
         pub.put(payload)
@@ -205,3 +218,12 @@ def test_attachment_header_json_fields() -> None:
     hdr = Sequencer().stamp(CameraHeader(width=960, height=720))
     d = json.loads(encode(hdr))
     assert {"v", "seq", "stamp_ns", "width", "height"} <= d.keys()
+
+
+def test_each_type_has_its_own_version() -> None:
+    """Bumping events and commands to v2 leaves v1 state readable (old recordings replay)."""
+    st = decode(encode(_state()), State)
+    assert st.v == 1 and State.VERSION == 1 and Event.VERSION == 2 and StopCmd.VERSION == 2
+    with pytest.raises(MessageError) as e:
+        decode(b'{"v": 1, "kind": "collision", "reason": "old event", "origin": "sim"}', Event)
+    assert e.value.kind == "version" and "Event" in e.value.reason
