@@ -24,7 +24,7 @@ def test_full_step_through_a_thin_panel_is_caught(room_world: World) -> None:
     assert hit and v.collided
     assert v.pos[0] < PANEL_X - grow  # stopped on the near side
     assert flown < 0.03
-    assert v.pop_events()[0][0] == "collision"
+    assert v.pop_events()[0][0].code == "collision"
 
 
 def test_the_same_step_beside_the_panel_is_free(room_world: World) -> None:

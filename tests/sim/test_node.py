@@ -21,8 +21,8 @@ from shared.messages import (
     ReleaseCmd,
     Sequencer,
     State,
+    StopCmd,
     TakeoffCmd,
-    ack_reason,
     decode,
     encode,
     now_ns,
@@ -53,7 +53,7 @@ class Seen:
                 keys.state(), lambda s: self._add(self.states, decode(s.payload.to_bytes(), State))
             ),
             session.declare_subscriber(
-                keys.event(), lambda s: self._add(self.events, decode(s.payload.to_bytes(), Event))
+                keys.event_any(), lambda s: self._add(self.events, decode(s.payload.to_bytes(), Event))
             ),
             session.declare_subscriber(
                 keys.truth_depth(),
@@ -77,18 +77,24 @@ class Seen:
             self.pairs.append((header.seq, newest))
         self._add(self.frames, (decode_jpeg(s.payload.to_bytes(), header), header))
 
-    def event(self, kind: str, text: str = "") -> bool:
+    def event(self, code: str, text: str = "", cause: str | None = None) -> bool:
         with self.lock:
-            return any(e.kind == kind and text in e.reason for e in self.events)
+            return any(e.code == code and text in e.text and cause in (None, e.cause) for e in self.events)
+
+    def answer(self, cmd: Any, code: str) -> Event | None:
+        """The simulator's ``code`` event answering the pilot's ``cmd`` (by session and seq)."""
+        with self.lock:
+            return next((e for e in self.events if e.code == code and e.answers(cmd, "pilot")), None)
 
     def last_state(self) -> State:
         with self.lock:
             return self.states[-1]
 
-    def event_after(self, t_ns: int, kind: str, text: str = "") -> Event | None:
+    def event_after(self, t_ns: int, code: str, cause: str | None = None) -> Event | None:
         with self.lock:
             return next(
-                (e for e in self.events if e.stamp_ns > t_ns and e.kind == kind and text in e.reason), None
+                (e for e in self.events if e.stamp_ns > t_ns and e.code == code and cause in (None, e.cause)),
+                None,
             )
 
 
@@ -120,20 +126,28 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
     st = seen.last_state()
     assert st.flying is False and st.pose_m is not None and st.collided is False and st.battery_pct > 90
 
-    pub = hub.declare_publisher(keys.cmd())
-    assert wait_matching(pub, 10)
+    pub = hub.declare_publisher(keys.cmd("pilot"))
+    op = hub.declare_publisher(keys.cmd("operator"))
+    assert wait_matching(pub, 10) and wait_matching(op, 10)
     seq = Sequencer()
-    # Refusal on the ground, then take-off: events say so, and the state shows it.
-    pub.put(encode(seq.stamp(MoveCmd(op="forward", cm=50))))
-    assert wait_until(lambda: seen.event("rejected", "Not flying"), 10), Procs.output(p)
-    pub.put(encode(seq.stamp(TakeoffCmd())))
-    assert wait_until(lambda: seen.event("takeoff") and seen.last_state().flying, 15), Procs.output(p)
+
+    def send(cmd: Any, publisher: Any = pub) -> Any:
+        cmd.session = "test-pilot" if publisher is pub else "test-operator"
+        publisher.put(encode(seq.stamp(cmd)))
+        return cmd
+
+    # Refusal on the ground, then take-off: typed answers naming each command, and the state.
+    early = send(MoveCmd(op="forward", cm=50))
+    assert wait_until(lambda: seen.answer(early, "refused") is not None, 10), Procs.output(p)
+    refusal = seen.answer(early, "refused")
+    assert refusal is not None and refusal.cause == "not_flying" and refusal.origin == "sim"
+    up = send(TakeoffCmd())
+    assert wait_until(lambda: seen.answer(up, "completed") and seen.last_state().flying, 15), Procs.output(p)
+    assert seen.answer(up, "accepted") is not None and seen.event("took_off")
     before = seen.last_state().pose_m
     assert before is not None
-    pub.put(encode(seq.stamp(MoveCmd(op="forward", cm=50))))
-    # The acknowledgement in the one shared wording (the edge uses it too; the pilot parses it).
-    assert ack_reason(MoveCmd(op="forward", cm=50).sdk()) == "ok forward 50"
-    assert wait_until(lambda: seen.event("info", "ok forward 50"), 15), Procs.output(p)
+    fwd = send(MoveCmd(op="forward", cm=50))
+    assert wait_until(lambda: seen.answer(fwd, "completed") is not None, 15), Procs.output(p)
 
     def moved() -> float:
         now = seen.last_state().pose_m
@@ -146,20 +160,25 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
     pub.put(b"\xff not json")
     pub.put(b'{"kind": "move", "op": "forward", "cm": 900}')
     pub.put(b'{"kind": "teleport"}')
-    old = seq.stamp(MoveCmd(op="cw", deg=10))
-    old.seq = 1  # replayed: not newer than what was applied
+    old = seq.stamp(MoveCmd(op="cw", deg=10, session="test-pilot"))
+    old.seq = 1  # replayed: not newer than what was applied in this session
     pub.put(encode(old))
-    assert wait_until(lambda: seen.event("rejected", "not valid JSON"), 10)
-    assert wait_until(lambda: seen.event("rejected", "500"), 10)  # cm out of range 20..500
-    assert wait_until(lambda: seen.event("rejected", "replayed"), 10)
-    assert wait_until(lambda: sum(e.kind == "rejected" for e in list(seen.events)) >= 5, 10)
+    forged = send(StopCmd(source="operator"))  # a source field that is not its key's
+    assert wait_until(lambda: seen.event("refused", cause="malformed"), 10)
+    assert wait_until(lambda: seen.event("refused", "500", "out_of_range"), 10)  # cm 20..500
+    assert wait_until(lambda: seen.event("refused", cause="replayed"), 10)
+    assert wait_until(lambda: seen.answer(forged, "refused") is not None, 10)
+    assert seen.answer(forged, "refused").cause == "wrong_source"  # type: ignore[union-attr]
+    assert wait_until(lambda: sum(e.code == "refused" for e in list(seen.events)) >= 6, 10)
 
     # An operator command latches the pilot out until the operator releases it.
-    pub.put(encode(seq.stamp(MoveCmd(op="cw", deg=30, source="operator"))))
-    pub.put(encode(seq.stamp(LandCmd())))
-    assert wait_until(lambda: seen.event("rejected", "pilot locked out"), 10)
-    pub.put(encode(seq.stamp(ReleaseCmd(source="operator"))))
-    assert wait_until(lambda: seen.event("info", "released"), 10)
+    send(MoveCmd(op="cw", deg=30), op)
+    assert wait_until(lambda: seen.event("operator_latched"), 10)
+    locked = send(LandCmd())
+    assert wait_until(lambda: seen.answer(locked, "refused") is not None, 10)
+    assert seen.answer(locked, "refused").cause == "latched"  # type: ignore[union-attr]
+    send(ReleaseCmd(), op)
+    assert wait_until(lambda: seen.event("operator_released"), 10)
     n_states = len(seen.states)
     assert wait_until(lambda: len(seen.states) > n_states + 3, 5)
     assert p.poll() is None, Procs.output(p)
@@ -195,8 +214,9 @@ def test_sim_node_no_realtime_runs_fast(hub: zenoh.Session, zenoh_endpoint: str,
 
 
 #: A pilot in its own process (killed with SIGKILL by the test): a real Zenoh session with the
-#: pilot's liveliness token and 10 Hz heartbeats; takes off, then holds a slow forward rc with a
-#: long ttl, so only the simulator's pilot-loss rule (not the rc dead-man) can stop it.
+#: pilot's liveliness token and 10 Hz heartbeats; takes off, then renews a slow forward rc (the
+#: wire's longest ttl, 1 s) every 0.3 s. After the kill the rc dead-man hovers it too (cause
+#: ``rc_ttl``); the test waits for the pilot-loss rule's own hover and land (cause ``pilot_lost``).
 PILOT_CHILD = """
 import sys, time
 from shared.keys import Keyspace
@@ -206,7 +226,7 @@ endpoint, vehicle = sys.argv[1:3]
 s = open_session(ZenohOptions(connect=[endpoint], multicast=False))
 keys = Keyspace(vehicle=vehicle)
 token = declare_alive(s, keys, "pilot")
-hb, cmd = s.declare_publisher(keys.heartbeat()), s.declare_publisher(keys.cmd())
+hb, cmd = s.declare_publisher(keys.heartbeat()), s.declare_publisher(keys.cmd("pilot"))
 assert wait_matching(cmd, 30)
 seq, hb_seq = Sequencer(), Sequencer()
 cmd.put(encode(seq.stamp(TakeoffCmd())))
@@ -215,7 +235,7 @@ n = 0
 while True:
     hb.put(encode(hb_seq.stamp(Heartbeat())))
     if n % 3 == 0:
-        cmd.put(encode(seq.stamp(RcCmd(fb=15, ttl_ms=20000))))
+        cmd.put(encode(seq.stamp(RcCmd(fb=15, ttl_ms=1000))))
     n += 1
     time.sleep(0.1)
 """
@@ -237,31 +257,32 @@ def test_sim_pilot_loss_hovers_at_1s_and_lands_at_5s(
     def speed() -> float:
         return max(abs(v) for v in seen.last_state().vel_cm_s) if seen.states else 0.0
 
-    assert wait_until(lambda: seen.event("takeoff") and speed() > 8, 40), Procs.output(pilot) + Procs.output(
+    assert wait_until(lambda: seen.event("took_off") and speed() > 8, 40), Procs.output(pilot) + Procs.output(
         sim
     )
     assert alive.wait_for(lambda a: keys.alive("pilot") in a, 10)
-    assert not seen.event("failsafe"), [e.reason for e in seen.events]  # a live pilot: no failsafe
+    # A live pilot: no failsafe.
+    assert not seen.event("hover") and not seen.event("land"), [e.text for e in seen.events]
 
     cut, t_cut = now_ns(), time.monotonic()
     pilot.send_signal(signal.SIGKILL)
     pilot.wait(10)
 
     # Hover at 1 s (liveliness gone at once, the last heartbeat <= 0.1 s before the kill).
-    assert wait_until(lambda: seen.event_after(cut, "failsafe", "-> hover") is not None, 3.0), (
-        [e.reason for e in seen.events], Procs.output(sim)[-2000:],
+    assert wait_until(lambda: seen.event_after(cut, "hover", "pilot_lost") is not None, 3.0), (
+        [e.text for e in seen.events], Procs.output(sim)[-2000:],
     )  # fmt: skip
-    hover = seen.event_after(cut, "failsafe", "-> hover")
-    assert hover is not None and "no pilot" in hover.reason
+    hover = seen.event_after(cut, "hover", "pilot_lost")
+    assert hover is not None and "no pilot" in hover.text
     hover_s = (hover.stamp_ns - cut) / 1e9
     assert 0.8 <= hover_s < 2.0, hover_s
     assert wait_until(lambda: speed() < 2 and seen.last_state().flying, 2.0), seen.last_state()
 
     # Land at 5 s (from the same moment), then on the ground after the descent (0.5 m/s).
     assert wait_until(
-        lambda: seen.event_after(cut, "failsafe", "-> land") is not None, 7.0 - (time.monotonic() - t_cut)
+        lambda: seen.event_after(cut, "land", "pilot_lost") is not None, 7.0 - (time.monotonic() - t_cut)
     )
-    land = seen.event_after(cut, "failsafe", "-> land")
+    land = seen.event_after(cut, "land", "pilot_lost")
     assert land is not None
     land_s = (land.stamp_ns - cut) / 1e9
     assert 4.8 <= land_s < 6.0, land_s
@@ -286,14 +307,14 @@ def test_sim_without_a_pilot_is_not_landed_and_flags_configure_the_rule(
         "--vehicle", "plain", *zenoh_flags(zenoh_endpoint, listen=False), name="sim",
     )  # fmt: skip
     assert wait_until(lambda: len(seen.states) >= 2, 30), Procs.output(sim)
-    pub = hub.declare_publisher(keys.cmd())
+    pub = hub.declare_publisher(keys.cmd("pilot"))
     assert wait_matching(pub, 10)
     seq = Sequencer()
     pub.put(encode(seq.stamp(TakeoffCmd())))
-    assert wait_until(lambda: seen.event("takeoff"), 15), Procs.output(sim)
+    assert wait_until(lambda: seen.event("took_off"), 15), Procs.output(sim)
     t_up = time.monotonic()
     # Longer than the land time with no pilot ever seen: still flying, no failsafe.
-    assert not wait_until(lambda: seen.event("failsafe") or not seen.last_state().flying, 3.0)
+    assert not wait_until(lambda: seen.event("land") or not seen.last_state().flying, 3.0)
     assert time.monotonic() - t_up >= 3.0
 
     # Now a pilot appears (its token), beats twice and hangs: landed 1.5 s later, no hover step.
@@ -305,11 +326,11 @@ def test_sim_without_a_pilot_is_not_landed_and_flags_configure_the_rule(
     for _ in range(2):
         hb.put(encode(hb_seq.stamp(Heartbeat())))
     cut = now_ns()
-    assert wait_until(lambda: seen.event_after(cut, "failsafe", "no pilot heartbeat") is not None, 5.0), [
-        e.reason for e in seen.events
+    assert wait_until(lambda: seen.event_after(cut, "land", "pilot_lost") is not None, 5.0), [
+        e.text for e in seen.events
     ]
-    assert seen.event_after(cut, "failsafe", "-> land") is not None
-    assert seen.event_after(cut, "failsafe", "-> hover") is None
+    assert "no pilot heartbeat" in seen.event_after(cut, "land", "pilot_lost").text  # type: ignore[union-attr]
+    assert seen.event_after(cut, "hover", "pilot_lost") is None
     assert wait_until(lambda: not seen.last_state().flying, 6.0)
     token.undeclare()
     hb.undeclare()

@@ -28,7 +28,7 @@ class Arrivals:
         self.events: list[tuple[float, Event]] = []
         self.subs = [
             session.declare_subscriber(keys.state(), self._state),
-            session.declare_subscriber(keys.event(), self._event),
+            session.declare_subscriber(keys.event_any(), self._event),
         ]
 
     def _state(self, s: zenoh.Sample) -> None:
@@ -44,9 +44,9 @@ class Arrivals:
         with self.lock:
             self.events.append((time.monotonic(), ev))
 
-    def event_after(self, t: float, kind: str, text: str = "") -> float | None:
+    def event_after(self, t: float, code: str, cause: str | None = None) -> float | None:
         with self.lock:
-            hits = (at for at, e in self.events if at >= t and e.kind == kind and text in e.reason)
+            hits = (at for at, e in self.events if at >= t and e.code == code and cause in (None, e.cause))
             return next(hits, None)
 
     def speed(self) -> float:
@@ -82,7 +82,7 @@ def test_sim_survives_poison_on_every_key_it_reads(
     assert alive.wait_for(lambda a: keys.alive("sim") in a, 30), Procs.output(sim)
     # BLOCK: the poison must reach the simulator (it, not the transport, is under test).
     cc = zenoh.CongestionControl.BLOCK
-    cmd = hub.declare_publisher(keys.cmd(), congestion_control=cc)
+    cmd = hub.declare_publisher(keys.cmd("pilot"), congestion_control=cc)
     hb = hub.declare_publisher(keys.heartbeat(), congestion_control=cc)
     assert wait_matching(cmd, 10) and wait_matching(hb, 10)
     rng = np.random.default_rng(5)
@@ -110,12 +110,12 @@ def test_sim_survives_poison_on_every_key_it_reads(
         peaks.append(rss_mb(sim.pid))
     # Commands still work after the floods.
     cmd.put(encode(Sequencer(start=int(time.time() * 1e6)).stamp(TakeoffCmd())))
-    assert wait_until(lambda: seen.event_after(0, "takeoff") is not None, 30), Procs.output(sim)[-3000:]
+    assert wait_until(lambda: seen.event_after(0, "took_off") is not None, 30), Procs.output(sim)[-3000:]
     n_states = len(seen.states)
     assert wait_until(lambda: len(seen.states) > n_states + 5, 10)  # still publishing
     assert sim.poll() is None, Procs.output(sim)[-3000:]
-    assert any(e.kind == "rejected" and "too_deep" in e.reason for _, e in seen.events), [
-        e.reason for _, e in seen.events
+    assert any(e.code == "refused" and e.cause == "too_deep" for _, e in seen.events), [
+        e.text for _, e in seen.events
     ]
     out = Procs.output(sim)
     assert "Traceback" not in out and "RecursionError" not in out, out[-3000:]
@@ -141,7 +141,7 @@ endpoint, vehicle = sys.argv[1:3]
 s = open_session(ZenohOptions(connect=[endpoint], multicast=False))
 keys = Keyspace(vehicle=vehicle)
 token = declare_alive(s, keys, "pilot")
-hb, cmd = s.declare_publisher(keys.heartbeat()), s.declare_publisher(keys.cmd())
+hb, cmd = s.declare_publisher(keys.heartbeat()), s.declare_publisher(keys.cmd("pilot"))
 assert wait_matching(cmd, 30)
 seq, hb_seq = Sequencer(), Sequencer()
 cmd.put(encode(seq.stamp(TakeoffCmd())))
@@ -150,7 +150,7 @@ n = 0
 while True:
     hb.put(encode(hb_seq.stamp(Heartbeat())))
     if n % 3 == 0:
-        cmd.put(encode(seq.stamp(RcCmd(fb=15, ttl_ms=20000))))
+        cmd.put(encode(seq.stamp(RcCmd(fb=15, ttl_ms=1000))))
     n += 1
     time.sleep(0.1)
 """
@@ -177,7 +177,7 @@ def test_frozen_recorder_does_not_delay_the_sim_failsafe(
     )  # fmt: skip
     assert alive.wait_for(lambda a: keys.alive("gcs") in a, 30), Procs.output(rec)
     pilot = procs.start("-c", PILOT_CHILD, zenoh_endpoint, "frozen", name="pilot")
-    assert wait_until(lambda: seen.event_after(0, "takeoff") is not None and seen.speed() > 8, 60), (
+    assert wait_until(lambda: seen.event_after(0, "took_off") is not None and seen.speed() > 8, 60), (
         Procs.output(pilot) + Procs.output(sim)[-2000:]
     )
     assert wait_until(lambda: (tmp_path / "r.mcap").stat().st_size > 1_000_000, 30), Procs.output(rec)
@@ -191,10 +191,10 @@ def test_frozen_recorder_does_not_delay_the_sim_failsafe(
         t_cut = time.monotonic()
         pilot.send_signal(signal.SIGKILL)
         pilot.wait(10)
-        assert wait_until(lambda: seen.event_after(t_cut, "failsafe", "-> hover") is not None, 8.0), (
+        assert wait_until(lambda: seen.event_after(t_cut, "hover", "pilot_lost") is not None, 8.0), (
             Procs.output(sim)[-2000:]
         )
-        hover_s = seen.event_after(t_cut, "failsafe", "-> hover")
+        hover_s = seen.event_after(t_cut, "hover", "pilot_lost")
         assert hover_s is not None
         hover_s -= t_cut
         stopped = wait_until(lambda: seen.speed() < 2, 8.0)

@@ -8,6 +8,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from shared.events import Note
 from shared.messages import (
     EmergencyCmd,
     GoCmd,
@@ -39,7 +40,16 @@ def airborne(v: Vehicle) -> None:
 
 
 def kinds(v: Vehicle) -> list[str]:
-    return [k for k, _ in v.pop_events()]
+    return [note.code for note, _ in v.pop_events()]
+
+
+def events(v: Vehicle) -> list[tuple[str, str]]:
+    """(code, text) of the vehicle's events since the last call."""
+    return [(note.code, note.text) for note, _ in v.pop_events()]
+
+
+def text(note: Note | None) -> str | None:
+    return None if note is None else note.text
 
 
 def test_takeoff_climbs_to_about_a_metre_and_reports(vehicle: Vehicle) -> None:
@@ -49,19 +59,19 @@ def test_takeoff_climbs_to_about_a_metre_and_reports(vehicle: Vehicle) -> None:
     took = run_until(vehicle, lambda v: v.phase == Phase.FLYING)
     assert 0.95 <= vehicle.pos[2] <= 1.05
     assert 1.0 < took < 5.0
-    assert "takeoff" in kinds(vehicle)
-    assert vehicle.apply(TakeoffCmd()) == "error already flying"
+    assert "took_off" in kinds(vehicle)
+    assert text(vehicle.apply(TakeoffCmd())) == "error already flying"
 
 
 def test_refusals_on_the_ground(vehicle: Vehicle) -> None:
     for cmd in (MoveCmd(op="forward", cm=50), MoveCmd(op="cw", deg=90), GoCmd(x=50, y=0, z=0), LandCmd()):
-        assert vehicle.apply(cmd) == "error Not flying"
-    assert vehicle.apply(RcCmd(fb=50, ttl_ms=500)) == "error Not flying"
+        assert text(vehicle.apply(cmd)) == "error Not flying"
+    assert text(vehicle.apply(RcCmd(fb=50, ttl_ms=500))) == "error Not flying"
     # A zero rc is a keep-alive and stop is harmless: neither is an error on the ground.
     assert vehicle.apply(RcCmd(ttl_ms=500)) is None
     assert vehicle.apply(StopCmd()) is None
     vehicle.battery_pct = 8.0
-    assert vehicle.apply(TakeoffCmd()) == "error battery low (8 %)"
+    assert text(vehicle.apply(TakeoffCmd())) == "error battery low (8 %)"
 
 
 def test_forward_move_is_exact_and_acknowledged(vehicle: Vehicle) -> None:
@@ -73,7 +83,7 @@ def test_forward_move_is_exact_and_acknowledged(vehicle: Vehicle) -> None:
     assert vehicle.pos[0] - start[0] == pytest.approx(1.0, abs=1e-6)
     assert vehicle.pos[1] == pytest.approx(start[1], abs=1e-6)
     assert 1.0 < took < 3.0  # 100 cm at 100 cm/s plus the easing in
-    assert ("info", "ok forward 100") in vehicle.pop_events()
+    assert ("completed", "ok forward 100") in events(vehicle)
 
 
 @pytest.mark.parametrize(
@@ -122,9 +132,9 @@ def test_go_is_in_the_body_frame_at_its_speed(vehicle: Vehicle) -> None:
 def test_height_envelope_is_refused_not_clamped(vehicle: Vehicle) -> None:
     airborne(vehicle)
     why = vehicle.apply(MoveCmd(op="up", cm=300))
-    assert why is not None and "height envelope" in why
+    assert why is not None and "height envelope" in why.text and why.cause == "envelope"
     why = vehicle.apply(MoveCmd(op="down", cm=100))
-    assert why is not None and "height envelope" in why
+    assert why is not None and "height envelope" in why.text and why.code == "refused"
     # rc is a rate command: it stops at the envelope instead.
     assert vehicle.apply(RcCmd(ud=100, ttl_ms=5000)) is None
     run_until(vehicle, lambda v: v.rc_until_s is None, 10)
@@ -167,14 +177,14 @@ def test_land_and_emergency(vehicle: Vehicle) -> None:
     took = run_until(vehicle, lambda v: v.phase == Phase.LANDED)
     assert vehicle.pos[2] == pytest.approx(0.0)
     assert 1.5 < took < 3.5  # 1 m at 0.5 m/s plus the lag
-    assert ("landed", "landed") in vehicle.pop_events()
+    assert ("landed", "landed") in events(vehicle)
     airborne(vehicle)
     assert vehicle.apply(EmergencyCmd()) is None
     assert vehicle.phase == Phase.FALLING
     took = run_until(vehicle, lambda v: v.phase == Phase.LANDED, 3)
     assert took == pytest.approx(math.sqrt(2 * 1.0 / 9.81), abs=0.05)  # free fall from 1 m
-    ev = vehicle.pop_events()
-    assert ev[0][0] == "failsafe" and ev[-1] == ("landed", "emergency: fell to the ground")
+    ev = events(vehicle)
+    assert ev[0][0] == "emergency" and ev[-1] == ("landed", "emergency: fell to the ground")
 
 
 def test_auto_land_after_fifteen_silent_seconds(vehicle: Vehicle) -> None:
@@ -182,8 +192,8 @@ def test_auto_land_after_fifteen_silent_seconds(vehicle: Vehicle) -> None:
     t_cmd = vehicle.last_cmd_s
     run_until(vehicle, lambda v: v.phase == Phase.LANDING, 20)
     assert vehicle.t - t_cmd == pytest.approx(15.0, abs=0.05)
-    ev = vehicle.pop_events()
-    assert ev[0][0] == "failsafe" and "15 s" in ev[0][1]
+    ev = events(vehicle)
+    assert ev[0][0] == "land" and "15 s" in ev[0][1]
     run_until(vehicle, lambda v: v.phase == Phase.LANDED)
 
 
@@ -198,7 +208,7 @@ def test_commands_keep_it_alive_and_battery_drains(vehicle: Vehicle) -> None:
     assert drained == pytest.approx(40.0 * vehicle.cfg.drain_flying_pct_s, rel=0.05)
     vehicle.battery_pct = vehicle.cfg.battery_land_pct + 0.001
     run_until(vehicle, lambda v: v.phase == Phase.LANDING, 2)
-    assert any("battery" in r for _, r in vehicle.pop_events())
+    assert any(code == "land" and "battery" in r for code, r in events(vehicle))
 
 
 def test_flying_into_a_wall_stops_short_and_reports(vehicle: Vehicle) -> None:
@@ -209,8 +219,8 @@ def test_flying_into_a_wall_stops_short_and_reports(vehicle: Vehicle) -> None:
     grow = vehicle.cfg.grow_m[0]
     assert WALL_X - grow - 0.02 < vehicle.pos[0] < WALL_X - grow
     assert not vehicle.busy and vehicle.flying
-    ev = dict(vehicle.pop_events())
-    assert "collision" in ev and "aborted" in ev["rejected"]
+    ev = dict(events(vehicle))
+    assert "collision" in ev and "aborted" in ev["interrupted"]
     s = vehicle.state_msg()
     assert s.collided is True and s.pose_m is not None
     # It can fly away again; a new take-off clears the flag.
