@@ -16,7 +16,7 @@ import zenoh
 from edge.failsafe import FailsafeConfig
 from edge.relay import Edge, EdgeConfig
 from edge.tello import TelloConfig
-from shared.keys import Keyspace
+from shared.keys import SOURCES, Keyspace
 from shared.messages import Command, Event, Heartbeat, Sequencer, State, decode, encode
 from shared.transport import declare_alive, wait_until
 from sim.tello import EmulatorConfig, OpenSpace, TelloEmulator, pattern_renderer
@@ -36,13 +36,16 @@ class TestPilot:
         # BLOCK: the tests judge what the edge does with every command sent. With the default (DROP),
         # Zenoh's own send queue discards samples under a flood on a loaded machine (seen: 370 of 400
         # gone before reaching the edge, the one valid rc among them), which is not the edge's doing.
-        self._pub = session.declare_publisher(keys.cmd(), congestion_control=zenoh.CongestionControl.BLOCK)
+        cc = zenoh.CongestionControl.BLOCK
+        self._pubs = {src: session.declare_publisher(keys.cmd(src), congestion_control=cc) for src in SOURCES}
+        #: One session per source, as a pilot and an operator each have their own.
+        self.sessions = {src: f"test-{src}" for src in SOURCES}
         self._hb = session.declare_publisher(keys.heartbeat())
         self.events: list[Event] = []
         self.states: list[State] = []
         self._lock = threading.Lock()
         self._subs = [
-            session.declare_subscriber(keys.event(), self._on_event),
+            session.declare_subscriber(keys.event_any(), self._on_event),
             session.declare_subscriber(keys.state(), self._on_state),
         ]
         self._token: Any = None
@@ -58,11 +61,14 @@ class TestPilot:
             self.states.append(decode(s.payload.to_bytes(), State))
             del self.states[:-50]
 
-    def send(self, cmd: Command) -> None:
-        self._pub.put(encode(self.seq.stamp(cmd)))
+    def send(self, cmd: Command, source: str = "pilot") -> Command:
+        """Publish ``cmd`` on ``cmd/<source>`` in that source's session; returns it (stamped)."""
+        cmd.session = self.sessions[source]
+        self._pubs[source].put(encode(self.seq.stamp(cmd)))
+        return cmd
 
-    def put_raw(self, payload: bytes) -> None:
-        self._pub.put(payload)
+    def put_raw(self, payload: bytes, source: str = "pilot") -> None:
+        self._pubs[source].put(payload)
 
     def put_raw_heartbeat(self, payload: bytes) -> None:
         self._hb.put(payload)
@@ -90,26 +96,42 @@ class TestPilot:
             self._beater.join(1.0)
             self._beater = None
 
-    def event_since(self, t0: int, kind: str, text: str = "") -> Event | None:
+    def event_since(self, t0: int, code: str, text: str = "", cause: str | None = None) -> Event | None:
         with self._lock:
             for e in self.events:
-                if e.stamp_ns >= t0 and e.kind == kind and text in e.reason:
+                if e.stamp_ns >= t0 and e.code == code and text in e.text and cause in (None, e.cause):
                     return e
         return None
 
-    def wait_event(self, kind: str, text: str = "", timeout_s: float = 5.0, since_ns: int = 0) -> Event:
+    def answer(self, cmd: Command, code: str, source: str = "pilot") -> Event | None:
+        """The vehicle's ``code`` event answering ``cmd`` (matched by session and seq)."""
+        with self._lock:
+            return next((e for e in self.events if e.code == code and e.answers(cmd, source)), None)
+
+    def wait_answer(self, cmd: Command, code: str, timeout_s: float = 5.0, source: str = "pilot") -> Event:
+        if not wait_until(lambda: self.answer(cmd, code, source) is not None, timeout_s):
+            with self._lock:
+                seen = [(e.code, e.cause, e.cmd_seq, e.text) for e in self.events]
+            raise AssertionError(f"no {code!r} answering {cmd.KIND} seq {cmd.seq}; events: {seen}")
+        e = self.answer(cmd, code, source)
+        assert e is not None
+        return e
+
+    def wait_event(
+        self, code: str, text: str = "", timeout_s: float = 5.0, since_ns: int = 0, cause: str | None = None
+    ) -> Event:
         found: list[Event] = []
 
         def pred() -> bool:
-            e = self.event_since(since_ns, kind, text)
+            e = self.event_since(since_ns, code, text, cause)
             if e is not None:
                 found.append(e)
             return e is not None
 
         if not wait_until(pred, timeout_s):
             with self._lock:
-                seen = [(e.kind, e.reason) for e in self.events]
-            raise AssertionError(f"no {kind!r} event containing {text!r} in {timeout_s} s; events: {seen}")
+                seen = [(e.code, e.cause, e.text) for e in self.events]
+            raise AssertionError(f"no {code!r} event containing {text!r} in {timeout_s} s; events: {seen}")
         return found[0]
 
     def newest_state(self) -> State | None:

@@ -22,7 +22,7 @@ def test_pilot_heartbeat_silence_hovers_at_1s_lands_at_5s() -> None:
         assert f.tick(t, True, 0.0).action is None
     assert f.tick(1.5, True, 0.0).action is None  # 0.9 s since the last beat
     v = f.tick(1.65, True, 0.0)
-    assert v.action is Action.HOVER and "no pilot heartbeat" in v.events[0][1]
+    assert v.action is Action.HOVER and "no pilot heartbeat" in v.events[0].text
     assert f.tick(3.0, True, 0.0).action is None  # hover once, not every tick
     v = f.tick(5.65, True, 0.0)
     assert v.action is Action.LAND
@@ -37,11 +37,11 @@ def test_pilot_liveliness_loss_counts_even_with_heartbeats() -> None:
         assert f.tick(t, True, 0.0).action is None
     f.pilot.heartbeat(3.0)
     v = f.tick(3.0, True, 0.0)
-    assert v.action is Action.HOVER and "liveliness" in v.events[0][1]
+    assert v.action is Action.HOVER and "liveliness" in v.events[0].text
     f.pilot.set_alive(True, 3.1)
     f.pilot.heartbeat(3.1)
     v = f.tick(3.1, True, 0.0)
-    assert v.action is None and "pilot back" in v.events[0][1]
+    assert v.action is None and "pilot back" in v.events[0].text
 
 
 def test_operator_in_command_suspends_the_pilot_rule_and_ground_ignores_it() -> None:
@@ -55,17 +55,17 @@ def test_battery_height_time_and_collision() -> None:
     f = _flying(max_height_cm=200.0, max_flight_s=60.0)
     assert f.on_state(1.0, 50.0, 100.0, 0.0, 0.0, LEVEL).action is None
     v = f.on_state(2.0, 15.0, 100.0, 0.0, 0.0, LEVEL)
-    assert v.action is Action.LAND and "battery 15 %" in v.events[0][1]
+    assert v.action is Action.LAND and "battery 15 %" in v.events[0].text
     assert f.on_state(2.1, 14.0, 100.0, 0.0, 0.0, LEVEL).action is None
     v = f.on_state(3.0, 50.0, 250.0, 0.0, 0.0, LEVEL)
     assert v.action is Action.HOVER and f.above_ceiling
     v = f.on_state(5.0, 50.0, 100.0, 0.0, 0.0, (-2500.0, 0.0, -1000.0))
-    assert v.action is Action.HOVER and v.events[0][0] == "collision"
+    assert v.action is Action.HOVER and v.events[0].code == "collision"
     v = f.on_state(7.0, 50.0, 100.0, 45.0, 0.0, LEVEL)
-    assert v.events and "tilt" in v.events[0][1]
+    assert v.events and "tilt" in v.events[0].text
     f.pilot.heartbeat(61.0)
     v = f.tick(61.0, True, 0.0)
-    assert v.action is Action.LAND and any("flight time" in r for _, r in v.events)
+    assert v.action is Action.LAND and any("flight time" in n.text and n.cause == "flight_time" for n in v.events)
 
 
 def test_rules_switch_off_with_zero() -> None:
@@ -78,10 +78,10 @@ def test_rules_switch_off_with_zero() -> None:
 
 def test_link_silence_and_return_are_announced_once() -> None:
     f = Failsafes()
-    assert "state arriving" in f.tick(0.0, True, 0.1).events[0][1]
-    assert "link silent" in f.tick(1.0, True, 1.5).events[0][1]
+    assert "state arriving" in f.tick(0.0, True, 0.1).events[0].text
+    assert "link silent" in f.tick(1.0, True, 1.5).events[0].text
     assert not f.tick(1.1, True, 1.6).events
-    assert "link back" in f.tick(2.0, True, 0.05).events[0][1]
+    assert "link back" in f.tick(2.0, True, 0.05).events[0].text
 
 
 def test_preflight_reasons() -> None:

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.events import Note
 from shared.messages import (
     EmergencyCmd,
     GoCmd,
@@ -17,8 +18,6 @@ from shared.messages import (
     ReleaseCmd,
     StopCmd,
     TakeoffCmd,
-    ack_reason,
-    acked_sdk,
     encode,
     now_ns,
 )
@@ -43,7 +42,7 @@ def test_takeoff_state_video_rc_ttl_and_land(rig_factory: Any) -> None:
     p.alive()
     p.heartbeat()
     rig.fly()
-    p.wait_event("takeoff")
+    p.wait_event("took_off")
     # State flows with the flying flag, the extras and the labelled distance estimate.
     assert wait_until(lambda: (s := p.newest_state()) is not None and s.flying and s.height_cm > 50, 5.0)
     st = p.newest_state()
@@ -55,24 +54,21 @@ def test_takeoff_state_video_rc_ttl_and_land(rig_factory: Any) -> None:
     t0 = now_ns()
     p.send(RcCmd(fb=60, ttl_ms=400))
     assert wait_until(lambda: _moving(rig), 2.0)
-    p.wait_event("failsafe", "rc ttl expired", 2.0, since_ns=t0)
+    p.wait_event("hover", "rc ttl expired", 2.0, since_ns=t0, cause="rc_ttl")
     assert wait_until(lambda: _still(rig), 3.0)
-    # A move is acknowledged when done, in the simulator's words (the pilot's step mode ends a move
-    # on it); distance estimates grow.
+    # A move is accepted when sent and completed when the Tello says ok, each answer naming the
+    # command by session and seq (the pilot's step mode ends a move on it); distance estimates grow.
     t1 = now_ns()
-    move = MoveCmd(op="forward", cm=30)
-    p.send(move)
-    ack = p.wait_event("info", ack_reason(move.sdk()), 6.0, since_ns=t1)
-    assert ack.reason == "ok forward 30" and ack.origin == "edge"
+    move = p.send(MoveCmd(op="forward", cm=30))
+    done = p.wait_answer(move, "completed", 6.0)
+    assert done.origin == "edge" and done.cmd_kind == "move" and p.answer(move, "accepted") is not None
     assert wait_until(lambda: rig.edge.distance.acknowledged_m >= 0.3, 6.0)
-    go = GoCmd(x=30, y=0, z=20, speed=60)
-    p.send(go)
-    assert p.wait_event("info", ack_reason(go.sdk()), 8.0, since_ns=t1).reason == "ok go 30 0 20 60"
-    assert [acked_sdk(e.reason) for e in p.events if e.stamp_ns >= t1 and acked_sdk(e.reason)] == [
-        "forward 30",
-        "go 30 0 20 60",
-    ]
-    p.send(LandCmd())
+    go = p.send(GoCmd(x=30, y=0, z=20, speed=60))
+    p.wait_answer(go, "completed", 8.0)
+    completed = [e.cmd_seq for e in p.events if e.stamp_ns >= t1 and e.code == "completed"]
+    assert completed == [move.seq, go.seq]
+    land = p.send(LandCmd())
+    p.wait_answer(land, "completed", 10.0)
     p.wait_event("landed", "estimate", 10.0)
     assert not rig.vehicle.flying
 
@@ -81,9 +77,9 @@ def test_refusals_preflight_envelope_and_stale(rig_factory: Any) -> None:
     class NoImu(Vehicle):
         refuse = True
 
-        def apply(self, cmd: Any) -> str | None:
+        def apply(self, cmd: Any) -> Note | None:
             if isinstance(cmd, TakeoffCmd) and self.refuse:
-                return "error No valid imu"
+                return Note("refused", "error No valid imu", "no_valid_imu")
             return super().apply(cmd)
 
     veh = NoImu(OpenSpace())
@@ -92,37 +88,38 @@ def test_refusals_preflight_envelope_and_stale(rig_factory: Any) -> None:
     p.alive()
     p.heartbeat()
     assert wait_until(lambda: rig.edge._sdk_ready.is_set() and not rig.edge.preflight(), 5.0)
-    # The drone's own refusal is reported with its words.
-    p.send(TakeoffCmd())
-    p.wait_event("error", "No valid imu")
+    # The drone's own refusal: its words for people, its meaning as a cause (tello_cause).
+    up = p.send(TakeoffCmd())
+    refused = p.wait_answer(up, "refused")
+    assert refused.cause == "no_valid_imu" and "No valid imu" in refused.text
     # Pre-flight: a low battery keeps it on the ground.
     veh.battery_pct = 20.0
     assert wait_until(lambda: any("battery" in r for r in rig.edge.preflight()), 3.0)
-    p.send(TakeoffCmd())
-    p.wait_event("preflight", "battery")
+    up = p.send(TakeoffCmd())
+    assert p.wait_answer(up, "refused").cause == "preflight"
     veh.battery_pct = 90.0
     veh.refuse = False
     rig.fly()
     # Moves on the ground would be refused; in the air the height envelope refuses climbing above it.
-    p.send(MoveCmd(op="up", cm=100))
-    p.wait_event("rejected", "envelope")
+    climb = p.send(MoveCmd(op="up", cm=100))
+    assert p.wait_answer(climb, "refused").cause == "envelope"
     # rc beyond the configured bound is scaled down as a whole (same direction), and said.
     t0 = now_ns()
     p.send(RcCmd(fb=100, yaw=-40, ttl_ms=300))
-    p.wait_event("info", "scaled to |stick| <=50", since_ns=t0)
+    p.wait_event("rc_scaled", "scaled to |stick| <=50", since_ns=t0)
     # The event can arrive before the vehicle has started to move, so wait for the ttl's end itself
     # (seen in CI: "still" held at once, then the 300 ms of rc ran on under the next checks).
-    p.wait_event("failsafe", "rc ttl expired", 3.0, since_ns=t0)
+    p.wait_event("hover", "rc ttl expired", 3.0, since_ns=t0, cause="rc_ttl")
     assert wait_until(lambda: _still(rig), 3.0)  # hovering again
     # Stale (older than its ttl on arrival) and replayed commands are dropped. Over Zenoh the age
     # comes from the sample's HLC timestamp; a command queued for 2 s is handed in as it would arrive.
-    old = RcCmd(fb=50, ttl_ms=100, seq=10_000, stamp_ns=now_ns() - 2_000_000_000)
-    rig.edge.handle(old, now_ns(), sent_ns=old.stamp_ns)
-    p.wait_event("rejected", "stale")
+    old = RcCmd(fb=50, ttl_ms=100, seq=10_000, stamp_ns=now_ns() - 2_000_000_000, session="test-pilot")
+    rig.edge.handle(old, "pilot", now_ns(), sent_ns=old.stamp_ns)
+    p.wait_event("refused", cause="stale")
     p.send(RcCmd(fb=0, ttl_ms=200, seq=0))
-    replay = RcCmd(fb=50, ttl_ms=500, seq=1, stamp_ns=now_ns())
+    replay = RcCmd(fb=50, ttl_ms=500, seq=1, stamp_ns=now_ns(), session="test-pilot")
     p.put_raw(encode(replay))
-    p.wait_event("rejected", "replayed")
+    p.wait_event("refused", cause="replayed")
     # Neither the stale nor the replayed rc (fb=50) may set the vehicle moving.
     assert not wait_until(lambda: _moving(rig), 0.8)
 
@@ -133,22 +130,24 @@ def test_operator_latch_release_and_emergency(rig_factory: Any) -> None:
     p.alive()
     p.heartbeat()
     rig.fly()
-    p.send(StopCmd(source="operator"))
-    p.wait_event("info", "operator took control")
-    t0 = now_ns()
-    p.send(RcCmd(fb=50, ttl_ms=500))
-    p.wait_event("rejected", "operator has control", since_ns=t0)
+    p.send(StopCmd(), "operator")
+    p.wait_event("operator_latched")
+    locked = p.send(RcCmd(fb=50, ttl_ms=500))
+    assert p.wait_answer(locked, "refused").cause == "latched"
     assert _still(rig)
-    p.send(ReleaseCmd(source="operator"))
-    p.wait_event("info", "released")
+    release = p.send(ReleaseCmd(), "operator")
+    p.wait_event("operator_released")
+    p.wait_answer(release, "completed", source="operator")
     p.send(RcCmd(fb=50, ttl_ms=800))
     assert wait_until(lambda: _moving(rig), 2.0)
     # Emergency goes through at once, from any source, even past the pilot's queue.
     p.send(MoveCmd(op="forward", cm=200))
     t1 = time.monotonic()
-    p.send(EmergencyCmd())
+    stop = p.send(EmergencyCmd())
     assert wait_until(lambda: not rig.vehicle.flying, 3.0)
     assert time.monotonic() - t1 < 3.0
+    p.wait_answer(stop, "completed")
+    p.wait_event("emergency")
 
 
 def test_junk_heartbeats_are_counted_apart_and_are_no_sign_of_life(rig_factory: Any) -> None:
@@ -187,16 +186,16 @@ def test_malformed_flood_valid_ones_still_get_through(rig_factory: Any) -> None:
     for i in range(400):
         p.put_raw(junk[i % len(junk)])
         if i == 200:
-            p.send(RcCmd(yaw=60, ttl_ms=1500))
+            p.send(RcCmd(yaw=60, ttl_ms=1000))
     # The rc turned the vehicle: its heading changed (a lasting effect, unlike the yaw rate, which its
-    # 1.5 s ttl ends, maybe before a loaded machine gets here).
+    # 1 s ttl ends, maybe before a loaded machine gets here).
     turned = lambda: abs(wrap_deg(rig.vehicle.yaw_deg - yaw0)) > 5  # noqa: E731
     assert wait_until(turned, 5.0), "valid rc lost in the flood"
     # Every piece of junk reached the edge and was refused (counted as it is handled, behind the rc).
     assert wait_until(lambda: rig.edge.drops.total >= 390, 10.0), rig.edge.drops.total
     # Rejections are announced, but rate-limited (no event flood).
-    assert wait_until(lambda: any(e.kind == "rejected" for e in list(p.events)), 5.0)
-    rejected = [e for e in p.events if e.kind == "rejected"]
+    assert wait_until(lambda: any(e.code == "refused" for e in list(p.events)), 5.0)
+    rejected = [e for e in p.events if e.code == "refused"]
     assert 1 <= len(rejected) < 60
 
 
@@ -207,13 +206,13 @@ def test_pilot_silence_hovers_then_lands(rig_factory: Any) -> None:
     p.heartbeat()
     rig.fly()
     # Heartbeat stops but liveliness stays (a hung pilot): hover, then land.
-    p.send(RcCmd(fb=40, ttl_ms=5000))
+    p.send(RcCmd(fb=40, ttl_ms=1000))
     assert wait_until(lambda: _moving(rig), 2.0)
     t0 = now_ns()
     p.heartbeat(False)
-    p.wait_event("failsafe", "no pilot heartbeat", 2.0, since_ns=t0)
+    p.wait_event("hover", "no pilot heartbeat", 2.0, since_ns=t0, cause="pilot_lost")
     assert wait_until(lambda: _still(rig), 2.0)
-    p.wait_event("failsafe", "-> land", 3.0, since_ns=t0)
+    p.wait_event("land", "-> land", 3.0, since_ns=t0, cause="pilot_lost")
     assert wait_until(lambda: not rig.vehicle.flying, 6.0)
 
 
@@ -225,12 +224,12 @@ def test_pilot_liveliness_loss_and_battery_land(rig_factory: Any) -> None:
     rig.fly()
     t0 = now_ns()
     p.alive(False)
-    p.wait_event("failsafe", "no pilot liveliness", 2.0, since_ns=t0)
+    p.wait_event("hover", "no pilot liveliness", 2.0, since_ns=t0, cause="pilot_lost")
     p.alive(True)
-    p.wait_event("info", "pilot back", 2.0, since_ns=t0)
+    p.wait_event("pilot_back", since_ns=t0)
     # Battery at 15 %: land.
     rig.vehicle.battery_pct = 15.0
-    p.wait_event("failsafe", "battery", 3.0, since_ns=t0)
+    p.wait_event("land", "battery", 3.0, since_ns=t0, cause="battery")
     assert wait_until(lambda: not rig.vehicle.flying, 6.0)
 
 
@@ -240,10 +239,10 @@ def test_drone_link_cut_and_restored(rig_factory: Any) -> None:
     assert wait_until(lambda: rig.edge._sdk_ready.is_set() and not rig.edge.rules.link_silent, 5.0)
     t0 = now_ns()
     rig.emu.stop()
-    p.wait_event("error", "drone link silent", 3.0, since_ns=t0)
+    p.wait_event("link_lost", "drone link silent", 3.0, since_ns=t0)
     rig.restart_emulator()
-    p.wait_event("info", "drone link back", 5.0, since_ns=t0)
-    p.wait_event("info", "drone link up", 5.0, since_ns=t0)
+    p.wait_event("link_up", "drone link back", 5.0, since_ns=t0)
+    p.wait_event("link_up", "SDK mode", 5.0, since_ns=t0)
     n = rig.edge.frames_published
     assert wait_until(lambda: rig.edge.frames_published > n + 3, 5.0), "video did not resume"
 
@@ -269,6 +268,6 @@ def test_edge_started_under_a_flying_drone_arms_its_failsafes(rig_factory: Any) 
     veh.reset((0.0, 0.0, 1.2), 0.0, flying=True)
     rig: Rig = rig_factory(vehicle=veh, pilot_hover_s=0.5, pilot_land_s=1.5)
     p = rig.pilot
-    p.wait_event("info", "airborne", 5.0)
-    p.wait_event("failsafe", "-> land", 5.0)
+    p.wait_event("airborne", timeout_s=5.0)
+    p.wait_event("land", timeout_s=5.0, cause="pilot_lost")
     assert wait_until(lambda: not veh.flying, 8.0)

@@ -59,9 +59,12 @@ def test_failsafe_hovers_and_lands_on_time_while_event_publishing_hangs(rig_fact
         p.heartbeat()
         rig.fly()
         sticks = SticksLog(rig)
-        p.send(RcCmd(fb=40, ttl_ms=10_000))
+        p.send(RcCmd(fb=40, ttl_ms=1000))
         assert wait_until(lambda: float(np.linalg.norm(rig.vehicle.vel)) > 0.05, 3.0)
         assert hanging.entered.wait(5.0)  # take-off's event: the sender is now stuck for good
+        # The pilot's last rc (the wire's longest ttl, 1 s) just before it dies: the rc dead-man
+        # would hover at 1 s, so a hover before 0.9 s is the pilot-loss rule's (0.5 s).
+        p.send(RcCmd(fb=40, ttl_ms=1000))
         t_cut = time.monotonic()
         p.heartbeat(False)
         p.alive(False)
@@ -69,7 +72,7 @@ def test_failsafe_hovers_and_lands_on_time_while_event_publishing_hangs(rig_fact
         assert wait_until(lambda: sticks.first_after(t_cut, "rc 0 0 0 0") is not None, 3.0), sticks.rcs[-5:]
         hover_at = sticks.first_after(t_cut, "rc 0 0 0 0")
         assert hover_at is not None
-        assert hover_at - t_cut < 1.0, hover_at - t_cut
+        assert hover_at - t_cut < 0.9, hover_at - t_cut
         # Land at 1.5 s, the events still stuck behind the hanging put.
         assert wait_until(lambda: not rig.vehicle.flying, 8.0)
         assert rig.edge._events.pending > 0
@@ -107,6 +110,6 @@ def test_poison_commands_and_heartbeats_are_dropped_and_counted(
     assert rig.vehicle.flying  # none of it was taken for a land
     # Still commanded: a valid rc after the flood moves the drone.
     yaw0 = rig.vehicle.yaw_deg
-    p.send(RcCmd(yaw=60, ttl_ms=1500))
+    p.send(RcCmd(yaw=60, ttl_ms=1000))
     assert wait_until(lambda: abs(wrap_deg(rig.vehicle.yaw_deg - yaw0)) > 5, 5.0)
     assert "Traceback" not in caplog.text
