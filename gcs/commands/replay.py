@@ -64,7 +64,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     keys = keyspace_from_args(args)
     src = keyspace_of(info) or keys.base
-    skipped = set() if args.include_commands else {f"{src}/cmd", f"{src}/heartbeat"}
+    # Commands (``cmd/<source>``, and version 1's single ``cmd``) and heartbeats are not replayed
+    # unless asked: a replay must never fly a vehicle listening on the same keys.
+    commanding = (f"{src}/cmd", f"{src}/heartbeat")
+
+    def skipped(key: str) -> bool:
+        return not args.include_commands and any(key == k or key.startswith(k + "/") for k in commanding)
+
     log.info(
         "%s: %d messages over %.1f s%s; %s -> %s",
         args.file,
@@ -106,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
                 for r in read_recording(args.file):
                     if stop.is_set():
                         break
-                    if r.key in skipped:
+                    if skipped(r.key):
                         continue
                     key = keys.base + r.key[len(src) :] if r.key.startswith(src + "/") else r.key
                     if t_rec0 is None:

@@ -21,8 +21,10 @@ Move completion (``step`` mode), first signal wins:
 Collisions: the simulator's ``collided`` flag is sticky (set until the next take-off), so a
 collision is its rising edge or a ``collision`` event; the hold lasts ``clear_s`` after the latest.
 
-The operator latch is read from the vehicle's ``operator_latched`` / ``operator_released`` codes
-(and from the operator's own commands on ``cmd/operator``), never from an event's text.
+The operator latch is read from the vehicle's ``operator_latched`` / ``operator_released`` codes,
+a refusal of ours with cause ``latched`` (an operator who took control before this pilot started;
+the vehicle's events are ordered, so its ``operator_released`` follows any such refusal), and the
+operator's own commands on ``cmd/operator``: never from an event's text.
 """
 
 from __future__ import annotations
@@ -165,7 +167,12 @@ class VehicleWatch:
                 self.operator_latched = True
             elif code == "operator_released":
                 self.operator_latched = False
-            elif code in ("completed", "refused", "interrupted") and ev.cmd_source == "pilot":
+            elif code == "refused" and ev.cause == "latched" and not self.operator_latched:
+                # An operator who took control before this pilot started: we learn of it from
+                # the refusal of our own command (its operator_released will follow it in order).
+                self.operator_reason = f"the vehicle says: {ev.text}"
+                self.operator_latched = True
+            if code in ("completed", "refused", "interrupted") and ev.cmd_source == "pilot":
                 if ev.cmd_seq is not None and ev.cmd_kind is not None:
                     key = (ev.cmd_session or "", ev.cmd_seq, ev.cmd_kind)
                     self._answers[key] = (code == "completed", ev.text)

@@ -65,7 +65,9 @@ def test_battery_height_time_and_collision() -> None:
     assert v.events and "tilt" in v.events[0].text
     f.pilot.heartbeat(61.0)
     v = f.tick(61.0, True, 0.0)
-    assert v.action is Action.LAND and any("flight time" in n.text and n.cause == "flight_time" for n in v.events)
+    assert v.action is Action.LAND and any(
+        "flight time" in n.text and n.cause == "flight_time" for n in v.events
+    )
 
 
 def test_rules_switch_off_with_zero() -> None:

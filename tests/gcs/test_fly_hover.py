@@ -76,9 +76,9 @@ class FakeVehicle:
         self.stop_ev = threading.Event()
         self.pub_cam = session.declare_publisher(keys.camera())
         self.pub_state = session.declare_publisher(keys.state())
-        self.pub_event = session.declare_publisher(keys.event())
+        self.pub_event = session.declare_publisher(keys.event("sim"))
         self.pub_truth = session.declare_publisher(keys.truth_depth())
-        self.sub = session.declare_subscriber(keys.cmd(), self._on_cmd)
+        self.sub = session.declare_subscriber(keys.cmd_any(), self._on_cmd)
         self.token: zenoh.LivelinessToken | None = declare_alive(session, keys, "sim")
         rng = np.random.default_rng(0)
         img = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
@@ -203,7 +203,7 @@ class FakeVehicle:
         with self.lock:
             self.collided = True
             self.vel = [0.0, 0.0, 0.0]
-        self.pub_event.put(encode(self.seq.stamp(Event(kind="collision", reason="test wall", origin="sim"))))
+        self.pub_event.put(encode(self.seq.stamp(Event(code="collision", text="test wall", origin="sim"))))
 
     def go_away(self) -> None:
         if self.token is not None:
@@ -234,14 +234,12 @@ class Recorder:
 
     def attach(self, s: zenoh.Session, keys: Keyspace) -> list[Any]:
         def on_cmd(x: zenoh.Sample) -> None:
-            c = decode_command(x.payload.to_bytes())
-            if c.source == "pilot":
-                self.cmds.append((time.monotonic(), c))
+            self.cmds.append((time.monotonic(), decode_command(x.payload.to_bytes())))
 
         return [
-            s.declare_subscriber(keys.cmd(), on_cmd),
+            s.declare_subscriber(keys.cmd("pilot"), on_cmd),
             s.declare_subscriber(
-                keys.event(),
+                keys.event_any(),
                 lambda x: self.events.append((time.monotonic(), decode(x.payload.to_bytes(), Event))),
             ),
             s.declare_subscriber(
@@ -266,13 +264,14 @@ class Recorder:
 
     def hover_event(self, reason: str, after: float) -> Event | None:
         for at, e in list(self.events):
-            if at > after and e.origin == "pilot" and e.kind == "hover" and e.reason.startswith(reason):
+            if at > after and e.origin == "pilot" and e.code == "pilot_hold" and e.text.startswith(reason):
                 return e
         return None
 
     def resumed_after(self, t: float) -> bool:
         return any(
-            at > t and e.kind == "info" and e.reason.startswith("resuming") for at, e in list(self.events)
+            at > t and e.code == "pilot_resume" and e.text.startswith("resuming")
+            for at, e in list(self.events)
         )
 
     def stop_after(self, t: float) -> bool:
@@ -405,17 +404,17 @@ def test_hover_when_vehicle_gone(flight: Flight) -> None:
 
 def test_operator_takes_over_and_releases(flight: Flight) -> None:
     f = flight
-    pub = f.session.declare_publisher(f.keys.cmd())
+    pub = f.session.declare_publisher(f.keys.cmd("operator"))
     assert wait_matching(pub, 10)
     seq = Sequencer(start=1000)
     t = time.monotonic()
-    pub.put(encode(seq.stamp(StopCmd(source="operator"))))
+    pub.put(encode(seq.stamp(StopCmd())))
     f.triggered.add("operator")
     assert wait_until(lambda: f.rec.hover_event("operator", t) is not None, 5), Procs.output(f.pilot)[-2000:]
     t_hold = time.monotonic()
     assert wait_until(lambda: time.monotonic() - t_hold > 1.5, 3)
     assert f.rec.motion_after(t_hold + 0.1) == []
-    pub.put(encode(seq.stamp(ReleaseCmd(source="operator"))))
+    pub.put(encode(seq.stamp(ReleaseCmd())))
     _flying_again(f, t)
     pub.undeclare()
 

@@ -45,7 +45,7 @@ class Watch:
         self.events: list[Event] = []
         self.subs = [
             s.declare_subscriber(
-                keys.cmd(), lambda x: self.cmds.append(decode_command(x.payload.to_bytes()))
+                keys.cmd("pilot"), lambda x: self.cmds.append(decode_command(x.payload.to_bytes()))
             ),
             s.declare_subscriber(
                 keys.decision(), lambda x: self.decisions.append(decode(x.payload.to_bytes(), Decision))
@@ -58,7 +58,7 @@ class Watch:
                 keys.state(), lambda x: self.states.append(decode(x.payload.to_bytes(), State))
             ),
             s.declare_subscriber(
-                keys.event(), lambda x: self.events.append(decode(x.payload.to_bytes(), Event))
+                keys.event_any(), lambda x: self.events.append(decode(x.payload.to_bytes(), Event))
             ),
         ]
 
@@ -108,9 +108,9 @@ def test_step_mode_heuristic_flies_the_simulator(
     try:
         pilot = _start(procs, zenoh_endpoint, keys.vehicle)
         _check_flight(w, pilot, "step")
-        # The simulator acknowledged moves (the pilot waited for each before the next).
-        assert any(e.kind == "info" and e.reason.startswith("ok go") for e in w.events)
-        assert not [e for e in w.events if e.kind == "rejected" and "busy" in e.reason]
+        # The simulator answered each move (the pilot waited for each before the next).
+        assert any(e.code == "completed" and e.cmd_kind == "go" and e.cmd_source == "pilot" for e in w.events)
+        assert not [e for e in w.events if e.code == "refused" and e.cause == "busy"]
     finally:
         w.close()
 
@@ -167,28 +167,24 @@ def test_collision_in_the_simulator_holds_then_resumes(
     try:
         pilot = _start(procs, zenoh_endpoint, keys.vehicle, "--policy", str(policy))
 
-        def pilot_event(kind: str, prefix: str) -> Event | None:
+        def pilot_event(code: str, prefix: str) -> Event | None:
             return next(
-                (
-                    e
-                    for e in w.events
-                    if e.origin == "pilot" and e.kind == kind and e.reason.startswith(prefix)
-                ),
+                (e for e in w.events if e.origin == "pilot" and e.code == code and e.text.startswith(prefix)),
                 None,
             )
 
         ok = wait_until(
-            lambda: pilot_event("hover", "collision") is not None or pilot.poll() is not None, 120
+            lambda: pilot_event("pilot_hold", "collision") is not None or pilot.poll() is not None, 120
         )
         assert ok and pilot.poll() is None, Procs.output(pilot)[-3000:]
-        assert any(e.kind == "collision" and e.origin == "sim" for e in w.events)
+        assert any(e.code == "collision" and e.origin == "sim" for e in w.events)
         n_stop = sum(c.KIND == "stop" for c in w.cmds)
         assert n_stop >= 1
         # The simulator's collided flag stays set; the pilot still resumes after its hold.
         n_go = sum(c.KIND == "go" for c in w.cmds)
-        assert wait_until(lambda: pilot_event("info", "resuming") is not None, 10), Procs.output(pilot)[
-            -3000:
-        ]
+        assert wait_until(lambda: pilot_event("pilot_resume", "resuming") is not None, 10), Procs.output(
+            pilot
+        )[-3000:]
         assert wait_until(lambda: sum(c.KIND == "go" for c in w.cmds) > n_go, 10)
     finally:
         w.close()
@@ -200,33 +196,29 @@ def test_operator_latch_taken_before_the_pilot_started(
     keys = Keyspace(vehicle="simop")
     w = Watch(hub, keys)
     z = [*zenoh_flags(zenoh_endpoint, listen=False), "--vehicle", keys.vehicle]
-    pub = hub.declare_publisher(keys.cmd())
+    pub = hub.declare_publisher(keys.cmd("operator"))
     seq = Sequencer()
     try:
         procs.start("-m", "sim", "--arena", "hallway", "--publish-depth", "--airborne", *z, name="sim")
         assert wait_until(lambda: len(w.states) > 2, 60)
         assert wait_until(lambda: wait_matching(pub, 0.1), 10)
-        pub.put(encode(seq.stamp(StopCmd(source="operator"))))
-        assert wait_until(lambda: any("operator has control" in e.reason for e in w.events), 10)
+        pub.put(encode(seq.stamp(StopCmd())))
+        assert wait_until(lambda: any(e.code == "operator_latched" for e in w.events), 10)
         # The pilot never saw that command: it learns of the latch from the vehicle's refusal.
         pilot = procs.start("-m", "gcs", "fly", "--depth", "sim-truth", *z, name="pilot")
 
-        def pilot_event(kind: str, prefix: str) -> bool:
-            return any(
-                e.origin == "pilot" and e.kind == kind and e.reason.startswith(prefix) for e in w.events
-            )
+        def pilot_event(code: str, prefix: str) -> bool:
+            return any(e.origin == "pilot" and e.code == code and e.text.startswith(prefix) for e in w.events)
 
-        ok = wait_until(lambda: pilot_event("hover", "operator") or pilot.poll() is not None, 90)
+        ok = wait_until(lambda: pilot_event("pilot_hold", "operator") or pilot.poll() is not None, 90)
         assert ok and pilot.poll() is None, Procs.output(pilot)[-3000:]
         t = time.monotonic()
         n = len(w.cmds)
         assert wait_until(lambda: time.monotonic() - t > 1.5, 2)
-        assert not [c for c in w.cmds[n:] if c.source == "pilot" and c.KIND in ("go", "move")]
-        pub.put(encode(seq.stamp(ReleaseCmd(source="operator"))))
-        assert wait_until(lambda: pilot_event("info", "resuming"), 10), Procs.output(pilot)[-3000:]
-        assert wait_until(
-            lambda: any(e.kind == "info" and e.reason.startswith("ok go") for e in w.events), 20
-        )
+        assert not [c for c in w.cmds[n:] if c.KIND in ("go", "move")]
+        pub.put(encode(seq.stamp(ReleaseCmd())))
+        assert wait_until(lambda: pilot_event("pilot_resume", "resuming"), 10), Procs.output(pilot)[-3000:]
+        assert wait_until(lambda: any(e.code == "completed" and e.cmd_kind == "go" for e in w.events), 20)
     finally:
         pub.undeclare()
         w.close()

@@ -164,7 +164,7 @@ def test_cuda_error_in_flight_hovers_with_an_event_then_flies_on(
         actor.failing = True
         assert wait_until(lambda: rec.hover_event("device_error", t) is not None, 5)
         e = rec.hover_event("device_error", t)
-        assert e is not None and CUDA_ERROR in e.reason
+        assert e is not None and CUDA_ERROR in e.text
         assert rec.stop_after(t)
         t_hold = time.monotonic()
         assert wait_until(lambda: time.monotonic() - t_hold > 1.0, 2)

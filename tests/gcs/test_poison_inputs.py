@@ -91,7 +91,8 @@ def test_pilot_subscriptions_count_poison(
     truth.attach(b, KEYS.truth_depth())
     cc = zenoh.CongestionControl.BLOCK
     pubs = {
-        k: a.declare_publisher(k, congestion_control=cc) for k in (KEYS.state(), KEYS.event(), KEYS.cmd())
+        k: a.declare_publisher(k, congestion_control=cc)
+        for k in (KEYS.state(), KEYS.event("sim"), KEYS.cmd("operator"))
     }
     cam = a.declare_publisher(KEYS.camera(), congestion_control=cc)
     dep = a.declare_publisher(KEYS.truth_depth(), congestion_control=cc)

@@ -32,8 +32,8 @@ def _messages(n: int) -> list[tuple[str, bytes, str, bytes | None]]:
         else:
             out.append(
                 (
-                    KEYS.event(),
-                    json.dumps({"v": 1, "seq": i, "kind": "error"}).encode(),
+                    KEYS.event("sim"),
+                    json.dumps({"v": 2, "seq": i, "code": "error"}).encode(),
                     "application/json",
                     None,
                 )
@@ -155,7 +155,9 @@ def test_replay_skips_commands_unless_asked(
 ) -> None:
     path = tmp_path / "cmds.mcap"
     with Recorder(path, {"keyspace": json.dumps({"base": KEYS.base})}) as r:
-        r.add(KEYS.cmd(), b'{"kind": "takeoff"}', "application/json")
+        # A version-1 recording's single cmd key and this version's cmd/<source>: neither replays.
+        r.add(f"{KEYS.base}/cmd", b'{"kind": "takeoff"}', "application/json")
+        r.add(KEYS.cmd("pilot"), b'{"kind": "takeoff"}', "application/json")
         r.add(KEYS.heartbeat(), b'{"v": 1}', "application/json")
         r.add(KEYS.camera(), b"\xff\xd8jpeg", "image/jpeg", b"{}")
     got: list[str] = []
@@ -173,7 +175,7 @@ def test_replay_skips_commands_unless_asked(
     )
     assert Procs.wait_exit(rep, 60) == 0, Procs.output(rep)
     assert wait_until(lambda: KEYS.camera() in got, 10.0)
-    assert KEYS.cmd() not in got and KEYS.heartbeat() not in got
+    assert not [k for k in got if "/cmd" in k] and KEYS.heartbeat() not in got
     # To another vehicle id, with commands: keys are remapped.
     other = Keyspace("mav7")
     got2: list[str] = []
@@ -193,8 +195,8 @@ def test_replay_skips_commands_unless_asked(
         name="replay",
     )
     assert Procs.wait_exit(rep, 60) == 0, Procs.output(rep)
-    assert wait_until(lambda: len(got2) >= 3, 10.0), got2
-    assert got2 == [other.cmd(), other.heartbeat(), other.camera()]
+    assert wait_until(lambda: len(got2) >= 4, 10.0), got2
+    assert got2 == [f"{other.base}/cmd", other.cmd("pilot"), other.heartbeat(), other.camera()]
     sub.undeclare()
     sub2.undeclare()
 

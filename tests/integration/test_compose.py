@@ -169,16 +169,23 @@ def test_compose_default_profile_runs_as_processes(procs: Procs, tmp_path: Path)
         assert wait_until(lambda: speed() < 10, 1.5), "the simulator kept moving after the pilot died"
 
         def land_event() -> Event | None:
-            return next((e for e in list(watch.events) if e.stamp_ns > cut and "-> land" in e.reason), None)
+            return next(
+                (
+                    e
+                    for e in list(watch.events)
+                    if e.stamp_ns > cut and e.code == "land" and e.cause == "pilot_lost"
+                ),
+                None,
+            )
 
         # The pilot-loss rule (shared.failsafe, as on the edge): land 5 s after the pilot went.
         assert wait_until(lambda: land_event() is not None, max(0.1, 6.0 - (time.monotonic() - t_cut))), [
-            e.reason for e in list(watch.events) if e.stamp_ns > cut
+            e.text for e in list(watch.events) if e.stamp_ns > cut
         ]
         land = land_event()
-        assert land is not None and land.kind == "failsafe" and land.origin == "sim"
+        assert land is not None and land.origin == "sim"
         assert any(
-            e.kind == "failsafe" and "-> hover" in e.reason for e in list(watch.events) if e.stamp_ns > cut
+            e.code == "hover" and e.cause == "pilot_lost" for e in list(watch.events) if e.stamp_ns > cut
         )
         st = watch.newest_state()
         # Then on the ground after the descent (0.5 m/s from wherever the pilot left it).

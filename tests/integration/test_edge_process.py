@@ -41,10 +41,10 @@ def test_malformed_flood_and_drone_link_cut_and_restored(procs: Procs, router: R
         edge = rig["edge"]
         pilot.alive()
         pilot.heartbeat()
-        pilot.wait_event("info", "drone state arriving", 30.0)
+        pilot.wait_event("link_up", "drone state arriving", 30.0)
         assert wait_until(lambda: frames.count > 5, 20.0), "no video"
         pilot.send(TakeoffCmd())
-        pilot.wait_event("takeoff", "", 20.0)
+        pilot.wait_event("took_off", "", 20.0)
         # A flood of garbage with valid commands inside: the valid ones act, nothing crashes.
         yaw0 = pilot.newest_state().yaw_deg  # type: ignore[union-attr]
         for i in range(3000):
@@ -54,15 +54,15 @@ def test_malformed_flood_and_drone_link_cut_and_restored(procs: Procs, router: R
         assert wait_until(lambda: abs(pilot.newest_state().yaw_deg - yaw0) > 20, 10.0)  # type: ignore[union-attr]
         pilot.send(RcCmd(ttl_ms=300))
         assert edge.poll() is None and rig["emu"].poll() is None
-        assert sum(1 for e in pilot.events if e.kind == "rejected") >= 1
+        assert sum(1 for e in pilot.events if e.code == "refused") >= 1
         # The drone link is cut (the emulator dies) and comes back (restarted on the same ports).
         cut = now_ns()
         rig["emu"].send_signal(signal.SIGKILL)
         rig["emu"].wait(5)
-        pilot.wait_event("error", "drone link silent", 5.0, since_ns=cut)
+        pilot.wait_event("link_lost", "drone link silent", 5.0, since_ns=cut)
         procs.start(*rig["emu_args"], name="emulator2")
-        pilot.wait_event("info", "drone link back", 30.0, since_ns=cut)
-        pilot.wait_event("info", "drone link up", 10.0, since_ns=cut)
+        pilot.wait_event("link_up", "drone link back", 30.0, since_ns=cut)
+        pilot.wait_event("link_up", "SDK mode", 10.0, since_ns=cut)
         # The restarted "drone" is on the ground: the edge notices rather than believing it flies.
         pilot.wait_event("landed", "", 10.0, since_ns=cut)
         n = frames.count

@@ -70,22 +70,22 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
         intruder = TestPilot(intruder_s, KEYS)
         pilot.alive()
         pilot.heartbeat()
-        pilot.wait_event("info", "drone state arriving", 30.0)
+        pilot.wait_event("link_up", "drone state arriving", 30.0)
         # The intruder (a valid certificate, the wrong identity) cannot make the vehicle take off ...
         t0 = now_ns()
         for _ in range(3):
             intruder.send(TakeoffCmd())
         time.sleep(1.5)  # nothing can arrive: there is no condition to wait for, only its absence
         st = pilot.newest_state()
-        assert st is not None and not st.flying and pilot.event_since(t0, "takeoff") is None
+        assert st is not None and not st.flying and pilot.event_since(t0, "took_off") is None
         # ... but it may read telemetry (the "tools" policy).
         assert wait_until(lambda: intruder.newest_state() is not None, 5.0)
         # The pilot can.
         pilot.send(TakeoffCmd())
-        pilot.wait_event("takeoff", "", 20.0, since_ns=t0)
+        pilot.wait_event("took_off", "", 20.0, since_ns=t0)
         # In flight, the intruder's land and sticks are not obeyed either.
         t1 = now_ns()
-        intruder.send(RcCmd(fb=80, ttl_ms=2000))
+        intruder.send(RcCmd(fb=80, ttl_ms=1000))
         intruder.send(LandCmd())
         time.sleep(1.0)
         st = pilot.newest_state()

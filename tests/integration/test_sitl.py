@@ -74,18 +74,18 @@ def _progress(watch: TestPilot) -> float:
 def _fly_until_moving(watch: TestPilot, procs: Procs, router: Router) -> subprocess.Popen[bytes]:
     t0 = now_ns()
     pilot = start_pilot(procs, router)
-    watch.wait_event("takeoff", "", 60.0, since_ns=t0)
+    watch.wait_event("took_off", "", 60.0, since_ns=t0)
     start = _progress(watch)
     assert wait_until(lambda: _progress(watch) >= start + 0.3, 30.0), Procs.output(pilot)[-2000:]
     return pilot
 
 
 def _check_failsafe(watch: TestPilot, t_cut: float, cut_ns: int, why: str) -> None:
-    hover = watch.wait_event("failsafe", why, 5.0, since_ns=cut_ns)
+    hover = watch.wait_event("hover", why, 5.0, since_ns=cut_ns, cause="pilot_lost")
     hover_s = (hover.stamp_ns - cut_ns) / 1e9
     assert hover_s <= 1.4, f"hover came {hover_s:.2f} s after the pilot was cut"
     assert wait_until(lambda: _vel(watch) < 15, 2.0), "the vehicle did not stop"
-    land = watch.wait_event("failsafe", "-> land", 8.0, since_ns=cut_ns)
+    land = watch.wait_event("land", "-> land", 8.0, since_ns=cut_ns, cause="pilot_lost")
     land_s = (land.stamp_ns - cut_ns) / 1e9
     assert 4.5 <= land_s <= 6.0, f"land commanded {land_s:.2f} s after the pilot was cut"
     assert wait_until(lambda: not _flying(watch), 8.0), "did not land"

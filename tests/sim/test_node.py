@@ -142,7 +142,9 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
     refusal = seen.answer(early, "refused")
     assert refusal is not None and refusal.cause == "not_flying" and refusal.origin == "sim"
     up = send(TakeoffCmd())
-    assert wait_until(lambda: seen.answer(up, "completed") and seen.last_state().flying, 15), Procs.output(p)
+    assert wait_until(lambda: seen.answer(up, "completed") is not None and seen.last_state().flying, 15), (
+        Procs.output(p)
+    )
     assert seen.answer(up, "accepted") is not None and seen.event("took_off")
     before = seen.last_state().pose_m
     assert before is not None
