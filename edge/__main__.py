@@ -43,6 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rc-max", type=int, default=d.rc_max, help="largest |stick| relayed (rc is scaled down)")
     f.add_argument("--pilot-hover-s", type=float, default=d.pilot_hover_s, help="pilot silent: hover (s)")
     f.add_argument("--pilot-land-s", type=float, default=d.pilot_land_s, help="pilot silent this long: land")
+    f.add_argument(
+        "--operator-hover-s", type=float, default=d.operator_hover_s, help="operator latched and gone: hover"
+    )
+    f.add_argument(
+        "--operator-land-s", type=float, default=d.operator_land_s, help="operator latched and gone: land"
+    )
     f.add_argument("--battery-land-pct", type=float, default=d.battery_land_pct, help="land at this battery")
     f.add_argument(
         "--preflight-battery-pct", type=float, default=d.preflight_battery_pct, help="no takeoff below this"
@@ -65,6 +71,8 @@ def config_from_args(args: argparse.Namespace) -> EdgeConfig:
         rc_max=args.rc_max,
         pilot_hover_s=args.pilot_hover_s,
         pilot_land_s=args.pilot_land_s,
+        operator_hover_s=args.operator_hover_s,
+        operator_land_s=args.operator_land_s,
         battery_land_pct=args.battery_land_pct,
         preflight_battery_pct=args.preflight_battery_pct,
         preflight_max_temp_c=args.preflight_max_temp_c,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 # The pilot-loss rule and its vocabulary are shared with the simulator node (same semantics);
 # re-exported here so the relay and its tests keep importing them from the edge.
-from shared.failsafe import Action, PilotLoss, PilotWatch, Verdict
+from shared.failsafe import Action, OperatorLoss, PilotLoss, PilotWatch, Verdict
 
 __all__ = [
     "Action",
@@ -38,6 +38,10 @@ class FailsafeConfig:
     pilot_hover_s: float = 1.0
     #: ... and for this long (from the same moment): land.
     pilot_land_s: float = 5.0
+    #: While an operator holds the latch: its liveliness (the console's token) gone this long: hover.
+    operator_hover_s: float = 1.0
+    #: ... and this long: land (time to reopen a console that crashed).
+    operator_land_s: float = 10.0
     #: Battery at or below this while flying: land.
     battery_land_pct: float = 15.0
     #: Pre-flight: battery must be above this to take off.
@@ -71,6 +75,7 @@ class Failsafes:
         # The edge counts from take-off (require_seen off): a flying drone with no pilot at all,
         # e.g. under a restarted edge, is landed.
         self.pilot_loss = PilotLoss(c.pilot_hover_s, c.pilot_land_s, require_seen=False)
+        self.operator_loss = OperatorLoss(c.operator_hover_s, c.operator_land_s)
         self.flying = False
         self.takeoff_at = 0.0
         self._battery_fired = False
@@ -123,9 +128,11 @@ class Failsafes:
                 )
                 self._link_seen = True
             self.link_silent = silent
+        self.operator_loss.follow(now, self.flying, not pilot_in_command)
         if not self.flying:
             return v
         self.pilot_loss.tick(now, pilot_in_command, v)
+        self.operator_loss.tick(now, True, v)
         if c.max_flight_s > 0 and not self._time_fired and now - self.takeoff_at >= c.max_flight_s:
             self._time_fired = True
             v.escalate(Action.LAND)

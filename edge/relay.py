@@ -331,6 +331,10 @@ class Edge:
             with self._lock:
                 self.rules.pilot.set_alive(alive, now)
             log.info("pilot liveliness %s", "up" if alive else "gone")
+        elif role == "operator":
+            with self._lock:
+                self.rules.operator_loss.watch.set_alive(alive, now)
+            log.info("operator liveliness %s", "up" if alive else "gone")
 
     def _on_heartbeat(self, _beat: Heartbeat, _sample: zenoh.Sample) -> None:
         with self._lock:

@@ -20,6 +20,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "depth-distill": ("depth_distill", "distil a teacher depth backend into the student on recorded frames"),
     "depth-export": ("depth_export", "export a depth backend to ONNX"),
     "policy-export": ("policy_export", "write a training checkpoint (.zip) as a flying policy file (.pt)"),
+    "op": (
+        "op",
+        "send one operator command (takeoff, land, stop, emergency, release) and wait for its answer",
+    ),
     "record": ("record", "record every message of a vehicle to an MCAP file"),
     "replay": ("replay", "publish a recording back on the vehicle's keys"),
 }

@@ -15,11 +15,11 @@ Answers to a command:
 - ``interrupted``: started, then ended early (an urgent command, a collision, a timeout).
 
 Situations: ``took_off``, ``landed``, ``collision``, ``hover`` (commanded motion stopped: rc ttl,
-failsafe), ``land`` (a failsafe landing begins), ``emergency`` (motors stopped), ``failsafe`` (a
-rule fired; ``cause`` names it), ``operator_latched``, ``operator_released``, ``sender_session`` (a
-new session of a source: its seq counts afresh), ``pilot_back``, ``link_lost``, ``link_up``,
-``airborne`` (flying without our take-off), ``rc_scaled``, ``error`` and ``info``; the pilot's own
-``pilot_hold``, ``pilot_resume``, ``pilot_start`` and ``pilot_exit``.
+a failsafe; ``cause`` names the rule), ``land`` (a failsafe landing begins, with its cause),
+``emergency`` (motors stopped), ``operator_latched``, ``operator_released``, ``sender_session``
+(a new session of a source: its seq counts afresh), ``pilot_back``, ``operator_back``,
+``link_lost``, ``link_up``, ``airborne`` (flying without our take-off), ``rc_scaled``, ``error`` and
+``info``; the pilot's own ``pilot_hold``, ``pilot_resume``, ``pilot_start`` and ``pilot_exit``.
 """
 
 from __future__ import annotations
@@ -39,11 +39,11 @@ EventCode = Literal[
     "hover",
     "land",
     "emergency",
-    "failsafe",
     "operator_latched",
     "operator_released",
     "sender_session",
     "pilot_back",
+    "operator_back",
     "link_lost",
     "link_up",
     "airborne",
@@ -57,7 +57,7 @@ EventCode = Literal[
 ]
 EVENT_CODES: tuple[str, ...] = get_args(EventCode)
 
-#: Why a command was refused or a rule fired. The first group are the codec's own labels
+#: Why a command was refused, a move interrupted or a rule fired. The first group are the codec's own labels
 #: (``shared.messages.MessageError.kind``), so a decode failure is reported with its own cause.
 Cause = Literal[
     # the codec
@@ -96,6 +96,7 @@ Cause = Literal[
     "vehicle_error",
     # failsafe rules
     "pilot_lost",
+    "operator_lost",
     "rc_ttl",
     "flight_time",
     "auto_land",

@@ -24,7 +24,7 @@ from enum import Enum
 
 from shared.events import Cause, EventCode, Note
 
-__all__ = ["Action", "PilotLoss", "PilotWatch", "Stage", "Verdict"]
+__all__ = ["Action", "OperatorLoss", "PilotLoss", "PilotWatch", "Stage", "Verdict"]
 
 
 class Action(Enum):
@@ -70,21 +70,24 @@ class PilotWatch:
             self.lost_alive_at = None
         self.alive = alive
 
-    def silent_for(self, now: float, since: float) -> tuple[float, str]:
+    def silent_for(
+        self, now: float, since: float, who: str = "pilot", needs_heartbeat: bool = True
+    ) -> tuple[float, str]:
         """How long the pilot has been missing (0 when present), measured from no earlier than ``since``.
 
-        Missing = no heartbeat OR no liveliness; the longer of the two counts.
+        Missing = no heartbeat OR no liveliness; the longer of the two counts (liveliness alone
+        where ``needs_heartbeat`` is off: an operator's console beats nothing but its token).
         """
         hb_ref = self.last_heartbeat if self.last_heartbeat is not None else since
-        hb_gap = now - max(hb_ref, since)
+        hb_gap = now - max(hb_ref, since) if needs_heartbeat else 0.0
         if self.alive:
             alive_gap = 0.0
         else:
             ref = self.lost_alive_at if self.lost_alive_at is not None else since
             alive_gap = now - max(ref, since)
         if alive_gap >= hb_gap:
-            return alive_gap, "no pilot liveliness"
-        return hb_gap, "no pilot heartbeat"
+            return alive_gap, f"no {who} liveliness"
+        return hb_gap, f"no {who} heartbeat"
 
 
 class Stage(Enum):
@@ -98,10 +101,21 @@ class PilotLoss:
     transitions and :meth:`tick` periodically (every 50 ms or so); feed :attr:`watch` with the
     pilot's heartbeats and liveliness."""
 
-    def __init__(self, hover_s: float = 1.0, land_s: float = 5.0, require_seen: bool = False) -> None:
+    def __init__(
+        self,
+        hover_s: float = 1.0,
+        land_s: float = 5.0,
+        require_seen: bool = False,
+        who: str = "pilot",
+        needs_heartbeat: bool = True,
+    ) -> None:
         self.hover_s = hover_s
         self.land_s = land_s
         self.require_seen = require_seen
+        #: Whose absence this rule watches (``pilot``; ``operator`` for :class:`OperatorLoss`).
+        self.who = who
+        self.needs_heartbeat = needs_heartbeat
+        self.cause: Cause = "operator_lost" if who == "operator" else "pilot_lost"
         #: The single input: callers feed heartbeats and liveliness changes into it directly.
         self.watch = PilotWatch()
         self.stage = Stage.OK
@@ -159,22 +173,50 @@ class PilotLoss:
         if not self.flying or not in_command or not self.enabled or not self._arm(now):
             return v
         assert self.armed_at is not None
-        gap, why = self.watch.silent_for(now, self.armed_at)
+        gap, why = self.watch.silent_for(now, self.armed_at, self.who, self.needs_heartbeat)
         if self.land_s > 0 and gap >= self.land_s and self.stage is not Stage.LANDING:
             self.stage = Stage.LANDING
             v.escalate(Action.LAND)
-            v.add("land", f"{why} for {gap:.1f} s -> land", "pilot_lost")
+            v.add("land", f"{why} for {gap:.1f} s -> land", self.cause)
         elif self.hover_s > 0 and gap >= self.hover_s and self.stage is Stage.OK:
             self.stage = Stage.HOVERED
             v.escalate(Action.HOVER)
-            v.add("hover", f"{why} for {gap:.1f} s -> hover", "pilot_lost")
+            v.add("hover", f"{why} for {gap:.1f} s -> hover", self.cause)
         elif gap < max(self.hover_s, 0.2) / 2 and self.stage is Stage.HOVERED:
             self.stage = Stage.OK
-            v.add("pilot_back", "pilot back: heartbeat and liveliness present")
+            if self.who == "operator":
+                v.add("operator_back", "operator back: its liveliness is present")
+            else:
+                v.add("pilot_back", "pilot back: heartbeat and liveliness present")
         return v
 
     def missing(self, now: float) -> bool:
         """True when the pilot is past the hover threshold (on the ground: measured from now)."""
         since = self.armed_at if self.flying and self.armed_at is not None else now
-        gap, _ = self.watch.silent_for(now, since)
+        gap, _ = self.watch.silent_for(now, since, self.who, self.needs_heartbeat)
         return gap >= self.hover_s > 0
+
+
+class OperatorLoss(PilotLoss):
+    """The operator-loss rule: while an operator holds the latch (and the pilot-loss rule is
+    suspended), its liveliness token (``alive/operator``: the console declares one) gone for
+    ``hover_s`` -> hover, for ``land_s`` -> land. Without it a closed console would leave the drone
+    hovering on the edge's keep-alive until the battery rule.
+
+    It counts only once an operator token was seen during the latch (``require_seen``): a one-shot
+    ``gcs op`` command holds no token, and its latch is not a reason to land. Feed
+    :attr:`watch` with the operator's liveliness and call :meth:`follow` every tick.
+    """
+
+    def __init__(self, hover_s: float = 1.0, land_s: float = 10.0) -> None:
+        super().__init__(hover_s, land_s, require_seen=True, who="operator", needs_heartbeat=False)
+        self._held = False
+
+    def follow(self, now: float, flying: bool, latched: bool) -> None:
+        """Track the period "flying with the operator in control" (the rule's "flight")."""
+        held = flying and latched
+        if held and not self._held:
+            self.takeoff(now)
+        elif not held and self._held:
+            self.landed()
+        self._held = held

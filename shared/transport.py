@@ -124,11 +124,44 @@ def init_zenoh_log(level: str = "error") -> None:
             _log_ready = True
 
 
+def is_secured(conf: zenoh.Config) -> bool:
+    """A client-mode session whose every link is mutual TLS to a router: the secure profile
+    (docs/deployment.md). Anything else is unsecured: any peer on the network may command."""
+
+    def get(key: str) -> Any:
+        try:
+            return json.loads(conf.get_json(key))
+        except Exception:  # an absent key, or a build without it: not secured
+            return None
+
+    endpoints = get("connect/endpoints") or []
+    return (
+        get("mode") == "client"
+        and bool(endpoints)
+        and all(str(e).startswith("tls/") for e in endpoints)
+        and get("transport/link/tls/enable_mtls") is True
+    )
+
+
+_warned_insecure = False
+
+
 def open_session(opts: ZenohOptions | None = None) -> zenoh.Session:
-    """Open this process's Zenoh session (close it, or use it as a context manager)."""
+    """Open this process's Zenoh session (close it, or use it as a context manager).
+
+    Says once per process, plainly, when the session is not the secure profile's."""
+    global _warned_insecure
     init_zenoh_log()
     opts = opts or ZenohOptions()
-    return zenoh.open(opts.to_config())
+    conf = opts.to_config()
+    if not _warned_insecure and not is_secured(conf):
+        _warned_insecure = True
+        log.warning(
+            "unsecured Zenoh session (not a client-mode mTLS session to a router): any peer on this "
+            "network can command the vehicle and read everything it sends; see docs/deployment.md, "
+            "'The secure profile'"
+        )
+    return zenoh.open(conf)
 
 
 def peer_count(session: zenoh.Session) -> int:

@@ -64,7 +64,7 @@ import zenoh
 from shared.arbiter import CommandGate, CommandLanes, lane_of
 from shared.camera import encode_jpeg
 from shared.events import Note, RateLimit
-from shared.failsafe import Action, PilotLoss
+from shared.failsafe import Action, OperatorLoss, PilotLoss
 from shared.keys import Keyspace
 from shared.lifecycle import stop_on_signals
 from shared.messages import (
@@ -172,6 +172,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=5.0,
         help="... and this long: land (s, from the same moment; 0: off; default 5)",
     )
+    parser.add_argument(
+        "--operator-hover-s",
+        type=float,
+        default=1.0,
+        help="while an operator holds control: its liveliness gone this long: hover (s; 0: off; default 1)",
+    )
+    parser.add_argument(
+        "--operator-land-s",
+        type=float,
+        default=10.0,
+        help="... and this long: land (s, from the same moment; 0: off; default 10)",
+    )
     if "--connect" not in parser._option_string_actions:
         add_zenoh_args(parser)
 
@@ -232,6 +244,10 @@ class SimNode:
             session, keys.heartbeat(), decode_heartbeat, self._on_heartbeat, self.drops, "heartbeat_"
         )
         self.pilot_presence = Presence(session, self._pilot_key)
+        # The operator-loss rule (shared with the edge): a console that holds the latch and dies.
+        self.operator_loss = OperatorLoss(args.operator_hover_s, args.operator_land_s)
+        self._operator_key = keys.alive("operator")
+        self.operator_presence = Presence(session, self._operator_key)
         self.token = declare_alive(session, keys, "sim")
         self.frames = 0
         self.states = 0
@@ -352,10 +368,17 @@ class SimNode:
             if alive != rule.watch.alive:
                 rule.watch.set_alive(alive, now)
                 log.info("pilot liveliness %s", "up" if alive else "gone")
+            op = self.operator_loss
+            op_alive = self.operator_presence.is_alive(self._operator_key)
+            if op_alive != op.watch.alive:
+                op.watch.set_alive(op_alive, now)
+                log.info("operator liveliness %s", "up" if op_alive else "gone")
+            op.follow(now, flying, self.operator_latched)
             if now - self._pilot_tick < PILOT_TICK_S:
                 return
             self._pilot_tick = now
             verdict = rule.tick(now, not self.operator_latched)
+            op.tick(now, True, verdict)
         # Act first, announce after: the vehicle stops whatever happens to the event.
         if verdict.action is not None:
             hover = verdict.action is Action.HOVER
@@ -423,6 +446,7 @@ class SimNode:
         # The last events (a landing, the shutdown) get a second to leave, never more.
         self.events.close(1.0)
         self.pilot_presence.close()
+        self.operator_presence.close()
         self.hb_inbox.close()
         for ent in (
             self.sub_cmd,

@@ -189,8 +189,7 @@ class VehicleWatch:
         except MessageError as e:
             self.drops.drop(f"cmd_{e.kind}", e.reason)
             return
-        if cmd.source != "operator":
-            return
+        # Subscribed to cmd/operator only: the key says who sent it.
         with self._lock:
             if cmd.KIND == "release":
                 self.operator_latched = False

@@ -81,7 +81,9 @@ def _check_flight(w: Watch, pilot: subprocess.Popen[bytes], mode: str) -> None:
     motion = "go" if mode == "step" else "rc"
     ok = wait_until(lambda: sum(motion == c.KIND for c in w.cmds) >= 3 or pilot.poll() is not None, 90)
     assert ok and pilot.poll() is None, Procs.output(pilot)[-3000:]
-    assert all(c.source == "pilot" for c in w.cmds)
+    # Subscribed on cmd/pilot: the key is the source; the pilot sends no contradicting field, and
+    # every command carries the run's session.
+    assert all(c.source in (None, "pilot") for c in w.cmds) and len({c.session for c in w.cmds}) == 1
     flying = [s for s in w.states if s.flying and s.pose_m is not None]
     assert flying, "the vehicle never reported flying"
     start = flying[0].pose_m

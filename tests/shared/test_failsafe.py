@@ -115,3 +115,31 @@ def test_missing_on_the_ground_and_in_flight() -> None:
     assert not rule.missing(10.0)  # on the ground: measured from now
     rule.takeoff(10.0)
     assert not rule.missing(10.5) and rule.missing(11.0)
+
+
+def test_operator_loss_counts_only_while_latched_and_only_once_a_token_was_seen() -> None:
+    from shared.failsafe import OperatorLoss
+
+    rule = OperatorLoss(1.0, 3.0)
+    # A one-shot `gcs op` latch (no token ever): never landed for it.
+    rule.follow(0.0, True, True)
+    assert _run(rule, [t / 10 for t in range(0, 100)]) == []
+    # A console with a token takes the latch, then dies: hover at 1 s, land at 3 s from its death.
+    rule = OperatorLoss(1.0, 3.0)
+    rule.watch.set_alive(True, 10.0)
+    rule.follow(10.0, True, True)
+    assert rule.tick(10.5, True).action is None
+    rule.watch.set_alive(False, 11.0)
+    v = rule.tick(12.0, True)
+    assert v.action is Action.HOVER and (v.events[0].code, v.events[0].cause) == ("hover", "operator_lost")
+    assert "no operator liveliness" in v.events[0].text
+    v = rule.tick(14.0, True)
+    assert v.action is Action.LAND and v.events[0].cause == "operator_lost"
+    # Released (or landed): the rule stops counting; heartbeats are never asked of an operator.
+    rule = OperatorLoss(1.0, 3.0)
+    rule.watch.set_alive(True, 0.0)
+    rule.follow(0.0, True, True)
+    assert rule.tick(5.0, True).action is None  # token up, no heartbeat at all: present
+    rule.follow(5.0, True, False)
+    rule.watch.set_alive(False, 5.1)
+    assert rule.tick(9.0, True).action is None

@@ -339,3 +339,65 @@ def test_sim_without_a_pilot_is_not_landed_and_flags_configure_the_rule(
     pub.undeclare()
     for sub in seen.subs:
         sub.undeclare()
+
+
+#: An operator console in its own process (killed with SIGKILL by the test): the operator's
+#: liveliness token, an operator take-off (the latch), then a slow forward rc renewed every 0.3 s.
+OPERATOR_CHILD = """
+import sys, time
+from shared.keys import Keyspace
+from shared.messages import RcCmd, Sequencer, TakeoffCmd, encode, new_session_id
+from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching
+endpoint, vehicle = sys.argv[1:3]
+s = open_session(ZenohOptions(connect=[endpoint], multicast=False))
+keys = Keyspace(vehicle=vehicle)
+token = declare_alive(s, keys, "operator")
+cmd = s.declare_publisher(keys.cmd("operator"))
+assert wait_matching(cmd, 30)
+seq, session = Sequencer(), new_session_id()
+cmd.put(encode(seq.stamp(TakeoffCmd(session=session))))
+print("operator up", flush=True)
+while True:
+    time.sleep(0.3)
+    cmd.put(encode(seq.stamp(RcCmd(fb=15, ttl_ms=1000, session=session))))
+"""
+
+
+def test_sim_operator_loss_while_latched_hovers_then_lands(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs
+) -> None:
+    """The operator holds the latch (the pilot-loss rule is suspended) and its console dies: the
+    simulator hovers at 1 s and lands at --operator-land-s, by the operator-loss rule."""
+    keys = Keyspace(vehicle="oploss")
+    seen = Seen(hub, keys)
+    alive = Presence(hub, keys.alive_any())
+    sim = procs.start(
+        "-m", "sim", "--arena", "testbed", "--density", "low", "--camera-size", "64x48", "--rate", "2",
+        "--operator-land-s", "3", "--vehicle", "oploss", *zenoh_flags(zenoh_endpoint, listen=False),
+        name="sim",
+    )  # fmt: skip
+    try:
+        assert alive.wait_for(lambda a: keys.alive("sim") in a, 30), Procs.output(sim)
+        console = procs.start("-c", OPERATOR_CHILD, zenoh_endpoint, "oploss", name="console")
+        assert wait_until(lambda: seen.event("took_off") and seen.event("operator_latched"), 40), (
+            Procs.output(console) + Procs.output(sim)
+        )
+        assert alive.wait_for(lambda a: keys.alive("operator") in a, 10)
+        cut = now_ns()
+        console.send_signal(signal.SIGKILL)
+        console.wait(10)
+        assert wait_until(lambda: seen.event_after(cut, "hover", "operator_lost") is not None, 4.0), [
+            (e.code, e.cause, e.text) for e in seen.events
+        ]
+        hover = seen.event_after(cut, "hover", "operator_lost")
+        assert hover is not None and 0.8 <= (hover.stamp_ns - cut) / 1e9 < 2.0
+        assert wait_until(lambda: seen.event_after(cut, "land", "operator_lost") is not None, 6.0)
+        land = seen.event_after(cut, "land", "operator_lost")
+        assert land is not None and 2.8 <= (land.stamp_ns - cut) / 1e9 < 4.5, (land.stamp_ns - cut) / 1e9
+        assert wait_until(lambda: not seen.last_state().flying, 8.0)
+        assert seen.event_after(cut, "land", "pilot_lost") is None  # the latch suspended that rule
+        assert sim.poll() is None, Procs.output(sim)
+    finally:
+        for sub in seen.subs:
+            sub.undeclare()
+        alive.close()
