@@ -10,7 +10,7 @@ DJT := $(DJT_VENV)/bin/python
 # the registry's default Linux wheel, the CUDA build; docs/deployment.md, "GCS with a GPU").
 TORCH ?= cpu
 
-.PHONY: setup run test lint bench bench-gpu clean
+.PHONY: setup setup-browser run test lint bench bench-gpu bench-console clean
 
 setup:
 	TORCH=$(TORCH) bash scripts/setup.sh
@@ -28,7 +28,11 @@ $(DJT):
 	python3 -m venv $(DJT_VENV)
 	$(DJT_VENV)/bin/python -m pip install -q "djitellopy==2.5.0"
 
-test: lint $(DJT)
+# Debian's Chromium and chromedriver for the console's browser tests (apt-get when missing).
+setup-browser:
+	bash scripts/setup-browser.sh
+
+test: lint $(DJT) setup-browser
 	MAVNAV_DJITELLOPY_PYTHON=$(CURDIR)/$(DJT) $(PY) -m pytest -q tests
 
 bench: setup
@@ -38,6 +42,10 @@ bench: setup
 # torch and numpy besides the repository, so a GPU machine with its own torch can run it as is.
 bench-gpu: setup
 	$(PY) bench/gpu.py
+
+# The console in a real headless Chromium: camera latency in the page, the console's CPU.
+bench-console: setup setup-browser
+	$(PY) bench/console.py
 
 clean:
 	rm -rf $(VENV) $(DJT_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

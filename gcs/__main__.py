@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "depth-distill": ("depth_distill", "distil a teacher depth backend into the student on recorded frames"),
     "depth-export": ("depth_export", "export a depth backend to ONNX"),
     "policy-export": ("policy_export", "write a training checkpoint (.zip) as a flying policy file (.pt)"),
+    "console": ("console", "the operator's live browser console: watch, take control, fly by keyboard, land"),
     "op": (
         "op",
         "send one operator command (takeoff, land, stop, emergency, release) and wait for its answer",

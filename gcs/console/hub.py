@@ -217,15 +217,15 @@ class Fleet:
             parts = key.split("/")
             if len(parts) == 4 and parts[2] == "alive":
                 seen.setdefault(parts[1], set()).add(parts[3])
-        return [
-            {"id": v, "roles": sorted(r)} for v, r in sorted(seen.items()) if r & {"sim", "edge"}
-        ]
+        return [{"id": v, "roles": sorted(r)} for v, r in sorted(seen.items()) if r & {"sim", "edge"}]
 
     def feed(self, vehicle: str) -> VehicleFeed:
         with self._lock:
             f = self._feeds.get(vehicle)
             if f is None:
-                f = self._feeds[vehicle] = VehicleFeed(self.session, Keyspace(vehicle=vehicle, prefix=self.prefix))
+                f = self._feeds[vehicle] = VehicleFeed(
+                    self.session, Keyspace(vehicle=vehicle, prefix=self.prefix)
+                )
             return f
 
     def close(self) -> None:

@@ -1,0 +1,1 @@
+"""The operator console: ``python -m gcs console`` (see gcs.console.server)."""
