@@ -61,6 +61,8 @@ log = logging.getLogger(__name__)
 COOKIE = "mavnav_console"
 KIND_CAMERA, KIND_VIEW = 1, 2
 TICK_S = 0.1
+#: How often a page's sender looks for a newer frame (s).
+POLL_S = 0.01
 #: The largest stick the keyboard may ask for (the page asks 40-60).
 STICK_MAX = 100
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -275,7 +277,11 @@ class Console:
         path_from = 0
         shown: str | None = None
         next_tick = 0.0
-        period = 1.0 / max(self.config.fps, 1.0)
+        # Frames go out at most ``fps`` a second each, newest only; the loop itself looks every
+        # POLL_S, so a frame waits at most that long here (sleeping a whole frame period after
+        # each send would skip every other frame of a 15 fps stream and add up to 67 ms).
+        min_gap = 0.9 / max(self.config.fps, 0.1)
+        last_sent = {KIND_CAMERA: 0.0, KIND_VIEW: 0.0}
         try:
             while not ws.closed:
                 vid = page["vehicle"]
@@ -283,16 +289,16 @@ class Console:
                 if vid != shown:
                     shown, events_from, path_from = vid, 0, 0
                     sent = {KIND_CAMERA: 0, KIND_VIEW: 0}
-                for kind, img in ((KIND_CAMERA, feed.camera), (KIND_VIEW, feed.view)):
-                    if img is not None and img.index != sent[kind]:
-                        sent[kind] = img.index
-                        await ws.send_bytes(_frame(kind, img))
                 now = time.monotonic()
+                for kind, img in ((KIND_CAMERA, feed.camera), (KIND_VIEW, feed.view)):
+                    if img is not None and img.index != sent[kind] and now - last_sent[kind] >= min_gap:
+                        sent[kind], last_sent[kind] = img.index, now
+                        await ws.send_bytes(_frame(kind, img))
                 if now >= next_tick:
                     next_tick = now + TICK_S
                     tick, events_from, path_from = self._tick(ws, feed, vid, events_from, path_from)
                     await ws.send_str(tick)
-                await asyncio.sleep(period)
+                await asyncio.sleep(POLL_S)
         except (ConnectionResetError, RuntimeError, asyncio.CancelledError):
             return
 
