@@ -34,22 +34,16 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from gcs.operator import OperatorLink
 from shared.keys import Keyspace
 from shared.messages import (
-    Event,
     LandCmd,
-    MessageError,
     StopCmd,
     TakeoffCmd,
-    decode,
-    encode,
-    new_session_id,
-    now_ns,
 )
 from shared.transport import (
     Presence,
     ZenohOptions,
-    declare_control_publisher,
     open_session,
     wait_matching,
     wait_until,
@@ -109,43 +103,6 @@ def pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q / 100.0 * len(s)))]
 
 
-class Answers:
-    """The vehicle's answers to our operator commands (by session and seq), with arrival times."""
-
-    def __init__(self, session: Any, keys: Keyspace) -> None:
-        self.keys = keys
-        self.session_id = new_session_id()
-        self.seq = 0
-        self.got: dict[tuple[int, str], float] = {}
-        self.cond = threading.Condition()
-        self.sub = session.declare_subscriber(keys.event_any(), self._on)
-        self.pub = declare_control_publisher(session, keys.cmd("operator"))
-
-    def _on(self, sample: Any) -> None:
-        try:
-            ev = decode(sample.payload.to_bytes(), Event)
-        except MessageError:
-            return
-        if ev.cmd_source == "operator" and ev.cmd_session == self.session_id and ev.cmd_seq is not None:
-            with self.cond:
-                self.got.setdefault((ev.cmd_seq, ev.code), time.monotonic())
-                self.cond.notify_all()
-
-    def send(self, cmd: Any, want: str, timeout_s: float = 20.0) -> float | None:
-        """Seconds from the put to the ``want`` answer (None: none, or refused)."""
-        self.seq += 1
-        cmd.session, cmd.seq, cmd.stamp_ns, cmd.ttl_ms = self.session_id, self.seq, now_ns(), 3000
-        t0 = time.monotonic()
-        self.pub.put(encode(cmd))
-        with self.cond:
-            ok = self.cond.wait_for(
-                lambda: (self.seq, want) in self.got or (self.seq, "refused") in self.got, timeout_s
-            )
-            if not ok or (self.seq, want) not in self.got:
-                return None
-            return self.got[(self.seq, want)] - t0
-
-
 def command_latency(procs: Procs, path: str, n: int) -> dict[str, Any]:
     """``stop`` -> accepted (n times, in flight) and ``land`` -> completed, on one path."""
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -156,7 +113,7 @@ def command_latency(procs: Procs, path: str, n: int) -> dict[str, Any]:
         alive = Presence(s, keys.alive_any())
         state_seen = threading.Event()
         s.declare_subscriber(keys.state(), lambda _x: state_seen.set())
-        ans = Answers(s, keys)
+        ans = OperatorLink(s, keys)
         if path == "sim":
             procs.start(f"sim-{path}", "-m", "sim", "--arena", "testbed", "--density", "low",
                         "--camera-size", "64x48", "--rate", "2", *z)  # fmt: skip
@@ -184,17 +141,20 @@ def command_latency(procs: Procs, path: str, n: int) -> dict[str, Any]:
             raise SystemExit(f"{path}: the vehicle did not come up")
         state_seen.wait(30)
         time.sleep(3.0 if path == "sitl" else 0.5)  # the edge's SDK mode and video (pre-flight)
-        if ans.send(TakeoffCmd(), "completed", 30.0) is None:
+        up, _ = ans.send_and_wait(TakeoffCmd(ttl_ms=3000), "completed", 30.0)
+        if up is None or up.code != "completed":
             raise SystemExit(f"{path}: take-off not completed")
         accepted = []
         for i in range(n):
-            dt = ans.send(StopCmd(), "accepted")
-            if dt is not None:
+            ev, dt = ans.send_and_wait(StopCmd(ttl_ms=3000), "accepted", 20.0)
+            if ev is not None and ev.code == "accepted":
                 accepted.append(dt * 1000.0)
             print(f"\r  {path}: stop {i + 1}/{n}", end="", flush=True)
             time.sleep(0.1)
         print()
-        land = ans.send(LandCmd(), "completed", 30.0)
+        down, land_dt = ans.send_and_wait(LandCmd(ttl_ms=3000), "completed", 30.0)
+        land = land_dt if down is not None and down.code == "completed" else None
+        ans.close()
         alive.close()
     procs.stop_all()
     procs.procs.clear()

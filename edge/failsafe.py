@@ -238,12 +238,25 @@ class DistanceEstimate:
 
     integrated_m: float = 0.0
     acknowledged_m: float = 0.0
+    #: Dead-reckoned position (m) from take-off, world axes of the take-off heading's frame as the
+    #: simulator's (x at yaw 0, y to its left; yaw positive clockwise seen from above): an estimate
+    #: that drifts, for the console's path trace only.
+    x_m: float = 0.0
+    y_m: float = 0.0
     _last_t: float | None = None
 
-    def on_velocity(self, now: float, vx_cm_s: float, vy_cm_s: float, flying: bool) -> None:
+    def on_velocity(
+        self, now: float, vx_cm_s: float, vy_cm_s: float, flying: bool, yaw_deg: float = 0.0
+    ) -> None:
         if self._last_t is not None and flying:
-            dt = min(now - self._last_t, 0.5)  # a gap in the state stream is not flown at full speed
-            self.integrated_m += math.hypot(vx_cm_s, vy_cm_s) / 100.0 * max(dt, 0.0)
+            dt = max(
+                min(now - self._last_t, 0.5), 0.0
+            )  # a gap in the state stream is not flown at full speed
+            self.integrated_m += math.hypot(vx_cm_s, vy_cm_s) / 100.0 * dt
+            psi = math.radians(-yaw_deg)
+            c, s = math.cos(psi), math.sin(psi)
+            self.x_m += (c * vx_cm_s - s * vy_cm_s) / 100.0 * dt
+            self.y_m += (s * vx_cm_s + c * vy_cm_s) / 100.0 * dt
         self._last_t = now
 
     def on_move(self, horizontal_cm: float) -> None:

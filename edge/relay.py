@@ -566,10 +566,13 @@ class Edge:
         except StateParseError as e:
             self.drops.drop("state", str(e))
             return
-        self.distance.on_velocity(now, st.vel_cm_s[0], st.vel_cm_s[1], self._flying)
+        self.distance.on_velocity(now, st.vel_cm_s[0], st.vel_cm_s[1], self._flying, st.yaw_deg)
         extra = st.extra or {}
         extra["est_distance_m"] = round(self.distance.integrated_m, 3)
         extra["est_moves_m"] = round(self.distance.acknowledged_m, 3)
+        # Dead reckoning from integrated velocity: an estimate (it drifts), labelled est_ as such.
+        extra["est_x_m"] = round(self.distance.x_m, 3)
+        extra["est_y_m"] = round(self.distance.y_m, 3)
         if self._flying:
             extra["flight_s"] = round(now - self.rules.takeoff_at, 2)
         st.extra = extra

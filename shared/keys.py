@@ -143,6 +143,10 @@ class Keyspace:
         """Simulator only: ground-truth metric depth for the ``sim-truth`` diagnosis backend."""
         return f"{self.base}/sim/depth"
 
+    def arena_map(self) -> str:
+        """Simulator only: the arena's outline and obstacles (``ArenaOutline``) for plots and the console."""
+        return f"{self.base}/sim/map"
+
     def truth_pose(self) -> str:
         """Simulator only: the vehicle's true pose and collision count (evaluation's ground truth)."""
         return f"{self.base}/sim/truth"

@@ -192,6 +192,17 @@ class Truth(Message, kw_only=True):
     sim_time_s: float = 0.0
 
 
+class ArenaOutline(Message, kw_only=True):
+    """Simulator only (``sim/map``, about once a second): the arena seen from above, for plots and
+    the console. Obstacles are the boxes that reach into the flight band, as axis-aligned
+    rectangles ``[x0, y0, x1, y1]`` in world metres (x east, y north)."""
+
+    arena: Annotated[str, Meta(max_length=64)]
+    #: ``[xmin, xmax, ymin, ymax]`` (m).
+    extent: Annotated[list[float], Meta(min_length=4, max_length=4)]
+    boxes: Annotated[list[Annotated[list[float], Meta(min_length=4, max_length=4)]], Meta(max_length=20_000)]
+
+
 class CameraHeader(Message, kw_only=True):
     """JSON attachment of a ``camera`` sample (the payload itself is raw JPEG bytes)."""
 

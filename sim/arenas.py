@@ -628,6 +628,16 @@ def arena_map(
     return ArenaMap(occ, spec.extent, cell_m)
 
 
+def outline_boxes(spec: ArenaSpec, band_m: tuple[float, float] | None = None) -> list[list[float]]:
+    """The obstacles reaching into the flight band as top-down rectangles ``[x0, y0, x1, y1]``."""
+    z0, z1 = band_m or spec.band_m
+    return [
+        [round(float(v), 3) for v in (b.lo[0], b.lo[1], b.hi[0], b.hi[1])]
+        for b in spec.boxes
+        if not (b.hi[2] <= z0 or b.lo[2] >= z1 or b.kind in ("floor", "ceiling"))
+    ]
+
+
 @dataclass(frozen=True)
 class Pose:
     """Vehicle pose: position (m, world) and yaw (deg, clockwise seen from above, 0 = +x)."""

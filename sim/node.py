@@ -21,6 +21,8 @@ Publishes (keys from ``shared.keys.Keyspace``):
   ``{"v": 1, "seq", "stamp_ns", "width", "height", "dtype": "float16"|"float32", "unit": "m"}``
   where ``seq`` equals the camera frame's header ``seq``. Decode with
   ``np.frombuffer(payload, "<f2").reshape(height, width)``.
+- ``arena_map()`` (``<prefix>/<vid>/sim/map``): the arena's outline (``ArenaOutline``: extent and
+  obstacle rectangles in the flight band) once a second, for plots and the console;
 - liveliness token ``alive/sim``.
 
 The pilot-loss rule of the edge (``shared.failsafe.PilotLoss``): while flying with the pilot in
@@ -69,6 +71,7 @@ from shared.keys import Keyspace
 from shared.lifecycle import stop_on_signals
 from shared.messages import (
     AnyCommand,
+    ArenaOutline,
     CameraHeader,
     Command,
     DropCounter,
@@ -98,7 +101,7 @@ from shared.transport import (
     safe_callback,
     sample_sent_ns,
 )
-from sim.arenas import ARENAS, DENSITIES, StartSampler, build_arena
+from sim.arenas import ARENAS, DENSITIES, StartSampler, build_arena, outline_boxes
 from sim.vehicle import Vehicle, VehicleConfig
 from sim.world import World
 
@@ -109,6 +112,8 @@ PHYSICS_DT_S = 0.02
 MAX_REJECT_EVENTS_S = 20.0
 #: The pilot-loss rule is ticked this often (wall clock), as the edge does.
 PILOT_TICK_S = 0.05
+#: The arena's outline goes out this often (a late subscriber has it within this long).
+MAP_PERIOD_S = 1.0
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -248,6 +253,11 @@ class SimNode:
         self.operator_loss = OperatorLoss(args.operator_hover_s, args.operator_land_s)
         self._operator_key = keys.alive("operator")
         self.operator_presence = Presence(session, self._operator_key)
+        self.pub_map = declare_telemetry_publisher(session, keys.arena_map(), zenoh.Encoding.APPLICATION_JSON)
+        self._map = encode(
+            ArenaOutline(arena=spec.name, extent=[float(v) for v in spec.extent], boxes=outline_boxes(spec))
+        )
+        self._map_at = -1e9
         self.token = declare_alive(session, keys, "sim")
         self.frames = 0
         self.states = 0
@@ -429,6 +439,9 @@ class SimNode:
             if sim_t >= next_state:
                 self.publish_state()
                 next_state += state_dt
+                if time.monotonic() - self._map_at >= MAP_PERIOD_S:
+                    self._map_at = time.monotonic()
+                    self.pub_map.put(self._map)
             if sim_t >= next_frame:
                 self.publish_frame()
                 next_frame += frame_dt
@@ -454,6 +467,7 @@ class SimNode:
             self.pub_camera,
             self.pub_state,
             self.pub_depth,
+            self.pub_map,
         ):
             if ent is None:
                 continue

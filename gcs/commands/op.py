@@ -51,28 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from shared.messages import (
-        Command,
-        EmergencyCmd,
-        Event,
-        LandCmd,
-        MessageError,
-        ReleaseCmd,
-        StopCmd,
-        TakeoffCmd,
-        decode,
-        encode,
-        new_session_id,
-        now_ns,
-    )
-    from shared.transport import (
-        Presence,
-        ZenohOptions,
-        declare_control_publisher,
-        keyspace_from_args,
-        open_session,
-        wait_matching,
-    )
+    from gcs.operator import OperatorLink
+    from shared.messages import Command, EmergencyCmd, LandCmd, ReleaseCmd, StopCmd, TakeoffCmd
+    from shared.transport import Presence, ZenohOptions, keyspace_from_args, open_session, wait_matching
 
     if args.timeout <= 0:
         log.error("--timeout must be > 0, got %s", args.timeout)
@@ -88,74 +69,51 @@ def run(args: argparse.Namespace) -> int:
         "release": ReleaseCmd,
     }
     keys = keyspace_from_args(args)
-    # A take-off or landing must not be flown from a command that waited out a Wi-Fi stall.
-    cmd = kinds[args.verb](session=new_session_id(), seq=1, ttl_ms=3000)
-    answers: list[tuple[float, Event]] = []
-    got = threading.Condition()
-
-    def on_event(sample: object) -> None:
-        try:
-            ev = decode(sample.payload.to_bytes(), Event)  # type: ignore[attr-defined]
-        except MessageError:
-            return
-        if ev.answers(cmd, "operator"):
-            with got:
-                answers.append((time.monotonic(), ev))
-                got.notify_all()
-
     deadline = time.monotonic() + args.timeout
     with open_session(ZenohOptions.from_args(args)) as session:
-        sub = session.declare_subscriber(keys.event_any(), on_event)
-        # Declared after the event subscriber: once a state arrives, the vehicle's routes to us
-        # exist, the events' with them (an answer takes ~15 ms: sent earlier, it would be lost).
+        # A one-shot command holds no operator token: its latch is not a console that can die.
+        link = OperatorLink(session, keys, liveliness=False)
+        # Declared after the link's answer subscriber: once a state arrives, the vehicle's routes
+        # to us exist, the answers' with them (an answer takes ~15 ms: sent earlier, it is lost).
         state_seen = threading.Event()
         state_sub = session.declare_subscriber(keys.state(), lambda _s: state_seen.set())
         presence = Presence(session, keys.alive_any())
-        pub = declare_control_publisher(session, keys.cmd("operator"))
-        vehicles = (keys.alive("sim"), keys.alive("edge"))
-        if not presence.wait_for(lambda a: any(v in a for v in vehicles), args.timeout):
-            log.error("no vehicle on %s (no sim or edge liveliness) within %.0f s", keys.base, args.timeout)
-            return EXIT_NO_ANSWER
-        if not wait_matching(pub, max(0.1, deadline - time.monotonic())):
-            log.error("the vehicle on %s does not subscribe to %s", keys.base, keys.cmd("operator"))
-            return EXIT_NO_ANSWER
-        if not state_seen.wait(max(0.1, deadline - time.monotonic())):
-            log.error("no state from the vehicle on %s within %.0f s", keys.base, args.timeout)
-            return EXIT_NO_ANSWER
-        state_sub.undeclare()
-        cmd.stamp_ns = now_ns()
-        t0 = time.monotonic()
-        pub.put(encode(cmd))
-        want = "accepted" if args.wait == "accepted" else "completed"
         try:
-            with got:
-                while True:
-                    final = next(
-                        (ev for _, ev in answers if ev.code in (want, "refused", "interrupted")), None
-                    )
-                    if final is not None:
-                        break
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        seen = [ev.code for _, ev in answers]
-                        log.error(
-                            "%s: no %s answer from %s within %.0f s (seen: %s)",
-                            args.verb,
-                            want,
-                            keys.base,
-                            args.timeout,
-                            ", ".join(seen) or "nothing",
-                        )
-                        return EXIT_NO_ANSWER
-                    got.wait(left)
-            at = next(t for t, ev in answers if ev is final)
-            ms = (at - t0) * 1000.0
+            vehicles = (keys.alive("sim"), keys.alive("edge"))
+            if not presence.wait_for(lambda a: any(v in a for v in vehicles), args.timeout):
+                log.error(
+                    "no vehicle on %s (no sim or edge liveliness) within %.0f s", keys.base, args.timeout
+                )
+                return EXIT_NO_ANSWER
+            if not wait_matching(link.pub, max(0.1, deadline - time.monotonic())):
+                log.error("the vehicle on %s does not subscribe to %s", keys.base, keys.cmd("operator"))
+                return EXIT_NO_ANSWER
+            if not state_seen.wait(max(0.1, deadline - time.monotonic())):
+                log.error("no state from the vehicle on %s within %.0f s", keys.base, args.timeout)
+                return EXIT_NO_ANSWER
+            want = "accepted" if args.wait == "accepted" else "completed"
+            # A take-off or landing must not be flown from a command that waited out a Wi-Fi stall.
+            cmd = kinds[args.verb](ttl_ms=3000)
+            final, dt = link.send_and_wait(cmd, want, max(0.1, deadline - time.monotonic()))
+            if final is None:
+                seen = ", ".join(e.code for _, e in link.answers(cmd)) or "nothing"
+                log.error(
+                    "%s: no %s answer from %s within %.0f s (seen: %s)",
+                    args.verb,
+                    want,
+                    keys.base,
+                    args.timeout,
+                    seen,
+                )
+                return EXIT_NO_ANSWER
             if final.code == want:
-                log.info("%s %s by %s in %.0f ms: %s", args.verb, final.code, final.origin, ms, final.text)
+                log.info(
+                    "%s %s by %s in %.0f ms: %s", args.verb, final.code, final.origin, dt * 1000, final.text
+                )
                 return 0
             log.error("%s %s (%s) by %s: %s", args.verb, final.code, final.cause, final.origin, final.text)
             return EXIT_REFUSED
         finally:
-            sub.undeclare()
+            state_sub.undeclare()
             presence.close()
-            pub.undeclare()
+            link.close()

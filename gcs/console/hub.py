@@ -19,8 +19,9 @@ from typing import Any
 import zenoh
 
 from shared.camera import check_size, jpeg_size, png_size
-from shared.keys import Keyspace
+from shared.keys import Keyspace, payload_limit
 from shared.messages import (
+    ArenaOutline,
     CameraHeader,
     Decision,
     DropCounter,
@@ -64,6 +65,7 @@ class Snapshot:
     hold: str
     latched: bool
     path: list[tuple[float, float]] = field(default_factory=list)
+    pose_source: str = ""
 
 
 class VehicleFeed:
@@ -84,6 +86,11 @@ class VehicleFeed:
         self._path: deque[tuple[float, float]] = deque(maxlen=PATH_HISTORY)
         self.hold = ""
         self.latched = False
+        #: Where the path's points come from (the page labels the trace with it).
+        self.pose_source = ""
+        #: The simulator's arena outline (``sim/map``) and how many times it changed.
+        self.outline: dict[str, Any] | None = None
+        self.outline_version = 0
         s = session
         self._subs = [
             s.declare_subscriber(keys.camera(), safe_callback(self._on_camera, self.drops, "camera_")),
@@ -92,6 +99,7 @@ class VehicleFeed:
             s.declare_subscriber(keys.state(), safe_callback(self._on_state, self.drops, "state_")),
             s.declare_subscriber(keys.event_any(), safe_callback(self._on_event, self.drops, "event_")),
             s.declare_subscriber(keys.heartbeat(), safe_callback(self._on_beat, self.drops, "heartbeat_")),
+            s.declare_subscriber(keys.arena_map(), safe_callback(self._on_map, self.drops, "map_")),
         ]
 
     # ------------------------------------------------------------ Zenoh threads
@@ -137,10 +145,30 @@ class VehicleFeed:
         with self._lock:
             self._state = st
             self._arrivals["state"] = time.monotonic()
-            if st.pose_m is not None and st.flying:
-                x, y = float(st.pose_m[0]), float(st.pose_m[1])
+            xy = self._xy(st)
+            if xy is not None and st.flying:
+                x, y = xy
                 if not self._path or abs(self._path[-1][0] - x) + abs(self._path[-1][1] - y) > 0.02:
                     self._path.append((x, y))
+
+    def _xy(self, st: State) -> tuple[float, float] | None:
+        """The simulator's true pose, else the edge's dead-reckoned estimate (``est_x_m``)."""
+        if st.pose_m is not None:
+            self.pose_source = "simulator pose"
+            return float(st.pose_m[0]), float(st.pose_m[1])
+        ext = st.extra or {}
+        if "est_x_m" in ext and "est_y_m" in ext:
+            self.pose_source = "edge dead reckoning: an estimate"
+            return float(ext["est_x_m"]), float(ext["est_y_m"])
+        return None
+
+    def _on_map(self, sample: zenoh.Sample) -> None:
+        m = decode(sample.payload.to_bytes(), ArenaOutline, payload_limit(self.keys.arena_map()))
+        d = {"arena": m.arena, "extent": m.extent, "boxes": m.boxes}
+        with self._lock:
+            if d != self.outline:
+                self.outline = d
+                self.outline_version += 1
 
     def _on_beat(self, _sample: zenoh.Sample) -> None:
         with self._lock:
@@ -188,6 +216,7 @@ class VehicleFeed:
                 hold=self.hold,
                 latched=self.latched,
                 path=path[start:],
+                pose_source=self.pose_source,
             )
             return snap, len(path)
 

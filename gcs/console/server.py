@@ -40,21 +40,17 @@ import zenoh
 from aiohttp import WSMsgType, web
 
 from gcs.console.hub import Fleet, Image, VehicleFeed
+from gcs.operator import OperatorLink
 from shared.keys import Keyspace
 from shared.messages import (
     RC_TTL_MAX_MS,
-    Command,
     EmergencyCmd,
     LandCmd,
     RcCmd,
     ReleaseCmd,
-    Sequencer,
     StopCmd,
     TakeoffCmd,
-    encode,
-    new_session_id,
 )
-from shared.transport import declare_alive, declare_control_publisher
 
 log = logging.getLogger(__name__)
 
@@ -89,35 +85,6 @@ class ConsoleConfig:
         return f"{'https' if self.tls else 'http'}://{host}:{self.port}/?token={self.token}"
 
 
-class Operator:
-    """The console's operator identity on one vehicle: its command publisher, session and token."""
-
-    def __init__(self, session: zenoh.Session, keys: Keyspace) -> None:
-        self.keys = keys
-        self.session_id = new_session_id()
-        self.seq = Sequencer()
-        self.pub = declare_control_publisher(session, keys.cmd("operator"))
-        # Our liveliness while we may hold the latch: the vehicle's operator-loss rule reads it.
-        self.token = declare_alive(session, keys, "operator")
-        self.sticks = (0, 0, 0, 0)
-
-    def send(self, cmd: Command) -> Command:
-        cmd.session = self.session_id
-        self.pub.put(encode(self.seq.stamp(cmd)))
-        if isinstance(cmd, RcCmd):
-            self.sticks = (cmd.lr, cmd.fb, cmd.ud, cmd.yaw)
-        elif not isinstance(cmd, ReleaseCmd):
-            self.sticks = (0, 0, 0, 0)
-        return cmd
-
-    def close(self) -> None:
-        for ent in (self.pub, self.token):
-            try:
-                ent.undeclare()
-            except Exception:  # best effort at shutdown
-                log.debug("undeclare failed", exc_info=True)
-
-
 class Console:
     """The aiohttp application around a :class:`Fleet`."""
 
@@ -125,7 +92,7 @@ class Console:
         self.session = session
         self.config = config
         self.fleet = Fleet(session, config.prefix)
-        self._operators: dict[str, Operator] = {}
+        self._operators: dict[str, OperatorLink] = {}
         self._lock = threading.Lock()
         #: The page holding control, and of which vehicle.
         self.controller: web.WebSocketResponse | None = None
@@ -138,12 +105,13 @@ class Console:
         self.app.router.add_get("/static/{name}", self._static)
         self.app.router.add_get("/favicon.ico", self._no_icon)
 
-    def operator(self, vehicle: str) -> Operator:
+    def operator(self, vehicle: str) -> OperatorLink:
+        """The console's operator link to a vehicle, with its liveliness token (made on first use)."""
         with self._lock:
             op = self._operators.get(vehicle)
             if op is None:
                 keys = Keyspace(vehicle=vehicle, prefix=self.config.prefix)
-                op = self._operators[vehicle] = Operator(self.session, keys)
+                op = self._operators[vehicle] = OperatorLink(self.session, keys, liveliness=True)
             return op
 
     # ------------------------------------------------------------ access
@@ -275,6 +243,7 @@ class Console:
         sent = {KIND_CAMERA: 0, KIND_VIEW: 0}
         events_from = 0
         path_from = 0
+        map_version = 0
         shown: str | None = None
         next_tick = 0.0
         # Frames go out at most ``fps`` a second each, newest only; the loop itself looks every
@@ -287,7 +256,7 @@ class Console:
                 vid = page["vehicle"]
                 feed = self.fleet.feed(vid)
                 if vid != shown:
-                    shown, events_from, path_from = vid, 0, 0
+                    shown, events_from, path_from, map_version = vid, 0, 0, 0
                     sent = {KIND_CAMERA: 0, KIND_VIEW: 0}
                 now = time.monotonic()
                 for kind, img in ((KIND_CAMERA, feed.camera), (KIND_VIEW, feed.view)):
@@ -298,6 +267,9 @@ class Console:
                     next_tick = now + TICK_S
                     tick, events_from, path_from = self._tick(ws, feed, vid, events_from, path_from)
                     await ws.send_str(tick)
+                    if feed.outline is not None and feed.outline_version != map_version:
+                        map_version = feed.outline_version
+                        await ws.send_str(json.dumps({"t": "map", **feed.outline}))
                 await asyncio.sleep(POLL_S)
         except (ConnectionResetError, RuntimeError, asyncio.CancelledError):
             return
@@ -317,6 +289,7 @@ class Console:
             "hold": snap.hold,
             "latched": snap.latched,
             "path": snap.path,
+            "pose_source": snap.pose_source,
             "events": [e for _, e in events],
             "control": {
                 "you": self.controller is ws and self.controlled == vid,

@@ -617,6 +617,7 @@ class Pilot:
                 self.watch.collision_xy,
                 self.cfg.out_dir / PLOT_NAME,
                 title=f"{self.keys.vehicle}: {self.actor.name} + {self.depth.name}, {self.cfg.mode} mode",
+                outline=self.watch.outline,
             )
             s["plot"] = None if png is None else str(png)
             path = write_summary(self.cfg.out_dir, s)

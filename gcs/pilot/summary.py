@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from shared.messages import ArenaOutline
+
 log = logging.getLogger(__name__)
 
 SUMMARY_NAME = "flight_summary.json"
@@ -40,8 +42,10 @@ def plot_path(
     collisions_xy: Sequence[tuple[float, float]],
     out_png: Path,
     title: str = "",
+    outline: ArenaOutline | None = None,
 ) -> Path | None:
-    """Top-down plot (world x right, y up, metres): start green star, path blue, collisions red stars.
+    """Top-down plot (world x right, y up, metres): start green star, path blue, collisions red stars,
+    and the arena's walls and obstacles in grey where the simulator published them (``sim/map``).
 
     Returns None (and writes nothing) when there is no pose to draw.
     """
@@ -55,6 +59,11 @@ def plot_path(
     xy = np.asarray([(p[0], p[1]) for p in path_xyz], dtype=np.float64)
     fig, ax = plt.subplots(figsize=(7, 6), dpi=110)
     try:
+        if outline is not None:
+            from matplotlib.patches import Rectangle
+
+            for x0, y0, x1, y1 in outline.boxes:
+                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.55", lw=0, zorder=1))
         ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=1.6, label="path")
         ax.plot(xy[0, 0], xy[0, 1], "*", color="green", ms=16, label="start", zorder=5)
         if collisions_xy:

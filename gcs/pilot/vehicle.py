@@ -38,8 +38,9 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from shared.keys import Keyspace
+from shared.keys import Keyspace, payload_limit
 from shared.messages import (
+    ArenaOutline,
     Command,
     DropCounter,
     Event,
@@ -90,6 +91,8 @@ class VehicleWatch:
         #: The vehicle's answers to pilot commands, by (session, seq, kind): (ok, text).
         self._answers: OrderedDict[tuple[str, int, str], tuple[bool, str]] = OrderedDict()
         self._takeoffs: deque[float] = deque(maxlen=8)
+        #: The simulator's arena outline (``sim/map``), for the flight plot; None on the drone.
+        self.outline: ArenaOutline | None = None
         self._acks_seen = 0
         # safe_callback: each key's size limit before decoding, and nothing raises into Zenoh.
         self._subs = [
@@ -101,6 +104,9 @@ class VehicleWatch:
             ),
             self.session.declare_subscriber(
                 self.keys.cmd("operator"), safe_callback(self._on_cmd, self.drops, "cmd_")
+            ),
+            self.session.declare_subscriber(
+                self.keys.arena_map(), safe_callback(self._on_map, self.drops, "map_")
             ),
         ]
         self.presence = Presence(self.session, self.keys.alive_any())
@@ -182,6 +188,10 @@ class VehicleWatch:
                     self._acks_seen += 1
         if code in ("refused", "interrupted", "hover", "land", "emergency", "error"):
             log.warning("vehicle %s (%s): %s [%s]", code, ev.cause or "-", ev.text, origin)
+
+    def _on_map(self, sample: zenoh.Sample) -> None:
+        # For the flight plot's walls only: never a flight decision.
+        self.outline = decode(sample.payload.to_bytes(), ArenaOutline, payload_limit(self.keys.arena_map()))
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         try:

@@ -98,3 +98,19 @@ def test_rc_bound_keeps_direction() -> None:
     assert bound_rc(10, -20, 30, 40, 100) == ((10, -20, 30, 40), False)
     sticks, scaled = bound_rc(100, -50, 0, 25, 50)
     assert scaled and sticks == (50, -25, 0, 12)
+
+
+def test_dead_reckoning_follows_the_simulators_axes() -> None:
+    from edge.failsafe import DistanceEstimate
+
+    d = DistanceEstimate()
+    # 1 m forward at yaw 0 (+x), then 1 m forward at yaw 90 (clockwise: facing -y), 10 Hz states.
+    for i in range(11):
+        d.on_velocity(i * 0.1, 100.0, 0.0, True, 0.0)
+    for i in range(1, 11):
+        d.on_velocity(1.0 + i * 0.1, 100.0, 0.0, True, 90.0)
+    assert abs(d.x_m - 1.0) < 1e-6 and abs(d.y_m + 1.0) < 1e-6 and abs(d.integrated_m - 2.0) < 1e-6
+    # On the ground nothing is integrated.
+    d.on_velocity(3.0, 100.0, 0.0, False, 0.0)
+    d.on_velocity(3.1, 100.0, 0.0, False, 0.0)
+    assert abs(d.integrated_m - 2.0) < 1e-6

@@ -47,7 +47,7 @@ def test_takeoff_state_video_rc_ttl_and_land(rig_factory: Any) -> None:
     assert wait_until(lambda: (s := p.newest_state()) is not None and s.flying and s.height_cm > 50, 5.0)
     st = p.newest_state()
     assert st is not None and st.extra is not None
-    assert {"templ", "temph", "baro", "agz", "est_distance_m"} <= set(st.extra)
+    assert {"templ", "temph", "baro", "agz", "est_distance_m", "est_x_m", "est_y_m"} <= set(st.extra)
     # Video: JPEG frames from the H.264 stream.
     assert wait_until(lambda: rig.edge.frames_published > 5, 5.0)
     # rc moves the vehicle; its ttl expiring makes the edge hover (rc 0 0 0 0), announced.

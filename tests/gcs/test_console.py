@@ -173,6 +173,7 @@ def test_console_watch_take_control_teleop_close_release_land_emergency(flight: 
         cells = d.find_elements("css selector", "#grid div")
         assert len(cells) == 49 and len(d.find_elements("css selector", "#grid div.chosen")) == 1
         assert not d.find_element("id", "stale").is_displayed()
+        assert wait_until(lambda: page_stats(d)["mapBoxes"] > 4, 5)  # the hallway's walls (sim/map)
         lat = page_stats(d)["latencies"]
         p50 = statistics.median(lat)
         log.info(
@@ -338,3 +339,19 @@ def test_killing_the_console_while_it_holds_control_hovers_then_lands(
     finally:
         alive.close()
         watch.close()
+
+
+def test_flight_plot_draws_the_arena_the_simulator_published(tmp_path: Path) -> None:
+    """The pilot's top-down plot shows the walls from ``sim/map`` (grey) under the path (blue)."""
+    import cv2
+
+    from gcs.pilot.summary import plot_path
+    from shared.messages import ArenaOutline
+
+    outline = ArenaOutline(arena="t", extent=[0.0, 10.0, 0.0, 10.0], boxes=[[4.0, 0.0, 5.0, 10.0]])
+    path = [(1.0, 5.0, 1.0), (3.5, 5.0, 1.0)]
+    with_walls = plot_path(path, [], tmp_path / "a.png", outline=outline)
+    without = plot_path(path, [], tmp_path / "b.png")
+    assert with_walls is not None and without is not None
+    grey = [int(((cv2.imread(str(p)) == 140).all(axis=2)).sum()) for p in (with_walls, without)]
+    assert grey[0] > 1000 and grey[1] < 100, grey  # (a few anti-aliased pixels without walls)

@@ -11,8 +11,9 @@ import numpy as np
 import zenoh
 
 from shared.camera import decode_jpeg
-from shared.keys import Keyspace
+from shared.keys import Keyspace, payload_limit
 from shared.messages import (
+    ArenaOutline,
     CameraHeader,
     Event,
     Heartbeat,
@@ -27,7 +28,7 @@ from shared.messages import (
     encode,
     now_ns,
 )
-from shared.transport import Presence, attachment_json, declare_alive, wait_matching, wait_until
+from shared.transport import Newest, Presence, attachment_json, declare_alive, wait_matching, wait_until
 from tests.conftest import Procs, zenoh_flags
 
 
@@ -116,6 +117,16 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
     assert img.shape == (120, 160, 3) and (header.width, header.height) == (160, 120) and img.std() > 3
     payload, meta = seen.depth[-1]
     assert meta["dtype"] == "float16" and (meta["width"], meta["height"]) == (160, 120)
+    # The arena's outline for plots and the console: once a second on sim/map.
+    got_map = Newest(hub, keys.arena_map())
+    raw_map = got_map.wait(5.0)
+    assert raw_map is not None
+    outline = decode(raw_map.payload.to_bytes(), ArenaOutline, payload_limit(keys.arena_map()))
+    assert (
+        outline.arena == "testbed-low" and outline.extent == [0.0, 30.0, 0.0, 30.0] and len(outline.boxes) > 4
+    )
+    assert all(x0 < x1 and y0 < y1 for x0, y0, x1, y1 in outline.boxes)
+    got_map.close()
     depth = np.frombuffer(payload, "<f2").reshape(meta["height"], meta["width"])
     assert 0.05 < float(depth.min()) < float(depth.max()) < 100
     # Each render's depth goes out before its frame: a subscriber pairing a frame with the newest
@@ -221,7 +232,7 @@ def test_sim_node_no_realtime_runs_fast(hub: zenoh.Session, zenoh_endpoint: str,
 #: ``rc_ttl``); the test waits for the pilot-loss rule's own hover and land (cause ``pilot_lost``).
 PILOT_CHILD = """
 import sys, time
-from shared.keys import Keyspace
+from shared.keys import Keyspace, payload_limit
 from shared.messages import Heartbeat, RcCmd, Sequencer, TakeoffCmd, encode
 from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching
 endpoint, vehicle = sys.argv[1:3]
@@ -345,7 +356,7 @@ def test_sim_without_a_pilot_is_not_landed_and_flags_configure_the_rule(
 #: liveliness token, an operator take-off (the latch), then a slow forward rc renewed every 0.3 s.
 OPERATOR_CHILD = """
 import sys, time
-from shared.keys import Keyspace
+from shared.keys import Keyspace, payload_limit
 from shared.messages import RcCmd, Sequencer, TakeoffCmd, encode, new_session_id
 from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching
 endpoint, vehicle = sys.argv[1:3]

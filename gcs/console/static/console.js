@@ -14,7 +14,7 @@ const KEYMAP = {
 
 const stats = (window.mavnav = {
   frames: 0, views: 0, ticks: 0, decisions: 0, lastDecisionSeq: -1,
-  latencies: [], lastSeq: -1, inControl: false, rcSent: 0, connected: false, events: 0,
+  latencies: [], lastSeq: -1, inControl: false, rcSent: 0, connected: false, events: 0, mapBoxes: 0,
 });
 
 let ws = null;
@@ -26,6 +26,7 @@ const held = new Set();
 let sticksNonZero = false;
 let emergencyArmed = 0;
 const pathPts = [];
+let outline = null;
 
 function send(obj) {
   if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(obj));
@@ -43,7 +44,11 @@ function connect() {
     pill("link", "disconnected: retrying", "bad");
     setTimeout(connect, 1000);
   };
-  ws.onmessage = (m) => (typeof m.data === "string" ? onTick(JSON.parse(m.data)) : onImage(m.data));
+  ws.onmessage = (m) => {
+    if (typeof m.data !== "string") return onImage(m.data);
+    const msg = JSON.parse(m.data);
+    if (msg.t === "map") { outline = msg; stats.mapBoxes = msg.boxes.length; drawPath(null); } else onTick(msg);
+  };
 }
 
 function pill(id, text, cls) {
@@ -103,9 +108,9 @@ function onTick(t) {
   updateState(t);
   if (t.decision) updateGrid(t.decision);
   for (const e of t.events) addEvent(e);
-  if (t.path.length) { pathPts.push(...t.path); drawPath(t.state); }
-  else if (t.state && t.state.pose_m) drawPath(t.state);
-  $("path-label").textContent = t.state && t.state.pose_m ? "simulator pose" : "no pose from this vehicle";
+  if (t.path.length) pathPts.push(...t.path);
+  drawPath(t.state);
+  if (!outline) $("path-label").textContent = t.pose_source || "no pose from this vehicle";
 }
 
 function updateVehicles(list, current) {
@@ -192,12 +197,23 @@ function drawPath(state) {
   g.clearRect(0, 0, c.width, c.height);
   const pts = pathPts.slice();
   if (state && state.pose_m) pts.push([state.pose_m[0], state.pose_m[1]]);
-  if (!pts.length) return;
+  else if (state && state.extra && state.extra.est_x_m !== undefined) pts.push([state.extra.est_x_m, state.extra.est_y_m]);
   let [x0, y0, x1, y1] = [Infinity, Infinity, -Infinity, -Infinity];
-  for (const [x, y] of pts) { x0 = Math.min(x0, x); y0 = Math.min(y0, y); x1 = Math.max(x1, x); y1 = Math.max(y1, y); }
+  if (outline) [x0, x1, y0, y1] = outline.extent;  // the whole arena, fixed
+  else for (const [x, y] of pts) { x0 = Math.min(x0, x); y0 = Math.min(y0, y); x1 = Math.max(x1, x); y1 = Math.max(y1, y); }
+  if (!outline && !pts.length) return;
   const span = Math.max(x1 - x0, y1 - y0, 2);
   const k = (c.width - 20) / span;
   const px = ([x, y]) => [10 + (x - x0) * k, c.height - 10 - (y - y0) * k];
+  if (outline) {
+    g.fillStyle = "#59606a";
+    for (const [bx0, by0, bx1, by1] of outline.boxes) {
+      const [u0, v0] = px([bx0, by1]);
+      g.fillRect(u0, v0, (bx1 - bx0) * k, (by1 - by0) * k);
+    }
+    $("path-label").textContent = `simulator pose, ${outline.arena}`;
+  }
+  if (!pts.length) return;
   g.strokeStyle = "#4aa3ff";
   g.lineWidth = 2;
   g.beginPath();
