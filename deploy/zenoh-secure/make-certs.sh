@@ -44,7 +44,7 @@ issue() {  # issue NAME CN [SAN]
 }
 
 issue router router "$san"
-for role in edge sim gcs pilot operator; do
+for role in edge sim gcs pilot operator trainer; do
   issue "$role" "$role"
   sed -e "s#@CERTS@#$PWD#g" -e "s#@ROLE@#$role#g" "$here/client.json5" >"$role.json5"
 done

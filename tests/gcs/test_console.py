@@ -344,6 +344,7 @@ def test_killing_the_console_while_it_holds_control_hovers_then_lands(
 def test_flight_plot_draws_the_arena_the_simulator_published(tmp_path: Path) -> None:
     """The pilot's top-down plot shows the walls from ``sim/map`` (grey) under the path (blue)."""
     import cv2
+    import numpy as np
 
     from gcs.pilot.summary import plot_path
     from shared.messages import ArenaOutline
@@ -353,5 +354,5 @@ def test_flight_plot_draws_the_arena_the_simulator_published(tmp_path: Path) -> 
     with_walls = plot_path(path, [], tmp_path / "a.png", outline=outline)
     without = plot_path(path, [], tmp_path / "b.png")
     assert with_walls is not None and without is not None
-    grey = [int(((cv2.imread(str(p)) == 140).all(axis=2)).sum()) for p in (with_walls, without)]
+    grey = [int(np.all(cv2.imread(str(p)) == 140, axis=2).sum()) for p in (with_walls, without)]
     assert grey[0] > 1000 and grey[1] < 100, grey  # (a few anti-aliased pixels without walls)

@@ -115,3 +115,95 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
         for s in sessions:
             s.close()
         router.close()
+
+
+def test_each_identity_may_put_and_declare_exactly_what_the_table_says(tmp_path: Path) -> None:
+    """The router's rules come from one table (shared/acl.py). Every identity puts on every
+    vehicle key and declares every role's liveliness token; a ``gcs`` identity (which may receive
+    everything, and so records everything) sees exactly the allowed ones."""
+    from shared.acl import TABLE, VEHICLE
+    from shared.acl import main as acl_main
+
+    assert acl_main(["--check"]) == 0, "router.json5 differs from shared/acl.py"
+    certs = _make(tmp_path / "certs")
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = open_session(
+        ZenohOptions(mode="router", listen=[ep], multicast=False, config_file=certs / "router.json5")
+    )
+    sessions: list[zenoh.Session] = []
+    try:
+        observer = _client(certs, "gcs", ep)
+        sessions.append(observer)
+        wait_for_peers(observer, 5.0, "the secure router")
+        vid = "acl"
+        got: set[tuple[str, str]] = set()
+        tokens: set[str] = set()
+        observer.declare_subscriber(
+            f"mav/{vid}/**", lambda s: got.add((str(s.key_expr), s.payload.to_bytes().decode()))
+        )
+        observer.liveliness().declare_subscriber(f"mav/{vid}/alive/*", lambda s: tokens.add(str(s.key_expr)))
+        leaves = [
+            "camera", "state", "event/edge", "event/sim", "event/pilot", "event/operator", "event/gcs",
+            "cmd/pilot", "cmd/operator", "heartbeat", "decision", "depth", "sim/truth", "sim/map",
+        ]  # fmt: skip
+        roles = ["edge", "sim", "pilot", "operator", "gcs"]
+        held = []
+        for ident in TABLE:
+            s = _client(certs, ident, ep)
+            sessions.append(s)
+            wait_for_peers(s, 5.0, "the secure router")
+            for role in roles:
+                held.append(s.liveliness().declare_token(f"mav/{vid}/alive/{role}"))
+        time.sleep(1.0)  # routes and declarations settle; then every identity puts on every key
+        for _round in range(3):
+            for ident, s in zip(TABLE, sessions[1:], strict=True):
+                for leaf in leaves:
+                    s.put(f"mav/{vid}/{leaf}", ident)
+            time.sleep(0.3)
+
+        def allowed(ident: str, leaf: str) -> bool:
+            key = zenoh.KeyExpr(f"mav/{vid}/{leaf}")
+            return any(zenoh.KeyExpr(f"{VEHICLE}/{k}").includes(key) for k in TABLE[ident].put)
+
+        want = {(f"mav/{vid}/{leaf}", ident) for ident in TABLE for leaf in leaves if allowed(ident, leaf)}
+        assert wait_until(lambda: want <= got, 10.0), sorted(want - got)
+        time.sleep(0.5)
+        assert got == want, sorted(got - want)  # e.g. gcs faking a camera frame, the pilot a state
+        # A token on a role's key from an identity not allowed it (gcs posing as the pilot) is
+        # refused; which identity holds an allowed one cannot be told from the key, so the check
+        # is on the set: every role's token is up because its own identity declared it.
+        assert wait_until(lambda: {f"mav/{vid}/alive/{r}" for r in roles} <= tokens, 10.0), tokens
+        for h in held:
+            h.undeclare()
+    finally:
+        for s in reversed(sessions):
+            s.close()
+        router.close()
+
+
+def test_forged_liveliness_is_refused(tmp_path: Path) -> None:
+    """``gcs`` may not declare the pilot's liveliness (a fake pilot would keep the failsafes quiet)."""
+    certs = _make(tmp_path / "certs")
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = open_session(
+        ZenohOptions(mode="router", listen=[ep], multicast=False, config_file=certs / "router.json5")
+    )
+    sessions: list[zenoh.Session] = []
+    try:
+        watcher, forger = _client(certs, "sim", ep), _client(certs, "gcs", ep)
+        sessions += [watcher, forger]
+        for s in sessions:
+            wait_for_peers(s, 5.0, "the secure router")
+        seen: set[str] = set()
+        watcher.liveliness().declare_subscriber("mav/forge/alive/*", lambda s: seen.add(str(s.key_expr)))
+        fake = forger.liveliness().declare_token("mav/forge/alive/pilot")
+        own = forger.liveliness().declare_token("mav/forge/alive/gcs")
+        assert wait_until(lambda: "mav/forge/alive/gcs" in seen, 10.0), seen
+        time.sleep(1.0)
+        assert "mav/forge/alive/pilot" not in seen, seen
+        fake.undeclare()
+        own.undeclare()
+    finally:
+        for s in reversed(sessions):
+            s.close()
+        router.close()

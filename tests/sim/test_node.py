@@ -404,7 +404,9 @@ def test_sim_operator_loss_while_latched_hovers_then_lands(
         assert hover is not None and 0.8 <= (hover.stamp_ns - cut) / 1e9 < 2.0
         assert wait_until(lambda: seen.event_after(cut, "land", "operator_lost") is not None, 6.0)
         land = seen.event_after(cut, "land", "operator_lost")
-        assert land is not None and 2.8 <= (land.stamp_ns - cut) / 1e9 < 4.5, (land.stamp_ns - cut) / 1e9
+        assert land is not None
+        land_s = (land.stamp_ns - cut) / 1e9
+        assert 2.8 <= land_s < 4.5, land_s
         assert wait_until(lambda: not seen.last_state().flying, 8.0)
         assert seen.event_after(cut, "land", "pilot_lost") is None  # the latch suspended that rule
         assert sim.poll() is None, Procs.output(sim)
