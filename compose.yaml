@@ -48,9 +48,11 @@ services:
     <<: *mavnav
     profiles: [sitl]
     depends_on: [router, sim-tello]
+    # --insecure: this profile's router is plain TCP (deploy/zenoh), so anyone on its network could
+    # command the vehicle; the edge refuses a Tello not on its own machine without it.
     command: ["edge", "--tello-ip", "sim-tello", "--tello-cmd-port", "8889",
               "--tello-state-port", "8890", "--tello-video-port", "11111", "--vehicle", "sitl0",
-              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-multicast"]
+              "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--no-multicast", "--insecure"]
 
   gcs-sitl:
     <<: *mavnav
@@ -62,9 +64,10 @@ services:
     <<: *mavnav
     profiles: [drone]
     network_mode: host
+    # --insecure, as above: for a real drone prefer the secure profile (docs/deployment.md).
     command: ["edge", "--tello-ip", "192.168.10.1", "--tello-cmd-port", "8889",
               "--tello-state-port", "8890", "--tello-video-port", "11111", "--vehicle", "mav0",
-              "--zenoh-mode", "client", "--connect", "tcp/127.0.0.1:7447", "--no-multicast"]
+              "--zenoh-mode", "client", "--connect", "tcp/127.0.0.1:7447", "--no-multicast", "--insecure"]
 
   gcs-drone:
     <<: *mavnav

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import sys
 import threading
@@ -18,6 +19,7 @@ from shared.transport import (
     PeerTimeout,
     ZenohOptions,
     add_zenoh_args,
+    is_secured,
     keyspace_from_args,
     open_session,
     wait_for_peers,
@@ -30,6 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m edge", description=__doc__)
     parser.add_argument("-v", "--verbose", action="count", default=0)
     parser.add_argument("--tello-ip", default="192.168.10.1")
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="fly a Tello that is not on this machine without the secure Zenoh profile "
+        "(anyone on the Zenoh network could then command it)",
+    )
     parser.add_argument("--tello-cmd-port", type=int, default=8889)
     parser.add_argument("--tello-state-port", type=int, default=8890)
     parser.add_argument("--tello-video-port", type=int, default=11111)
@@ -100,6 +108,17 @@ def config_from_args(args: argparse.Namespace) -> EdgeConfig:
     )
 
 
+def _is_loopback(host: str) -> bool:
+    """True only for a loopback address or ``localhost``: a host name that resolves elsewhere, or
+    any other address, is a drone on a network."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def _warn_without_peers(session: zenoh.Session, timeout_s: float = 10.0) -> None:
     """The edge keeps its failsafes running without a GCS, but an unreachable or refusing
     router (Zenoh opens a peer session with zero peers when authentication fails) is said loudly."""
@@ -113,8 +132,23 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     cfg = config_from_args(args)
-    stop = stop_on_signals("stopping the edge")
     opts = ZenohOptions.from_args(args)
+    try:
+        conf = opts.to_config()
+    except (FileNotFoundError, zenoh.ZError) as e:
+        log.error("Zenoh configuration: %s", e)
+        return 2
+    if not _is_loopback(args.tello_ip) and not is_secured(conf) and not args.insecure:
+        # A real drone (or any remote Tello) behind an open Zenoh network: anyone on that network
+        # could fly it. Say so and refuse, unless the user says they mean it.
+        log.error(
+            "--tello-ip %s is not this machine and the Zenoh session is not the secure profile "
+            "(a client-mode mTLS session to a router, docs/deployment.md): any peer on the network "
+            "could fly the drone. Use the secure profile, or --insecure to fly it anyway",
+            args.tello_ip,
+        )
+        return 2
+    stop = stop_on_signals("stopping the edge")
     try:
         session = open_session(opts)
     except zenoh.ZError as e:

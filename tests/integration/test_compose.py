@@ -117,6 +117,8 @@ def test_compose_commands_are_real_invocations_and_endpoints_agree() -> None:
     assert (edge.tello_state_port, edge.tello_video_port) == (emu.tello_state_port, emu.tello_video_port)
     # The drone edge sits on the host network, next to the real Tello.
     assert services["edge"].get("network_mode") == "host" and parsed["edge"].tello_ip == "192.168.10.1"
+    # Both edges fly a Tello on another host over this plain-TCP router: they must say --insecure.
+    assert parsed["edge"].insecure and parsed["edge-sitl"].insecure
     # The trainer's pool is the workers' pool, and the workers scale.
     assert parsed["trainer"].pool == parsed["worker"].pool
     assert services["worker"]["deploy"]["replicas"] >= 1
@@ -136,7 +138,7 @@ def test_compose_default_profile_runs_as_processes(procs: Procs, tmp_path: Path)
         return ["-m", *c, *extra]
 
     try:
-        # Test-only flags: ground-truth depth (no student model ships yet) and an output folder.
+        # Test-only flags: simulator depth (the student would cost this test its CPU) and an output folder.
         procs.start(*cmd("sim", ["--publish-depth"]), name="sim")
         pilot = procs.start(*cmd("gcs", ["--depth", "sim-truth", "--out", str(tmp_path / "fly")]), name="gcs")
 

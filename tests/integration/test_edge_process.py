@@ -97,3 +97,12 @@ def test_a_taken_video_port_is_refused_in_one_line_not_shared(router: Router) ->
     assert r.returncode == 2, r.stdout + r.stderr
     assert f"UDP port {port} on 127.0.0.1 is already in use" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_edge_refuses_a_remote_tello_without_the_secure_profile_unless_insecure(procs: Procs) -> None:
+    """An edge whose Tello is not on this machine, on an unsecured Zenoh session, starts only with
+    ``--insecure`` (a host name counts as remote)."""
+    for ip in ("192.0.2.1", "tello.example"):
+        p = procs.start("-m", "edge", "--tello-ip", ip, "--no-multicast", name="edge-open")
+        assert Procs.wait_exit(p, 30) == 2, Procs.output(p)
+        assert "--insecure" in Procs.output(p) and "secure profile" in Procs.output(p)
