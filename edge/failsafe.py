@@ -16,6 +16,7 @@ from dataclasses import dataclass
 # The pilot-loss rule and its vocabulary are shared with the simulator node (same semantics);
 # re-exported here so the relay and its tests keep importing them from the edge.
 from shared.failsafe import Action, OperatorLoss, PilotLoss, PilotWatch, Verdict
+from shared.grid import EDGE_CEILING_MARGIN_CM, HEIGHT_MAX_CM
 
 __all__ = [
     "Action",
@@ -53,7 +54,7 @@ class FailsafeConfig:
     preflight_video_age_s: float = 2.0
     require_video: bool = True
     #: Height envelope from h (barometric/vision height, cm): above it, hover and refuse climbs.
-    max_height_cm: float = 300.0
+    max_height_cm: float = HEIGHT_MAX_CM + EDGE_CEILING_MARGIN_CM
     #: Longest flight (s): then land.
     max_flight_s: float = 600.0
     #: Collision: |acceleration| departing from 1 g by more than this (milli-g) ...

@@ -55,6 +55,18 @@ def parse_wxh(text: str) -> tuple[int, int]:
     return int(w), int(h)
 
 
+def wxh_arg(text: str, lo: int = 1, hi: int = 1 << 16) -> tuple[int, int]:
+    """An argparse ``type=`` for WxH (``functools.partial`` it for other bounds): each side in
+    ``lo..hi``, or argparse's own one-line error."""
+    try:
+        w, h = parse_wxh(text)
+    except ValueError as e:  # argparse prints an ArgumentTypeError's own words
+        raise argparse.ArgumentTypeError(str(e)) from None
+    if not (lo <= w <= hi and lo <= h <= hi):
+        raise argparse.ArgumentTypeError(f"size {w}x{h} outside {lo}..{hi}")
+    return w, h
+
+
 def _wxh_arg(text: str) -> tuple[int, int]:
     try:
         return parse_wxh(text)

@@ -15,6 +15,14 @@ from dataclasses import dataclass
 from shared.camera import HFOV_DEG, VFOV_DEG
 from shared.messages import RC_TTL_MAX_MS, Command, GoCmd, MoveCmd, RcCmd
 
+#: The flight envelope, in cm above the take-off floor: the grid's moves stay inside it, the
+#: simulator's flight controller holds it (``sim.vehicle.VehicleConfig``), arenas lay out their
+#: flight band by it, and the edge's ceiling failsafe sits ``EDGE_CEILING_MARGIN_CM`` above it
+#: (the Tello's height reading wanders by about that much).
+HEIGHT_MIN_CM = 30.0
+HEIGHT_MAX_CM = 280.0
+EDGE_CEILING_MARGIN_CM = 20.0
+
 STRAIGHT_ACTION = 24
 
 
@@ -101,8 +109,8 @@ class ActionGrid:
         self,
         action: int,
         height_cm: float | None = None,
-        min_height_cm: float = 30.0,
-        max_height_cm: float = 280.0,
+        min_height_cm: float = HEIGHT_MIN_CM,
+        max_height_cm: float = HEIGHT_MAX_CM,
     ) -> list[Command]:
         """Tello commands for ``step`` mode: an optional ``cw``/``ccw``, then ``go x 0 z``.
 

@@ -21,6 +21,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from shared.grid import HEIGHT_MAX_CM, HEIGHT_MIN_CM
+
 ARENAS = ("hallway", "testbed", "warehouse", "meta")
 Density = Literal["low", "medium", "high"]
 DENSITIES: tuple[str, ...] = ("low", "medium", "high")
@@ -72,7 +74,7 @@ class ArenaSpec:
     #: Free-form numbers for the docs (corridor widths, densities...).
     notes: dict[str, float] = field(default_factory=dict)
     #: Flight band used for maps and start poses (m above the floor).
-    band_m: tuple[float, float] = (0.3, 2.8)
+    band_m: tuple[float, float] = (HEIGHT_MIN_CM / 100.0, HEIGHT_MAX_CM / 100.0)
     #: Sizes are quantised (meta): the renderer splits boxes into a fixed catalogue of meshes.
     tiled: bool = False
 
@@ -223,7 +225,14 @@ def build_hallway(cfg: HallwayConfig = HallwayConfig(), seed: int = 0) -> ArenaS
         "doorways": n_doors,
         "pillars": n_pillars,
     }
-    return ArenaSpec("hallway", (0.0, lx, 0.0, wy), h, boxes, notes, (0.3, min(2.8, cfg.lintel_m - 0.2)))
+    return ArenaSpec(
+        "hallway",
+        (0.0, lx, 0.0, wy),
+        h,
+        boxes,
+        notes,
+        (HEIGHT_MIN_CM / 100.0, min(HEIGHT_MAX_CM / 100.0, cfg.lintel_m - 0.2)),
+    )
 
 
 def _along(

@@ -65,6 +65,7 @@ import zenoh
 
 from shared.arbiter import CommandGate, CommandLanes, lane_of
 from shared.camera import encode_jpeg
+from shared.dataclass_cli import wxh_arg
 from shared.events import Note, RateLimit
 from shared.failsafe import Action, OperatorLoss, PilotLoss
 from shared.keys import Keyspace
@@ -117,13 +118,8 @@ MAP_PERIOD_S = 1.0
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x240, got {text!r}") from None
-    if not (8 <= w <= 4096 and 8 <= h <= 4096):
-        raise argparse.ArgumentTypeError(f"size {w}x{h} outside 8..4096")
-    return w, h
+    """``--camera-size``: WxH, each side 8..4096 (``shared.dataclass_cli``'s one WxH parser)."""
+    return wxh_arg(text, 8, 4096)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

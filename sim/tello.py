@@ -39,6 +39,7 @@ from typing import Any, Protocol
 import av
 import numpy as np
 
+from shared.dataclass_cli import wxh_arg
 from shared.events import Note
 from shared.lifecycle import stop_on_signals
 from shared.messages import (
@@ -572,8 +573,7 @@ def world_renderer(
 
 
 def _size(text: str) -> tuple[int, int]:
-    w, _, h = text.lower().partition("x")
-    return int(w), int(h)
+    return wxh_arg(text, 8, 4096)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

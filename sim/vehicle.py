@@ -38,7 +38,7 @@ from typing import Protocol
 import numpy as np
 
 from shared.events import Cause, EventCode, Note
-from shared.grid import RcCalibration
+from shared.grid import HEIGHT_MAX_CM, HEIGHT_MIN_CM, RcCalibration
 from shared.messages import (
     MOVE_TURN_OPS,
     Command,
@@ -91,8 +91,8 @@ class VehicleConfig:
     climb_speed_m_s: float = 0.8
     land_speed_m_s: float = 0.5
     #: Height envelope (m above the floor) while flying.
-    min_height_m: float = 0.3
-    max_height_m: float = 2.8
+    min_height_m: float = HEIGHT_MIN_CM / 100.0
+    max_height_m: float = HEIGHT_MAX_CM / 100.0
     auto_land_s: float = 15.0
     #: Battery drain (% per second) flying and on the ground: ~13 min flight, ~1 h idle.
     drain_flying_pct_s: float = 100.0 / 780.0
