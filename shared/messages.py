@@ -192,6 +192,25 @@ class Truth(Message, kw_only=True):
     sim_time_s: float = 0.0
 
 
+class TruthDepthHeader(Message, kw_only=True):
+    """Simulator only: the JSON attachment of a ``sim/depth`` sample (raw little-endian metric
+    depth, row-major ``height`` x ``width``); ``seq`` is the camera frame's it was rendered with."""
+
+    width: Annotated[int, Meta(gt=0, le=8192)]
+    height: Annotated[int, Meta(gt=0, le=8192)]
+    dtype: Literal["float16", "float32"] = "float16"
+    unit: Literal["m"] = "m"
+
+
+class ViewHeader(Message, kw_only=True):
+    """The JSON attachment of the pilot's ``depth`` sample (the 128x128 view it acted on, PNG)."""
+
+    width: Annotated[int, Meta(gt=0, le=8192)]
+    height: Annotated[int, Meta(gt=0, le=8192)]
+    #: The camera frame (its header's ``seq``) the view was made from.
+    frame_seq: Seq = 0
+
+
 class ArenaOutline(Message, kw_only=True):
     """Simulator only (``sim/map``, about once a second): the arena seen from above, for plots and
     the console. Obstacles are the boxes that reach into the flight band, as axis-aligned

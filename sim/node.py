@@ -18,7 +18,7 @@ Publishes (keys from ``shared.keys.Keyspace``):
   z-depth of the same render as each camera frame. Payload: raw little-endian float16 (or float32
   with ``--depth-dtype float32``), row-major, ``height`` x ``width`` values in metres (encoding
   application/octet-stream); attachment JSON
-  ``{"v": 1, "seq", "stamp_ns", "width", "height", "dtype": "float16"|"float32", "unit": "m"}``
+  (``shared.messages.TruthDepthHeader``) ``{"v": 1, "seq", "stamp_ns", "width", "height", "dtype": "float16"|"float32", "unit": "m"}``
   where ``seq`` equals the camera frame's header ``seq``. Decode with
   ``np.frombuffer(payload, "<f2").reshape(height, width)``.
 - ``arena_map()`` (``<prefix>/<vid>/sim/map``): the arena's outline (``ArenaOutline``: extent and
@@ -54,7 +54,6 @@ it hovering at 1 m). ``--no-realtime`` runs simulated time as fast as the CPU al
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import threading
 import time
@@ -84,6 +83,7 @@ from shared.messages import (
     ReleaseCmd,
     Sequencer,
     StopCmd,
+    TruthDepthHeader,
     decode_command,
     decode_heartbeat,
     encode,
@@ -314,16 +314,10 @@ class SimNode:
         # sim-truth``) then holds this render's depth when the frame arrives, not the previous one.
         if self.pub_depth is not None:
             dtype = "<f2" if self.args.depth_dtype == "float16" else "<f4"
-            meta = {
-                "v": 1,
-                "seq": header.seq,
-                "stamp_ns": header.stamp_ns,
-                "width": w,
-                "height": h,
-                "dtype": self.args.depth_dtype,
-                "unit": "m",
-            }
-            self.pub_depth.put(depth.astype(dtype).tobytes(), attachment=json.dumps(meta).encode())
+            meta = TruthDepthHeader(
+                seq=header.seq, stamp_ns=header.stamp_ns, width=w, height=h, dtype=self.args.depth_dtype
+            )
+            self.pub_depth.put(depth.astype(dtype).tobytes(), attachment=encode(meta))
         self.pub_camera.put(
             encode_jpeg(np.ascontiguousarray(rgb), self.args.jpeg_quality), attachment=encode(header)
         )

@@ -50,7 +50,9 @@ from shared.messages import (
     RcCmd,
     State,
     StopCmd,
+    TruthDepthHeader,
     decode_command,
+    encode,
 )
 
 log = logging.getLogger(__name__)
@@ -701,19 +703,8 @@ def _truth_depth_publisher(args: argparse.Namespace, session: Any) -> DepthSink:
 
     def sink(depth: np.ndarray, seq: int) -> None:
         h, w = depth.shape
-        meta = {
-            "v": 1,
-            "seq": seq,
-            "stamp_ns": time.time_ns(),
-            "width": w,
-            "height": h,
-            "dtype": dtype,
-            "unit": "m",
-        }
-        pub.put(
-            depth.astype("<f2" if dtype == "float16" else "<f4").tobytes(),
-            attachment=json.dumps(meta).encode(),
-        )
+        meta = TruthDepthHeader(seq=seq, stamp_ns=time.time_ns(), width=w, height=h, dtype=dtype)  # type: ignore[arg-type]  # argparse choices: float16|float32
+        pub.put(depth.astype("<f2" if dtype == "float16" else "<f4").tobytes(), attachment=encode(meta))
 
     log.info("publishing ground-truth depth on %s (diagnosis only)", keys.truth_depth())
     return sink

@@ -79,6 +79,7 @@ from shared.messages import (
     Sequencer,
     StopCmd,
     TakeoffCmd,
+    ViewHeader,
     encode,
     new_session_id,
 )
@@ -394,9 +395,7 @@ class Pilot:
             policy=self.actor.name,
         )
         self._pub_decision.put(encode(self.seq.stamp(msg)))
-        att = (
-            f'{{"v":1,"width":{d.view_u8.shape[1]},"height":{d.view_u8.shape[0]},"frame_seq":{d.frame_seq}}}'
-        )
+        att = encode(ViewHeader(width=d.view_u8.shape[1], height=d.view_u8.shape[0], frame_seq=d.frame_seq))
         self._pub_depth.put(encode_view_png(d.view_u8), encoding=zenoh.Encoding.IMAGE_PNG, attachment=att)
 
     def _next_decision(self, wait_fresh: bool) -> Decided | None:
