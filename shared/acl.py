@@ -83,8 +83,10 @@ def access_control() -> dict[str, object]:
         if p.put:
             k = _keys(p.put)
             mine.append(rule(f"{ident}-put", ["ingress"], ["put", "delete"], k))
-            # Knowing who subscribes lets its publishers route (and wait_matching work).
-            mine.append(rule(f"{ident}-put-routes", ["egress"], ["declare_subscriber"], k))
+            # Its publishers must hear who subscribes (they send nothing otherwise, and
+            # wait_matching waits): a subscriber's declaration is often wider than the key put
+            # (``event/*`` for ``event/edge``), and rules match by inclusion, so the whole vehicle.
+            mine.append(rule(f"{ident}-put-routes", ["egress"], ["declare_subscriber"], [f"{VEHICLE}/**"]))
         if p.receive:
             k = _keys(p.receive)
             mine.append(rule(f"{ident}-receive", ["ingress"], ["declare_subscriber"], k))

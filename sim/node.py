@@ -18,7 +18,8 @@ Publishes (keys from ``shared.keys.Keyspace``):
   z-depth of the same render as each camera frame. Payload: raw little-endian float16 (or float32
   with ``--depth-dtype float32``), row-major, ``height`` x ``width`` values in metres (encoding
   application/octet-stream); attachment JSON
-  (``shared.messages.TruthDepthHeader``) ``{"v": 1, "seq", "stamp_ns", "width", "height", "dtype": "float16"|"float32", "unit": "m"}``
+  (``shared.messages.TruthDepthHeader``)
+  ``{"v": 1, "seq", "stamp_ns", "width", "height", "dtype": "float16"|"float32", "unit": "m"}``
   where ``seq`` equals the camera frame's header ``seq``. Decode with
   ``np.frombuffer(payload, "<f2").reshape(height, width)``.
 - ``arena_map()`` (``<prefix>/<vid>/sim/map``): the arena's outline (``ArenaOutline``: extent and
