@@ -43,6 +43,10 @@ SHIPPED = {
     "mavnav_models/student/student.safetensors",
     "mavnav_models/student/error_model.json",
     "mavnav_models/student/MODEL_CARD.md",
+    # The operator console's page: shipped so it works offline and from an installed wheel.
+    "gcs/console/static/index.html",
+    "gcs/console/static/console.js",
+    "gcs/console/static/console.css",
 }
 SCRIPTS = {
     "mavnav-edge": "edge.__main__:main",
@@ -101,7 +105,7 @@ def test_every_code_folder_is_a_listed_package() -> None:
     assert listed - folders == {"mavnav_models"}, sorted(listed - folders)
     assert cfg["package-dir"] == {"mavnav_models": "models"}
     files = cfg["package-data"]["mavnav_models"]
-    assert {f"mavnav_models/{f}" for f in files} == SHIPPED
+    assert {f"mavnav_models/{f}" for f in files} == {f for f in SHIPPED if f.startswith("mavnav_models/")}
     assert all((REPO / "models" / f).is_file() for f in files), files
 
 
