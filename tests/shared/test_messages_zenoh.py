@@ -146,7 +146,9 @@ def test_camera_payload_is_raw_jpeg_with_header_attachment(
 
 
 BAD_COMMANDS: list[tuple[bytes, str]] = [
-    (os.urandom(64), "malformed"),
+    # Random bytes, but never a JSON value's first byte: msgspec validates as it parses, so bytes that
+    # begin like a number would be refused as the wrong type, not as malformed (1 run in 15).
+    (b"\xff" + os.urandom(63), "malformed"),
     (b'{"kind": "rc", "fb": 10', "malformed"),
     (b'{"v": 7, "kind": "land"}', "version"),
     (b'{"kind": "go", "x": 50}', "missing_field"),
