@@ -79,8 +79,14 @@ def publisher(endpoint: str, fps: float, seconds: float, truth: bool) -> None:
     frames = [synthetic_frame(i) for i in range(30)]
     with open_session(ZenohOptions(connect=[endpoint], multicast=False)) as s:
         wait_for_peers(s, 10)
-        cam = s.declare_publisher(KEYS.camera(), congestion_control=zenoh.CongestionControl.DROP)
-        dep = s.declare_publisher(KEYS.truth_depth(), congestion_control=zenoh.CongestionControl.DROP)
+        cam = s.declare_publisher(
+            KEYS.camera(), encoding=zenoh.Encoding.IMAGE_JPEG, congestion_control=zenoh.CongestionControl.DROP
+        )
+        dep = s.declare_publisher(
+            KEYS.truth_depth(),
+            encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
         wait_matching(cam, 10)
         if truth:
             wait_matching(dep, 10)
@@ -94,7 +100,7 @@ def publisher(endpoint: str, fps: float, seconds: float, truth: bool) -> None:
             if truth:
                 meta = {"v": 1, "seq": head.seq, "width": W, "height": H, "dtype": "float16", "unit": "m"}
                 dep.put(depth.tobytes(), attachment=json.dumps(meta))
-            cam.put(jpeg, encoding=zenoh.Encoding.IMAGE_JPEG, attachment=encode(head))
+            cam.put(jpeg, attachment=encode(head))
             n += 1
             time.sleep(max(0.0, t0 + n * period - time.monotonic()))
         print(f"published {n}", flush=True)
@@ -119,6 +125,7 @@ def run_pipeline(
     depth_name: str, fps: float, seconds: float, tmp: Path, device: str = "cpu"
 ) -> dict[str, Any]:
     import torch
+    import zenoh
 
     from gcs.pilot.pipeline import FrameSlot, Pipeline
     from gcs.policy.files import Policy, make_contract
@@ -140,7 +147,7 @@ def run_pipeline(
             depth.attach(s, KEYS.truth_depth())
         slot = FrameSlot(s, KEYS.camera())
         pipe = Pipeline(depth, policy)
-        cmd = s.declare_publisher(KEYS.cmd("pilot"))
+        cmd = s.declare_publisher(KEYS.cmd("pilot"), encoding=zenoh.Encoding.APPLICATION_JSON)
         seq = Sequencer()
         pub = subprocess.Popen(
             [sys.executable, __file__, "--publisher", endpoint, str(fps), str(seconds + 1.0),

@@ -186,8 +186,10 @@ def wait_for_peers(session: zenoh.Session, timeout_s: float, what: str = "a peer
     )
 
 
-def declare_control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for the pilot's commands, heartbeats and events.
+def declare_control_publisher(
+    session: zenoh.Session, key: str, encoding: zenoh.Encoding = zenoh.Encoding.APPLICATION_JSON
+) -> zenoh.Publisher:
+    """A publisher for the pilot's commands, heartbeats and events (all JSON: the default encoding).
 
     Control traffic goes out at once (express) and ahead of video (high priority). Under congestion
     a put is dropped, never waited on: Zenoh drops it only towards the congested subscriber, so a
@@ -197,6 +199,7 @@ def declare_control_publisher(session: zenoh.Session, key: str) -> zenoh.Publish
     """
     return session.declare_publisher(
         key,
+        encoding=encoding,
         congestion_control=zenoh.CongestionControl.DROP,
         priority=zenoh.Priority.INTERACTIVE_HIGH,
         express=True,
@@ -204,11 +207,14 @@ def declare_control_publisher(session: zenoh.Session, key: str) -> zenoh.Publish
 
 
 def declare_telemetry_publisher(
-    session: zenoh.Session, key: str, encoding: zenoh.Encoding | None = None, express: bool = False
+    session: zenoh.Session, key: str, encoding: zenoh.Encoding, express: bool = False
 ) -> zenoh.Publisher:
     """A publisher for telemetry (camera, state, depth): under congestion a sample is dropped, on
     purpose, and only towards the congested subscriber: the next one supersedes it anyway, and a
-    put that waited would stall the thread that also runs the vehicle's rules."""
+    put that waited would stall the thread that also runs the vehicle's rules.
+
+    ``encoding`` is required: receivers and recordings (MCAP channels, Foxglove) tell a JPEG from
+    JSON by it, and a publisher without one sends ``zenoh/bytes``."""
     return session.declare_publisher(
         key,
         encoding=encoding,

@@ -25,6 +25,7 @@ commands carry this run's random ``session``, so a restarted pilot's seq counts 
 never taken for a replay of the previous run's):
 
 - ``cmd/pilot``: commands (the key is the source); moves and ``stop`` carry ``ttl_ms = 1000``;
+  this and every JSON key below with the encoding ``application/json``;
 - ``decision``: :class:`shared.messages.Decision` per decision: ``action``, the 49 ``probs``,
   ``latency_ms`` with ``wait`` (frame arrival to processing start), ``decode``, ``depth``,
   ``view``, ``policy``, ``publish`` and ``total`` (frame arrival to command ``put``), ``mode``,
@@ -165,8 +166,12 @@ class Pilot:
         self.pipeline = Pipeline(depth, actor, self.frame_drops)
         self._pub_cmd = declare_control_publisher(session, keys.cmd("pilot"))
         self._pub_event = declare_control_publisher(session, keys.event("pilot"))
-        self._pub_depth = session.declare_publisher(keys.depth())
-        self._pub_decision = session.declare_publisher(keys.decision())
+        # Zenoh's default QoS (DROP, data priority) as before; the encodings let recorders and
+        # viewers tell the PNG view from the JSON decision without knowing the keys.
+        self._pub_depth = session.declare_publisher(keys.depth(), encoding=zenoh.Encoding.IMAGE_PNG)
+        self._pub_decision = session.declare_publisher(
+            keys.decision(), encoding=zenoh.Encoding.APPLICATION_JSON
+        )
         self._pub_hb = declare_control_publisher(session, keys.heartbeat())
         self.slot = FrameSlot(session, keys.camera(), self.frame_drops)
         self.watch = VehicleWatch(session, keys)
@@ -396,7 +401,7 @@ class Pilot:
         )
         self._pub_decision.put(encode(self.seq.stamp(msg)))
         att = encode(ViewHeader(width=d.view_u8.shape[1], height=d.view_u8.shape[0], frame_seq=d.frame_seq))
-        self._pub_depth.put(encode_view_png(d.view_u8), encoding=zenoh.Encoding.IMAGE_PNG, attachment=att)
+        self._pub_depth.put(encode_view_png(d.view_u8), attachment=att)
 
     def _next_decision(self, wait_fresh: bool) -> Decided | None:
         """Decide on the next usable frame newer than the last one used (None: hold or stop)."""
