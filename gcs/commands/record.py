@@ -4,6 +4,13 @@ Stops at ``--duration``, at the ``--max-mb`` size cap, or on SIGINT/SIGTERM, and
 file's summary and footer. Chunks are flushed every ``--flush-s``, so even SIGKILL leaves a
 readable file (``python -m gcs replay`` and :func:`gcs.recording.read_recording` read it).
 
+Besides the samples themselves (byte for byte: ``gcs replay`` republishes them), the file holds
+Foxglove views derived from them: the camera and the pilot's view as images, the simulator's pose
+in the 3D panel, the decisions as a heat map, every JSON message with a JSON Schema (topics and
+why they are separate: :mod:`gcs.recording.foxglove`). Foxglove opens the file as it is;
+``--no-foxglove`` writes the samples alone (the camera is then not stored twice). A sample that
+does not decode gets no view and is counted, and is recorded all the same.
+
 A sample over its key's size limit (``shared.keys.PAYLOAD_LIMITS``) is dropped and counted before
 it is copied, and at most ``MAX_QUEUED_BYTES`` wait for the writer: a flood (or a slow disk)
 costs dropped samples, never unbounded memory.
@@ -36,6 +43,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--flush-s", type=float, default=0.5, help="close and flush a chunk this often (default: 0.5 s)"
     )
+    parser.add_argument(
+        "--no-foxglove",
+        action="store_true",
+        help="record the samples only, without the derived Foxglove topics (smaller: one camera copy)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_zenoh_args(parser)
 
@@ -66,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
     # The Zenoh callback only queues: writing (and compressing) happens on this thread.
     q: queue.SimpleQueue[tuple[str, bytes, str, bytes | None, int, int | None]] = queue.SimpleQueue()
     drops = DropCounter("record", log)
+    # Samples that decode into no Foxglove view: recorded all the same, so counted apart.
+    view_drops = DropCounter("record (Foxglove views)", log)
     queued = [0]  # payload bytes in q
     queued_lock = threading.Lock()
 
@@ -103,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         token = declare_alive(session, keys, "gcs")
         sub = session.declare_subscriber(keys.all(), safe_callback(on_sample, drops))
         log.info("recording %s to %s", keys.all(), args.out)
-        rec = Recorder(args.out, meta, flush_s=args.flush_s)
+        rec = Recorder(args.out, meta, flush_s=args.flush_s, foxglove=not args.no_foxglove, drops=view_drops)
         t0 = time.monotonic()
         bar = tqdm(desc="record", unit="msg", disable=args.no_progress, dynamic_ncols=True)
         failed = True  # until the loop ends without an exception
@@ -142,14 +156,20 @@ def run(args: argparse.Namespace) -> int:
             rec.close()
             bar.close()
             log.info(
-                "stopped (%s): %d messages, %.1f MB in %s",
+                "stopped (%s): %d messages (and %d on Foxglove topics), %.1f MB in %s",
                 stop.signal_name or reason,
                 rec.count,
+                rec.derived_count,
                 args.out.stat().st_size / 1e6,
                 args.out,
             )
             if drops.total:
                 log.warning("dropped samples: %s", dict(drops.counts))
+            if view_drops.total:
+                log.warning(
+                    "samples recorded without a Foxglove view (they did not decode): %s",
+                    dict(view_drops.counts),
+                )
             # Nothing is left to lose: a teardown that stalls (seen once on a loaded CI machine,
             # cause unknown) must not keep the recorder running; the watchdog says so and exits.
             exit_watchdog(10.0, int(failed), "the recording is complete")

@@ -4,6 +4,11 @@ Timing follows the recording's arrival times divided by ``--speed`` (``--speed 0
 possible). Keys are remapped from the recorded ``<prefix>/<vehicle>`` to this run's
 ``--prefix``/``--vehicle``. Commands and the pilot's heartbeat are left out unless
 ``--include-commands``: replaying a flight must never fly a vehicle that happens to listen.
+
+Only the recorded samples are published, each with its key, payload, encoding and attachment as
+recorded; the derived Foxglove topics of the file (``<key>/@image``, ``@json``, ...) are views of
+those samples, not samples, and are never published (:func:`gcs.recording.read_recording` skips
+them).
 """
 
 from __future__ import annotations

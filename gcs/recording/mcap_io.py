@@ -8,7 +8,11 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from gcs.recording.foxglove import Derived, FoxgloveViews, SchemaDef
+    from shared.messages import DropCounter
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +42,16 @@ def _message_encoding(zenoh_encoding: str) -> str:
     return "json" if zenoh_encoding.split(";")[0] == "application/json" else zenoh_encoding
 
 
+#: Channel metadata of a derived (Foxglove) channel; such channels are no recorded samples.
+DERIVED_META = "derived_from"
+
+
 class Recorder:
-    """Appends samples to an MCAP file; closes chunks every ``flush_s`` so a crash loses little."""
+    """Appends samples to an MCAP file; closes chunks every ``flush_s`` so a crash loses little.
+
+    With ``foxglove`` (the default) each sample is also turned into its Foxglove views on derived
+    channels (:mod:`gcs.recording.foxglove`); what cannot be turned is counted in ``drops``.
+    """
 
     def __init__(
         self,
@@ -47,6 +59,8 @@ class Recorder:
         metadata: dict[str, str] | None = None,
         flush_s: float = 0.5,
         chunk_size: int = 1 << 20,
+        foxglove: bool = True,
+        drops: DropCounter | None = None,
     ) -> None:
         from mcap.writer import CompressionType, Writer
 
@@ -59,6 +73,13 @@ class Recorder:
         self._w.flush()
         self._channels: dict[tuple[str, str], int] = {}
         self._att_channels: dict[str, int] = {}
+        self._derived_channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._views: FoxgloveViews | None = None
+        if foxglove:
+            from gcs.recording.foxglove import FoxgloveViews
+
+            self._views = FoxgloveViews(drops)
         self.count = 0
         self.flush_s = flush_s
         self._last_flush = time.monotonic()
@@ -84,6 +105,27 @@ class Recorder:
             self._att_channels[key] = cid
         return cid
 
+    def _schema(self, schema: SchemaDef) -> int:
+        sid = self._schemas.get(schema.name)
+        if sid is None:
+            sid = self._w.register_schema(schema.name, schema.encoding, schema.data)
+            self._schemas[schema.name] = sid
+        return sid
+
+    def _derived_channel(self, d: Derived, key: str) -> int:
+        cid = self._derived_channels.get(d.topic)
+        if cid is None:
+            cid = self._w.register_channel(
+                d.topic, d.schema.message_encoding, self._schema(d.schema), {DERIVED_META: key}
+            )
+            self._derived_channels[d.topic] = cid
+        return cid
+
+    @property
+    def derived_count(self) -> int:
+        """Messages written on derived (Foxglove) channels."""
+        return 0 if self._views is None else self._views.count
+
     def add(
         self,
         key: str,
@@ -100,6 +142,11 @@ class Recorder:
         self._w.add_message(self._channel(key, encoding), t, payload, pt, seq)
         if attachment is not None:
             self._w.add_message(self._att_channel(key), t, attachment, pt, seq)
+        if self._views is not None:
+            # After the sample and its attachment, with the same sequence and times: a file cut
+            # anywhere still holds every sample whose views it holds.
+            for d in self._views.derive(key, payload, attachment, pt):
+                self._w.add_message(self._derived_channel(d, key), t, d.data, pt, seq)
         self.count += 1
         self.maybe_flush()
 
@@ -176,7 +223,8 @@ def read_recording(path: str | Path) -> Iterator[Recorded]:
         if not isinstance(rec, Message):
             continue
         ch = channels.get(rec.channel_id)
-        if ch is None:
+        if ch is None or DERIVED_META in ch.metadata:
+            # Derived channels (Foxglove views) are computed from samples, not samples themselves.
             continue
         if "attachment_of" in ch.metadata:
             if (
@@ -210,14 +258,24 @@ def read_recording(path: str | Path) -> Iterator[Recorded]:
 
 
 def recording_info(path: str | Path) -> dict[str, Any]:
-    """File metadata (``mavnav``), message counts per key, time span and whether it was closed cleanly."""
-    from mcap.records import Footer, Metadata
+    """File metadata (``mavnav``), message counts per key (and per derived topic, ``derived``), time
+    span and whether it was closed cleanly."""
+    from mcap.records import Channel, Footer, Message, Metadata
 
     p = Path(path)
     meta: dict[str, str] = {}
     complete = False
+    derived_topics: dict[int, str] = {}
+    derived: dict[str, int] = {}
     for rec in _records(p):
-        if isinstance(rec, Metadata) and rec.name == "mavnav":
+        if isinstance(rec, Message):
+            topic = derived_topics.get(rec.channel_id)
+            if topic is not None:
+                derived[topic] = derived.get(topic, 0) + 1
+        elif isinstance(rec, Channel):
+            if DERIVED_META in rec.metadata:
+                derived_topics[rec.id] = rec.topic
+        elif isinstance(rec, Metadata) and rec.name == "mavnav":
             meta = dict(rec.metadata)
         elif isinstance(rec, Footer):
             complete = True
@@ -232,6 +290,7 @@ def recording_info(path: str | Path) -> dict[str, Any]:
         "metadata": meta,
         "counts": counts,
         "messages": sum(counts.values()),
+        "derived": derived,
         "span_s": span,
         "complete": complete,
     }
