@@ -22,6 +22,10 @@ derived topic can collide with a recorded key; channel metadata ``{"derived_from
 - ``state/@pose`` and ``state/@tf`` (and the same for ``sim/truth``): ``foxglove.PoseInFrame``
   (frame ``world``) and ``foxglove.FrameTransform`` ``world`` -> ``base_link`` from ``pose_m`` and
   ``yaw_deg``, for samples that carry a pose (the simulator's; the drone's state has none);
+- ``sim/map/@scene``: the simulator's arena outline (``ArenaOutline``) as a ``foxglove.SceneUpdate``
+  in frame ``world``: each obstacle's footprint as a flat box on the floor (the outline gives no
+  heights), so the 3D panel draws the vehicle among the walls. Its JSON has no ``@json`` topic:
+  its list of rectangles (arrays of arrays) is outside what Foxglove's panels read;
 - ``decision/@probs``: the 7x7 action probabilities as a ``foxglove.CompressedImage`` (PNG, 16
   pixels a cell, viridis scaled to the largest probability, the chosen action outlined; row 0 =
   climb at the top, column 0 = left), frame id ``action_grid``;
@@ -51,6 +55,7 @@ from msgspec import Meta
 from shared.keys import ATTACHMENT_LIMIT, Keyspace, payload_limit
 from shared.messages import (
     AnyCommand,
+    ArenaOutline,
     CameraHeader,
     Decision,
     DropCounter,
@@ -76,6 +81,9 @@ CAMERA_FRAME = "camera"
 GRID_FRAME = "action_grid"
 #: Pixels a side of one action cell in the decision image.
 CELL_PX = 16
+#: Height of an obstacle's footprint in the 3D panel (m) and its colour (RGBA, 0..1).
+FOOTPRINT_M = 0.05
+FOOTPRINT_RGBA = (0.55, 0.55, 0.6, 0.9)
 #: Camera stamps kept for the pilot's view (its attachment names a frame by seq, not a time).
 FRAME_STAMPS = 512
 
@@ -288,6 +296,8 @@ def _kind_of(key: str) -> str | None:
         return "state"
     if key == ks.truth_pose():
         return "truth"
+    if key == ks.arena_map():
+        return "map"
     if key == ks.decision():
         return "decision"
     if key == ks.heartbeat():
@@ -337,6 +347,9 @@ class FoxgloveViews:
             return self._camera(key, payload, attachment, publish_time_ns)
         if kind == "depth":
             return self._view(key, payload, attachment, publish_time_ns)
+        if kind == "map":
+            outline = decode(payload, ArenaOutline, payload_limit(key))
+            return [self._scene(key, outline, outline.stamp_ns or publish_time_ns)]
         name, type_, decoder = JSON_TYPES[kind]
         msg = decoder(payload, key)
         out = [Derived(f"{key}/@json", _json_schema_def(name, type_), derived_json(msg))]
@@ -406,6 +419,35 @@ class FoxgloveViews:
             Derived(f"{key}/@pose", _foxglove_schema_def("PoseInFrame"), pose.encode()),
             Derived(f"{key}/@tf", _foxglove_schema_def("FrameTransform"), tf.encode()),
         ]
+
+    def _scene(self, key: str, outline: ArenaOutline, stamp_ns: int) -> Derived:
+        from foxglove.messages import (
+            Color,
+            CubePrimitive,
+            Pose,
+            Quaternion,
+            SceneEntity,
+            SceneUpdate,
+            Vector3,
+        )
+
+        r, g, b, a = FOOTPRINT_RGBA
+        cubes = []
+        for x0, y0, x1, y1 in outline.boxes:
+            if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
+                raise MessageError("not_finite", f"box {[x0, y0, x1, y1]}")
+            centre = Vector3(x=(x0 + x1) / 2.0, y=(y0 + y1) / 2.0, z=FOOTPRINT_M / 2.0)
+            cubes.append(
+                CubePrimitive(
+                    pose=Pose(position=centre, orientation=Quaternion(w=1.0)),
+                    size=Vector3(x=abs(x1 - x0), y=abs(y1 - y0), z=FOOTPRINT_M),
+                    color=Color(r=r, g=g, b=b, a=a),
+                )
+            )
+        # One entity, replaced by each outline (same id): the panel shows the newest.
+        entity = SceneEntity(timestamp=_stamp(stamp_ns), frame_id=WORLD_FRAME, id="arena", cubes=cubes)
+        update = SceneUpdate(entities=[entity])
+        return Derived(f"{key}/@scene", _foxglove_schema_def("SceneUpdate"), update.encode())
 
     @staticmethod
     def _probs_image(msg: Decision) -> bytes | None:

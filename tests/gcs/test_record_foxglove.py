@@ -241,7 +241,7 @@ def test_a_recorded_flight_opens_in_foxglove_and_replays_byte_for_byte(
     assert encodings[keys.camera()] == "image/jpeg" and encodings[keys.depth()] == "image/png"
     assert encodings[keys.truth_depth()] == "application/octet-stream"
     for key in (keys.state(), keys.decision(), keys.heartbeat(), keys.cmd("pilot"), keys.event("sim"),
-                keys.event("pilot")):  # fmt: skip
+                keys.event("pilot"), keys.arena_map()):  # fmt: skip
         assert encodings[key] == "application/json", (key, encodings)
 
     # The channels: raw samples without schemas, the derived ones with Foxglove's or ours.
@@ -253,6 +253,7 @@ def test_a_recorded_flight_opens_in_foxglove_and_replays_byte_for_byte(
         f"{keys.decision()}/@probs": ("foxglove.CompressedImage", "protobuf"),
         f"{keys.state()}/@pose": ("foxglove.PoseInFrame", "protobuf"),
         f"{keys.state()}/@tf": ("foxglove.FrameTransform", "protobuf"),
+        f"{keys.arena_map()}/@scene": ("foxglove.SceneUpdate", "protobuf"),
         f"{keys.state()}/@json": ("mavnav.State", "json"),
         f"{keys.decision()}/@json": ("mavnav.Decision", "json"),
         f"{keys.heartbeat()}/@json": ("mavnav.Heartbeat", "json"),
@@ -299,6 +300,18 @@ def test_a_recorded_flight_opens_in_foxglove_and_replays_byte_for_byte(
             if ch.topic == f"{keys.decision()}/@probs"]  # fmt: skip
     heat = _imdecode(grid[-1].data)
     assert heat.shape == (7 * 16, 7 * 16, 3)
+
+    # The arena: each obstacle rectangle of the outline as a footprint on the floor of the 3D panel.
+    outline = json.loads(next(r.payload for r in raw if r.key == keys.arena_map()))
+    scene = next(
+        classes["foxglove.SceneUpdate"].FromString(m.data)
+        for _, ch, m in derived
+        if ch.topic == f"{keys.arena_map()}/@scene"
+    )
+    (entity,) = scene.entities
+    assert entity.frame_id == "world" and len(entity.cubes) == len(outline["boxes"]) > 10
+    for cube, (x0, y0, x1, y1) in zip(entity.cubes, outline["boxes"], strict=True):
+        assert math.isclose(cube.pose.position.x, (x0 + x1) / 2) and math.isclose(cube.size.y, y1 - y0)
 
     # The pose: each state's pose_m and yaw, as the 3D panel's world -> base_link.
     states = [json.loads(r.payload) for r in raw if r.key == keys.state()]
