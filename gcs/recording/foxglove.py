@@ -47,10 +47,9 @@ import math
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Any
 
 import msgspec
-from msgspec import Meta
 
 from shared.keys import ATTACHMENT_LIMIT, Keyspace, payload_limit
 from shared.messages import (
@@ -63,9 +62,9 @@ from shared.messages import (
     Heartbeat,
     Message,
     MessageError,
-    Seq,
     State,
     Truth,
+    ViewHeader,
     decode,
     decode_command,
     decode_heartbeat,
@@ -89,14 +88,6 @@ FRAME_STAMPS = 512
 
 _JPEG_MAGIC = b"\xff\xd8\xff"
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-class ViewHeader(Message, kw_only=True):
-    """The attachment of a ``depth`` sample, as ``gcs.pilot.loop`` writes it (no shared type has it)."""
-
-    width: Annotated[int, Meta(gt=0, le=8192)]
-    height: Annotated[int, Meta(gt=0, le=8192)]
-    frame_seq: Seq = 0
 
 
 @dataclass(frozen=True)
