@@ -17,7 +17,7 @@ import socket
 import time
 import uuid
 from collections.abc import Callable, Sequence
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -279,16 +279,26 @@ class ZenohVecEnv(VecEnv):
         self.presence.close()
 
     # Remote envs have no local attributes to reach: the few SB3 calls that ask get None/False.
+    #: The env attributes a remote worker's answer is known without asking it (a gymnasium env's
+    #: ``render_mode`` is None: workers never render for a person).
+    KNOWN_ATTRS: ClassVar[dict[str, Any]] = {"render_mode": None}
+
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return [None for _ in self._idx(indices)]
+        # Never a silent None for an attribute the remote env may well have: say it cannot be read.
+        if attr_name not in self.KNOWN_ATTRS:
+            raise AttributeError(
+                f"remote training envs do not serve attribute {attr_name!r} over Zenoh "
+                f"(known here: {sorted(self.KNOWN_ATTRS)}); read it from a local env"
+            )
+        return [self.KNOWN_ATTRS[attr_name] for _ in self._idx(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-        return None
+        raise AttributeError(f"remote training envs cannot set {attr_name!r} over Zenoh")
 
     def env_method(
         self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any
     ) -> list[Any]:
-        return [None for _ in self._idx(indices)]
+        raise AttributeError(f"remote training envs cannot call {method_name!r} over Zenoh")
 
     def env_is_wrapped(
         self, wrapper_class: type[gym.Wrapper[Any, Any, Any, Any]], indices: Any = None

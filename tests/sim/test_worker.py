@@ -66,6 +66,12 @@ def test_remote_rollout_equals_local(hub: zenoh.Session, zenoh_endpoint: str, pr
                 assert np.array_equal(ri[0]["terminal_observation"], li[0]["terminal_observation"])
                 assert ri[0]["TimeLimit.truncated"] == li[0]["TimeLimit.truncated"]
         assert ends >= 2  # the comparison crossed auto-resets
+        # What the remote envs cannot serve is an error, never a silent None.
+        assert remote.get_attr("render_mode") == [None]
+        with pytest.raises(AttributeError, match="arena_map"):
+            remote.get_attr("arena_map")
+        with pytest.raises(AttributeError):
+            remote.env_method("render_rgbd")
     finally:
         remote.close()
         local.close()
