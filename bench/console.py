@@ -44,6 +44,7 @@ from shared.messages import (
 from shared.transport import (
     Presence,
     ZenohOptions,
+    free_port,
     open_session,
     wait_matching,
     wait_until,
@@ -51,12 +52,6 @@ from shared.transport import (
 
 REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Procs:

@@ -31,14 +31,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from shared.keys import Keyspace  # noqa: E402
-from shared.transport import ZenohOptions, attachment_json, open_session, wait_until  # noqa: E402
+from shared.transport import ZenohOptions, attachment_json, free_port, open_session, wait_until  # noqa: E402
 from sim.tello import H264Stream, split_access_unit  # noqa: E402
-
-
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def render_frames(n: int, size: tuple[int, int]) -> list[np.ndarray]:

@@ -23,17 +23,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shared.transport import ZenohOptions, open_session, wait_for_peers, wait_matching
+from shared.transport import ZenohOptions, free_port, open_session, wait_for_peers, wait_matching
 
 PING = "bench/transport/ping"
 PONG = "bench/transport/pong"
 SIZES = (64, 50 * 1024)
-
-
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def echo_zenoh(endpoint: str) -> None:

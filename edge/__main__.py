@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import ipaddress
 import logging
 import sys
 import threading
@@ -19,6 +18,7 @@ from shared.transport import (
     PeerTimeout,
     ZenohOptions,
     add_zenoh_args,
+    is_loopback,
     is_secured,
     keyspace_from_args,
     open_session,
@@ -108,17 +108,6 @@ def config_from_args(args: argparse.Namespace) -> EdgeConfig:
     )
 
 
-def _is_loopback(host: str) -> bool:
-    """True only for a loopback address or ``localhost``: a host name that resolves elsewhere, or
-    any other address, is a drone on a network."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 def _warn_without_peers(session: zenoh.Session, timeout_s: float = 10.0) -> None:
     """The edge keeps its failsafes running without a GCS, but an unreachable or refusing
     router (Zenoh opens a peer session with zero peers when authentication fails) is said loudly."""
@@ -138,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, zenoh.ZError) as e:
         log.error("Zenoh configuration: %s", e)
         return 2
-    if not _is_loopback(args.tello_ip) and not is_secured(conf) and not args.insecure:
+    if not is_loopback(args.tello_ip) and not is_secured(conf) and not args.insecure:
         # A real drone (or any remote Tello) behind an open Zenoh network: anyone on that network
         # could fly it. Say so and refuse, unless the user says they mean it.
         log.error(

@@ -8,8 +8,10 @@ and ``--no-multicast`` turns scouting off.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import logging
+import socket
 import threading
 import time
 from collections import deque
@@ -122,6 +124,25 @@ def init_zenoh_log(level: str = "error") -> None:
         if not _log_ready:
             zenoh.init_log_from_env_or(level)
             _log_ready = True
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port free on loopback right now (TCP by default, UDP with ``socket.SOCK_DGRAM``), for
+    tests, benches and the evaluation's process rigs that start their own endpoints."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def is_loopback(host: str) -> bool:
+    """True only for a loopback address or ``localhost``: a host name that resolves elsewhere, or
+    any other address, is on a network."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def is_secured(conf: zenoh.Config) -> bool:

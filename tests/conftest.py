@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -13,16 +12,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from shared.transport import ZenohOptions, open_session, wait_for_peers
+from shared.transport import ZenohOptions, free_port, open_session, wait_for_peers
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A port free on loopback right now (TCP by default, UDP with SOCK_DGRAM)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

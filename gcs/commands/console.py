@@ -12,22 +12,12 @@ access, control and the page protocol.
 from __future__ import annotations
 
 import argparse
-import ipaddress
 import logging
 from pathlib import Path
 
-from shared.transport import add_zenoh_args
+from shared.transport import add_zenoh_args, is_loopback
 
 log = logging.getLogger(__name__)
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -85,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         log.error("--tls-cert and --tls-key go together")
         return 2
     tls = args.tls_cert is not None
-    if not tls and not _is_loopback(args.bind):
+    if not tls and not is_loopback(args.bind):
         log.error(
             "--bind %s without TLS would send the access token in clear over the network: give "
             "--tls-cert/--tls-key, or keep 127.0.0.1 and use an SSH tunnel "

@@ -41,7 +41,7 @@ from gcs.evaluation.runner import RunRecord
 from shared.keys import Keyspace
 from shared.messages import DropCounter, Truth, decode
 from shared.msf import FlightAccount
-from shared.transport import safe_callback
+from shared.transport import free_port, safe_callback
 
 log = logging.getLogger(__name__)
 
@@ -66,18 +66,6 @@ class SitlSpec:
 
     def flight_limit_s(self) -> float:
         return self.time_limit_s if self.time_limit_s is not None else self.cap_m / 0.1 + 60.0
-
-
-def _udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class _TruthWatch:
@@ -176,7 +164,11 @@ def fly_one(
     keys = Keyspace(vehicle=vehicle)
     logs = out / "logs" / f"{arena}-{density}-{index}"
     logs.mkdir(parents=True, exist_ok=True)
-    ports = {"cmd": _udp_port(), "state": _udp_port(), "video": _udp_port()}
+    ports = {
+        "cmd": free_port(socket.SOCK_DGRAM),
+        "state": free_port(socket.SOCK_DGRAM),
+        "video": free_port(socket.SOCK_DGRAM),
+    }
     tello = [
         "--tello-cmd-port", str(ports["cmd"]),
         "--tello-state-port", str(ports["state"]),
@@ -269,7 +261,7 @@ def evaluate_sitl(
     """Every (arena, run) through the chain; returns the records and, per run, why it ended."""
     from shared.transport import ZenohOptions, open_session
 
-    endpoint = f"tcp/127.0.0.1:{_tcp_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = open_session(ZenohOptions(mode="router", listen=[endpoint], multicast=False))
     records: list[RunRecord] = []
     ends: list[dict[str, Any]] = []
