@@ -113,8 +113,13 @@ class Keyspace:
 
     def cmd_source(self, key: str) -> str | None:
         """The source a command key names (``mav/mav0/cmd/pilot`` -> ``pilot``), or None."""
-        head = f"{self.base}/cmd/"
-        return key[len(head) :] if key.startswith(head) and "/" not in key[len(head) :] else None
+        return self._last_chunk(key, "cmd")
+
+    def _last_chunk(self, key: str, leaf: str) -> str | None:
+        """The one chunk of ``key`` after ``<base>/<leaf>/`` (None: not such a key)."""
+        head = f"{self.base}/{leaf}/"
+        rest = key[len(head) :]
+        return rest if key.startswith(head) and rest and "/" not in rest else None
 
     def event(self, role: Role) -> str:
         """The event key of one origin (``edge``, ``sim``, ``pilot``, ``gcs``, ``operator``)."""
@@ -127,8 +132,7 @@ class Keyspace:
 
     def event_origin(self, key: str) -> str | None:
         """The origin an event key names (``mav/mav0/event/sim`` -> ``sim``), or None."""
-        head = f"{self.base}/event/"
-        return key[len(head) :] if key.startswith(head) and "/" not in key[len(head) :] else None
+        return self._last_chunk(key, "event")
 
     def depth(self) -> str:
         return f"{self.base}/depth"
