@@ -36,6 +36,13 @@ def _make(dirname: Path) -> Path:
     return dirname
 
 
+def _router(certs: Path, ep: str) -> zenoh.Session:
+    """The secure router (its rendered config from make-certs.sh), listening on ``ep``."""
+    return open_session(
+        ZenohOptions(mode="router", listen=[ep], multicast=False, config_file=certs / "router.json5")
+    )
+
+
 def _client(certs: Path, role: str, ep: str, mode: str = "client") -> zenoh.Session:
     return open_session(
         ZenohOptions(mode=mode, connect=[ep], multicast=False, config_file=certs / f"{role}.json5")
@@ -46,9 +53,7 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
     certs, rogue = _make(tmp_path / "certs"), _make(tmp_path / "rogue")
     assert not list(REPO.glob("deploy/zenoh-secure/*.pem")), "no certificate may live in the repository"
     ep = f"tls/127.0.0.1:{free_port()}"
-    router = open_session(
-        ZenohOptions(mode="router", listen=[ep], multicast=False, config_file=certs / "router.json5")
-    )
+    router = _router(certs, ep)
     sessions: list[zenoh.Session] = []
     try:
         ports = [str(udp_port()) for _ in range(3)]
@@ -127,9 +132,7 @@ def test_each_identity_may_put_and_declare_exactly_what_the_table_says(tmp_path:
     assert acl_main(["--check"]) == 0, "router.json5 differs from shared/acl.py"
     certs = _make(tmp_path / "certs")
     ep = f"tls/127.0.0.1:{free_port()}"
-    router = open_session(
-        ZenohOptions(mode="router", listen=[ep], multicast=False, config_file=certs / "router.json5")
-    )
+    router = _router(certs, ep)
     sessions: list[zenoh.Session] = []
     try:
         observer = _client(certs, "gcs", ep)
@@ -141,7 +144,9 @@ def test_each_identity_may_put_and_declare_exactly_what_the_table_says(tmp_path:
         observer.declare_subscriber(
             f"mav/{vid}/**", lambda s: got.add((str(s.key_expr), s.payload.to_bytes().decode()))
         )
-        observer.liveliness().declare_subscriber(f"mav/{vid}/alive/*", lambda s: tokens.add(str(s.key_expr)))
+        observer.liveliness().declare_subscriber(
+            f"mav/{vid}/alive/*", lambda s: tokens.add(str(s.key_expr)), history=True
+        )
         leaves = [
             "camera", "state", "event/edge", "event/sim", "event/pilot", "event/operator", "event/gcs",
             "cmd/pilot", "cmd/operator", "heartbeat", "decision", "depth", "sim/truth", "sim/map",
@@ -185,9 +190,7 @@ def test_forged_liveliness_is_refused(tmp_path: Path) -> None:
     """``gcs`` may not declare the pilot's liveliness (a fake pilot would keep the failsafes quiet)."""
     certs = _make(tmp_path / "certs")
     ep = f"tls/127.0.0.1:{free_port()}"
-    router = open_session(
-        ZenohOptions(mode="router", listen=[ep], multicast=False, config_file=certs / "router.json5")
-    )
+    router = _router(certs, ep)
     sessions: list[zenoh.Session] = []
     try:
         watcher, forger = _client(certs, "sim", ep), _client(certs, "gcs", ep)
@@ -195,7 +198,9 @@ def test_forged_liveliness_is_refused(tmp_path: Path) -> None:
         for s in sessions:
             wait_for_peers(s, 5.0, "the secure router")
         seen: set[str] = set()
-        watcher.liveliness().declare_subscriber("mav/forge/alive/*", lambda s: seen.add(str(s.key_expr)))
+        watcher.liveliness().declare_subscriber(
+            "mav/forge/alive/*", lambda s: seen.add(str(s.key_expr)), history=True
+        )
         fake = forger.liveliness().declare_token("mav/forge/alive/pilot")
         own = forger.liveliness().declare_token("mav/forge/alive/gcs")
         assert wait_until(lambda: "mav/forge/alive/gcs" in seen, 10.0), seen
