@@ -19,8 +19,13 @@ import argparse
 import logging
 import threading
 import time
+from typing import TYPE_CHECKING
 
 from shared.transport import add_zenoh_args
+
+if TYPE_CHECKING:
+    from shared.keys import Keyspace
+    from shared.messages import Command
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs.operator import OperatorLink
-    from shared.messages import Command, EmergencyCmd, LandCmd, ReleaseCmd, StopCmd, TakeoffCmd
-    from shared.transport import Presence, ZenohOptions, keyspace_from_args, open_session, wait_matching
+    from shared.messages import EmergencyCmd, LandCmd, ReleaseCmd, StopCmd, TakeoffCmd
+    from shared.transport import keyspace_from_args
 
     if args.timeout <= 0:
         log.error("--timeout must be > 0, got %s", args.timeout)
@@ -70,6 +74,18 @@ def run(args: argparse.Namespace) -> int:
     }
     keys = keyspace_from_args(args)
     deadline = time.monotonic() + args.timeout
+    try:
+        return _send(args, keys, kinds[args.verb], deadline)
+    except KeyboardInterrupt:
+        # Ctrl-C while waiting: the command may have gone out; say that, without a traceback.
+        log.error("%s: interrupted before the vehicle's answer", args.verb)
+        return 130
+
+
+def _send(args: argparse.Namespace, keys: Keyspace, kind: type[Command], deadline: float) -> int:
+    from gcs.operator import OperatorLink
+    from shared.transport import Presence, ZenohOptions, open_session, wait_matching
+
     with open_session(ZenohOptions.from_args(args)) as session:
         # A one-shot command holds no operator token: its latch is not a console that can die.
         link = OperatorLink(session, keys, liveliness=False)
@@ -93,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
                 return EXIT_NO_ANSWER
             want = "accepted" if args.wait == "accepted" else "completed"
             # A take-off or landing must not be flown from a command that waited out a Wi-Fi stall.
-            cmd = kinds[args.verb](ttl_ms=3000)
+            cmd = kind(ttl_ms=3000)
             final, dt = link.send_and_wait(cmd, want, max(0.1, deadline - time.monotonic()))
             if final is None:
                 seen = ", ".join(e.code for _, e in link.answers(cmd)) or "nothing"

@@ -3,6 +3,7 @@ vehicle's typed events (exit codes: 0 accepted/done, 1 refused, 2 usage, 3 no an
 
 from __future__ import annotations
 
+import signal
 import time
 
 import zenoh
@@ -61,6 +62,12 @@ def test_op_commands_answered_by_the_simulator(hub: zenoh.Session, zenoh_endpoin
         p = procs.start("-m", "gcs", "op", "stop", "--timeout", "1", *away, name="op")
         assert Procs.wait_exit(p, 30) == 3, Procs.output(p)
         assert "no vehicle" in Procs.output(p) and time.monotonic() - t0 < 20
+        # Ctrl-C while it waits: a clear line and exit 130, no traceback.
+        p = procs.start("-m", "gcs", "op", "stop", "--timeout", "60", *away, name="op")
+        assert wait_until(lambda: "unsecured" in Procs.output(p), 30), Procs.output(p)
+        p.send_signal(signal.SIGINT)
+        assert Procs.wait_exit(p, 30) == 130, Procs.output(p)
+        assert "interrupted" in Procs.output(p) and "Traceback" not in Procs.output(p)
         assert sim.poll() is None, Procs.output(sim)
     finally:
         for s in subs:
