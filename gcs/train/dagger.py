@@ -99,6 +99,20 @@ class DaggerConfig:
     value_coef: float = 0.02
     #: Also fit every view flipped left-right with the mirrored target (left-right symmetry).
     mirror: bool = False
+    #: Symmetric by construction: the student acts on the mean of its logits for the view and,
+    #: mirrored back, for the view flipped left-right (saved as ``mirror_average``); it is fitted
+    #: (and flies its rollouts) that way, so it learns to commit to a turn through the mean.
+    equivariant: bool = False
+    #: Temperature of the teacher's targets: 1 = its probabilities as they are, 0 = its argmax as a
+    #: one-hot, between = sharpened (p ** (1/T), renormalised). The PPO teacher spreads its mass over
+    #: neighbouring moves; soft targets left the fit's argmax agreement near 80 %.
+    target_temperature: float = 1.0
+    #: Labelled samples of earlier runs, pooled before the first fit: a run directory (its
+    #: ``data_iter*.npz``) or ``.npz`` files, comma-separated.
+    data: str | None = None
+    #: Fit on ``data`` before the first collection, so iteration 1 already flies a fitted student;
+    #: with ``iterations`` 0 the run is that fit alone.
+    fit_first: bool = False
     #: Torch threads of the fitting process.
     torch_threads: int = 2
     #: Base seed: worker w of iteration k seeds its env with seed + 100000 k + w (clear of the
@@ -124,8 +138,14 @@ class DaggerConfig:
         return cfg
 
     def validate(self) -> None:
-        if self.iterations < 1 or self.steps_per_iter < 1 or self.workers < 1:
-            raise ValueError("iterations, steps_per_iter and workers must be >= 1")
+        if self.iterations < 0 or self.steps_per_iter < 1 or self.workers < 1:
+            raise ValueError("iterations must be >= 0, steps_per_iter and workers >= 1")
+        if self.iterations == 0 and not (self.fit_first and self.data):
+            raise ValueError("iterations 0 means a fit on earlier data: give data and fit_first")
+        if self.fit_first and not self.data:
+            raise ValueError("fit_first needs data (a run directory or .npz files)")
+        if not 0.0 <= self.target_temperature <= 10.0:
+            raise ValueError(f"target_temperature must be in [0, 10], got {self.target_temperature}")
         if self.epochs < 1 or self.batch_size < 2 or self.learning_rate <= 0:
             raise ValueError("epochs must be >= 1, batch_size >= 2 and learning_rate > 0")
         if not 0.0 <= self.beta0 <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
@@ -136,6 +156,24 @@ class DaggerConfig:
             raise ValueError("the student policy must see an estimator, not sim-truth")
         if self.max_episode_steps < 1 or self.value_coef < 0:
             raise ValueError("max_episode_steps must be >= 1 and value_coef >= 0")
+
+    def data_files(self) -> list[Path]:
+        """The ``.npz`` files named by ``data``, in order; a missing one is an error."""
+        files: list[Path] = []
+        for part in (self.data or "").split(","):
+            if not part.strip():
+                continue
+            p = Path(part.strip())
+            if p.is_dir():
+                found = sorted(p.glob("data_iter*.npz"), key=lambda f: int(f.stem.removeprefix("data_iter")))
+                if not found:
+                    raise FileNotFoundError(f"no data_iter*.npz in {p} (expected a gcs dagger run directory)")
+                files += found
+            elif p.is_file():
+                files.append(p)
+            else:
+                raise FileNotFoundError(f"DAgger data not found: {p} (a run directory or an .npz file)")
+        return files
 
     def beta(self, iteration: int) -> float:
         return float(self.beta0 * self.beta_decay**iteration) if iteration else float(self.beta0)
@@ -212,7 +250,9 @@ def _collect(cfg: DaggerConfig, student_state: bytes, n_steps: int, beta: float,
             for i in range(n_steps):
                 truth = torch.from_numpy(np.ascontiguousarray(info["truth_obs"]))
                 t_logits, t_value = teacher.net(truth)
-                s_logits, _ = student(torch.from_numpy(np.ascontiguousarray(obs)))
+                s_logits = _student_logits(
+                    student, torch.from_numpy(np.ascontiguousarray(obs)), cfg.equivariant
+                )
                 views[i] = obs[0]
                 probs[i] = torch.softmax(t_logits[0], -1).numpy()
                 values[i] = float(t_value[0])
@@ -233,10 +273,41 @@ def _collect(cfg: DaggerConfig, student_state: bytes, n_steps: int, beta: float,
     return Batch(views, probs, values, agree, flown, episodes, collisions, time.monotonic() - t0)
 
 
+def _student_logits(net: Any, x: Any, equivariant: bool) -> Any:
+    """The student's logits for views ``x``; equivariant: the mean with the mirrored view's, mirrored
+    back (what ``Policy.logits`` does for a ``mirror_average`` file)."""
+    import torch
+
+    from gcs.policy.files import _mirror_index
+
+    if not equivariant:
+        return net(x)[0]
+    x = x if x.ndim == 4 else (x[None, None] if x.ndim == 2 else x[:, None])
+    logits, _ = net(torch.cat([x, torch.flip(x, dims=[3])]))
+    n = len(x)
+    return (logits[:n] + logits[n:][:, _mirror_index()]) / 2
+
+
+def sharpen(probs: np.ndarray, temperature: float) -> np.ndarray:
+    """Targets at ``temperature`` (``DaggerConfig.target_temperature``): 0 is the argmax one-hot."""
+    if temperature == 1.0:
+        return probs
+    if temperature == 0.0:
+        out = np.zeros_like(probs)
+        out[np.arange(len(probs)), probs.argmax(-1)] = 1.0
+        return out
+    logp = np.log(np.maximum(probs, 1e-12)) / temperature
+    logp -= logp.max(-1, keepdims=True)
+    e = np.exp(logp)
+    return (e / e.sum(-1, keepdims=True)).astype(probs.dtype)
+
+
 def _fit(
     net: Any, views: np.ndarray, probs: np.ndarray, values: np.ndarray, cfg: DaggerConfig, seed: int
 ) -> dict[str, float]:
-    """Epochs of soft-target cross-entropy (+ value MSE) over all the data; the last epoch's means."""
+    """Epochs of cross-entropy to the (sharpened) teacher targets (+ value MSE) over all the data.
+
+    Returns the last epoch's means."""
     import torch
     from torch.nn import functional as F
 
@@ -247,8 +318,11 @@ def _fit(
     net.train()
     n = len(views)
     mirror_idx = _mirror_index()
+    probs = sharpen(probs, cfg.target_temperature)
     g = np.random.default_rng(seed)
     stats: dict[str, float] = {}
+    t_start = last_report = time.monotonic()
+    total = cfg.epochs * n
     for _epoch in range(cfg.epochs):
         order = g.permutation(n)
         tot = {"ce": 0.0, "value_mse": 0.0, "agree": 0.0, "n": 0.0}
@@ -261,7 +335,13 @@ def _fit(
                 x = torch.cat([x, torch.flip(x, dims=[3])])
                 p = torch.cat([p, p[:, mirror_idx]])
                 v = torch.cat([v, v])
-            logits, value = net(x)
+            if cfg.equivariant:
+                both, vboth = net(torch.cat([x, torch.flip(x, dims=[3])]))
+                b0 = len(x)
+                logits = (both[:b0] + both[b0:][:, mirror_idx]) / 2
+                value = (vboth[:b0] + vboth[b0:]) / 2
+            else:
+                logits, value = net(x)
             ce = -(p * F.log_softmax(logits, -1)).sum(-1).mean()
             vl = F.mse_loss(value, v)
             loss = ce + cfg.value_coef * vl
@@ -274,6 +354,20 @@ def _fit(
             tot["value_mse"] += float(vl.detach()) * b
             tot["agree"] += float((logits.argmax(-1) == p.argmax(-1)).float().sum())
             tot["n"] += b
+            now = time.monotonic()
+            if now - last_report >= 60.0:  # a fit over many samples takes tens of minutes on a CPU
+                last_report = now
+                done = _epoch * n + s + len(idx)
+                rate = done / (now - t_start)
+                log.info(
+                    "fit epoch %d/%d: %d/%d samples, %.0f samples/s, about %.1f min to go",
+                    _epoch + 1,
+                    cfg.epochs,
+                    s + len(idx),
+                    n,
+                    rate,
+                    (total - done) / max(rate, 1e-9) / 60,
+                )
         stats = {k: tot[k] / tot["n"] for k in ("ce", "value_mse", "agree")}
         log.info(
             "fit epoch %d/%d on %d samples: cross-entropy %.3f, value mse %.3f, argmax agreement %.1f %%",
@@ -312,6 +406,52 @@ def run_dagger(cfg: DaggerConfig, out: Path) -> Path:
     t_run = time.monotonic()
     final = out / "policy.pt"
     per_worker = math.ceil(cfg.steps_per_iter / cfg.workers)
+
+    def meta_for(iteration: int, samples: int) -> dict[str, Any]:
+        return {
+            "made_by": "gcs dagger",
+            "teacher": str(cfg.teacher),
+            "teacher_meta": teacher.meta,
+            "iteration": iteration,
+            "samples": samples,
+            "depth": cfg.depth,
+            "frame_size": list(cfg.frame_size),
+            "jpeg_quality": cfg.jpeg_quality,
+            "mirror": cfg.mirror,
+            "equivariant": cfg.equivariant,
+            "target_temperature": cfg.target_temperature,
+            "data": cfg.data,
+            "seed": cfg.seed,
+        }
+
+    for npz in cfg.data_files():
+        with np.load(npz) as d:
+            pools["views"].append(d["views"])
+            pools["probs"].append(d["probs"])
+            pools["values"].append(d["values"])
+        log.info("pooled %d labelled samples from %s", len(pools["views"][-1]), npz)
+    if cfg.fit_first:
+        t1 = time.monotonic()
+        views, probs, values = (np.concatenate(pools[key]) for key in ("views", "probs", "values"))
+        fit = _fit(net, views, probs, values, cfg, cfg.seed)
+        path = save_policy(
+            out / "policy_iter0.pt",
+            net,
+            teacher.contract,
+            meta_for(0, len(views)),
+            mirror_average=cfg.equivariant,
+        )
+        save_policy(final, net, teacher.contract, meta_for(0, len(views)), mirror_average=cfg.equivariant)
+        rec0 = {
+            "iteration": 0,
+            "samples": len(views),
+            "fit_s": round(time.monotonic() - t1, 1),
+            **{f"fit_{k2}": round(v2, 4) for k2, v2 in fit.items()},
+            "policy": path.name,
+        }
+        with log_path.open("a") as fh:
+            fh.write(json.dumps(rec0) + "\n")
+        log.info("fit on the pooled data: %s (%.0f s)", path, rec0["fit_s"])
     for k in range(cfg.iterations):
         beta = cfg.beta(k)
         t0 = time.monotonic()
@@ -370,20 +510,11 @@ def run_dagger(cfg: DaggerConfig, out: Path) -> Path:
         t1 = time.monotonic()
         fit = _fit(net, views, probs, values, cfg, cfg.seed + k)
         t_fit = time.monotonic() - t1
-        meta = {
-            "made_by": "gcs dagger",
-            "teacher": str(cfg.teacher),
-            "teacher_meta": teacher.meta,
-            "iteration": k + 1,
-            "samples": len(views),
-            "depth": cfg.depth,
-            "frame_size": list(cfg.frame_size),
-            "jpeg_quality": cfg.jpeg_quality,
-            "mirror": cfg.mirror,
-            "seed": cfg.seed,
-        }
-        path = save_policy(out / f"policy_iter{k + 1}.pt", net, teacher.contract, meta)
-        save_policy(final, net, teacher.contract, meta)
+        meta = meta_for(k + 1, len(views))
+        path = save_policy(
+            out / f"policy_iter{k + 1}.pt", net, teacher.contract, meta, mirror_average=cfg.equivariant
+        )
+        save_policy(final, net, teacher.contract, meta, mirror_average=cfg.equivariant)
         rec = {
             "iteration": k + 1,
             "beta": beta,

@@ -141,6 +141,53 @@ def test_dagger_run_makes_a_policy_that_flies_with_the_teachers_contract(tmp_pat
     assert saved["steps_per_iter"] == 48 and saved["frame_size"] == [160, 120]
 
 
+def test_dagger_equivariant_fit_on_earlier_data_is_symmetric_and_sharpens_targets(tmp_path: Path) -> None:
+    from gcs.policy.files import _mirror_index
+    from gcs.train.dagger import sharpen
+
+    p = np.array([[0.5, 0.3, 0.2] + [0.0] * 46], np.float32)
+    np.testing.assert_array_equal(sharpen(p, 0.0)[0, :3], [1.0, 0.0, 0.0])
+    assert sharpen(p, 1.0) is p
+    half = sharpen(p, 0.5)[0]
+    assert half[0] > p[0, 0] and abs(float(half.sum()) - 1) < 1e-5
+    # Earlier labelled samples (random views, the teacher's labels are made up: one-hot left turns).
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 255, (40, 128, 128), dtype=np.uint8)
+    probs = np.full((40, 49), 1e-3, np.float32)
+    probs[:, 3] = 1.0
+    probs /= probs.sum(1, keepdims=True)
+    np.savez(tmp_path / "data_iter1.npz", views=views, probs=probs, values=np.zeros(40, np.float32))
+    with pytest.raises(ValueError, match="fit_first"):
+        DaggerConfig(iterations=0).validate()
+    cfg = DaggerConfig(
+        teacher=str(POLICY),
+        iterations=0,
+        data=str(tmp_path),
+        fit_first=True,
+        equivariant=True,
+        target_temperature=0.0,
+        epochs=1,
+        batch_size=16,
+        torch_threads=1,
+    )
+    final = run_dagger(cfg, tmp_path / "run")
+    pol = load_policy(final)
+    assert pol.mirror_average and pol.meta["equivariant"] and pol.meta["iteration"] == 0
+    assert pol.meta["samples"] == 40
+    # Symmetric by construction: pi(flip x)[mirror a] == pi(x)[a] up to float error.
+    mirror = _mirror_index().numpy()
+    worst = 0.0
+    for v in views[:8]:
+        _, a = pol.act(v)
+        _, b = pol.act(np.ascontiguousarray(v[:, ::-1]))
+        worst = max(worst, float(np.abs(b[mirror] - a).max()))
+    assert worst <= 1e-4, worst
+    rec = json.loads((tmp_path / "run" / "iterations.jsonl").read_text())
+    assert rec["iteration"] == 0 and rec["samples"] == 40
+    with pytest.raises(FileNotFoundError, match="data_iter"):
+        DaggerConfig(data=str(tmp_path / "run"), fit_first=True).data_files()
+
+
 def test_dagger_cli_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
     r = subprocess.run(
         [sys.executable, "-m", "gcs", "dagger", "--out", str(tmp_path), "--teacher", "/nope.pt"],
