@@ -11,6 +11,12 @@ KL early stop at 0.03. Each optimisation is switched off alone (2 local workers)
 ("SB3 defaults": fp32, NCHW, float32 buffer, 10 epochs of 64, no KL stop) in every setting.
 Steps/s counts env steps over the whole ``learn`` (rollouts + updates) after start-up.
 
+T/E (``--te``, also part of the full table): the env-only rate E of the same 2 spawned workers
+(random actions, no learner) and the end-to-end PPO rate T ("ours", 2 local workers), measured
+back to back on sim-truth and with the student depth network in the loop (the trainer's
+``estimator``: the pilot's 320x240 JPEG path). T/E is how much of the simulators' speed training
+keeps; collect-then-update cannot pass about 0.37 here (the update's share of a rollout).
+
 Also measured in isolation: one PPO epoch over a 512-sample rollout (forward + backward +
 Adam) for bf16 / channels-last on and off, and the rollout buffer's observation memory.
 The machine is shared: the load average is printed with the figures.
@@ -119,6 +125,61 @@ def run_train(
     return {"setting": setting, "sps": res.sps, "learn_s": res.wall_s, "total_s": total, "steps": res.steps}
 
 
+#: The trainer's ``estimator`` for the "student in the loop" rows: the pilot's own path.
+STUDENT_ESTIMATOR: dict[str, Any] = {"depth": "student", "engine": "onnxruntime"}
+
+
+def env_rate(steps: int, arena: str, seed: int, estimator: dict[str, Any] | None = None) -> dict[str, Any]:
+    """E: env steps/s of 2 spawned workers stepping random actions (no learner), after start-up."""
+    import numpy as np
+
+    from gcs.train.config import TrainConfig
+    from gcs.train.envs import make_local_vec_env
+
+    cfg = TrainConfig(env_kwargs={"arena": arena, "mode": "step"}, workers=2, estimator=estimator)
+    venv = make_local_vec_env(cfg.env_id, cfg.env_make_kwargs(), 2, estimator=estimator)
+    try:
+        venv.seed(seed)
+        venv.reset()
+        rng = np.random.default_rng(seed)
+        for _ in range(8):  # warm-up: first renders, onnxruntime sessions
+            venv.step(rng.integers(0, 49, 2))
+        t0 = time.monotonic()
+        n = 0
+        while n < steps:
+            venv.step(rng.integers(0, 49, 2))
+            n += 2
+        dt = time.monotonic() - t0
+    finally:
+        venv.close()
+    return {"eps": n / dt, "steps": n, "wall_s": dt}
+
+
+def te_rows(steps: int, arena: str, seed: int) -> list[dict[str, Any]]:
+    """E and T side by side (sim-truth, then the student in the loop), each with the load after it."""
+    rows = []
+    for depth, est in (("sim-truth", None), ("student (pilot path)", STUDENT_ESTIMATOR)):
+        e = env_rate(steps, arena, seed, est)
+        load_e = load()
+        t = run_train("2 local", {"estimator": est} if est else {}, steps, arena, seed)
+        rows.append(
+            {
+                "depth": depth,
+                "E": e["eps"],
+                "T": t["sps"],
+                "ratio": t["sps"] / e["eps"],
+                "load_e": load_e,
+                "load_t": load(),
+            }
+        )
+        r = rows[-1]
+        print(
+            f"| {depth} | {r['E']:.1f} | {r['T']:.1f} | {r['ratio']:.2f} | {load_e} / {r['load_t']} |",
+            flush=True,
+        )
+    return rows
+
+
 def micro_update(samples: int = 512, reps: int = 3, device: str = "cpu") -> list[dict[str, Any]]:
     """One PPO epoch (minibatches of 256) over ``samples`` uint8 views: forward, backward, Adam step."""
     import gymnasium as gym
@@ -198,6 +259,7 @@ def main() -> int:
     ap.add_argument("--arena", default="meta")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="only ours vs SB3 defaults, 2 local workers")
+    ap.add_argument("--te", action="store_true", help="only T/E: env-only rate E against PPO's rate T")
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--device", default="auto", help="the GPU for the CUDA rows (default: auto)")
     args = ap.parse_args()
@@ -232,6 +294,18 @@ def main() -> int:
         f"float32 {mem['float32']:.0f} MiB"
     )
     results["buffer_mib"] = mem
+    if args.te or not args.quick:
+        print(
+            f"\nT/E: env-only E (2 spawned workers, random actions) and end-to-end PPO T, arena {args.arena}:"
+        )
+        print("| depth | E env steps/s | T PPO steps/s | T/E | load avg (after E / after T) |")
+        print("|---|---|---|---|---|")
+        results["te"] = te_rows(args.steps, args.arena, args.seed)
+        if args.te:
+            results["load_end"] = load()
+            if args.json:
+                args.json.write_text(json.dumps(results, indent=1))
+            return 0
     if not args.quick:
         print(
             "\nOne PPO epoch over 512 samples (minibatch 256, 1 thread), and the rollout forward (2 views):"
