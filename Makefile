@@ -21,7 +21,7 @@ run: setup
 lint: setup
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
-	$(PY) -m mypy shared edge gcs sim bench tests
+	$(PY) -m mypy shared edge gcs sim bench analysis tests
 	$(VENV)/bin/lint-imports
 
 $(DJT):
@@ -124,7 +124,7 @@ main-job-starts: setup
 # Table I in spirit: depth view vs RGB view, same config, per seed pair (seed 0: 184k steps each;
 # seed 1: 80k steps each, side by side at low priority; seed 2: 120k each, side by side). The training logs are committed under models/policy.
 table1: setup
-	$(PY) bench/table1.py --depth models/policy --rgb models/policy/rgb-run \
+	$(PY) -m analysis.table1 --depth models/policy --rgb models/policy/rgb-run \
 	  --depth models/policy/table1-s1/depth --rgb models/policy/table1-s1/rgb \
 	  --depth models/policy/table1-s2/depth --rgb models/policy/table1-s2/rgb \
 	  --threshold 1000 --window 100 --max-steps 184320 --out docs/img/table1-return.png --json docs/results/table1.json

@@ -8,7 +8,7 @@ oldest view left) and a Markdown table, and prints the table, with the shares of
 and right turns over every decision of every run (a policy that turns one way only can fly a
 loop in one direction only).
 
-    .venv/bin/python -m bench.crash_views --arena hallway --cap-m 100 --out docs/results/crashes
+    .venv/bin/python -m analysis.crash_views --arena hallway --cap-m 100 --out docs/results/crashes
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from gcs.evaluation.runner import Actor, EvalSpec, RunRecord, eval_contract, fly
 from shared.grid import ActionGrid
 from shared.logs import setup_logging
 
-log = logging.getLogger("bench.crash_views")
+log = logging.getLogger("analysis.crash_views")
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -6,7 +6,7 @@ average of the raw episodic return first reaches a threshold, and the mean steps
 the ratio (a bound where RGB never got there), and across seeds their geometric mean. Also plots
 the return curves against env steps. ``make table1`` is the published comparison.
 
-    .venv/bin/python bench/table1.py --depth runs/a-depth --rgb runs/a-rgb \
+    .venv/bin/python -m analysis.table1 --depth runs/a-depth --rgb runs/a-rgb \
         --depth runs/b-depth --rgb runs/b-rgb --threshold 1000 --out docs/img/table1-return.png
 
 The paper reports 6 h (depth) against 68 h (RGB), 91 % less, to a return of about 800 on its

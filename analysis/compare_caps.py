@@ -4,7 +4,7 @@ The same seeded start poses fly the same path until the cap, so a sim-truth run 
 gives the 500 m-capped figure as ``min(safe_flight, 500)``. Reads the evaluations' ``msf.json``
 (or ``msf.json.gz``) written by ``make eval-sim-truth eval-student eval-rc``.
 
-    .venv/bin/python bench/compare_caps.py --cap-m 500
+    .venv/bin/python -m analysis.compare_caps --cap-m 500
 """
 
 from __future__ import annotations
