@@ -16,7 +16,7 @@ setup:
 	TORCH=$(TORCH) bash scripts/setup.sh
 
 run: setup
-	$(PY) scripts/main_job.py
+	$(PY) -m gcs demo
 
 lint: setup
 	$(PY) -m ruff check .
@@ -119,7 +119,7 @@ dagger: setup
 
 # The main job from its default start (held-out run 0) and five others.
 main-job-starts: setup
-	for i in 0 1 2 3 4 5; do $(PY) scripts/main_job.py --start-index $$i --out runs/main_job/start-$$i || exit 1; done
+	for i in 0 1 2 3 4 5; do $(PY) -m gcs demo --start-index $$i --out runs/main_job/start-$$i || exit 1; done
 
 # Table I in spirit: depth view vs RGB view, same config, per seed pair (seed 0: 184k steps each;
 # seed 1: 80k steps each, side by side at low priority; seed 2: 120k each, side by side). The training logs are committed under models/policy.

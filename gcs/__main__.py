@@ -12,6 +12,10 @@ from shared.logs import setup_logging
 # Modules are imported lazily so ``--help`` and light tools never load torch.
 COMMANDS: dict[str, tuple[str, str]] = {
     "fly": ("fly", "fly a vehicle (sim or drone) closed-loop: depth -> policy -> commands"),
+    "demo": (
+        "demo",
+        "the main job (make run): the simulator and the pilot as two programs, their flight shown live",
+    ),
     "train": ("train", "train the D-PPO policy with PPO on a simulator worker pool"),
     "dagger": ("dagger", "distil the sim-truth policy into one that flies on estimated depth (DAgger)"),
     "eval": ("evaluate", "Mean Safe Flight over seeded runs, with baselines, tables and plots"),
