@@ -37,7 +37,7 @@ import time
 from collections import Counter, deque
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any, Protocol
 
 from gcs.assets import shipped_policy
 
@@ -57,9 +57,13 @@ DEFAULT_OUT_ROOT = Path("runs") / "main_job"
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
-#: After the first Ctrl-C the pilot lands (a few seconds in the simulator); past this it is told
-#: again (it then stops waiting for the landing), and killed ``KILL_AFTER_S`` later.
+#: After the first Ctrl-C the pilot lands (a few seconds in the simulator); past this, with the
+#: vehicle still flying, it is told again (it then stops waiting for the landing), and killed
+#: ``KILL_AFTER_S`` later.
 LAND_WAIT_S = 15.0
+#: Once the vehicle is down the pilot only writes its summary and plot (seconds on a busy CPU):
+#: it is given this long from the landing before it is told again.
+FINISH_WAIT_S = 30.0
 KILL_AFTER_S = 3.0
 #: The simulator is stopped last, once the pilot has gone (it has the vehicle to land).
 SIM_STOP_S = 5.0
@@ -230,6 +234,10 @@ class FlightView:
             out = list(self._to_show)
             self._to_show.clear()
         return out
+
+    def flying(self) -> bool:
+        with self._lock:
+            return self.state is not None and self.state.flying
 
     def alive(self, role: str) -> bool:
         return f"{self.keys.base}/alive/{role}" in self.presence.alive()
@@ -413,15 +421,23 @@ class Child:
         return int(self.proc.returncode)
 
 
+class Signalled(Protocol):
+    """What :class:`Ending` needs of the pilot (a :class:`Child`; a fake in tests)."""
+
+    def signal(self, sig: int = signal.SIGTERM) -> None: ...
+
+
 class Ending:
-    """Ends the pilot in steps: SIGTERM (it lands and writes its summary), SIGTERM again after
-    ``LAND_WAIT_S`` or at a second Ctrl-C (it stops waiting for the landing), then SIGKILL
+    """Ends the pilot in steps: SIGTERM (it lands and writes its summary); SIGTERM again at a
+    second Ctrl-C, or when the vehicle still flies ``LAND_WAIT_S`` later, or the pilot still runs
+    ``FINISH_WAIT_S`` after the landing (it stops waiting for the landing); then SIGKILL
     ``KILL_AFTER_S`` later. The simulator stays up until the pilot has gone."""
 
-    def __init__(self, pilot: Child) -> None:
+    def __init__(self, pilot: Signalled) -> None:
         self.pilot = pilot
         self.told = 0
         self._next_at = math.inf
+        self._landed_at: float | None = None
 
     def tell(self) -> None:
         self.told += 1
@@ -432,10 +448,16 @@ class Ending:
             self.pilot.signal(signal.SIGKILL)
             self._next_at = math.inf
 
-    def tick(self) -> None:
-        if time.monotonic() >= self._next_at:
+    def tick(self, landed: bool) -> None:
+        """``landed``: the vehicle flew and is down now."""
+        now = time.monotonic()
+        if self.told == 1 and landed and self._landed_at is None:
+            # Down: what is left is the summary, which must not be cut short by the landing's clock.
+            self._landed_at = now
+            self._next_at = now + FINISH_WAIT_S
+        if now >= self._next_at:
             if self.told == 1:
-                log.warning("the pilot has not finished %.0f s after SIGTERM: telling it again", LAND_WAIT_S)
+                log.warning("the pilot is still running after SIGTERM: telling it again")
             self.tell()
 
 
@@ -503,7 +525,7 @@ def run(args: argparse.Namespace) -> int:
                 stop.clear()
                 interrupts += 1
                 ending.tell()
-            ending.tick()
+            ending.tick(view.ever_flew and not view.flying())
             if sim.rc is not None and not sim_died:
                 sim_died = True
                 if view.ever_flew and not interrupts:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from gcs.commands.demo import Ending
 from tests.conftest import REPO
 
 #: A progress line, as a person reads it (the demo prints them to stdout; here not a terminal).
@@ -136,7 +137,7 @@ def test_ctrl_c_in_flight_lands_writes_the_summary_and_leaves_no_child(
     assert len(kids) == 2, kids  # the simulator and the pilot
     t0 = time.monotonic()
     os.killpg(demo.proc.pid, signal.SIGINT)
-    rc = demo.wait(30)
+    rc = demo.wait(60)
     took = time.monotonic() - t0
     out = demo.text()
     assert rc == 130, out[-4000:]
@@ -145,8 +146,9 @@ def test_ctrl_c_in_flight_lands_writes_the_summary_and_leaves_no_child(
     assert s["took_off"] and s["landed"] and s["exit_reason"] == "signal", s
     assert json.loads((demo.out / "demo.json").read_text())["interrupted"]
     assert "flight summary" in out
-    # The landing in the simulator is a few seconds; the pilot's summary and plot a few more.
-    assert took < 20, f"{took:.1f} s from Ctrl-C to exit:\n{out[-2000:]}"
+    # The landing in the simulator is a few seconds; the pilot's summary and plot a few more
+    # (10 s in all at a load of 5 on 2 cores).
+    assert took < 30, f"{took:.1f} s from Ctrl-C to exit:\n{out[-2000:]}"
 
 
 @pytest.mark.timeout(120)
@@ -200,3 +202,60 @@ def test_bad_input_is_one_line_and_status_2_before_anything_starts(
     errors = [ln for ln in r.stderr.splitlines() if " E " in ln]
     assert len(errors) == 1 and says in errors[0], r.stderr
     assert not (tmp_path / "out").exists()  # nothing started, nothing written
+
+
+class _FakePilot:
+    """What ``Ending`` needs of a child: ``signal``, recorded."""
+
+    def __init__(self) -> None:
+        self.sent: list[int] = []
+
+    def signal(self, sig: int = signal.SIGTERM) -> None:
+        self.sent.append(sig)
+
+
+@pytest.fixture
+def short_waits(monkeypatch: pytest.MonkeyPatch) -> None:
+    from gcs.commands import demo
+
+    monkeypatch.setattr(demo, "LAND_WAIT_S", 0.2)
+    monkeypatch.setattr(demo, "FINISH_WAIT_S", 0.6)
+    monkeypatch.setattr(demo, "KILL_AFTER_S", 0.2)
+
+
+def _tick_for(ending: Ending, seconds: float, landed: bool) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        ending.tick(landed)
+        time.sleep(0.01)
+
+
+def test_each_ctrl_c_goes_one_step_further(short_waits: None) -> None:
+    pilot = _FakePilot()
+    ending = Ending(pilot)
+    ending.tell()
+    assert pilot.sent == [signal.SIGTERM]  # land and write the summary
+    ending.tell()
+    assert pilot.sent == [signal.SIGTERM] * 2  # do not wait for the landing
+    ending.tell()
+    assert pilot.sent == [signal.SIGTERM] * 2 + [signal.SIGKILL]
+
+
+def test_a_pilot_still_flying_is_told_again_then_killed(short_waits: None) -> None:
+    pilot = _FakePilot()
+    ending = Ending(pilot)
+    ending.tell()
+    _tick_for(ending, 0.1, landed=False)
+    assert pilot.sent == [signal.SIGTERM]
+    _tick_for(ending, 0.5, landed=False)
+    assert pilot.sent == [signal.SIGTERM, signal.SIGTERM, signal.SIGKILL]
+
+
+def test_a_landed_pilot_gets_the_time_to_write_its_summary(short_waits: None) -> None:
+    pilot = _FakePilot()
+    ending = Ending(pilot)
+    ending.tell()
+    _tick_for(ending, 0.4, landed=True)  # past LAND_WAIT_S, within FINISH_WAIT_S of the landing
+    assert pilot.sent == [signal.SIGTERM]
+    _tick_for(ending, 0.4, landed=True)
+    assert pilot.sent[:2] == [signal.SIGTERM, signal.SIGTERM]
