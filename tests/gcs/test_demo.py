@@ -151,6 +151,21 @@ def test_ctrl_c_in_flight_lands_writes_the_summary_and_leaves_no_child(
     assert took < 30, f"{took:.1f} s from Ctrl-C to exit:\n{out[-2000:]}"
 
 
+@pytest.mark.timeout(240)
+def test_a_simulator_lost_in_flight_ends_the_pilot_and_fails(tmp_path: Path, demos: list[Demo]) -> None:
+    demo = Demo(tmp_path, "--duration", "120")
+    demos.append(demo)
+    demo.wait_for(r"^t=\s*\d+s flying dec [1-9]", 150)
+    kids = children(demo.proc.pid)
+    sim = next(k for k in kids if " -m sim " in Path(f"/proc/{k}/cmdline").read_text().replace("\0", " "))
+    os.kill(sim, signal.SIGKILL)
+    rc = demo.wait(60)
+    out = demo.text()
+    assert rc == 1, out[-4000:]
+    assert "the simulator exited during the flight" in out, out[-2000:]
+    assert not [k for k in kids if running(k)], out[-2000:]
+
+
 @pytest.mark.timeout(120)
 def test_ctrl_c_while_starting_leaves_no_child(tmp_path: Path, demos: list[Demo]) -> None:
     demo = Demo(tmp_path)
