@@ -1,6 +1,6 @@
 """Are the student depth network's errors steady from frame to frame? (before modelling them in training)
 
-    .venv/bin/python bench/estimator_errors.py [--steps 300] [--arena hallway --arena warehouse]
+    .venv/bin/python -m analysis.estimator_errors [--steps 300] [--arena hallway --arena warehouse]
 
 Flies the shipped policy on the simulator's true depth (so the path is a real flight, 0.4 m a
 step) through held-out arenas and, at every step, makes both views of the same frame: the

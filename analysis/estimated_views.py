@@ -1,6 +1,6 @@
 """How far the cheap ways of making an estimated-depth view are from the pilot's, and what each costs.
 
-    .venv/bin/python bench/estimated_views.py [--frames 150] [--policy models/policy/dppo.pt]
+    .venv/bin/python -m analysis.estimated_views [--frames 150] [--policy models/policy/dppo.pt]
 
 The pilot flying the simulator sees a 320x240 JPEG (quality 85) through the student depth
 network. Training on estimated depth could render smaller or skip the JPEG to go faster: this

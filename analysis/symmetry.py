@@ -1,6 +1,6 @@
 """How left-right symmetric a policy is, on held-out views the pilot would see.
 
-    .venv/bin/python bench/symmetry.py --policy models/policy/dppo.pt [--policy other.pt] [--views 1000]
+    .venv/bin/python -m analysis.symmetry --policy models/policy/dppo.pt [--policy other.pt] [--views 1000]
 
 A mirror image of an indoor scene is as likely as the scene, so a good policy should act on the
 mirrored view as it acts on the view, mirrored: ``pi(flip x)[mirror a] == pi(x)[a]``. Views are
