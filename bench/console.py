@@ -12,7 +12,7 @@
 
     .venv/bin/python bench/console.py [--seconds 20] [--commands 30] [--no-sitl]
 
-Targets (issue: operator station): page latency p50 <= 100 ms; console <= 10 % of one core;
+Targets: page latency p50 <= 100 ms; console <= 10 % of one core;
 command -> accepted p50 <= 50 ms. Prints what it measured, with the machine's load.
 """
 

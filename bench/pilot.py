@@ -11,7 +11,7 @@ dropped are the ones a newer frame replaced before the pilot got to them (never 
 Part 2: the policy network's forward pass alone, batch 1: fp32 vs bf16 autocast (logits in fp32),
 contiguous vs channels_last.
 
-Targets (issue 5) on the 2-core CPU: ``student`` + policy p50 <= 20 ms, p99 <= 50 ms. When the
+Targets on the 2-core CPU: ``student`` + policy p50 <= 20 ms, p99 <= 50 ms. When the
 student's trained weights are not shipped, an untrained student of the same architecture is used
 (same compute) and the table says so.
 

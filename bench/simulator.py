@@ -15,7 +15,7 @@ What it measures, on this machine, with the load it has right now (printed: the 
   scene with as many boxes as ours. PyFlyt pins numpy < 2, which this project's environment does
   not allow, so it runs in its own venv (default ``~/.cache/mavnav/venv-pyflyt``, made here with
   ``python -m venv`` + ``pip install PyFlyt``); if that fails the table says so.
-Targets (issue 3): >= 150 env steps/s per process and >= 1.8x with two processes.
+Targets: >= 150 env steps/s per process and >= 1.8x with two processes.
 """
 
 from __future__ import annotations

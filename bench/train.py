@@ -14,7 +14,7 @@ Steps/s counts env steps over the whole ``learn`` (rollouts + updates) after sta
 Also measured in isolation: one PPO epoch over a 512-sample rollout (forward + backward +
 Adam) for bf16 / channels-last on and off, and the rollout buffer's observation memory.
 The machine is shared: the load average is printed with the figures.
-Target (issue 6): >= 40 env steps/s end to end on this 2-core CPU.
+Target: >= 40 env steps/s end to end on this 2-core CPU.
 
 With a CUDA device (``--device``, default ``auto``) the micro-benchmark also runs there, and the
 end-to-end "ours" row is repeated with the learner on the GPU (``gcs train --device``; the

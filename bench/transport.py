@@ -3,7 +3,7 @@
 Each round trip: this process sends a payload, an echo process (a real second process) sends it
 back. Zenoh uses ``shared.transport`` sessions (peer mode, explicit loopback endpoint, scouting
 off); the baseline is a pair of plain UDP sockets. Payload sizes 64 B and 50 KB (a 320x240 JPEG).
-Target (issue 2): median overhead over raw UDP <= 0.3 ms at 50 KB.
+Target: median overhead over raw UDP <= 0.3 ms at 50 KB.
 
     .venv/bin/python bench/transport.py [--rounds 2000]
 """

@@ -1,5 +1,5 @@
 # The RGB baseline of Table I: the same as meta.yaml with the RGB view (3x128x128), the paper's reward and
-# network. The reproduction's main run (issue 7):
+# network. The reproduction's main run:
 #   python -m gcs train --config configs/train/meta-rgb.yaml --out runs/dppo-meta-rgb
 #   python -m gcs train --config configs/train/meta-rgb.yaml --out runs/dppo-meta-rgb --resume
 # Fields and units: gcs/train/config.py (TrainConfig). Flags override this file.

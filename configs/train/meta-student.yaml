@@ -1,8 +1,8 @@
 # Fine-tune of the shipped D-PPO policy (models/policy/dppo.pt, 245,760 steps on meta.yaml) on
 # the meta arenas with the student depth network's fitted error (models/student/error_model.json:
 # blur, gamma distortion, correlated residual noise) in place of the train preset's milder
-# estimator error, so that the policy sees what the pilot's real input looks like (issue 7's
-# student-in-the-loop goal). Everything else is meta.yaml.
+# estimator error, so that the policy sees what the pilot's real input looks like (the
+# reproduction's student-in-the-loop goal). Everything else is meta.yaml.
 # Tried on 2026-12-13 and stopped at 92k steps: it made things worse. The student-in-the-loop
 # hallway MSF of the step-61,440 checkpoint fell to 28 m (the policy it started from: 186 m, same
 # seeds and cap), and the policy's entropy rose towards uniform (ln 49) near 78k steps. See

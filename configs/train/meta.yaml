@@ -1,5 +1,5 @@
 # D-PPO on the meta arenas (new random layout every episode), depth view, the paper's reward and
-# network. The reproduction's main run (issue 7):
+# network. The reproduction's main run:
 #   python -m gcs train --config configs/train/meta.yaml --out runs/dppo-meta
 #   python -m gcs train --config configs/train/meta.yaml --out runs/dppo-meta --resume
 # Fields and units: gcs/train/config.py (TrainConfig). Flags override this file.

@@ -1,9 +1,10 @@
 """Software in the loop, all real processes on loopback: ``python -m sim --tello`` (the simulator
 speaking the Tello's UDP protocol) + ``python -m edge`` + ``python -m gcs fly``.
 
-The pilot is the real ``gcs fly`` (``--depth sim-truth``: the emulator publishes ground-truth depth
-beside the protocol, since no student model ships yet); it is killed with SIGKILL, then a second
-one is frozen with SIGSTOP: the edge must hover within about 1 s and land within 6 s both times.
+The pilot is the real ``gcs fly`` (``--depth sim-truth``: the emulator publishes ground-truth
+depth beside the protocol, so the test does not depend on the student's speed); it is killed with
+SIGKILL, then a second one is frozen with SIGSTOP: the edge must hover within about 1 s and land
+within 6 s both times.
 """
 
 from __future__ import annotations
