@@ -1,4 +1,16 @@
-"""Process lifecycle: one way for every long-running program to stop cleanly on SIGINT/SIGTERM."""
+"""Process lifecycle: one way for every long-running program to stop cleanly on SIGINT/SIGTERM.
+
+The programs install their signal handlers here only (never ``signal.signal`` themselves):
+
+- :func:`stop_on_signals`: an event to poll (nodes, workers, recorders);
+- :func:`on_stop_signals`: a callback with the signal's name, e.g. the pilot's "land, and on a
+  second signal stop waiting for the landing"; returns a function restoring the old handlers;
+- :func:`interrupt_on_signals`: ``KeyboardInterrupt`` in the main thread, for a loop that polls
+  no flag (SB3's ``learn()``: the trainer saves its checkpoint on the way out);
+- :func:`exit_on_signals`: ``SystemExit``, so start-up unwinds through its context managers.
+
+SIGINT is always set explicitly: a job started with ``&`` from a script inherits it ignored.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +21,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from types import FrameType
 
 log = logging.getLogger(__name__)
@@ -28,14 +41,60 @@ def stop_on_signals(what: str = "stopping") -> StopSignal:
     """
     stop = StopSignal()
 
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.signal_name = signal.Signals(signum).name
-        log.info("%s: %s", stop.signal_name, what)
+    def _on_signal(name: str) -> None:
+        stop.signal_name = name
+        log.info("%s: %s", name, what)
         stop.set()
 
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    on_stop_signals(_on_signal)
     return stop
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def on_stop_signals(handler: Callable[[str], None]) -> Callable[[], None]:
+    """Call ``handler(name)`` (``"SIGINT"``, ``"SIGTERM"``) on each stop signal, in the main thread.
+
+    Returns a function that puts the previous handlers back. The handler runs between two
+    bytecodes of the main thread: it should set flags, not take locks the main thread may hold.
+    """
+
+    def _on_signal(signum: int, _frame: FrameType | None) -> None:
+        handler(signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, _on_signal) for s in STOP_SIGNALS}
+
+    def restore() -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
+
+
+def interrupt_on_signals() -> Callable[[], None]:
+    """SIGINT and SIGTERM (docker stop, a job scheduler) raise ``KeyboardInterrupt(name)``.
+
+    For work that polls no stop flag: the interrupt unwinds it as Ctrl-C does, through the code
+    that saves on the way out. Returns the restoring function of :func:`on_stop_signals`.
+    """
+
+    def _raise(name: str) -> None:
+        raise KeyboardInterrupt(name)
+
+    return on_stop_signals(_raise)
+
+
+def exit_on_signals(code: int = 0) -> Callable[[], None]:
+    """SIGINT and SIGTERM raise ``SystemExit(code)``: start-up unwinds through its context managers.
+
+    For the moments before a program installs its own handlers (after opening its session).
+    """
+
+    def _exit(_name: str) -> None:
+        raise SystemExit(code)
+
+    return on_stop_signals(_exit)
 
 
 def exit_watchdog(after_s: float, code: int, done: str) -> threading.Thread:

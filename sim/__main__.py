@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-from typing import Any
 
+from shared.lifecycle import exit_on_signals
 from shared.logs import setup_logging
 
 
@@ -36,16 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _exit_cleanly(signum: int, _frame: Any) -> None:
-    # Until a tool installs its own handler (after it has opened its session), Ctrl-C or SIGTERM
-    # unwinds through the context managers instead of killing the process mid-start-up.
-    raise SystemExit(0)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    signal.signal(signal.SIGTERM, _exit_cleanly)
-    signal.signal(signal.SIGINT, _exit_cleanly)
+    # Until a tool installs its own handler (after it has opened its session), Ctrl-C or SIGTERM
+    # unwinds through the context managers instead of killing the process mid-start-up.
+    exit_on_signals(0)
     # The box has 2 cores shared by many processes: keep numpy/OpenCV single-threaded.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if argv and argv[0] == "worker":

@@ -33,6 +33,54 @@ raise SystemExit(0 if stop.signal_name == "SIGTERM" else 1)
 """
 
 
+INTERRUPTS = """
+import time
+from shared.lifecycle import interrupt_on_signals
+interrupt_on_signals()
+print("ready", flush=True)
+try:
+    time.sleep(60)
+except KeyboardInterrupt as e:
+    print("interrupted by", e, flush=True)
+    raise SystemExit(0)
+raise SystemExit(1)
+"""
+
+CALLS_BACK = """
+import signal, time
+from shared.lifecycle import on_stop_signals
+seen = []
+restore = on_stop_signals(seen.append)
+print("ready", flush=True)
+while len(seen) < 2:
+    time.sleep(0.01)
+print("seen", seen, flush=True)
+restore()
+assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+print("restored", flush=True)
+time.sleep(60)
+"""
+
+
+def test_interrupt_on_signals_raises_keyboard_interrupt_named_after_the_signal(procs: Procs) -> None:
+    p = procs.start("-c", INTERRUPTS, name="interrupts")
+    assert wait_until(lambda: "ready" in Procs.output(p), 20.0), Procs.output(p)
+    p.send_signal(signal.SIGTERM)
+    assert Procs.wait_exit(p, 20) == 0, Procs.output(p)
+    assert "interrupted by SIGTERM" in Procs.output(p)
+
+
+def test_on_stop_signals_calls_back_each_time_and_restores(procs: Procs) -> None:
+    p = procs.start("-c", CALLS_BACK, name="calls-back")
+    assert wait_until(lambda: "ready" in Procs.output(p), 20.0), Procs.output(p)
+    p.send_signal(signal.SIGINT)
+    p.send_signal(signal.SIGTERM)  # pending signals run their handlers in signal-number order
+    assert wait_until(lambda: "restored" in Procs.output(p), 20.0), Procs.output(p)
+    assert "seen ['SIGINT', 'SIGTERM']" in Procs.output(p)
+    p.send_signal(signal.SIGTERM)  # the default handler again: the process dies of it
+    assert Procs.wait_exit(p, 20) == -signal.SIGTERM
+
+
 def test_stalled_teardown_exits_with_its_code_and_the_stacks(procs: Procs) -> None:
     t0 = time.monotonic()
     p = procs.start("-c", STALLS, name="stalls")
