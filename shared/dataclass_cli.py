@@ -84,6 +84,140 @@ def _json_dict(text: str) -> dict[str, Any]:
     return value
 
 
+_TRUE = ("true", "1", "yes")
+_FALSE = ("false", "0", "no")
+_NONE = type(None)
+
+
+def coerce_value(tp: Any, value: Any, name: str = "value") -> Any:
+    """``value`` (JSON- or YAML-decoded, or raw text) as a field of type ``tp``, else a ValueError.
+
+    The error is one line naming the field, what it takes and what it got. ``bool`` takes
+    true/false, 1/0 or yes/no (any case) and JSON true/false; ``int`` an integer (not a bool);
+    ``float`` a number; ``str`` text; ``Literal`` one of its values; ``X | None`` also null;
+    ``dict``/``list``/``tuple`` a JSON object/array; ``Any`` anything.
+    """
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and _NONE in args:
+            return None
+        errors: list[str] = []
+        for a in args:
+            if a is _NONE:
+                continue
+            try:
+                return coerce_value(a, value, name)
+            except ValueError as e:
+                errors.append(str(e).split(": expected ", 1)[-1].split(", got ")[0])
+        none = " or null" if _NONE in args else ""
+        raise ValueError(f"{name}: expected {' or '.join(errors)}{none}, got {value!r}")
+    if origin is typing.Literal:
+        choices = typing.get_args(tp)
+        if value in choices:
+            return value
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, int) and value in (0, 1):
+            return bool(value)
+        if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
+            return value.strip().lower() in _TRUE
+        raise ValueError(f"{name}: expected a boolean (true/false, 1/0, yes/no), got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, str) and re.fullmatch(r"\s*[-+]?\d+\s*", value):
+            return int(value)
+        raise ValueError(f"{name}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        raise ValueError(f"{name}: expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ValueError(f"{name}: expected text, got {value!r}")
+    if tp is dict or origin is dict:
+        if isinstance(value, dict):
+            return value
+        raise ValueError(f"{name}: expected a JSON object, got {value!r}")
+    if tp is list or origin is list:
+        if isinstance(value, list):
+            return value
+        raise ValueError(f"{name}: expected a JSON array, got {value!r}")
+    if origin is tuple:
+        if isinstance(value, str):
+            try:
+                return parse_wxh(value)
+            except ValueError:
+                raise ValueError(f"{name}: expected a size WxH such as 320x240, got {value!r}") from None
+        if isinstance(value, list | tuple):
+            items = [a for a in typing.get_args(tp) if a is not Ellipsis]
+            if len(typing.get_args(tp)) == 2 and typing.get_args(tp)[1] is Ellipsis:
+                return tuple(coerce_value(items[0], v, name) for v in value)
+            if len(value) == len(items):
+                return tuple(coerce_value(a, v, name) for a, v in zip(items, value, strict=True))
+        raise ValueError(f"{name}: expected an array of {len(typing.get_args(tp))} values, got {value!r}")
+    if isinstance(tp, type) and isinstance(value, tp):
+        return value
+    raise ValueError(f"{name}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
+
+
+def checked_fields(cls: type, data: dict[str, Any], what: str = "config") -> dict[str, Any]:
+    """``data`` with every value coerced to its field's type; unknown keys and bad values refused.
+
+    One ValueError naming the key (and the known keys, or what the field takes), so a config file
+    or ``--set key=value`` with ``bf16: maybe`` fails before any work instead of running anyway.
+    """
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        # A silently ignored key is how PEDRA's transfer learning never took effect.
+        raise ValueError(f"unknown {what} keys {unknown}; known keys: {sorted(names)}")
+    return {k: coerce_value(hints[k], v, k) for k, v in data.items()}
+
+
+def parse_set(cls: type, item: str, what: str = "config") -> tuple[str, Any]:
+    """``"key=value"`` (``--set``) -> (key, the value as the field's type), or one ValueError.
+
+    The value is JSON where it parses as JSON, else the text itself (so ``exp_name=run1`` and
+    ``bf16=false`` both work); a text field always takes the text as written (``exp_name=007``).
+    """
+    key, eq, text = item.partition("=")
+    key = key.strip()
+    if not key or not eq:
+        raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+    hints = typing.get_type_hints(cls)
+    if key not in {f.name for f in dataclasses.fields(cls)}:
+        known = sorted(f.name for f in dataclasses.fields(cls))
+        raise ValueError(f"--set {item!r}: unknown {what} key {key!r}; known keys: {known}")
+    value: Any
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = text
+    tp = hints[key]
+    takes_text = tp is str or (
+        typing.get_origin(tp) in (typing.Union, types.UnionType) and str in typing.get_args(tp)
+    )
+    if takes_text and not isinstance(value, str) and not (value is None and text.strip() == "null"):
+        value = text
+    try:
+        return key, coerce_value(tp, value, key)
+    except ValueError as e:
+        raise ValueError(f"--set {item!r}: {str(e).split(': ', 1)[1]}") from None
+
+
 def _converter(tp: Any) -> tuple[Any, str]:
     """(argparse type, metavar) for a field type; bool is handled by the caller."""
     origin = typing.get_origin(tp)

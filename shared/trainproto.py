@@ -8,7 +8,9 @@ Keys are ``shared.keys.TrainKeys(pool)``; ``n`` is the worker's number.
 
 - ``info(n)``: query payload JSON ``{"v"}`` (or empty); reply payload JSON ``{"v", "env_id",
   "env_kwargs", "observation_space": {"shape", "dtype", "low", "high"}, "n_actions", "pid",
-  "host", "client", "steps"}``. A uniform bound travels as one number.
+  "host", "client", "steps", "policy_settings"}`` (``policy_settings``: the env's
+  ``shared.policy_settings.PolicySettings.to_dict()``, when it declares them; the trainer stamps
+  its contract from it). A uniform bound travels as one number.
 - ``reset(n)``: query payload JSON ``{"v", "seed": int|null, "options": {...}, "client": str}``;
   reply payload = the observation's raw bytes (C order), attachment JSON ``{"v", "info"}``.
 - ``step(n)``: query payload JSON ``{"v", "action": int, "client"}``; reply payload = the next

@@ -7,9 +7,9 @@ render squashed to (3, 128, 128) uint8. Action: ``Discrete(49)``, the shared 7x7
 (never the noised observation). ``terminated`` on collision; ``truncated`` at ``max_steps`` or
 when the flown distance reaches ``cap_m``.
 
-Motion modes: ``step`` turns in place by the grid's yaw, then teleports one 0.4 m step (climb
-clipped to the height envelope) with the body swept along the segment; ``rc`` holds the grid's
-``rc`` command for ``rc_period_s`` and integrates the vehicle model with its lags.
+Motion modes: ``step`` turns in place by the grid's yaw, then teleports one ``step_m`` step (0.4 m
+by default; climb clipped to the height envelope) with the body swept along the segment; ``rc``
+holds the grid's ``rc`` command for ``rc_period_s`` and integrates the vehicle model with its lags.
 
 Domain randomisation is one :class:`Randomisation` (a dataclass, a dict of its fields, a preset
 name ``"none"``/``"train"``, or a JSON file path), all drawn from ``self.np_random``.
@@ -17,8 +17,9 @@ name ``"none"``/``"train"``, or a JSON file path), all drawn from ``self.np_rand
 ``info`` keys: ``step_m``, ``distance_m``, ``safe_flight_m``, ``progress`` (``max_reach_m``,
 ``area_m2``), ``pose`` (x, y, z m, yaw deg cw), ``free_centre`` (view pixels or None),
 ``collided``, ``steps``, ``arena``.
-Extra public methods (reach them via ``env.unwrapped``): :meth:`render_rgbd`, :meth:`arena_map`,
-:meth:`start_pose`, and the attribute ``account`` (the flight's ``FlightAccount``, path included).
+Extra public methods (reach them via ``env.unwrapped``): :meth:`policy_settings` (what a policy's
+contract is built from), :meth:`render_rgbd`, :meth:`arena_map`, :meth:`start_pose`, and the
+attribute ``account`` (the flight's ``FlightAccount``, path included).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from gymnasium import spaces
 
 from shared.grid import ActionGrid, GridMove, RcCalibration
 from shared.msf import FlightAccount
+from shared.policy_settings import PolicySettings
 from shared.reward import DEFAULT_FREE_M, reward_metric
 from shared.view import METRIC_SPAN_MIN, VIEW_SIZE, depth_to_view, resize_to_view, to_inverse, view_to_uint8
 from sim.arenas import ArenaMap, ArenaSpec, MetaConfig, Pose, StartSampler, arena_map, build_arena
@@ -368,6 +370,16 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         self.world.close()
 
     # ------------------------------------------------------------ public extras
+
+    def policy_settings(self) -> PolicySettings:
+        """What this instance's observation and actions mean: a policy's contract is built from it."""
+        return PolicySettings(
+            obs=self.obs_kind,
+            grid=self.grid,
+            motion=self.mode,
+            rc_period_s=self.rc_period_s if self.mode == "rc" else None,
+            rc_calibration=self.vcfg.rc,
+        )
 
     def render_rgbd(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """RGB uint8 (H, W, 3) and metric z-depth float32 (H, W, m) at the current pose (copies)."""

@@ -199,6 +199,12 @@ def pick_index() -> int:
     return 1000 + secrets.randbelow(2**31 - 1001)
 
 
+def _settings(env: gym.Env[Any, Any]) -> dict[str, Any]:
+    """``{"policy_settings": ...}`` when the env declares them (the trainer stamps its contract from it)."""
+    fn = getattr(env.unwrapped, "policy_settings", None)
+    return {"policy_settings": fn().to_dict()} if callable(fn) else {}
+
+
 def run(args: argparse.Namespace) -> int:
     TrainKeys(args.pool)  # refuse a bad pool name before the env is built
     # Handlers first, before the env is built and long before the liveliness token says "here":
@@ -215,7 +221,12 @@ def run(args: argparse.Namespace) -> int:
     with open_session(ZenohOptions.from_args(args)) as session:
         index = args.index if args.index is not None else pick_index()
         worker = Worker(
-            session, args.pool, index, env, {"env_id": args.env_id, "env_kwargs": jsonable(kwargs)}, stop
+            session,
+            args.pool,
+            index,
+            env,
+            {"env_id": args.env_id, "env_kwargs": jsonable(kwargs), **_settings(env)},
+            stop,
         )
         try:
             worker.serve()

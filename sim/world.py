@@ -13,17 +13,41 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
-import pybullet as p
 
 from sim import textures
 from sim.arenas import ArenaSpec, Box
 from sim.camera import CameraConfig, linearise_depth, projection_matrix, view_matrix
 
 log = logging.getLogger(__name__)
+
+
+def _quiet_import_pybullet() -> ModuleType:
+    """``import pybullet`` without the build-time line its C module writes to stderr.
+
+    That line came before every one-line refusal a person reads (``gcs train --arena halway``).
+    Only fd 2 is muted, and only for the import (at start-up, before any thread logs); an
+    import error still raises as usual.
+    """
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        import pybullet
+
+        return pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+p = _quiet_import_pybullet()
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ import functools
 import json
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from gcs.assets import shipped_policy
@@ -67,6 +68,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--mode", choices=["step", "rc"], default="step", help="motion mode (default step)")
     parser.add_argument(
+        "--step-m",
+        type=float,
+        metavar="M",
+        help="horizontal length of one step (default: the step the learnt policies were trained with, "
+        "all the same, else 0.4); the baselines fly it too",
+    )
+    parser.add_argument(
         "--frame-size", default="320x240", help="RGB render size for non-sim-truth depth (WxH)"
     )
     parser.add_argument(
@@ -97,10 +105,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_depth_args(parser, default="sim-truth")
 
 
+def _plot_curves(args: argparse.Namespace, out: Path) -> int:
+    """The return curve of each ``--training-log`` run into ``out`` (made here); 2 if one is missing."""
+    from gcs.evaluation.report import plot_return_curve
+
+    out.mkdir(parents=True, exist_ok=True)
+    for i, run_dir in enumerate(args.training_log or []):
+        name = "return_curve.png" if i == 0 else f"return_curve_{i}.png"
+        try:
+            p = plot_return_curve(Path(run_dir), out / name, window=args.window)
+            log.info("return curve: %s", p)
+        except FileNotFoundError as e:
+            log.error("%s", e)
+            return 2
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    from gcs.depth import DepthModelError, backend_from_args, check_depth_args
     from gcs.device import DeviceError, cuda_contexts_note, device_from_args
-    from gcs.evaluation.report import RunProgress, plot_return_curve, write_outputs
-    from gcs.evaluation.runner import BASELINES, EvalSpec, RunRecord, evaluate, evaluate_parallel
+    from gcs.evaluation.report import RunProgress, write_outputs
+    from gcs.evaluation.runner import (
+        BASELINES,
+        EvalSpec,
+        RunRecord,
+        env_kwargs_for,
+        evaluate,
+        evaluate_parallel,
+        resolve_step_m,
+    )
+    from gcs.train.envs import probe_env
     from shared.dataclass_cli import parse_wxh
 
     try:
@@ -119,28 +153,15 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--cap-m {args.cap_m}: the distance cap must be > 0")
         if args.jobs < 1:
             raise ValueError(f"--jobs {args.jobs}: need at least one process")
+        if args.step_m is not None and not args.step_m > 0:
+            raise ValueError(f"--step-m {args.step_m}: the step must be > 0 m")
+        check_depth_args(args)
     except ValueError as e:
         log.error("%s", e)
         return 2
-    try:
-        device = device_from_args(args, "policies and depth")
-    except DeviceError as e:
-        log.error("%s", e)
-        return 2
-    # Resolved once, as a string: worker processes get the same device through the spec and flags.
-    args.device = str(device)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for i, run_dir in enumerate(args.training_log or []):
-        name = "return_curve.png" if i == 0 else f"return_curve_{i}.png"
-        try:
-            p = plot_return_curve(Path(run_dir), out / name, window=args.window)
-            log.info("return curve: %s", p)
-        except FileNotFoundError as e:
-            log.error("%s", e)
-            return 2
     if args.training_log and not args.policy and not args.arena:
-        return 0
+        return _plot_curves(args, out)  # the return curves only
     arenas = [(n, d or args.density) for n, d in map(_arena, args.arena or ["hallway"])]
     spec = EvalSpec(
         arenas=arenas,
@@ -156,16 +177,28 @@ def run(args: argparse.Namespace) -> int:
         env_id=args.env_id,
         env_kwargs=env_kwargs,
         max_steps=args.max_steps,
-        device=args.device,
+        step_m=args.step_m,
     )
-    note = cuda_contexts_note(args.device, args.jobs, len(spec.arenas) * len(spec.policies))
-    if note:
-        log.info("%s", note)
+    try:
+        # Before any work: the policies' step (or a refusal naming theirs), then one env per
+        # arena, so a misspelt arena or env kwarg is one line (with the valid names), not a traceback.
+        spec = resolve_step_m(spec)
+        for arena, density in spec.arenas:
+            probe_env(spec.env_id, env_kwargs_for(spec, arena, density))
+    except (ValueError, FileNotFoundError) as e:
+        log.error("%s", e)
+        return 2
+    try:
+        device = device_from_args(args, "policies and depth")
+    except DeviceError as e:
+        log.error("%s", e)
+        return 2
+    # Resolved once, as a string: worker processes get the same device through the spec and flags.
+    args.device = str(device)
+    spec = replace(spec, device=args.device)
     backend = None
     factory = None
     if args.depth != "sim-truth":
-        from gcs.depth import DepthModelError, backend_from_args
-
         # Workers rebuild the backend from the flags (a loaded network does not cross processes);
         # the namespace loses the subcommand's module object, which does not pickle.
         flags = argparse.Namespace(**{k: v for k, v in vars(args).items() if not k.startswith("_")})
@@ -175,6 +208,12 @@ def run(args: argparse.Namespace) -> int:
         except (DepthModelError, FileNotFoundError, ValueError) as e:
             log.error("%s", e)
             return 2
+    rc = _plot_curves(args, out)
+    if rc:
+        return rc
+    note = cuda_contexts_note(args.device, args.jobs, len(spec.arenas) * len(spec.policies))
+    if note:
+        log.info("%s", note)
     t0 = time.monotonic()
 
     runs = RunProgress(len(spec.arenas) * len(spec.policies) * spec.runs)

@@ -20,13 +20,13 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import threading
 from pathlib import Path
-from types import FrameType
 
 from gcs.assets import shipped_policy
 from gcs.device import add_device_arg
+from shared.grid import ActionGrid
+from shared.lifecycle import on_stop_signals
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
@@ -49,6 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=["step", "rc"], default="step", help="command mode (default: step)")
     parser.add_argument(
         "--rc-period", type=float, default=0.5, metavar="S", help="rc mode control period (s)"
+    )
+    parser.add_argument(
+        "--step-m",
+        type=float,
+        default=ActionGrid().step_m,
+        metavar="M",
+        help=f"step mode: horizontal length of one step (m, >= 0.2; default {ActionGrid().step_m}); "
+        "a policy trained with another step is refused, naming its step",
     )
     parser.add_argument(
         "--takeoff", action="store_true", help="take off first (else wait for the vehicle to fly)"
@@ -88,23 +96,31 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     import torch
 
-    from gcs.depth import DepthModelError, backend_from_args
+    from gcs.depth import DepthModelError, backend_from_args, check_depth_args
     from gcs.device import DeviceError, device_from_args
     from gcs.pilot.heuristic import HeuristicPolicy
     from gcs.pilot.loop import Pilot, PilotConfig
     from gcs.pilot.pipeline import Actor
     from gcs.policy.files import ContractMismatchError, PolicyFileError, load_policy, make_contract
-    from shared.grid import ActionGrid, RcCalibration
+    from shared.grid import RcCalibration
     from shared.transport import ZenohOptions, keyspace_from_args, open_session
 
     torch.set_num_threads(max(1, args.threads))
+    try:
+        check_depth_args(args)
+        try:
+            grid = ActionGrid(step_m=args.step_m)
+        except ValueError as e:
+            raise ValueError(f"--step-m {args.step_m}: {e}") from None
+    except ValueError as e:
+        log.error("%s", e)
+        return 2
     try:
         device = device_from_args(args, "depth and policy")
     except DeviceError as e:
         log.error("%s", e)
         return 2
     args.device = str(device)  # resolved once: the depth backend gets the same device
-    grid = ActionGrid()
     calib = RcCalibration()
     if args.mode == "rc":
         try:
@@ -128,7 +144,13 @@ def run(args: argparse.Namespace) -> int:
             # Which file flies, in full: the default depends on where mavnav is installed (gcs/assets.py).
             log.info("policy %s loaded", Path(args.policy).resolve())
         depth = backend_from_args(args, **({"threads": args.threads} if args.depth == "student" else {}))
-    except (FileNotFoundError, DepthModelError, ContractMismatchError, PolicyFileError) as e:
+    except ContractMismatchError as e:
+        # The step is the one difference a flag can make right: say which value the policy needs.
+        trained = load_policy(args.policy, None).contract.get("grid", {}).get("step_m")
+        hint = f" (fly it with --step-m {trained})" if trained not in (None, grid.step_m) else ""
+        log.error("%s%s", e, hint)
+        return 2
+    except (FileNotFoundError, DepthModelError, PolicyFileError) as e:
         log.error("%s", e)
         return 2
     if getattr(depth, "diagnosis_only", False):
@@ -149,8 +171,7 @@ def run(args: argparse.Namespace) -> int:
     keys = keyspace_from_args(args)
     pilot: Pilot | None = None
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        name = signal.Signals(signum).name
+    def on_signal(name: str) -> None:
         if stop.is_set() and pilot is not None:
             log.warning("%s again: not waiting for the landing to finish", name)
             pilot.abort.set()
@@ -160,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
             pilot.exit_reason = "signal"
         stop.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    restore_signals = on_stop_signals(on_signal)
     try:
         with open_session(ZenohOptions.from_args(args)) as session:
             attach = getattr(depth, "attach", None)
@@ -181,5 +202,4 @@ def run(args: argparse.Namespace) -> int:
                     close()
         return rc
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        restore_signals()

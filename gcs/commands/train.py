@@ -12,15 +12,14 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import signal
 import time
 from pathlib import Path
-from types import FrameType
 
 from gcs.device import add_device_arg  # light: no torch until called
 from gcs.train.config import TrainConfig  # light: a dataclass, no torch
+from shared.dataclass_cli import parse_set
+from shared.lifecycle import interrupt_on_signals
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
@@ -69,8 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--set",
         action="append",
         default=[],
-        metavar="KEY=JSON",
-        help="any config field, e.g. --set bf16=false",
+        metavar="KEY=VALUE",
+        help="any config field, typed as the field (JSON or plain text), e.g. --set bf16=false "
+        '--set \'env_kwargs={"arena": "hallway", "step_m": 0.5}\'',
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     # Not a config field: the device is the machine's, so a GPU run can resume on a CPU.
@@ -88,15 +88,9 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
     else:
         cfg = TrainConfig()
     for item in args.set:
-        key, _, value = item.partition("=")
-        if not key or not _:
-            raise ValueError(f"--set {item!r}: expected KEY=JSON")
-        data = cfg.to_dict()
-        try:
-            data[key] = json.loads(value)
-        except json.JSONDecodeError:
-            data[key] = value
-        cfg = TrainConfig.from_dict(data)
+        # Typed per field: --set bf16=maybe is refused here (it used to train anyway).
+        key, value = parse_set(TrainConfig, item, "training config")
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), key: value})
     env_kwargs = dict(cfg.env_kwargs)
     for name in ("arena", "density", "mode"):
         v = getattr(args, name, None)
@@ -122,35 +116,31 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
-def _interrupt_on_signals() -> None:
-    """SIGTERM (docker stop, a job scheduler) and SIGINT end a run the way Ctrl-C does.
-
-    SB3's learn() polls no stop flag, so the signal raises KeyboardInterrupt in the main thread.
-    SIGINT is set explicitly because a job started with ``&`` from a script inherits it ignored.
-    """
-
-    def _raise(signum: int, _frame: FrameType | None) -> None:
-        raise KeyboardInterrupt(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGTERM, _raise)
-    signal.signal(signal.SIGINT, _raise)
-
-
 def run(args: argparse.Namespace) -> int:
     from gcs.device import DeviceError, device_from_args
     from gcs.train.remote import WorkerError, WorkerLostError
-    from gcs.train.trainer import TrainError, train
+    from gcs.train.trainer import EnvConfigError, TrainError, train
     from shared.transport import ZenohOptions
 
-    try:
-        device = device_from_args(args, "the learner (simulator workers stay on the CPU)")
-    except DeviceError as e:
-        log.error("%s", e)
-        return 2
     try:
         cfg = build_config(args)
     except (ValueError, FileNotFoundError, TypeError) as e:
         log.error("bad training configuration: %s", e)
+        return 2
+    if cfg.remote_workers == 0 and not args.resume:
+        # One env here before anything else: a bad arena or kwarg is one line, not a traceback
+        # from every spawned worker (a resumed run is checked by train() with its saved config).
+        from gcs.train.envs import probe_env
+
+        try:
+            probe_env(cfg.env_id, cfg.env_make_kwargs())
+        except ValueError as e:
+            log.error("bad env settings: %s", e)
+            return 2
+    try:
+        device = device_from_args(args, "the learner (simulator workers stay on the CPU)")
+    except DeviceError as e:
+        log.error("%s", e)
         return 2
     if args.out is None:
         if args.resume:
@@ -159,7 +149,9 @@ def run(args: argparse.Namespace) -> int:
         env = cfg.env_id.split(":")[-1]
         args.out = f"runs/{env}__{cfg.exp_name}__{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
         log.info("run directory: %s", args.out)
-    _interrupt_on_signals()
+    # SB3's learn() polls no stop flag: SIGTERM (docker stop, a scheduler) and SIGINT raise
+    # KeyboardInterrupt in it, and the run saves its checkpoint on the way out.
+    interrupt_on_signals()
     try:
         res = train(
             cfg,
@@ -169,6 +161,9 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             device=device,
         )
+    except EnvConfigError as e:
+        log.error("bad env settings: %s", e)
+        return 2
     except (TrainError, WorkerLostError, WorkerError) as e:
         log.error("%s", e)
         return 3

@@ -140,6 +140,24 @@ def add_depth_args(parser: argparse.ArgumentParser, default: str = DEFAULT_BACKE
     )
 
 
+def check_depth_args(args: argparse.Namespace) -> None:
+    """Refuse (ValueError) a ``--depth-model`` the chosen backend would never read.
+
+    ``--depth sim-truth`` (``gcs eval``'s default) uses the simulator's depth: a model named beside
+    it would be silently ignored, and a missing one would not even be noticed.
+    """
+    model = getattr(args, "depth_model", None)
+    if model and args.depth == "sim-truth":
+        from pathlib import Path
+
+        state = "" if Path(model).exists() else " (no such file either)"
+        raise ValueError(
+            f"--depth-model {model}{state}: --depth sim-truth reads no model file; name the backend "
+            "that reads it (--depth student: a .safetensors, --depth onnx: a .onnx, "
+            "--depth depth-anything: a model directory)"
+        )
+
+
 def backend_from_args(args: argparse.Namespace, **extra: Any) -> DepthBackend:
     """:func:`make_backend` from the flags of :func:`add_depth_args`."""
     opts: dict[str, Any] = dict(extra)

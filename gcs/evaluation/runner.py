@@ -25,6 +25,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
+from shared.baselines import RandomActor, StraightActor
 from shared.grid import ActionGrid
 from shared.msf import FlightAccount
 
@@ -40,35 +41,14 @@ class Actor(Protocol):
     def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]: ...
 
 
-class RandomActor:
-    """Uniform over the 49 actions, from its own seeded generator."""
-
-    name = "random"
-
-    def __init__(self, seed: int = 0, n_actions: int = 49) -> None:
-        self.rng = np.random.default_rng(seed)
-        self.n = n_actions
-
-    def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
-        return int(self.rng.integers(self.n)), np.full(self.n, 1.0 / self.n, np.float32)
-
-
-class StraightActor:
-    """Always the centre cell: fly straight ahead."""
-
-    name = "straight"
-
-    def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
-        p = np.zeros(49, np.float32)
-        a = ActionGrid().straight_action
-        p[a] = 1.0
-        return a, p
-
-
 def make_actor(
     spec: str, contract: dict[str, Any] | None, seed: int, device: str = "cpu"
 ) -> tuple[str, Actor]:
-    """``random`` | ``straight`` | ``heuristic`` | a policy path -> (label, actor); a policy on ``device``."""
+    """``random`` | ``straight`` | ``heuristic`` | a policy path -> (label, actor); a policy on ``device``.
+
+    The baselines have one implementation each: ``shared.baselines`` (random, straight) and the
+    pilot's ``gcs.pilot.heuristic`` (heuristic).
+    """
     if spec == "random":
         return "random", RandomActor(seed)
     if spec == "straight":
@@ -80,21 +60,11 @@ def make_actor(
         return "heuristic", HeuristicPolicy()
     from pathlib import Path
 
-    from gcs.policy.files import ContractMismatchError, contract_diff, load_policy
+    from gcs.policy.files import load_policy
 
     pol = load_policy(spec, expected_contract=None, device=device)
     if contract is not None:
-        diffs = contract_diff(contract, pol.contract)
-        # A step-trained policy may be flown in rc mode on purpose (issue 7 measures that transfer);
-        # any other difference (view, grid, input) would make the numbers meaningless.
-        motion = [d for d in diffs if d.startswith(("motion", "rc."))]
-        other = [d for d in diffs if d not in motion]
-        if other:
-            raise ContractMismatchError(spec, other)
-        if motion:
-            log.warning(
-                "%s: flown under another motion mode than it was trained in: %s", spec, "; ".join(motion)
-            )
+        check_contract(spec, pol.contract, contract)
     p = Path(spec).resolve()
     # Name a run's files after the run: runs/dppo-meta/policy.pt and .../checkpoints/latest.zip -> dppo-meta.
     if p.stem == "policy":
@@ -102,6 +72,74 @@ def make_actor(
     if p.parent.name == "checkpoints":
         return f"{p.parent.parent.name}@{p.stem}", pol
     return p.stem, pol
+
+
+def check_contract(name: str, trained: dict[str, Any], here: dict[str, Any]) -> None:
+    """Refuse (``ContractMismatchError``) a policy whose contract differs from the env's but in motion.
+
+    A step-trained policy may be flown in rc mode on purpose (that transfer is measured); any other
+    difference (view, grid and its step, input) would make the numbers meaningless.
+    """
+    from gcs.policy.files import ContractMismatchError, contract_diff
+
+    diffs = contract_diff(here, trained)
+    motion = [d for d in diffs if d.startswith(("motion", "rc."))]
+    other = [d for d in diffs if d not in motion]
+    if other:
+        raise ContractMismatchError(name, other)
+    if motion:
+        log.warning("%s: flown under another motion mode than it was trained in: %s", name, "; ".join(motion))
+
+
+def is_baseline(policy: str) -> bool:
+    return policy in BASELINES
+
+
+def resolve_step_m(spec: EvalSpec) -> EvalSpec:
+    """``spec`` with ``step_m`` set: as given, else the learnt policies' (all must agree), else 0.4.
+
+    A policy trained with another step length is flown with that step, and the baselines beside
+    it with the same one, so their numbers compare; policies trained with different steps cannot
+    share one evaluation and are refused with their steps named.
+    """
+    from gcs.policy.files import load_policy
+
+    given = spec.env_kwargs.get("step_m")
+    if given is not None:
+        if spec.step_m is not None and float(given) != float(spec.step_m):
+            raise ValueError(f"step {spec.step_m} m and env kwarg step_m {given} m disagree: give one")
+        return replace(spec, step_m=float(given))
+    if spec.step_m is not None:
+        return spec
+    steps: dict[str, float] = {}
+    for p in spec.policies:
+        if not is_baseline(p):
+            grid = load_policy(p, expected_contract=None).contract.get("grid", {})
+            steps[p] = float(grid.get("step_m", ActionGrid().step_m))
+    found = sorted(set(steps.values()))
+    if len(found) > 1:
+        named = ", ".join(f"{p}: {v} m" for p, v in steps.items())
+        raise ValueError(
+            f"the policies were trained with different step lengths ({named}): evaluate them apart"
+        )
+    return replace(spec, step_m=found[0] if found else ActionGrid().step_m)
+
+
+def env_kwargs_for(spec: EvalSpec, arena: str, density: str) -> dict[str, Any]:
+    """What ``gymnasium.make(spec.env_id, ...)`` gets for one arena (``spec.step_m`` resolved)."""
+    kwargs: dict[str, Any] = {
+        "arena": arena,
+        "density": density,
+        "seed": spec.seed,
+        "obs": "depth",
+        "mode": spec.mode,
+        "max_steps": spec.steps_limit(),
+        "cap_m": spec.cap_m,
+        **spec.env_kwargs,
+    }
+    if spec.step_m is not None:
+        kwargs["step_m"] = spec.step_m
+    return kwargs
 
 
 @dataclass
@@ -240,7 +278,8 @@ class EvalSpec:
     env_id: str = DEFAULT_ENV_ID
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     max_steps: int | None = None
-    step_m: float = 0.4
+    #: Horizontal length of one step (m); None: the learnt policies' (:func:`resolve_step_m`), else 0.4.
+    step_m: float | None = None
     #: Turn every start pose by this much (deg; 180 flies each start the other way round).
     start_yaw_offset_deg: float = 0.0
     #: Where learnt policies run (a resolved ``gcs.device`` string: ``cpu``, ``cuda:0``).
@@ -248,16 +287,23 @@ class EvalSpec:
 
     def steps_limit(self) -> int:
         # Every action flies one step_m horizontally: the cap is reached in cap/step_m steps (+ margin).
-        return self.max_steps or math.ceil(self.cap_m / self.step_m * 1.2) + 10
+        step = self.step_m if self.step_m is not None else ActionGrid().step_m
+        return self.max_steps or math.ceil(self.cap_m / step * 1.2) + 10
 
 
 def eval_contract(spec: EvalSpec) -> dict[str, Any]:
-    """The contract a policy must have been trained under to be flown in this evaluation."""
-    from gcs.policy.files import make_contract
+    """The contract of the env this evaluation flies in: made from an instance of its first arena.
 
-    if spec.mode == "rc":
-        return make_contract(motion="rc", rc_period_s=float(spec.env_kwargs.get("rc_period_s", 0.5)))
-    return make_contract(motion="step", grid=ActionGrid(step_m=spec.step_m))
+    ``spec.step_m`` is taken as given (None: the env's default step), not resolved from policies.
+    """
+    from gcs.policy.files import contract_from_settings, env_policy_settings
+
+    arena, density = spec.arenas[0]
+    env = gym.make(spec.env_id, **env_kwargs_for(spec, arena, density))
+    try:
+        return contract_from_settings(env_policy_settings(env))
+    finally:
+        env.close()
 
 
 def evaluate(
@@ -268,8 +314,11 @@ def evaluate(
     ``backend`` (a ``gcs.depth`` backend) turns rendered RGB into the view; None or
     ``spec.depth == "sim-truth"`` uses the env's own observation.
     """
-    contract = eval_contract(spec)
-    actors = [make_actor(p, contract, spec.seed, spec.device) for p in spec.policies]
+    from gcs.policy.files import contract_from_settings, env_policy_settings
+
+    spec = resolve_step_m(spec)
+    # Each learnt policy is checked against the contract of the env it flies in (below).
+    actors = [make_actor(p, None, spec.seed, spec.device) for p in spec.policies]
     if backend is None or spec.depth == "sim-truth":
         view_fn: ViewFn = sim_truth_view
     else:
@@ -278,22 +327,17 @@ def evaluate(
     maps: dict[str, Any] = {}
     limit = spec.steps_limit()
     for arena, density in spec.arenas:
-        env = gym.make(
-            spec.env_id,
-            arena=arena,
-            density=density,
-            seed=spec.seed,
-            obs="depth",
-            mode=spec.mode,
-            max_steps=limit,
-            cap_m=spec.cap_m,
-            **spec.env_kwargs,
-        )
+        env = gym.make(spec.env_id, **env_kwargs_for(spec, arena, density))
         try:
+            contract = contract_from_settings(env_policy_settings(env))
+            for p, (_label, actor) in zip(spec.policies, actors, strict=True):
+                trained = getattr(actor, "contract", None)
+                if trained is not None:
+                    check_contract(p, trained, contract)
             key = f"{arena}:{density}"
             for label, actor in actors:
                 if isinstance(actor, RandomActor):
-                    actor.rng = np.random.default_rng(spec.seed)  # same draws in every arena
+                    actor.restart(spec.seed)  # same draws in every arena (shared.baselines)
                 for i in range(spec.runs):
                     rec = fly(
                         env,
@@ -353,6 +397,7 @@ def evaluate_parallel(
     backend, since a loaded network does not cross a process boundary. ``progress`` gets one line
     per finished cell, with the elapsed time and an estimate of the rest.
     """
+    spec = resolve_step_m(spec)  # here, once: a cell of baselines alone must fly the same step
     cells = [replace(spec, arenas=[a], policies=[p]) for a in spec.arenas for p in spec.policies]
     if jobs <= 1 or len(cells) == 1:
         backend = backend_factory() if backend_factory is not None else None

@@ -3,10 +3,10 @@
 Names the trainer uses (stable API)::
 
     from gcs.policy.net import DPPOExtractor, DPPONet, sb3_policy_kwargs
-    from gcs.policy.files import make_contract, export_sb3, stamp_sb3_zip, load_policy
+    from gcs.policy.files import contract_from_settings, make_contract, export_sb3, stamp_sb3_zip, load_policy
 
     model = PPO("CnnPolicy", env, policy_kwargs=sb3_policy_kwargs(), ...)
-    contract = make_contract(grid=ActionGrid(), motion="step")      # what the env used
+    contract = contract_from_settings(env.unwrapped.policy_settings())  # what the env used
     model.save("run/ckpt.zip"); stamp_sb3_zip("run/ckpt.zip", contract, meta={...})
     export_sb3(model, "models/policy.pt", contract, meta={"steps": 1_000_000, ...})
 
@@ -39,7 +39,7 @@ members) or beside it as ``<zip>.contract.json``. A checkpoint without a contrac
 
 The contract (:func:`make_contract`)::
 
-    {"obs": "relative-inverse-depth-u8", "view": ViewContract().to_dict(),
+    {"obs": "relative-inverse-depth-u8" | "rgb-u8", "view": ViewContract().to_dict(),
      "grid": {"steps": 7, "hfov_deg": 70.0, "vfov_deg": 56.0, "fov_divisor": 1.5, "step_m": 0.4},
      "motion": "step" | "rc", "rc": {"period_s", "cm_s_per_unit", "deg_s_per_unit"} (rc only)}
 """
@@ -62,6 +62,7 @@ import torch
 
 from gcs.policy.net import N_ACTIONS, DPPONet
 from shared.grid import ActionGrid, RcCalibration
+from shared.policy_settings import ObsKind, PolicySettings
 from shared.view import VIEW_SIZE, ViewContract
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,7 @@ FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 ARCH = "dppo-cnn-v1"
 OBS_KIND = "relative-inverse-depth-u8"
+RGB_OBS_KIND = "rgb-u8"
 CONTRACT_MEMBER = "mavnav_contract.json"
 Motion = Literal["step", "rc"]
 
@@ -89,6 +91,38 @@ class PolicyFileError(ValueError):
     """A file that is not a usable policy (wrong format, wrong architecture, no contract)."""
 
 
+def contract_from_settings(settings: PolicySettings) -> dict[str, Any]:
+    """The contract of an env's settings (``env.unwrapped.policy_settings()``): the one builder.
+
+    The trainer stamps what the env instance it trained on reports and the evaluation checks a
+    policy against the env it flies in, so neither can fall back on a default step or period.
+    """
+    return make_contract(
+        grid=settings.grid,
+        view=settings.view,
+        motion=settings.motion,
+        rc_period_s=settings.rc_period_s,
+        rc_calibration=settings.rc_calibration,
+        obs=settings.obs,
+    )
+
+
+def env_policy_settings(env: Any) -> PolicySettings:
+    """``env.unwrapped.policy_settings()``, or a ValueError saying the env declares none."""
+    fn = getattr(getattr(env, "unwrapped", env), "policy_settings", None)
+    if not callable(fn):
+        spec = getattr(env, "spec", None)
+        raise ValueError(
+            f"env {spec.id if spec is not None else type(env).__name__} declares no "
+            "policy_settings(): the contract of a policy trained or flown on it is unknown "
+            "(shared.policy_settings)"
+        )
+    settings = fn()
+    if not isinstance(settings, PolicySettings):
+        raise ValueError(f"policy_settings() returned {type(settings).__name__}, not PolicySettings")
+    return settings
+
+
 def make_contract(
     *,
     grid: ActionGrid | None = None,
@@ -96,12 +130,14 @@ def make_contract(
     motion: Motion = "step",
     rc_period_s: float | None = None,
     rc_calibration: RcCalibration | None = None,
+    obs: ObsKind = "depth",
 ) -> dict[str, Any]:
     """The JSON-able contract of a configuration (what the env trained with, what fly flies with)."""
     grid = grid or ActionGrid()
     view = view or ViewContract()
     out: dict[str, Any] = {
-        "obs": OBS_KIND,
+        # An RGB policy must never be flown on the depth view: its input kind differs.
+        "obs": OBS_KIND if obs == "depth" else RGB_OBS_KIND,
         "view": view.to_dict(),
         "grid": {
             "steps": grid.steps,

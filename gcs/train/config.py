@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from shared.dataclass_cli import checked_fields
+
 DEFAULT_ENV_ID = "sim:MavNav-v0"
 
 
@@ -95,12 +97,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            # A silently ignored key is how PEDRA's transfer learning never took effect.
-            raise ValueError(f"unknown training config keys {unknown}; known keys: {sorted(names)}")
-        cfg = cls(**data)
+        # Unknown keys and values of the wrong type (``bf16: maybe``) are refused, never run with.
+        cfg = cls(**checked_fields(cls, data, "training config"))
         cfg.validate()
         return cfg
 

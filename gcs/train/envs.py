@@ -10,6 +10,8 @@ from typing import Any
 
 import gymnasium as gym
 
+from shared.policy_settings import PolicySettings
+
 log = logging.getLogger(__name__)
 
 
@@ -71,3 +73,24 @@ def make_local_vec_env(
     with _single_thread_children():
         # spawn, never fork: each worker opens its own resources (pybullet, Zenoh) from scratch.
         return SubprocVecEnv(fns, start_method="spawn")
+
+
+def probe_env(env_id: str, kwargs: dict[str, Any]) -> PolicySettings:
+    """Make one env here with the run's kwargs, read its policy settings, close it.
+
+    Before any worker is spawned: a bad setting (an unknown arena, a misspelt kwarg, a bad value)
+    is one ValueError here instead of a traceback from every worker, and the contract comes from
+    what an env instance really uses. Cheap (well under a second for the simulator).
+    """
+    from gcs.policy.files import env_policy_settings
+
+    try:
+        env = gym.make(env_id, **kwargs)
+    except (ValueError, TypeError, KeyError, ImportError, gym.error.Error) as e:
+        # gymnasium appends the kwargs to a TypeError's message: the part before says it all.
+        why = str(e).splitlines()[0].split(" was raised from the environment creator")[0]
+        raise ValueError(f"env {env_id} refused its settings {kwargs}: {why}") from None
+    try:
+        return env_policy_settings(env)
+    finally:
+        env.close()

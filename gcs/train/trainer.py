@@ -31,14 +31,15 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from torch.utils.tensorboard import SummaryWriter
 
-from gcs.policy.files import export_sb3, load_policy, make_contract
+from gcs.policy.files import contract_from_settings, export_sb3, load_policy
 from gcs.train.checkpoint import latest_checkpoint, save_checkpoint
 from gcs.train.config import TrainConfig
-from gcs.train.envs import make_local_vec_env
+from gcs.train.envs import make_local_vec_env, probe_env
 from gcs.train.policy import FastCnnPolicy, Float32RolloutBuffer, apply_train_layers, policy_kwargs
 from gcs.train.remote import WorkerLostError, ZenohVecEnv
 from gcs.train.tblog import TrainCallback, hparams_markdown, make_logger
 from gcs.train.wrappers import ScaledRewardMonitor
+from shared.policy_settings import PolicySettings
 from shared.transport import ZenohOptions
 
 log = logging.getLogger(__name__)
@@ -82,15 +83,24 @@ def git_commit() -> dict[str, Any]:
         return {"commit": None, "dirty": None}
 
 
-def contract_for(cfg: TrainConfig) -> dict[str, Any]:
-    mode = str(cfg.env_kwargs.get("mode", "step"))
-    if mode == "rc":
-        c = make_contract(motion="rc", rc_period_s=float(cfg.env_kwargs.get("rc_period_s", 0.5)))
-    else:
-        c = make_contract(motion="step")
-    if cfg.obs == "rgb":
-        c["obs"] = "rgb-u8"  # an RGB policy must never be flown on the depth view
-    return c
+class EnvConfigError(TrainError):
+    """The env refused the run's settings (an unknown arena, a bad kwarg), found before any work."""
+
+
+def remote_settings(venv: Any, cfg: TrainConfig) -> PolicySettings:
+    """The policy settings remote workers report for their env (``sim worker``'s info reply)."""
+    raw = getattr(venv, "remote_info", {}).get("policy_settings")
+    if raw is None:
+        # A worker of an older build: the contract can only come from this config's kwargs.
+        log.warning("remote workers report no policy settings: the contract is made from this config")
+        try:
+            return probe_env(cfg.env_id, cfg.env_make_kwargs())
+        except ValueError as e:
+            raise EnvConfigError(str(e)) from None
+    try:
+        return PolicySettings.from_dict(raw)
+    except ValueError as e:
+        raise TrainError(f"remote workers sent bad policy settings: {e}") from None
 
 
 def seed_everything(seed: int) -> None:
@@ -275,7 +285,6 @@ def train(
     """
     device = torch.device(device)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
     ckpt = latest_checkpoint(out) if resume else None
     if resume and ckpt is None:
@@ -293,11 +302,19 @@ def train(
                 checkpoint_every=cfg.checkpoint_every,
                 keep_checkpoints=cfg.keep_checkpoints,
             )
+    settings: PolicySettings | None = None
+    if cfg.remote_workers == 0:
+        try:
+            settings = probe_env(cfg.env_id, cfg.env_make_kwargs())
+        except ValueError as e:
+            raise EnvConfigError(str(e)) from None
+    out.mkdir(parents=True, exist_ok=True)
     seed_everything(cfg.seed)
-    contract = contract_for(cfg)
     git = git_commit()
     venv, session = make_vec_env(cfg, zenoh_opts, in_process=in_process)
     try:
+        # Stamped from what the env instance uses (its step, period, input), never from defaults.
+        contract = contract_from_settings(settings if settings is not None else remote_settings(venv, cfg))
         monitor = ScaledRewardMonitor(venv, cfg.reward_scale)
         if ckpt is not None:
             model = load_checkpoint(ckpt, monitor, device)

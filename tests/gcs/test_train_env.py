@@ -17,6 +17,7 @@ import numpy as np
 from gymnasium.utils.env_checker import check_env
 
 from shared.grid import ActionGrid
+from shared.policy_settings import PolicySettings
 
 ENV_ID = "tests.gcs.test_train_env:ToyNav-v0"
 
@@ -34,10 +35,13 @@ class ToyNav(gym.Env[np.ndarray, np.int64]):
         cap_m: float | None = None,
         size_m: float = 8.0,
         seed: int | None = None,
+        step_m: float = 0.4,
     ) -> None:
         self.observation_space = gym.spaces.Box(0, 255, (1, 128, 128), np.uint8)
         self.action_space = gym.spaces.Discrete(49)
-        self.grid = ActionGrid()
+        self.grid = ActionGrid(step_m=step_m)
+        self.obs_kind = obs
+        self.mode = mode
         self.max_steps = max_steps
         self.cap_m = cap_m
         self.size_m = size_m
@@ -105,6 +109,9 @@ class ToyNav(gym.Env[np.ndarray, np.int64]):
         capped = self.cap_m is not None and self.distance_m >= self.cap_m
         truncated = (self.t >= self.max_steps or capped) and not collided
         return self._obs(), float(reward), collided, truncated, self._info(collided)
+
+    def policy_settings(self) -> PolicySettings:
+        return PolicySettings(obs="depth" if self.obs_kind == "depth" else "rgb", grid=self.grid)
 
     def arena_map(self) -> dict[str, Any]:
         occ = np.zeros((80, 80), dtype=bool)

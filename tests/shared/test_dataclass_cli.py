@@ -8,7 +8,15 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, field_docs, parse_wxh
+from shared.dataclass_cli import (
+    add_dataclass_args,
+    checked_fields,
+    coerce_value,
+    dataclass_from_args,
+    field_docs,
+    parse_set,
+    parse_wxh,
+)
 
 
 @dataclass
@@ -83,3 +91,58 @@ def test_bad_flag_values_are_argparse_errors(capsys: pytest.CaptureFixture[str])
     with pytest.raises(SystemExit):
         _parser().parse_args(["--extra", "[1]"])
     assert "expected a JSON object" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("text", "value"),
+    [("true", True), ("YES", True), ("1", True), ("false", False), ("no", False), ("0", False)],
+)
+def test_set_bool_takes_the_usual_spellings(text: str, value: bool) -> None:
+    assert parse_set(Demo, f"flag={text}") == ("flag", value)
+
+
+@pytest.mark.parametrize(
+    ("item", "words"),
+    [
+        ("flag=maybe", "expected a boolean (true/false, 1/0, yes/no), got 'maybe'"),
+        ("flag=2", "expected a boolean"),
+        ("count=1.5", "expected an integer, got 1.5"),
+        ("count=true", "expected an integer, got True"),
+        ("ratio=fast", "expected a number, got 'fast'"),
+        ("extra=[1]", "expected a JSON object"),
+        ("size=big", "expected a size WxH"),
+        ("nope=1", "unknown config key 'nope'; known keys: ['count', 'extra', 'flag', 'name', 'path', "),
+        ("count", "expected KEY=VALUE"),
+    ],
+)
+def test_set_refuses_a_value_of_the_wrong_type_in_one_line(item: str, words: str) -> None:
+    with pytest.raises(ValueError) as e:
+        parse_set(Demo, item)
+    assert words in str(e.value) and "\n" not in str(e.value)
+
+
+def test_set_text_fields_take_the_text_as_written() -> None:
+    assert parse_set(Demo, "name=007") == ("name", "007")
+    assert parse_set(Demo, "path=null") == ("path", None)
+    assert parse_set(Demo, "path=runs/a") == ("path", "runs/a")
+    assert parse_set(Demo, "ratio=1") == ("ratio", 1.0)
+    assert parse_set(Demo, "size=[64, 48]") == ("size", (64, 48))
+
+
+def test_checked_fields_refuses_unknown_keys_and_bad_types_from_a_file() -> None:
+    assert checked_fields(Demo, {"count": 4, "flag": "yes"}) == {"count": 4, "flag": True}
+    with pytest.raises(ValueError, match="unknown demo keys"):
+        checked_fields(Demo, {"cuont": 4}, "demo")
+    with pytest.raises(ValueError, match="path: expected text or null, got 3"):
+        checked_fields(Demo, {"path": 3})
+
+
+def test_coerce_literal_and_optional_numbers() -> None:
+    from typing import Literal
+
+    assert coerce_value(Literal["step", "rc"], "rc") == "rc"
+    with pytest.raises(ValueError, match="expected one of 'step', 'rc', got 'walk'"):
+        coerce_value(Literal["step", "rc"], "walk", "mode")
+    assert coerce_value(float | None, None) is None
+    with pytest.raises(ValueError, match="target_kl: expected a number or null"):
+        coerce_value(float | None, "x", "target_kl")

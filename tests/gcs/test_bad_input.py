@@ -1,0 +1,79 @@
+"""Bad input to the real CLI (``python -m gcs ...`` as a subprocess): exit 2, one error line, no work.
+
+Each case was a bug a new user hit: ``train --set bf16=maybe`` trained anyway, ``train --arena
+halway`` printed a traceback per worker, ``eval --depth-model /nope`` flew the whole default
+evaluation with the simulator's depth. The refusal comes before any work: nothing is written.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO
+from tests.gcs.test_train_env import ENV_ID
+
+#: A log line at error level (``shared.logs``: ``HH:MM:SS E name: message``).
+ERROR_LINE = re.compile(r"^\d\d:\d\d:\d\d E ")
+
+TOY = ["--env-id", ENV_ID, "--workers", "1", "--total-steps", "64", "--no-progress"]
+
+CASES: dict[str, tuple[list[str], str]] = {
+    "train-bool-maybe": (["train", *TOY, "--set", "bf16=maybe"], "expected a boolean"),
+    "train-unknown-key": (["train", *TOY, "--set", "bff16=true"], "unknown training config key 'bff16'"),
+    "train-int-as-float": (["train", *TOY, "--set", "n_steps=1.5"], "expected an integer, got 1.5"),
+    "train-bad-arena": (
+        ["train", "--workers", "1", "--total-steps", "64", "--no-progress", "--arena", "halway"],
+        "unknown arena 'halway'; expected one of ('hallway', 'testbed', 'warehouse', 'meta')",
+    ),
+    "train-bad-env-kwarg": (
+        ["train", *TOY, "--set", 'env_kwargs={"stepm": 0.5}'],
+        "unexpected keyword argument 'stepm'",
+    ),
+    "eval-bad-arena": (
+        ["eval", "--policy", "random", "--arena", "halway", "--runs", "1"],
+        "unknown arena 'halway'",
+    ),
+    "eval-model-for-sim-truth": (
+        ["eval", "--policy", "random", "--depth-model", "/nope", "--runs", "1"],
+        "--depth-model /nope (no such file either): --depth sim-truth reads no model file",
+    ),
+    "eval-missing-student": (
+        ["eval", "--policy", "random", "--depth", "student", "--depth-model", "/nope", "--runs", "1"],
+        "/nope not found or incomplete; expected a student .safetensors file",
+    ),
+    "eval-negative-cap": (["eval", "--policy", "random", "--cap-m", "-5"], "--cap-m -5.0"),
+    "eval-no-runs": (["eval", "--policy", "random", "--runs", "0"], "--runs 0: need at least one run"),
+    "fly-missing-student": (
+        ["fly", "--policy", "heuristic", "--depth-model", "/nope"],
+        "/nope not found or incomplete; expected a student .safetensors file",
+    ),
+}
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_bad_input_is_refused_in_one_line_before_any_work(name: str, tmp_path: Path) -> None:
+    argv, words = CASES[name]
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "gcs", *argv, "--out", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=100,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert r.returncode == 2, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr + r.stdout, r.stderr[-3000:]
+    errors = [ln for ln in r.stderr.splitlines() if ERROR_LINE.match(ln)]
+    assert len(errors) == 1 and words in errors[0], r.stderr
+    # Nothing else a person would take for part of the refusal (an info line may come before it).
+    others = [ln for ln in r.stderr.splitlines() if ln.strip() and not re.match(r"^\d\d:\d\d:\d\d I ", ln)]
+    assert others == errors, r.stderr
+    assert not out.exists()  # no run directory, no evaluation output
