@@ -241,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
         "runs": spec.runs,
         "seed": spec.seed,
         "mode": spec.mode,
+        "step_m": spec.step_m,
         "depth": spec.depth,
         "frame_size": list(spec.frame_size),
         "jpeg_quality": spec.jpeg_quality,
