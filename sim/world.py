@@ -34,7 +34,12 @@ def _quiet_import_pybullet() -> ModuleType:
     Only fd 2 is muted, and only for the import (at start-up, before any thread logs); an
     import error still raises as usual.
     """
-    saved = os.dup(2)
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to mute (a process started with fd 2 closed)
+        import pybullet
+
+        return pybullet
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
         os.dup2(devnull, 2)
