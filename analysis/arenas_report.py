@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.grid import STRAIGHT_ACTION
+from shared.baselines import RandomActor, StraightActor
 from shared.logs import setup_logging
 from shared.msf import FlightAccount, MsfSummary, summarise
 from sim.arenas import arena_stats
@@ -62,18 +62,18 @@ def centre_action(centre: tuple[float, float] | None) -> int:
 
 
 def fly(env: MavNavEnv, policy: str, runs: int, max_steps: int) -> list[FlightAccount]:
+    """``runs`` flights from the seeded start poses; ``random``/``straight`` are ``gcs eval``'s own
+    baselines (``shared.baselines``: the same draws, restarted from seed 0 for each arena)."""
     flights = []
+    actor = RandomActor(0) if policy == "random" else StraightActor()
     for i in range(runs):
-        rng = np.random.default_rng(1000 + i)
-        _, info = env.reset(seed=i, options={"start_index": i})
+        obs, info = env.reset(seed=i, options={"start_index": i})
         for _ in range(max_steps):
-            if policy == "random":
-                a = int(rng.integers(49))
-            elif policy == "centre":
+            if policy == "centre":
                 a = centre_action(info["free_centre"])
             else:
-                a = STRAIGHT_ACTION
-            _, _, term, trunc, info = env.step(a)
+                a, _ = actor.act(obs[0])
+            obs, _, term, trunc, info = env.step(a)
             if term or trunc:
                 break
         flights.append(env.account)
