@@ -46,6 +46,26 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--bind-ip", default="0.0.0.0", help="address the state and video sockets listen on")
     t.add_argument("--no-video", action="store_true", help="do not ask for or relay video")
     t.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality of the relayed frames (1..100)")
+    e = EdgeConfig()
+    t.add_argument(
+        "--video-stall-s",
+        type=float,
+        default=e.video_stall_s,
+        help="no video frame for this long while state arrives: rebuild the video receiver and "
+        "re-send streamon (0: never)",
+    )
+    t.add_argument(
+        "--video-restart-max-s",
+        type=float,
+        default=e.video_restart_max_s,
+        help="while video stays away, restarts back off (x2) up to this interval (s)",
+    )
+    t.add_argument(
+        "--takeover-s",
+        type=float,
+        default=e.takeover_s,
+        help="a drone read airborne this long at start is taken over as flying, without a takeoff (s)",
+    )
     d = FailsafeConfig()
     f = parser.add_argument_group("failsafes (0 switches a rule off)")
     f.add_argument("--rc-max", type=int, default=d.rc_max, help="largest |stick| relayed (rc is scaled down)")
@@ -105,6 +125,9 @@ def config_from_args(args: argparse.Namespace) -> EdgeConfig:
         video=not args.no_video,
         jpeg_quality=args.jpeg_quality,
         bind_ip=args.bind_ip,
+        video_stall_s=args.video_stall_s,
+        video_restart_max_s=args.video_restart_max_s,
+        takeover_s=args.takeover_s,
     )
 
 

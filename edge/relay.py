@@ -7,7 +7,10 @@ Threads (none blocks a Zenoh callback):
   wins, no backlog of stale moves);
 - the state receiver parses each datagram, publishes ``state`` and runs the per-state rules;
 - the video receiver decodes and publishes JPEG (see :mod:`edge.video`);
-- the link keeper enters SDK mode (``command``, ``streamon``) and re-enters it when the link returns;
+- the link keeper enters SDK mode (``command``, then ``rc 0 0 0 0``, then ``streamon``) and
+  re-enters it when the link returns;
+- the video watchdog rebuilds the video receiver and re-sends ``streamon`` when no frame came for
+  ``video_stall_s`` while state still arrives (with backoff; ``video_restart``, then ``video_back``);
 - :meth:`Edge.run` ticks the periodic rules at 20 Hz (pilot presence, rc ttl, keep-alive, flight time).
 
 All safety timing uses this host's monotonic clock (time since arrival), never a remote wall clock.
@@ -22,6 +25,13 @@ error replies mapped by ``shared.events.tello_cause``), ``interrupted``; each na
 it answers by source, session and seq, so the pilot ends a step on its own move's answer.
 Admission (source = key, freshness, seq per session, the operator latch) is
 ``shared.arbiter.CommandGate``, as in the simulator.
+
+An edge started under a flying drone (the previous one was killed in flight) takes it over without
+a take-off: its first ``rc 0 0 0 0`` stops sticks the dead edge left held, and a drone that reads
+airborne (``h`` and ``tof``) for ``takeover_s`` before this edge ever saw it on the ground is
+reported flying, hovered, and flown by the pilot's commands at once; ``takeoff`` is never sent to
+a drone that flies or reads airborne (refused ``already_flying``). If no edge comes back, the
+Tello's own rule lands it 15 s after the last command it received.
 """
 
 from __future__ import annotations
@@ -99,6 +109,14 @@ class EdgeConfig:
     takeoff_timeout_s: float = 20.0
     #: At most this many rejection events per second (a malformed flood must not flood events).
     max_reject_events_hz: float = 5.0
+    #: No video frame for this long while state arrives: rebuild the video receiver and re-send
+    #: ``streamon`` (s; 0 switches the watchdog off) ...
+    video_stall_s: float = 1.0
+    #: ... again after 2x, 4x ... that time while video stays away, never more than this apart (s).
+    video_restart_max_s: float = 4.0
+    #: A new edge whose drone reads airborne this long, before it ever read it on the ground,
+    #: takes it over as flying (s); afterwards (it was seen on the ground) 1 s is needed.
+    takeover_s: float = 0.25
 
 
 def move_timeout_s(cmd: MoveCmd | GoCmd) -> float:
@@ -119,6 +137,11 @@ def _climb_cm(cmd: AnyCommand) -> float:
     if isinstance(cmd, RcCmd):
         return float(cmd.ud)
     return 0.0
+
+
+def _airborne(h_cm: float, tof_cm: float) -> bool:
+    """What the Tello's state says of flight: height and time-of-flight range both off the floor."""
+    return h_cm > 20 and tof_cm > 30
 
 
 JobHandler = Callable[[AnyCommand], None]
@@ -191,7 +214,12 @@ class Edge:
         self._ground_since: float | None = None
         self._rc_sticks: tuple[int, int, int, int] = (0, 0, 0, 0)
         self._air_since: float | None = None
+        #: This edge has seen the drone on the ground (or flown it): airborne needs the full 1 s.
+        self._ground_seen = False
         self._taking_off = False
+        #: When video became expected (streamon answered); None while the link is down.
+        self._video_since: float | None = None
+        self.video_restarts = 0
         self._scaled_said = -1e9
         self.state_rx = StateReceiver(self.config.tello.state_port, self.config.bind_ip, self.config.tello.ip)
         self.video_rx: VideoReceiver | None = None
@@ -241,6 +269,12 @@ class Edge:
         self._token = declare_alive(s, self.keys, "edge")
         self._keeper = threading.Thread(target=self._keep_link, name="edge-link", daemon=True)
         self._keeper.start()
+        self._video_watch: threading.Thread | None = None
+        if self.video_rx is not None and self.config.video_stall_s > 0:
+            self._video_watch = threading.Thread(
+                target=self._watch_video, name="edge-video-watch", daemon=True
+            )
+            self._video_watch.start()
         log.info(
             "edge up: Tello %s:%d, state :%d, video :%s, keys %s/**",
             self.config.tello.ip,
@@ -278,6 +312,9 @@ class Edge:
         self._normal.stop()
         if getattr(self, "_keeper", None) is not None:
             self._keeper.join(2.0)
+        if getattr(self, "_video_watch", None) is not None:
+            assert self._video_watch is not None
+            self._video_watch.join(3.0)
         if self.video_rx is not None:
             self.video_rx.stop()
         self.state_rx.stop()
@@ -398,6 +435,11 @@ class Edge:
             self._send_rc(cmd)
             return
         if isinstance(cmd, TakeoffCmd):
+            if self._flying or self._reads_airborne():
+                # Never a takeoff to a flying drone (a restarted edge under one takes it over instead).
+                self.drops.drop("already_flying", "takeoff while flying")
+                self._event("refused", "takeoff refused: the drone is flying", "already_flying", cmd)
+                return
             reasons = self.preflight()
             if reasons:
                 # Not rate-limited: an operator must always hear why the drone will not take off.
@@ -549,6 +591,15 @@ class Edge:
             video_age = 0.0  # no video asked for: nothing to check
         return self.rules.preflight(bat, temp, self.state_rx.age_s(), video_age)
 
+    def _reads_airborne(self) -> bool:
+        fields = self.state_rx.newest()
+        if fields is None or self.state_rx.age_s() > 1.0:
+            return False
+        try:
+            return _airborne(float(fields["h"]), float(fields["tof"]))
+        except (KeyError, ValueError):
+            return False
+
     def _height_cm(self) -> float | None:
         fields = self.state_rx.newest()
         if fields is None:
@@ -596,17 +647,29 @@ class Edge:
         air for 1 s while we think it is landed (the edge restarted mid-flight), it flies, and the
         in-flight failsafes must arm at once."""
         if not self._flying:
-            airborne = h > 20 and tof > 30 and not self._taking_off
+            airborne = _airborne(h, tof) and not self._taking_off
+            # A new edge's first sight of the drone in the air is a take-over, decided quickly (the
+            # previous edge died in flight); one that saw it on the ground wants a full second.
+            need = 1.0 if self._ground_seen else self.config.takeover_s
             if not airborne:
                 self._air_since = None
+                if not self._taking_off:
+                    self._ground_seen = True
             elif self._air_since is None:
                 self._air_since = now
-            elif now - self._air_since > 1.0:
+            if airborne and self._air_since is not None and now - self._air_since >= need:
                 self._air_since = None
+                takeover = not self._ground_seen
+                self._ground_seen = True
                 self._set_flying(True)
-                self._event(
-                    "airborne", f"the drone is airborne ({h:.0f} cm) without our takeoff: failsafes armed"
-                )
+                with self._lock:
+                    live_rc = self._rc_deadline is not None
+                if not live_rc:
+                    self._hover_now()  # act first: whatever sticks it holds, it hovers now
+                what = "taken over by this edge: hovering" if takeover else "failsafes armed"
+                if live_rc:
+                    what += ", flying the pilot's rc"
+                self._event("airborne", f"the drone is airborne ({h:.0f} cm) without our takeoff: {what}")
             return
         if now - self.rules.takeoff_at < 3.0:
             # Just after takeoff the height may still read 0: that is not a landing.
@@ -682,8 +745,16 @@ class Edge:
                 continue
             try:
                 self.client.command("command", 1.0)
+                with self._lock:
+                    live_rc = self._rc_deadline is not None
+                if not live_rc:
+                    # The Tello holds the last sticks: a drone left flying by a dead edge (or through a
+                    # link cut) hovers from now; on the ground this does nothing. It is also a command
+                    # for the drone's 15 s auto-land timer, which "command" may not be.
+                    self.client.rc(0, 0, 0, 0)
                 if self.config.video:
                     self.client.command("streamon", 2.0)
+                    self._video_since = time.monotonic()
             except (TelloError, TelloTimeoutError, SupersededError, OSError, RuntimeError) as e:
                 if self._stop.is_set():
                     return
@@ -696,6 +767,63 @@ class Edge:
             self._sdk_ready.set()
             announced = False
             self._event("link_up", "drone link up: SDK mode" + (", video on" if self.config.video else ""))
+
+    # ------------------------------------------------------------ video watchdog
+
+    def _watch_video(self) -> None:
+        """No frame for ``video_stall_s`` while the drone's state arrives: rebuild the receiver and
+        re-send ``streamon``; again with backoff while video stays away; say both, and its return."""
+        rx = self.video_rx
+        assert rx is not None
+        cfg = self.config
+        fresh_s = cfg.failsafe.link_timeout_s if cfg.failsafe.link_timeout_s > 0 else 1.0
+        backoff = cfg.video_stall_s
+        next_at = 0.0
+        restarted_at: float | None = None
+        lost_at = 0.0
+        n = 0  # restarts in this stall
+        while not self._stop.wait(0.1):
+            since = self._video_since
+            if not self._sdk_ready.is_set() or since is None:
+                continue  # the link keeper re-enters SDK mode and sends streamon itself
+            now = time.monotonic()
+            last = max(rx.last_frame_monotonic, since)
+            if restarted_at is not None and rx.last_frame_monotonic > restarted_at:
+                self._event(
+                    "video_back", f"video back after {rx.last_frame_monotonic - lost_at:.1f} s ({n} restarts)"
+                )
+                restarted_at, n, backoff, next_at = None, 0, cfg.video_stall_s, 0.0
+                continue
+            if self.state_rx.age_s() > fresh_s:
+                continue  # the whole link is silent: that is link_lost's business, not the video's
+            age = now - last
+            dead = not rx.receiving
+            if (age < cfg.video_stall_s and not dead) or now < next_at:
+                continue
+            if restarted_at is None:
+                lost_at = last
+            note = self._restart_video(rx)
+            n += 1
+            self.video_restarts += 1
+            restarted_at = time.monotonic()
+            next_at = restarted_at + backoff
+            backoff = min(backoff * 2, max(cfg.video_restart_max_s, cfg.video_stall_s))
+            why = f"socket failed: {rx.recv_error}" if dead and rx.recv_error else f"no video for {age:.1f} s"
+            self._event(
+                "video_restart", f"{why} while state arrives: video receiver rebuilt, {note} (restart {n})"
+            )
+
+    def _restart_video(self, rx: VideoReceiver) -> str:
+        """Rebuild the receiver, then ask the drone for its stream again; says what happened."""
+        try:
+            rx.restart()
+        except OSError as e:
+            return f"receiver not rebuilt ({e})"
+        try:
+            self.client.command("streamon", 2.0)
+        except (TelloError, TelloTimeoutError, SupersededError, OSError, RuntimeError) as e:
+            return f"streamon not answered ({e})"
+        return "streamon re-sent"
 
     # ------------------------------------------------------------ video out
 

@@ -18,8 +18,10 @@ Situations: ``took_off``, ``landed``, ``collision``, ``hover`` (commanded motion
 a failsafe; ``cause`` names the rule), ``land`` (a failsafe landing begins, with its cause),
 ``emergency`` (motors stopped), ``operator_latched``, ``operator_released``, ``sender_session``
 (a new session of a source: its seq counts afresh), ``pilot_back``, ``operator_back``,
-``link_lost``, ``link_up``, ``airborne`` (flying without our take-off), ``rc_scaled``, ``error`` and
-``info``; the pilot's own ``pilot_hold``, ``pilot_resume``, ``pilot_start`` and ``pilot_exit``.
+``link_lost``, ``link_up``, ``airborne`` (flying without our take-off), ``video_restart`` (no
+video while state arrives: the edge rebuilt its video receiver and re-sent ``streamon``),
+``video_back`` (frames again after a ``video_restart``), ``rc_scaled``, ``error`` and ``info``;
+the pilot's own ``pilot_hold``, ``pilot_resume``, ``pilot_start`` and ``pilot_exit``.
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ EventCode = Literal[
     "link_lost",
     "link_up",
     "airborne",
+    "video_restart",
+    "video_back",
     "rc_scaled",
     "error",
     "info",

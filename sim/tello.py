@@ -15,7 +15,11 @@ standard Tello client pointed at this port) flies the simulator exactly as it fl
   costs about half a second per frame on a CPU) and upscaled to the Tello's 960x720, cut into
   <= 1460-byte datagrams with the last one of each frame shorter (how a receiver finds frame ends);
 - the Tello's ranges (via the shared command validation), 15 s auto-land, battery drain, height
-  envelope: all from :class:`sim.vehicle.Vehicle`, the same model the Zenoh node and the env use.
+  envelope: all from :class:`sim.vehicle.Vehicle`, the same model the Zenoh node and the env use;
+- a video stall on demand (``--tello-video-stall AT:FOR``, :meth:`TelloEmulator.stall_video`): the
+  stream goes on being encoded but nothing is sent, for ``FOR`` seconds or until the next
+  ``streamon``, as a Wi-Fi fade or a drone that stopped its stream would look to the client (the
+  receiver then lacks the references and waits for the next keyframe). State is never paused.
 
 One thread owns the vehicle and the renderer (pybullet is not thread-safe): it waits on the command
 socket until the next physics, state or video deadline.
@@ -104,6 +108,25 @@ class EmulatorConfig:
     render_fps: float = 15.0
     state_hz: float = 10.0
     physics_hz: float = 50.0
+    #: Video stalls: (seconds after the first ``streamon``, duration in s or None: until the next
+    #: ``streamon``), for fault tests (``--tello-video-stall``).
+    video_stalls: tuple[tuple[float, float | None], ...] = ()
+
+
+def video_stall_arg(text: str) -> tuple[float, float | None]:
+    """``AT:FOR``: at ``AT`` s after the first streamon, stop sending video for ``FOR`` s
+    (``FOR`` = ``streamon``: until the client sends ``streamon`` again)."""
+    at, sep, dur = text.partition(":")
+    try:
+        start = float(at)
+        length = None if dur.strip() == "streamon" else float(dur)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected AT:FOR (seconds), FOR a number or 'streamon'"
+        ) from None
+    if not sep or start < 0 or (length is not None and length <= 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected AT:FOR with AT >= 0 and FOR > 0 or 'streamon'")
+    return start, length
 
 
 def format_state(st: State, motor_s: float, accel_mg: tuple[float, float, float], templ: float) -> bytes:
@@ -200,6 +223,44 @@ class TelloEmulator:
         self.frames_sent = 0
         self.states_sent = 0
         self.encode_ms: list[float] = []
+        #: Video stalled until this time.monotonic() (inf: until the next streamon; 0: not stalled).
+        self._video_stall_until = 0.0
+        self._first_streamon: float | None = None
+        self._scheduled = sorted(self.config.video_stalls)
+        #: (start, end) time.monotonic() of each stall that began (end None while it lasts).
+        self.video_stalls: list[tuple[float, float | None]] = []
+        #: Frames encoded but not sent during stalls.
+        self.frames_withheld = 0
+        self._stall_lock = threading.Lock()
+
+    # ------------------------------------------------------------ video stalls
+
+    def stall_video(self, for_s: float | None) -> None:
+        """Stop sending video now for ``for_s`` seconds (None: until the next ``streamon``)."""
+        now = time.monotonic()
+        with self._stall_lock:
+            self._video_stall_until = math.inf if for_s is None else now + for_s
+            self.video_stalls.append((now, None))
+        log.info("video stall begins (%s)", "until streamon" if for_s is None else f"{for_s:g} s")
+
+    def _end_stall(self, now: float, why: str) -> None:
+        with self._stall_lock:
+            if self._video_stall_until == 0.0:
+                return
+            self._video_stall_until = 0.0
+            if self.video_stalls and self.video_stalls[-1][1] is None:
+                self.video_stalls[-1] = (self.video_stalls[-1][0], now)
+        log.info("video stall ends (%s)", why)
+
+    def _video_stalled(self, now: float) -> bool:
+        if self._first_streamon is not None:
+            while self._scheduled and now >= self._first_streamon + self._scheduled[0][0]:
+                self.stall_video(self._scheduled.pop(0)[1])
+        until = self._video_stall_until
+        if until and now >= until:
+            self._end_stall(now, "its time is up")
+            return False
+        return until > 0.0
 
     # ------------------------------------------------------------ lifecycle
 
@@ -339,6 +400,11 @@ class TelloEmulator:
             if self._stream is None:
                 self._stream = H264Stream(self.config.video_size, self.config.fps)
             self.streaming = True
+            now = time.monotonic()
+            if self._first_streamon is None:
+                self._first_streamon = now
+            if self._video_stall_until == math.inf:
+                self._end_stall(now, "streamon")
             self._reply(addr, "ok")
             return
         if verb == "streamoff":
@@ -490,6 +556,10 @@ class TelloEmulator:
         self.encode_ms.append((time.perf_counter() - t0) * 1000)
         if len(self.encode_ms) > 1000:
             del self.encode_ms[:500]
+        if self._video_stalled(time.monotonic()):
+            # Encoded, not sent: the client misses these frames' references, as after a fade.
+            self.frames_withheld += len(units)
+            return
         dest = (self.client_ip, self.config.video_port)
         for au in units:
             for part in split_access_unit(au):
@@ -593,6 +663,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--tello-render-fps", type=float, default=15.0, help="render rate (the stream repeats renders)"
     )
     g.add_argument(
+        "--tello-video-stall",
+        type=video_stall_arg,
+        action="append",
+        default=[],
+        metavar="AT:FOR",
+        help="fault test: AT s after the first streamon, send no video for FOR s "
+        "(FOR = 'streamon': until the client sends streamon again); repeatable",
+    )
+    g.add_argument(
         "--publish-truth",
         action="store_true",
         help="publish the vehicle's true pose and collision count on <prefix>/<vid>/sim/truth over Zenoh "
@@ -615,6 +694,7 @@ def run(args: argparse.Namespace) -> int:
         render_size=args.tello_render_size,
         fps=args.tello_fps,
         render_fps=args.tello_render_fps,
+        video_stalls=tuple(args.tello_video_stall),
     )
     world: Any = None
     session: Any = None
