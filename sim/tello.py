@@ -716,6 +716,9 @@ def run(args: argparse.Namespace) -> int:
         if getattr(args, "publish_depth", False):
             sink = _truth_depth_publisher(args, session)
         render = world_renderer(world, vehicle, cfg.render_size, sink)
+    if getattr(args, "publish_truth", False) and session is None:
+        # The open world has ground truth too (fault tests watch the vehicle with no edge there).
+        session = _zenoh_session(args)
     on_state = _truth_publisher(args, session) if getattr(args, "publish_truth", False) else None
     stop = stop_on_signals("stopping the emulator")
     emu = TelloEmulator(vehicle, render, cfg, on_state)

@@ -173,7 +173,11 @@ def udp_port() -> int:
 
 
 def make_rig(
-    pair: tuple[zenoh.Session, zenoh.Session], failsafe: FailsafeConfig, vehicle: Vehicle | None = None
+    pair: tuple[zenoh.Session, zenoh.Session],
+    failsafe: FailsafeConfig,
+    vehicle: Vehicle | None = None,
+    emu_fps: float = 15.0,
+    edge: dict[str, Any] | None = None,
 ) -> Rig:
     edge_s, pilot_s = pair
     keys = Keyspace(vehicle=f"t{time.monotonic_ns() % 100000}")
@@ -185,17 +189,18 @@ def make_rig(
         video_port=ports["video"],
         bind_ip="127.0.0.1",
         render_size=(160, 120),
-        fps=15.0,
+        fps=emu_fps,
         render_fps=15.0,
     )
     emu = TelloEmulator(veh, pattern_renderer(veh, (160, 120)), emu_cfg).start()
     tello = TelloConfig(
         ip="127.0.0.1", cmd_port=ports["cmd"], state_port=ports["state"], video_port=ports["video"]
     )
-    edge = Edge(edge_s, keys, EdgeConfig(tello=tello, failsafe=failsafe, bind_ip="127.0.0.1")).start()
+    cfg = EdgeConfig(tello=tello, failsafe=failsafe, bind_ip="127.0.0.1", **(edge or {}))
+    relay = Edge(edge_s, keys, cfg).start()
     pilot = TestPilot(pilot_s, keys)
-    rig = Rig(edge, emu, veh, pilot, ports, keys)
-    threading.Thread(target=edge.run, args=(rig.stop,), daemon=True).start()
+    rig = Rig(relay, emu, veh, pilot, ports, keys)
+    threading.Thread(target=relay.run, args=(rig.stop,), daemon=True).start()
     return rig
 
 
@@ -203,8 +208,13 @@ def make_rig(
 def rig_factory(zenoh_pair: tuple[zenoh.Session, zenoh.Session]) -> Iterator[Any]:
     made: list[Rig] = []
 
-    def factory(vehicle: Vehicle | None = None, **failsafe: Any) -> Rig:
-        r = make_rig(zenoh_pair, FailsafeConfig(**failsafe), vehicle)
+    def factory(
+        vehicle: Vehicle | None = None,
+        emu_fps: float = 15.0,
+        edge: dict[str, Any] | None = None,
+        **failsafe: Any,
+    ) -> Rig:
+        r = make_rig(zenoh_pair, FailsafeConfig(**failsafe), vehicle, emu_fps, edge)
         made.append(r)
         return r
 

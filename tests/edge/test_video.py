@@ -65,3 +65,63 @@ def test_receiver_joins_mid_stream_and_recovers_at_the_next_keyframe() -> None:
     finally:
         tx.close()
         rx.stop()
+
+
+def _stream(tx: socket.socket, port: int, enc: H264Stream, frames: list[np.ndarray]) -> None:
+    for img in frames:
+        for au in enc.encode(img):
+            for part in split_access_unit(au):
+                tx.sendto(part, ("127.0.0.1", port))
+        time.sleep(0.002)  # pace like a stream so the loopback buffer never overflows
+
+
+def test_an_empty_datagram_does_not_end_video() -> None:
+    # FFmpeg takes an empty packet as "flush": the old decoder then said End of file for ever.
+    port = free_port(socket.SOCK_DGRAM)
+    rx = VideoReceiver(port, "127.0.0.1").start()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        enc = H264Stream((320, 240), 30.0)
+        _stream(tx, port, enc, _frames(10))
+        assert wait_until(lambda: rx.decoder.frames >= 10, 5.0)
+        tx.sendto(b"", ("127.0.0.1", port))
+        _stream(tx, port, enc, _frames(10))
+        assert wait_until(lambda: rx.decoder.frames >= 20, 5.0), (rx.decoder.frames, rx.decoder.errors)
+        assert rx.decoder.empty == 1 and rx.decoder.errors == 0
+    finally:
+        tx.close()
+        rx.stop()
+
+
+def test_decoder_at_end_of_file_is_rebuilt() -> None:
+    enc = H264Stream((320, 240), 30.0)
+    dec = H264Decoder()
+    aus = [au for img in _frames(40) for au in enc.encode(img)]
+    for au in aus[:5]:
+        dec.decode(au)
+    dec._ctx.decode(None)  # the codec drained by someone: End of file from now on (a real FFmpeg state)
+    for au in aus[5:]:
+        dec.decode(au)
+    # Rebuilt at the first End of file; it decodes again from the next keyframe (frame 30).
+    assert dec.resets == 1 and dec.frames >= 5 + 10, (dec.frames, dec.errors)
+
+
+def test_a_failed_socket_is_said_and_a_restart_brings_video_back() -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    rx = VideoReceiver(port, "127.0.0.1").start()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        enc = H264Stream((320, 240), 30.0)
+        _stream(tx, port, enc, _frames(5))
+        assert wait_until(lambda: rx.decoder.frames >= 5, 5.0)
+        assert rx._sock is not None
+        rx._sock.close()  # the fault: the socket fails under the receiving thread
+        assert wait_until(lambda: not rx.receiving, 3.0) and rx.recv_error is not None
+        rx.restart()
+        assert rx.receiving and rx.restarts == 1 and rx.recv_error is None
+        enc = H264Stream((320, 240), 30.0)  # a new stream starts with a keyframe
+        _stream(tx, port, enc, _frames(5))
+        assert wait_until(lambda: rx.decoder.frames >= 5, 5.0), rx.decoder.frames
+    finally:
+        tx.close()
+        rx.stop()
