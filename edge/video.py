@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import av
 import numpy as np
 from av.codec.context import Flags
+from av.video.codeccontext import VideoCodecContext
 
 from edge.tello import VIDEO_DATAGRAM, bind_exclusive
 
@@ -80,7 +81,7 @@ class Reassembler:
         return None
 
 
-def _codec() -> av.CodecContext:
+def _codec() -> VideoCodecContext:
     ctx = av.CodecContext.create("h264", "r")
     # Frame threading delays output by one frame per thread: slices only.
     ctx.thread_type = "SLICE"

@@ -6,7 +6,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -178,7 +178,9 @@ def make_rig(
     vehicle: Vehicle | None = None,
     emu_fps: float = 15.0,
     edge: dict[str, Any] | None = None,
+    cmd_link: Callable[[int], int] | None = None,
 ) -> Rig:
+    """``cmd_link``, given the emulator's command port, returns the port the edge sends to (a proxy's)."""
     edge_s, pilot_s = pair
     keys = Keyspace(vehicle=f"t{time.monotonic_ns() % 100000}")
     ports = {"cmd": udp_port(), "state": udp_port(), "video": udp_port()}
@@ -193,8 +195,9 @@ def make_rig(
         render_fps=15.0,
     )
     emu = TelloEmulator(veh, pattern_renderer(veh, (160, 120)), emu_cfg).start()
+    cmd_port = cmd_link(ports["cmd"]) if cmd_link is not None else ports["cmd"]
     tello = TelloConfig(
-        ip="127.0.0.1", cmd_port=ports["cmd"], state_port=ports["state"], video_port=ports["video"]
+        ip="127.0.0.1", cmd_port=cmd_port, state_port=ports["state"], video_port=ports["video"]
     )
     cfg = EdgeConfig(tello=tello, failsafe=failsafe, bind_ip="127.0.0.1", **(edge or {}))
     relay = Edge(edge_s, keys, cfg).start()
@@ -212,9 +215,10 @@ def rig_factory(zenoh_pair: tuple[zenoh.Session, zenoh.Session]) -> Iterator[Any
         vehicle: Vehicle | None = None,
         emu_fps: float = 15.0,
         edge: dict[str, Any] | None = None,
+        cmd_link: Callable[[int], int] | None = None,
         **failsafe: Any,
     ) -> Rig:
-        r = make_rig(zenoh_pair, FailsafeConfig(**failsafe), vehicle, emu_fps, edge)
+        r = make_rig(zenoh_pair, FailsafeConfig(**failsafe), vehicle, emu_fps, edge, cmd_link)
         made.append(r)
         return r
 

@@ -4,10 +4,12 @@ state is never interrupted. Real UDP, the real emulator, real Zenoh sessions."""
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from typing import Any
 
+import pytest
 import zenoh
 
 from shared.messages import now_ns
@@ -30,7 +32,7 @@ class StateTimes:
     def max_gap(self, since: float) -> float:
         with self._lock:
             t = [x for x in self.times if x >= since]
-        return max((b - a for a, b in zip(t, t[1:], strict=False)), default=float("inf"))
+        return max((b - a for a, b in itertools.pairwise(t)), default=float("inf"))
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -49,7 +51,9 @@ def _stall_and_recover(rig: Rig, for_s: float | None) -> tuple[float, float]:
         assert wait_until(lambda: emu.video_stalls[-1][1] is not None, 10.0), "the stall never ended"
         resumed = emu.video_stalls[-1][1]
         assert resumed is not None
-        assert wait_until(lambda: edge.video_rx is not None and edge.video_rx.last_frame_monotonic > resumed, 5.0)
+        assert wait_until(
+            lambda: edge.video_rx is not None and edge.video_rx.last_frame_monotonic > resumed, 5.0
+        )
         back = edge.video_rx.last_frame_monotonic - resumed
         p.wait_event("video_back", timeout_s=3.0, since_ns=t0_ns)
         # State never stopped: 10 Hz all along (a gap of 0.5 s would be 5 datagrams lost).
@@ -60,6 +64,7 @@ def _stall_and_recover(rig: Rig, for_s: float | None) -> tuple[float, float]:
         states.close()
 
 
+@pytest.mark.timeout(60)
 def test_a_video_stall_is_restarted_and_video_is_back_within_2s(rig_factory: Any) -> None:
     # 30 fps: a keyframe every second, as the Tello-like stream is configured.
     rig: Rig = rig_factory(emu_fps=30.0, edge={"video_stall_s": 1.0})
@@ -68,6 +73,7 @@ def test_a_video_stall_is_restarted_and_video_is_back_within_2s(rig_factory: Any
     assert 1 <= restarts <= 3
 
 
+@pytest.mark.timeout(60)
 def test_a_stream_that_needs_streamon_again_is_asked_for_it(rig_factory: Any) -> None:
     # The stream stops until the client sends streamon: only the edge's restart brings it back.
     rig: Rig = rig_factory(emu_fps=30.0, edge={"video_stall_s": 1.0})

@@ -5,10 +5,12 @@ and the emulator's ground truth as the independent observer."""
 
 from __future__ import annotations
 
+import logging
 import signal
 import threading
 import time
 
+import pytest
 import zenoh
 
 from shared.keys import Keyspace
@@ -20,6 +22,7 @@ from tests.edge.conftest import TestPilot
 from .conftest import FrameCounter, Router, udp_port
 
 KEYS = Keyspace()
+log = logging.getLogger(__name__)
 
 
 class TruthWatch:
@@ -82,6 +85,7 @@ def _yaw_rate(truth: TruthWatch, window_s: float = 0.6) -> float:
     return abs(d) / window_s
 
 
+@pytest.mark.timeout(150)
 def test_a_restarted_edge_takes_over_the_flying_drone_without_a_takeoff(procs: Procs, router: Router) -> None:
     ports = {"cmd": udp_port(), "state": udp_port(), "video": udp_port()}
     tello = [
@@ -138,8 +142,8 @@ def test_a_restarted_edge_takes_over_the_flying_drone_without_a_takeoff(procs: P
         # The drone never landed between the first take-off and now.
         assert all(t.flying for t in truth.since(took_off + 1.0)), "the drone landed during the hand-over"
         assert edge2.poll() is None
-        print(
-            f"\ntakeover: kill -> new edge start {t_start - killed:.2f} s; new edge start -> state flying "
+        log.info(
+            f"takeover: kill -> new edge start {t_start - killed:.2f} s; new edge start -> state flying "
             f"{flying_at - t_start:.2f} s; -> airborne event {(airborne.stamp_ns - t_start_ns) / 1e9:.2f} s; "
             f"cw 45 completed {moved_at - t_start:.2f} s after start"
         )
