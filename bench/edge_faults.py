@@ -260,9 +260,14 @@ def _takeover_trial(
         edge1 = start(edge_args, "edge1")
         t0 = now_ns()
         assert wait_until(lambda: bus.event("link_up", t0, "SDK mode") is not None, 60.0), "no SDK mode"
-        up = bus.send(TakeoffCmd())
-        assert wait_until(lambda: bus.answer(up, ("completed", "refused")) is not None, 30.0)
-        assert wait_until(lambda: bool(bus.states) and bus.states[-1][1].flying, 10.0)
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:  # refused (pre-flight) until the first video frame
+            up = bus.send(TakeoffCmd())
+            wait_until(functools.partial(_answered, bus, up), 30.0)
+            if bus.answer(up, ("completed",)) is not None:
+                break
+            time.sleep(0.5)
+        assert wait_until(lambda: bool(bus.states) and bus.states[-1][1].flying, 10.0), "no takeoff"
         took_off = time.monotonic()
         bus.send(RcCmd(yaw=60, ttl_ms=1000))
         assert wait_until(lambda: bus.yaw_rate() > 20, 5.0)

@@ -3,6 +3,7 @@ client would: replies, refusals, timing, state datagrams, video datagrams, auto-
 
 from __future__ import annotations
 
+import itertools
 import socket
 import time
 from collections.abc import Iterator
@@ -10,6 +11,7 @@ from collections.abc import Iterator
 import pytest
 
 from edge.tello import parse_state_fields
+from shared.transport import wait_until
 from sim.tello import EmulatorConfig, OpenSpace, TelloEmulator, pattern_renderer
 from sim.vehicle import Vehicle, VehicleConfig
 from tests.conftest import free_port
@@ -104,3 +106,46 @@ def test_state_at_10hz_and_h264_datagrams(emu: tuple[TelloEmulator, Bare, Vehicl
     assert c.ask("streamon") == "ok"
     sizes = [len(c.video.recv(2048)) for _ in range(60)]
     assert max(sizes) <= 1460 and min(sizes) < 1460
+
+
+def test_scheduled_video_stalls_and_their_flag() -> None:
+    import argparse
+
+    from sim.tello import video_stall_arg
+
+    assert video_stall_arg("2:1.5") == (2.0, 1.5) and video_stall_arg("0:streamon") == (0.0, None)
+    for bad in ("2", "x:1", "1:0", "-1:2", "1:forever"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            video_stall_arg(bad)
+    ports = [free_port(socket.SOCK_DGRAM) for _ in range(3)]
+    veh = Vehicle(OpenSpace())
+    cfg = EmulatorConfig(
+        cmd_port=ports[0], state_port=ports[1], video_port=ports[2], bind_ip="127.0.0.1",
+        render_size=(160, 120), video_stalls=((0.3, 1.0), (2.0, None)),
+    )  # fmt: skip
+    e = TelloEmulator(veh, pattern_renderer(veh, (160, 120)), cfg).start()
+    c = Bare(ports[0], ports[1], ports[2])
+    try:
+        assert c.ask("command") == "ok" and c.ask("streamon") == "ok"
+        # Video, then nothing for about 1 s while state goes on, then video again.
+        c.video.settimeout(0.2)
+        arrivals: list[float] = []
+        states0 = e.states_sent
+        end = time.monotonic() + 1.8
+        while time.monotonic() < end:
+            try:
+                c.video.recv(2048)
+                arrivals.append(time.monotonic())
+            except TimeoutError:
+                pass
+        gaps = [b - a for a, b in itertools.pairwise(arrivals)]
+        assert 0.8 <= max(gaps) <= 1.3, max(gaps)
+        assert e.states_sent - states0 >= 14  # state was never paused (10 Hz)
+        # The second stall lasts until streamon is sent again.
+        assert e.video_stalls and wait_until(lambda: len(e.video_stalls) == 2, 3.0)
+        assert e.video_stalls[-1][1] is None
+        assert c.ask("streamon") == "ok"
+        assert e.video_stalls[-1][1] is not None and e.frames_withheld > 0
+    finally:
+        c.close()
+        e.stop()
