@@ -747,7 +747,7 @@ class Edge:
                 self.client.command("command", 1.0)
                 with self._lock:
                     live_rc = self._rc_deadline is not None
-                if not live_rc:
+                if not live_rc and not self.client.busy:
                     # The Tello holds the last sticks: a drone left flying by a dead edge (or through a
                     # link cut) hovers from now; on the ground this does nothing. It is also a command
                     # for the drone's 15 s auto-land timer, which "command" may not be.
