@@ -9,7 +9,7 @@ Threads (none blocks a Zenoh callback):
 - the video receiver decodes and publishes JPEG (see :mod:`edge.video`);
 - the link keeper enters SDK mode (``command``, then ``rc 0 0 0 0``, then ``streamon``) and
   re-enters it when the link returns;
-- the video watchdog rebuilds the video receiver and re-sends ``streamon`` when no frame came for
+- the video watchdog rebuilds the video receiver and re-sends ``streamon`` when no video came for
   ``video_stall_s`` while state still arrives (with backoff; ``video_restart``, then ``video_back``);
 - :meth:`Edge.run` ticks the periodic rules at 20 Hz (pilot presence, rc ttl, keep-alive, flight time).
 
@@ -771,8 +771,10 @@ class Edge:
     # ------------------------------------------------------------ video watchdog
 
     def _watch_video(self) -> None:
-        """No frame for ``video_stall_s`` while the drone's state arrives: rebuild the receiver and
-        re-send ``streamon``; again with backoff while video stays away; say both, and its return."""
+        """No video for ``video_stall_s`` while the drone's state arrives: rebuild the receiver and
+        re-send ``streamon``; again with backoff while video stays away; say both, and its return.
+        "No video": no datagram (the stream stopped), or datagrams but no picture for 4x as long
+        (a receiver the decoder's own rebuild did not cure), or the receiving thread ended."""
         rx = self.video_rx
         assert rx is not None
         cfg = self.config
@@ -797,8 +799,15 @@ class Edge:
             if self.state_rx.age_s() > fresh_s:
                 continue  # the whole link is silent: that is link_lost's business, not the video's
             age = now - last
+            quiet = now - max(rx.last_datagram_monotonic, since)
             dead = not rx.receiving
-            if (age < cfg.video_stall_s and not dead) or now < next_at:
+            # Datagrams arriving without pictures are first the decoder's to fix (it rebuilds itself,
+            # and a resumed stream decodes from its next keyframe): rebuilding everything then would
+            # only throw a keyframe away. Only a long wait makes it the watchdog's.
+            stalled = age >= cfg.video_stall_s and (
+                quiet >= cfg.video_stall_s or age >= 4 * cfg.video_stall_s
+            )
+            if not (stalled or dead) or now < next_at:
                 continue
             if restarted_at is None:
                 lost_at = last
@@ -808,7 +817,12 @@ class Edge:
             restarted_at = time.monotonic()
             next_at = restarted_at + backoff
             backoff = min(backoff * 2, max(cfg.video_restart_max_s, cfg.video_stall_s))
-            why = f"socket failed: {rx.recv_error}" if dead and rx.recv_error else f"no video for {age:.1f} s"
+            if dead and rx.recv_error:
+                why = f"socket failed: {rx.recv_error}"
+            elif quiet >= cfg.video_stall_s:
+                why = f"no video datagram for {quiet:.1f} s"
+            else:
+                why = f"datagrams but no picture for {age:.1f} s"
             self._event(
                 "video_restart", f"{why} while state arrives: video receiver rebuilt, {note} (restart {n})"
             )
