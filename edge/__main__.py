@@ -51,8 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--video-stall-s",
         type=float,
         default=e.video_stall_s,
-        help="no video frame for this long while state arrives: rebuild the video receiver and "
-        "re-send streamon (0: never)",
+        help="no video datagram for this long while state arrives (or no picture for 4x as long): "
+        "rebuild the video receiver and re-send streamon (s; 0: never)",
     )
     t.add_argument(
         "--video-restart-max-s",

@@ -109,8 +109,8 @@ class EdgeConfig:
     takeoff_timeout_s: float = 20.0
     #: At most this many rejection events per second (a malformed flood must not flood events).
     max_reject_events_hz: float = 5.0
-    #: No video frame for this long while state arrives: rebuild the video receiver and re-send
-    #: ``streamon`` (s; 0 switches the watchdog off) ...
+    #: No video datagram for this long (or no picture for 4x as long) while state arrives: rebuild
+    #: the video receiver and re-send ``streamon`` (s; 0 switches the watchdog off) ...
     video_stall_s: float = 1.0
     #: ... again after 2x, 4x ... that time while video stays away, never more than this apart (s).
     video_restart_max_s: float = 4.0
