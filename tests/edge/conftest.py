@@ -6,7 +6,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -173,8 +173,14 @@ def udp_port() -> int:
 
 
 def make_rig(
-    pair: tuple[zenoh.Session, zenoh.Session], failsafe: FailsafeConfig, vehicle: Vehicle | None = None
+    pair: tuple[zenoh.Session, zenoh.Session],
+    failsafe: FailsafeConfig,
+    vehicle: Vehicle | None = None,
+    emu_fps: float = 15.0,
+    edge: dict[str, Any] | None = None,
+    cmd_link: Callable[[int], int] | None = None,
 ) -> Rig:
+    """``cmd_link``, given the emulator's command port, returns the port the edge sends to (a proxy's)."""
     edge_s, pilot_s = pair
     keys = Keyspace(vehicle=f"t{time.monotonic_ns() % 100000}")
     ports = {"cmd": udp_port(), "state": udp_port(), "video": udp_port()}
@@ -185,17 +191,19 @@ def make_rig(
         video_port=ports["video"],
         bind_ip="127.0.0.1",
         render_size=(160, 120),
-        fps=15.0,
+        fps=emu_fps,
         render_fps=15.0,
     )
     emu = TelloEmulator(veh, pattern_renderer(veh, (160, 120)), emu_cfg).start()
+    cmd_port = cmd_link(ports["cmd"]) if cmd_link is not None else ports["cmd"]
     tello = TelloConfig(
-        ip="127.0.0.1", cmd_port=ports["cmd"], state_port=ports["state"], video_port=ports["video"]
+        ip="127.0.0.1", cmd_port=cmd_port, state_port=ports["state"], video_port=ports["video"]
     )
-    edge = Edge(edge_s, keys, EdgeConfig(tello=tello, failsafe=failsafe, bind_ip="127.0.0.1")).start()
+    cfg = EdgeConfig(tello=tello, failsafe=failsafe, bind_ip="127.0.0.1", **(edge or {}))
+    relay = Edge(edge_s, keys, cfg).start()
     pilot = TestPilot(pilot_s, keys)
-    rig = Rig(edge, emu, veh, pilot, ports, keys)
-    threading.Thread(target=edge.run, args=(rig.stop,), daemon=True).start()
+    rig = Rig(relay, emu, veh, pilot, ports, keys)
+    threading.Thread(target=relay.run, args=(rig.stop,), daemon=True).start()
     return rig
 
 
@@ -203,8 +211,14 @@ def make_rig(
 def rig_factory(zenoh_pair: tuple[zenoh.Session, zenoh.Session]) -> Iterator[Any]:
     made: list[Rig] = []
 
-    def factory(vehicle: Vehicle | None = None, **failsafe: Any) -> Rig:
-        r = make_rig(zenoh_pair, FailsafeConfig(**failsafe), vehicle)
+    def factory(
+        vehicle: Vehicle | None = None,
+        emu_fps: float = 15.0,
+        edge: dict[str, Any] | None = None,
+        cmd_link: Callable[[int], int] | None = None,
+        **failsafe: Any,
+    ) -> Rig:
+        r = make_rig(zenoh_pair, FailsafeConfig(**failsafe), vehicle, emu_fps, edge, cmd_link)
         made.append(r)
         return r
 
