@@ -1,7 +1,9 @@
 """Who may command a vehicle, and in what order: one implementation for the edge and the simulator.
 
 - :class:`CommandGate` admits or refuses one decoded command: the ``source`` field (if any) must
-  match the key it came on; a command older than its ``ttl_ms`` on arrival is stale; ``seq`` must
+  match the key it came on; a motion command older than its ``ttl_ms`` on arrival is stale (a
+  ``stop``, ``land`` or ``emergency`` never is: obeying one late only makes the vehicle safer,
+  and refusing it because the sender's clock runs behind would leave it flying); ``seq`` must
   rise within the sender's *session* (a new session counts afresh, so a restarted pilot or a bogus
   high seq never locks a sender out; a replay within a session is dropped); an operator command
   latches the pilot out until the operator's ``release``; ``emergency`` is obeyed from anyone.
@@ -23,7 +25,10 @@ from typing import Generic, TypeVar
 
 from shared.events import Cause, Note
 from shared.keys import SOURCES
-from shared.messages import Command, EmergencyCmd, ReleaseCmd
+from shared.messages import Command, EmergencyCmd, LandCmd, ReleaseCmd, StopCmd
+
+#: Commands that only make the vehicle safer: never refused as stale (module docstring).
+SAFER = (StopCmd, LandCmd, EmergencyCmd)
 
 __all__ = ["Admission", "CommandGate", "CommandLanes", "Lane", "lane_of"]
 
@@ -58,7 +63,7 @@ class CommandGate:
                 False, "wrong_source", f"{cmd.KIND} says source {cmd.source} but came on cmd/{source}"
             )
         sent = sent_ns if sent_ns is not None else cmd.stamp_ns
-        if cmd.ttl_ms is not None and sent > 0:
+        if cmd.ttl_ms is not None and sent > 0 and not isinstance(cmd, SAFER):
             age_ms = (arrival_ns - sent) / 1e6
             if age_ms > cmd.ttl_ms:
                 return Admission(

@@ -54,10 +54,19 @@ def test_seq_belongs_to_the_session_a_stale_high_seq_locks_nobody_out() -> None:
 
 def test_stale_by_ttl_and_skew_never_drops() -> None:
     gate = CommandGate()
-    old = StopCmd(seq=1, ttl_ms=100, stamp_ns=NOW - 500_000_000)
+    old = MoveCmd(seq=1, op="forward", cm=50, ttl_ms=100, stamp_ns=NOW - 500_000_000)
     assert gate.admit(old, "pilot", NOW).cause == "stale"
-    future = StopCmd(seq=2, ttl_ms=100, stamp_ns=NOW + 5_000_000_000)  # a sender 5 s ahead
+    assert gate.admit(RcCmd(seq=2, ttl_ms=300, stamp_ns=NOW - 2_000_000_000), "pilot", NOW).cause == "stale"
+    future = MoveCmd(seq=3, op="forward", cm=50, ttl_ms=100, stamp_ns=NOW + 5_000_000_000)  # 5 s ahead
     assert gate.admit(future, "pilot", NOW).ok
+
+
+def test_safety_commands_are_never_stale_a_clock_behind_cannot_keep_a_vehicle_flying() -> None:
+    gate = CommandGate()
+    behind = NOW - 4_000_000_000  # the sender's clock 4 s behind, more than any ttl
+    for i, cls in enumerate((StopCmd, LandCmd, EmergencyCmd), start=1):
+        a = gate.admit(cls(seq=i, ttl_ms=3000, stamp_ns=behind), "operator", NOW)
+        assert a.ok, (cls.KIND, a.cause)
 
 
 def test_operator_latch_release_and_emergency_from_anyone() -> None:
