@@ -190,8 +190,10 @@ def test_compose_default_profile_runs_as_processes(procs: Procs, tmp_path: Path)
             e.code == "hover" and e.cause == "pilot_lost" for e in list(watch.events) if e.stamp_ns > cut
         )
         st = watch.newest_state()
-        # Then on the ground after the descent (0.5 m/s from wherever the pilot left it).
-        descent_s = 2.0 + (st.height_cm / 100.0 / 0.5 if st is not None else 6.0)
+        # Then on the ground after the descent (0.5 m/s from wherever the pilot left it). A bound, not
+        # a target: a loaded CI box runs the simulator's clock slower than real time (it once
+        # needed more than 2 s beyond the descent at load 8), so half as long again plus 5 s.
+        descent_s = 5.0 + 1.5 * (st.height_cm / 100.0 / 0.5 if st is not None else 6.0)
 
         def on_ground() -> bool:
             st = watch.newest_state()
