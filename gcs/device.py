@@ -154,11 +154,16 @@ def cpu_has_bf16() -> bool:
 
 
 def bf16_supported(device: torch.device) -> bool:
-    """Whether bf16 autocast is native on ``device`` (every CPU emulates it; CUDA from Ampere on)."""
+    """Whether bf16 autocast is native on ``device``: a CPU with AVX512-BF16 or AMX, CUDA from Ampere on.
+
+    A CPU without them emulates bf16, and the trainer's trunk then runs slower than in fp32 (one
+    PPO epoch over 512 samples: 7.9 s bf16 against 2.6 s fp32 channels-last on this session's
+    Xeon, ``bench/train.py``), so the config's ``bf16`` is ignored there, and said once.
+    """
     import torch
 
     if device.type != "cuda":
-        return True
+        return cpu_has_bf16()
     return bool(torch.cuda.is_bf16_supported())
 
 

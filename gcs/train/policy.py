@@ -57,7 +57,8 @@ class FastCnnPolicy(ActorCriticPolicy):
 
 @functools.cache
 def _bf16_native(device: torch.device) -> bool:
-    """bf16 autocast where the device does bf16 (a GPU before Ampere does not: fp32 there, said once)."""
+    """bf16 autocast where the device does bf16 natively (``gcs.device.bf16_supported``: a GPU before
+    Ampere or a CPU without AVX512-BF16/AMX does not: fp32 there, said once)."""
     from gcs.device import bf16_supported
 
     ok = bf16_supported(device)

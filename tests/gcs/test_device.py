@@ -150,6 +150,10 @@ def test_autocast_dtype_per_device() -> None:
     assert autocast_dtype("cuda:0", True) == torch.bfloat16
     assert autocast_dtype("cuda:0", False) is None
     assert autocast_dtype("cpu", None) == (torch.bfloat16 if cpu_has_bf16() else None)
+    # The trainer's bf16 trunk follows the same rule on a CPU: emulated bf16 is slower than fp32.
+    from gcs.device import bf16_supported
+
+    assert bf16_supported(torch.device("cpu")) == cpu_has_bf16()
     assert autocast_dtype("cpu", True) == torch.bfloat16
     assert autocast_dtype("cpu", False) is None
 
