@@ -104,6 +104,16 @@ Cause = Literal[
 ]
 CAUSES: tuple[str, ...] = get_args(Cause)
 
+#: Why the pilot holds (its ``pilot_hold`` events carry one in ``hold``; ``text`` says it in words):
+#: ``no_frame``, ``bad_frames``, ``device_error``, ``collision``, ``vehicle_gone`` (no sim/edge
+#: liveliness), ``operator`` (latched until release), and ``not_flying``: the vehicle is on the
+#: ground and the pilot waits for a take-off it will not command itself (the text says which
+#: command to run; ``landed while the link was down`` after a link loss).
+HoldReason = Literal[
+    "no_frame", "bad_frames", "device_error", "collision", "vehicle_gone", "operator", "not_flying"
+]
+HOLD_REASONS: tuple[str, ...] = get_args(HoldReason)
+
 #: The Tello SDK's error replies (lower-cased, after ``error``) and what they mean. Firmware words
 #: them loosely (``error Not joystick``, ``error No valid imu``, ``error Motor stop``, ``error``),
 #: so the match is on a prefix of the reply's text; anything else is ``vehicle_error``.

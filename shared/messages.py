@@ -30,7 +30,7 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 import msgspec
 from msgspec import Meta, Struct
 
-from shared.events import Cause, EventCode, Note
+from shared.events import Cause, EventCode, HoldReason, Note
 from shared.keys import PAYLOAD_LIMITS
 
 log = logging.getLogger(__name__)
@@ -147,6 +147,8 @@ class Event(Message, kw_only=True):
     cmd_session: SessionId | None = None
     cmd_seq: Seq | None = None
     cmd_kind: CommandKind | None = None
+    #: For the pilot's ``pilot_hold``: why it holds, as a code (``shared.events.HoldReason``).
+    hold: HoldReason | None = None
 
     VERSION: ClassVar[int] = 2
 

@@ -11,6 +11,7 @@ import argparse
 import ipaddress
 import json
 import logging
+import re
 import socket
 import threading
 import time
@@ -30,6 +31,50 @@ log = logging.getLogger(__name__)
 
 _log_ready = False
 _log_lock = threading.Lock()
+
+
+#: How a session retries an endpoint it lost (or never reached): every 100 ms at first, then
+#: x2 up to every 500 ms. Zenoh's default (1 s, x2, up to 4 s) measured a 2.8-3.3 s reconnection
+#: after a router that was down 3 s came back (the issue saw ~7 s), longer than the edge's 1 s
+#: hover rule; with these, 0.0-0.5 s (bench/chaos.py, "router down 3 s"). A connection attempt to
+#: a dead loopback or LAN endpoint every 0.5 s costs nothing worth saving on a control link.
+#: A config file's own ``connect/retry`` wins.
+CONTROL_LINK_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+
+#: Zenoh's link protocols (``<protocol>/<address>``); those of IP carry ``host:port``.
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):([0-9]{1,5})$")
+
+
+def check_endpoint(text: str) -> str:
+    """``text`` if it is a Zenoh endpoint (``<protocol>/<address>[?<metadata>][#<config>]``, with
+    ``host:port`` for IP protocols), else a ValueError that says what one looks like.
+
+    Checked when the flags are parsed: Zenoh's own error is a traceback at session open, and it
+    takes ``tcp/foo`` (no port) or port 99999 for an endpoint and only fails to connect later."""
+    proto, sep, rest = text.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    example = "e.g. tcp/10.0.0.2:7447 or tls/router.lan:7447"
+    if not sep or not address:
+        raise ValueError(f"not a Zenoh endpoint: {text!r} (expected <protocol>/<address>, {example})")
+    if proto not in ENDPOINT_PROTOCOLS:
+        raise ValueError(
+            f"unknown Zenoh protocol {proto!r} in {text!r} "
+            f"(one of {', '.join(ENDPOINT_PROTOCOLS)}; {example})"
+        )
+    if proto in _IP_PROTOCOLS:
+        m = _HOST_PORT.match(address)
+        if m is None or int(m.group(2)) > 65535:
+            raise ValueError(f"not a Zenoh endpoint: {text!r} (expected {proto}/<host>:<port>, {example})")
+    return text
+
+
+def _endpoint_arg(text: str) -> str:
+    try:
+        return check_endpoint(text)
+    except ValueError as e:  # argparse prints the words, one line, and exits 2
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 class PeerTimeout(RuntimeError):  # noqa: N818 - a timeout, named as users read it
@@ -72,6 +117,8 @@ class ZenohOptions:
             conf.insert_json5("scouting/multicast/enabled", "false")
         # Timestamps let receivers measure latency with Zenoh's HLC instead of wall clocks.
         conf.insert_json5("timestamping/enabled", "true")
+        if conf.get_json("connect/retry") in ("null", ""):
+            conf.insert_json5("connect/retry", json.dumps(CONTROL_LINK_RETRY))
         for k, v in self.extra.items():
             conf.insert_json5(k, v)
         return conf
@@ -83,12 +130,14 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--listen",
         action="append",
+        type=_endpoint_arg,
         metavar="ENDPOINT",
         help="listen endpoint, e.g. tcp/0.0.0.0:7447 (repeatable)",
     )
     g.add_argument(
         "--connect",
         action="append",
+        type=_endpoint_arg,
         metavar="ENDPOINT",
         help="connect endpoint, e.g. tcp/10.0.0.2:7447 (repeatable)",
     )
@@ -252,32 +301,51 @@ class Putter(Protocol):
 
 
 class EventSender:
-    """Publishes a vehicle's events from its own thread, so a safety path never waits on Zenoh.
+    """Publishes from its own thread, so a safety path or a decision never waits on Zenoh.
 
-    ``send`` only appends to a bounded queue and returns; when the queue is full the oldest event
-    is dropped and counted (``dropped``), never the caller delayed. Measured with one subscriber
-    frozen (SIGSTOP) behind a full TCP buffer: a BLOCK put waited 5.0 s (Zenoh's close timeout)
-    and stalled everything behind it; the publisher of :func:`declare_event_sender` (DROP,
-    interactive-high priority, express) returned at once and every event still reached a healthy
-    subscriber: the frozen one loses its copies, nobody else does.
+    ``send`` only appends to a bounded queue and returns; when the queue is full the oldest
+    message is dropped and counted (``dropped``), never the caller delayed. Measured with one
+    subscriber frozen (SIGSTOP) behind a full TCP buffer: a BLOCK put waited 5.0 s (Zenoh's close
+    timeout) and stalled everything behind it; the publisher of :func:`declare_event_sender`
+    (DROP, interactive-high priority, express) returned at once and every event still reached a
+    healthy subscriber: the frozen one loses its copies, nobody else does.
+
+    A message sent with ``life_s`` (a heartbeat: one period; an ``rc``: its ttl) is dropped and
+    counted in ``stale`` (by ``label``) when it is still queued that long after ``send``: after a
+    stall (a put that hung, a thread starved) the sender resumes with what is current instead of
+    delivering a late burst: a burst of old heartbeats would tell the vehicle's failsafe that a
+    hung pilot is alive, a burst of old sticks would fly moves decided on old frames. Events have
+    no life (each is a fact to report, however late). ``publisher`` sends one message through
+    another publisher than the sender's own, in the same queue: one thread keeps the order of a
+    pilot's commands and heartbeats.
     """
 
     def __init__(self, publisher: Putter, name: str = "events", maxlen: int = 256) -> None:
         self._pub = publisher
         self.name = name
         self.maxlen = maxlen
-        self._q: deque[bytes] = deque()
+        #: (payload, publisher, expires at (monotonic) or None, label)
+        self._q: deque[tuple[bytes, Putter, float | None, str]] = deque()
         self._cond = threading.Condition()
         self._closing = False
         self._busy = False
         self.dropped = 0
         self.sent = 0
         self.failed = 0
+        self.stale = 0
+        self.stale_by: dict[str, int] = {}
         self._thread = threading.Thread(target=self._loop, name=f"{name}-sender", daemon=True)
         self._thread.start()
 
-    def send(self, payload: bytes) -> None:
+    def send(
+        self,
+        payload: bytes,
+        life_s: float | None = None,
+        publisher: Putter | None = None,
+        label: str = "message",
+    ) -> None:
         """Queue ``payload``; never blocks (beyond a lock held only to append and pop)."""
+        expires = None if life_s is None else time.monotonic() + life_s
         with self._cond:
             if self._closing:
                 self.dropped += 1
@@ -289,7 +357,7 @@ class EventSender:
                     log.warning(
                         "%s: send queue full, dropping the oldest; further drops are counted", self.name
                     )
-            self._q.append(payload)
+            self._q.append((payload, publisher or self._pub, expires, label))
             self._cond.notify()
 
     @property
@@ -304,14 +372,26 @@ class EventSender:
                     self._cond.wait()
                 if not self._q:
                     return
-                payload = self._q.popleft()
+                payload, pub, expires, label = self._q.popleft()
+                if expires is not None and time.monotonic() > expires:
+                    self.stale += 1
+                    self.stale_by[label] = self.stale_by.get(label, 0) + 1
+                    if self.stale == 1:
+                        log.warning(
+                            "%s: a %s outlived its use while queued (a stalled send): dropped, "
+                            "not sent late; further stale drops are counted",
+                            self.name,
+                            label,
+                        )
+                    self._cond.notify_all()
+                    continue
                 self._busy = True
             try:
-                self._pub.put(payload)
+                pub.put(payload)
                 self.sent += 1
             except Exception as e:
                 self.failed += 1
-                log.debug("%s: event not published: %s", self.name, e)
+                log.debug("%s: message not published: %s", self.name, e)
             finally:
                 with self._cond:
                     self._busy = False

@@ -65,7 +65,7 @@ import zenoh
 from gcs.pilot.pipeline import Actor, Decided, Depth, FrameSlot, Pipeline, encode_view_png
 from gcs.pilot.summary import PLOT_NAME, percentiles, plot_path, write_summary
 from gcs.pilot.vehicle import MoveTracker, VehicleWatch
-from shared.events import EventCode
+from shared.events import EventCode, HoldReason
 from shared.grid import ActionGrid, RcCalibration
 from shared.keys import Keyspace
 from shared.messages import (
@@ -84,13 +84,19 @@ from shared.messages import (
     encode,
     new_session_id,
 )
-from shared.transport import declare_alive, declare_control_publisher
+from shared.transport import EventSender, declare_alive, declare_control_publisher
 
 log = logging.getLogger(__name__)
 
 Motion = Literal["step", "rc"]
 #: A command older than this on arrival is dropped by the vehicle (no flying a stale burst).
 MOVE_TTL_MS = 1000
+#: How long a command without a ttl (``land``) may wait in the pilot's send queue (a stall).
+COMMAND_LIFE_S = 3.0
+#: Holds that mean the link to the vehicle is (or was) down: no frames, no vehicle liveliness.
+LINK_HOLDS = frozenset({"no_frame", "vehicle_gone"})
+#: What the pilot waits for on the ground: it never takes off again by itself (module doc).
+TAKEOFF_HINT = "waiting for take-off (`gcs op takeoff` then `gcs op release`, or restart with --takeoff)"
 #: Holds that stop motion but not decoding: only a frame that goes through can clear them.
 DECODING_HOLDS = frozenset({"bad_frames", "device_error"})
 
@@ -130,7 +136,7 @@ class PilotConfig:
 
 @dataclass
 class Hold:
-    reason: str
+    reason: HoldReason
     text: str
     since: float
     cleared: float | None = None
@@ -173,6 +179,10 @@ class Pilot:
             keys.decision(), encoding=zenoh.Encoding.APPLICATION_JSON
         )
         self._pub_hb = declare_control_publisher(session, keys.heartbeat())
+        # One thread sends commands, heartbeats and events, in order, so neither the fly loop nor
+        # the heartbeat ever waits on Zenoh; a heartbeat or command that outlived its use while
+        # queued (a stall) is dropped and counted, never delivered late (EventSender).
+        self.sender = EventSender(self._pub_cmd, "pilot control", maxlen=64)
         self.slot = FrameSlot(session, keys.camera(), self.frame_drops)
         self.watch = VehicleWatch(session, keys)
         #: Declared once no other pilot is seen (our own token would show in our own Presence).
@@ -181,12 +191,16 @@ class Pilot:
         self._hb_thread: threading.Thread | None = None
         self._hb_stop = threading.Event()
         self.heartbeats = 0
-        self._holds: dict[str, Hold] = {}
+        self._holds: dict[HoldReason, Hold] = {}
+        #: The flight phase began (take-off done, or none asked): a vehicle on the ground is a hold.
+        self._in_flight = False
+        #: Seen flying since the flight phase began, and a link hold while it was.
+        self._seen_flying = False
+        self._link_lost_flying = False
         self.hold_log: list[Hold] = []
         self._last_keepalive = 0.0
         self._last_good = time.monotonic()
         self._after_index = 0
-        self._waiting_to_fly = False
         self._deciding = False
         self.decisions = 0
         self.commands = 0
@@ -204,11 +218,15 @@ class Pilot:
 
     def _send(self, cmd: Command) -> None:
         cmd.session = self.session_id
-        self._pub_cmd.put(encode(self.seq.stamp(cmd)))
+        # Useful for its ttl (the vehicle drops it later anyway); a command without one (land)
+        # for COMMAND_LIFE_S.
+        life = (cmd.ttl_ms / 1000.0) if cmd.ttl_ms is not None else COMMAND_LIFE_S
+        self.sender.send(encode(self.seq.stamp(cmd)), life_s=life, label=cmd.KIND)
         self.commands += 1
 
-    def _event(self, code: EventCode, text: str) -> None:
-        self._pub_event.put(encode(self.seq.stamp(Event(code=code, text=text, origin="pilot"))))
+    def _event(self, code: EventCode, text: str, hold: HoldReason | None = None) -> None:
+        ev = Event(code=code, text=text, origin="pilot", hold=hold)
+        self.sender.send(encode(self.seq.stamp(ev)), publisher=self._pub_event, label="event")
         log.info("event %s: %s", code, text)
 
     def _heartbeat_loop(self) -> None:
@@ -223,7 +241,10 @@ class Pilot:
                 withheld = True
                 continue
             withheld = False
-            self._pub_hb.put(encode(self.seq.stamp(Heartbeat())))
+            # Useful for one period: the next one supersedes it (no late burst after a stall).
+            self.sender.send(
+                encode(self.seq.stamp(Heartbeat())), life_s=period, publisher=self._pub_hb, label="heartbeat"
+            )
             self.heartbeats += 1
 
     def tick(self) -> None:
@@ -234,9 +255,9 @@ class Pilot:
 
     # ------------------------------------------------------------------ holds
 
-    def _current_holds(self, now: float) -> dict[str, str]:
+    def _current_holds(self, now: float) -> dict[HoldReason, str]:
         cfg = self.cfg
-        out: dict[str, str] = {}
+        out: dict[HoldReason, str] = {}
         latest = self.slot.latest()
         age = math.inf if latest is None else now - latest.arrival_ns / 1e9
         if age > cfg.frame_timeout_s:
@@ -258,9 +279,22 @@ class Pilot:
             out["vehicle_gone"] = "vehicle liveliness (sim or edge) is gone"
         if self.watch.operator_latched:
             out["operator"] = f"{self.watch.operator_reason}: the operator has control until release"
+        if out.keys() & LINK_HOLDS and self._seen_flying:
+            self._link_lost_flying = True
+        rec = self.watch.latest()
+        if self._in_flight and rec is not None and not out.keys() & LINK_HOLDS:
+            if rec.state.flying:
+                self._seen_flying = True
+                self._link_lost_flying = False
+            elif self._link_lost_flying:
+                out["not_flying"] = f"vehicle landed while the link was down: {TAKEOFF_HINT}"
+            elif self._seen_flying:
+                out["not_flying"] = f"the vehicle landed (not by this pilot): {TAKEOFF_HINT}"
+            else:
+                out["not_flying"] = f"the vehicle is on the ground: {TAKEOFF_HINT}"
         return out
 
-    def _update_holds(self) -> set[str]:
+    def _update_holds(self) -> set[HoldReason]:
         """Refresh hold conditions, announce changes, stop the vehicle on a new one; returns them."""
         now = time.monotonic()
         current = self._current_holds(now)
@@ -274,7 +308,9 @@ class Pilot:
             h = Hold(r, current[r], now - self.t_start)
             self._holds[r] = h
             self.hold_log.append(h)
-            self._event("pilot_hold", f"{r}: {current[r]}")
+            self._event("pilot_hold", f"{r}: {current[r]}", hold=r)
+            if r == "not_flying":
+                log.warning("%s", current[r])
         cleared = [r for r in self._holds if r not in current]
         for r in cleared:
             self._holds.pop(r).cleared = now - self.t_start
@@ -428,13 +464,9 @@ class Pilot:
                 time.sleep(0.01)
                 continue
             if not self.watch.flying():
-                # On the ground (not taken off yet, or landed by someone else): nothing to command.
-                if not self._waiting_to_fly:
-                    log.info("the vehicle is not flying: waiting (use --takeoff to take off)")
-                self._waiting_to_fly = True
+                # On the ground, between two state updates (the not_flying hold says it in words).
                 time.sleep(0.02)
                 continue
-            self._waiting_to_fly = False
             frame = self.slot.take_newer(self._after_index, 0.05)
             if frame is None:
                 continue
@@ -593,6 +625,9 @@ class Pilot:
             "decisions": self.decisions,
             "commands": self.commands,
             "heartbeats": self.heartbeats,
+            # Commands and heartbeats dropped in the send queue, not sent late, after a stall.
+            "send_stale": dict(self.sender.stale_by),
+            "send_dropped": self.sender.dropped,
             "frames": {
                 "received": self.slot.received,
                 "processed": self.pipeline.processed,
@@ -663,6 +698,7 @@ class Pilot:
                     self._takeoff()
                 if not self.stop.is_set():
                     self.t_fly = time.monotonic()
+                    self._in_flight = True
                     log.info(
                         "flying: %s policy, %s depth, %s mode",
                         self.actor.name,
@@ -688,6 +724,7 @@ class Pilot:
         self._hb_stop.set()
         if self._hb_thread is not None:
             self._hb_thread.join(2.0)
+        self.sender.close(1.0)
         self.slot.close()
         self.watch.close()
         if self._token is not None:

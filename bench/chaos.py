@@ -1,0 +1,547 @@
+"""Chaos bench: faults against the real programs on loopback, measured where they matter.
+
+Each scenario runs ``python -m sim --tello`` (the Tello emulator), ``python -m edge`` and the real
+``python -m gcs fly --takeoff --depth sim-truth``; a UDP proxy in this process sits between the
+edge and the emulator's command port and stamps every SDK command the "drone" receives, on this
+process's monotonic clock, the same clock that stamps the fault:
+
+- ``pilot``: the pilot killed with ``kill -9`` or frozen with ``kill -STOP``, with or without a
+  frozen subscriber (a ``gcs record`` stopped with SIGSTOP 2 s before the fault), peer to peer
+  (everyone connects to the edge's listener) or through a router: time from the fault to the first
+  ``rc 0 0 0 0`` and to ``land`` at the emulator, and the camera and state rates a healthy
+  subscriber (this process) sees in the 5 s after the fault against the 5 s before;
+- ``router``: the router (a Zenoh session in router mode, its own process) killed and restarted
+  3 s later on the same port: time from its restart to the edge's ``pilot_back`` (both clients
+  reconnected and a heartbeat through), whether the vehicle was still flying, and whether the
+  pilot resumed (its ``pilot_resume`` event and a new move acknowledged) without a restart.
+
+    .venv/bin/python bench/chaos.py [--trials 10] [--scenarios pilot,router] [--out docs/results/chaos]
+
+Prints a table and writes ``chaos.json`` and ``chaos.md`` under ``--out``; the load average is
+printed beside the figures (the machine is shared). ``tests/chaos`` runs the same code with one
+trial each and asserts the issue's bounds with margin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import zenoh  # noqa: E402
+
+from shared.keys import Keyspace  # noqa: E402
+from shared.messages import Event, State, decode  # noqa: E402
+from shared.transport import ZenohOptions, free_port, open_session, wait_until  # noqa: E402
+
+KEYS = Keyspace()
+
+
+def udp_port() -> int:
+    return free_port(socket.SOCK_DGRAM)
+
+
+# ---------------------------------------------------------------- processes
+
+
+class Procs:
+    """Child processes with their output in log files; always cleaned up (SIGCONT first)."""
+
+    def __init__(self, logdir: Path) -> None:
+        self.logdir = logdir
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start(self, name: str, *args: str, stdout: int | None = None) -> subprocess.Popen[bytes]:
+        log = open(self.logdir / f"{name}-{len(self.procs)}.log", "wb")  # noqa: SIM115 - closed with the process
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+        p = subprocess.Popen(
+            [sys.executable, *args],
+            cwd=REPO,
+            stdout=stdout if stdout is not None else log,
+            stderr=log if stdout is not None else subprocess.STDOUT,
+            env=env,
+        )
+        p.log_path = log.name  # type: ignore[attr-defined]
+        self.procs.append(p)
+        return p
+
+    @staticmethod
+    def output(p: subprocess.Popen[bytes]) -> str:
+        return Path(p.log_path).read_text(errors="replace")  # type: ignore[attr-defined]
+
+    @staticmethod
+    def end(p: subprocess.Popen[bytes]) -> None:
+        if p.poll() is None:
+            try:
+                p.send_signal(signal.SIGCONT)
+                p.terminate()
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+
+    def stop_all(self) -> None:
+        for p in reversed(self.procs):
+            self.end(p)
+
+
+class RouterProc:
+    """A Zenoh router in its own process (as zenohd would be), to kill and restart on one port."""
+
+    def __init__(self, procs: Procs) -> None:
+        self.procs = procs
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.proc: subprocess.Popen[bytes] | None = None
+        #: time.time() when the (re)started router first accepted a TCP connection.
+        self.up_wall = 0.0
+
+    def start(self) -> None:
+        p = self.procs.start(
+            "router", __file__, "--role", "router", "--listen", self.endpoint, stdout=subprocess.PIPE
+        )
+        # "Back" is when its port accepts a connection (probed from here), not when it says so:
+        # under load its own line came up to 0.4 s after clients had already reconnected.
+        host, port = self.endpoint.removeprefix("tcp/").rsplit(":", 1)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and p.poll() is None:
+            try:
+                socket.create_connection((host, int(port)), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.005)
+        self.up_wall = time.time()
+        assert p.stdout is not None
+        if not p.stdout.readline().decode().strip():
+            raise RuntimeError(f"the router did not start: {Procs.output(p)[-2000:]}")
+        self.proc = p
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.kill()
+        self.proc.wait(5)
+
+    def flags(self) -> list[str]:
+        """Clients of the router, as in the secure profile: peers would find each other through it
+        and connect directly, and its outage would cut nothing."""
+        return ["--no-multicast", "--zenoh-mode", "client", "--connect", self.endpoint]
+
+
+def router_main(listen: str) -> int:
+    with open_session(ZenohOptions(mode="router", listen=[listen], multicast=False)):
+        print(time.time(), flush=True)
+        signal.sigwait({signal.SIGTERM, signal.SIGINT})
+    return 0
+
+
+class UdpProxy:
+    """Between the edge and the emulator's command port: forwards both ways and stamps each SDK
+    command the emulator receives (monotonic clock of this process)."""
+
+    def __init__(self, upstream_port: int) -> None:
+        self.down = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.down.bind(("127.0.0.1", 0))
+        self.port = int(self.down.getsockname()[1])
+        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.up.connect(("127.0.0.1", upstream_port))
+        self.down.settimeout(0.2)
+        self.up.settimeout(0.2)
+        self._client: tuple[str, int] | None = None
+        self._lock = threading.Lock()
+        self.log: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        for target in (self._to_drone, self._to_edge):
+            threading.Thread(target=target, daemon=True).start()
+
+    def _to_drone(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, addr = self.down.recvfrom(4096)
+            except (TimeoutError, OSError):
+                continue
+            now = time.monotonic()
+            self._client = addr
+            with self._lock:
+                self.log.append((now, data.decode(errors="replace").strip()))
+            with contextlib.suppress(OSError):  # the emulator is down: the edge's link rules see it
+                self.up.send(data)
+
+    def _to_edge(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.up.recv(4096)
+            except (TimeoutError, OSError):
+                continue
+            if self._client is not None:
+                self.down.sendto(data, self._client)
+
+    def first_after(self, t: float, pred: Callable[[str], bool]) -> float | None:
+        with self._lock:
+            return next((at for at, text in self.log if at >= t and pred(text)), None)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.down.close()
+        self.up.close()
+
+
+class Watch:
+    """A healthy subscriber: camera and state arrival times, the newest state, every event."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._lock = threading.Lock()
+        self.camera: list[float] = []
+        self.state: list[float] = []
+        self.newest: State | None = None
+        self.events: list[tuple[float, str, Event]] = []
+        self._subs = [
+            session.declare_subscriber(KEYS.camera(), lambda _s: self._arrive(self.camera)),
+            session.declare_subscriber(KEYS.state(), self._on_state),
+            session.declare_subscriber(KEYS.event_any(), self._on_event),
+        ]
+
+    def _arrive(self, times: list[float]) -> None:
+        with self._lock:
+            times.append(time.monotonic())
+
+    def _on_state(self, s: zenoh.Sample) -> None:
+        st = decode(s.payload.to_bytes(), State)
+        with self._lock:
+            self.state.append(time.monotonic())
+            self.newest = st
+
+    def _on_event(self, s: zenoh.Sample) -> None:
+        ev = decode(s.payload.to_bytes(), Event)
+        origin = KEYS.event_origin(str(s.key_expr)) or ""
+        with self._lock:
+            self.events.append((time.monotonic(), origin, ev))
+
+    def rate(self, times: list[float], t0: float, t1: float) -> float:
+        with self._lock:
+            return sum(1 for t in times if t0 <= t < t1) / (t1 - t0)
+
+    def flying(self) -> bool:
+        with self._lock:
+            return self.newest is not None and self.newest.flying
+
+    def progress(self) -> float:
+        with self._lock:
+            st = self.newest
+        return 0.0 if st is None or st.extra is None else float(st.extra.get("est_moves_m", 0.0))
+
+    def event(self, since: float, code: str, origin: str | None = None) -> tuple[float, Event] | None:
+        with self._lock:
+            for at, o, ev in self.events:
+                if at >= since and ev.code == code and origin in (None, o):
+                    return at, ev
+        return None
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+# ---------------------------------------------------------------- the rig
+
+
+@dataclass
+class Rig:
+    procs: Procs
+    topology: str
+    proxy: UdpProxy
+    watch: Watch
+    session: zenoh.Session
+    flags: list[str]
+    router: RouterProc | None = None
+    out: Path = field(default_factory=lambda: Path(tempfile.mkdtemp(prefix="chaos-")))
+
+    def start_pilot(self, name: str = "pilot") -> subprocess.Popen[bytes]:
+        return self.procs.start(
+            name, "-m", "gcs", "fly", "--takeoff", "--depth", "sim-truth", "--vehicle-wait", "60",
+            "--out", str(self.out / name), *self.flags,
+        )  # fmt: skip
+
+    def fly_until_moving(self, timeout_s: float = 90.0) -> subprocess.Popen[bytes]:
+        """A fresh pilot that took off and acknowledged at least one move."""
+        assert wait_until(lambda: not self.watch.flying(), 30.0), "the vehicle is still flying"
+        t0 = time.monotonic()
+        pilot = self.start_pilot()
+        ok = wait_until(
+            lambda: self.watch.event(t0, "took_off") is not None or pilot.poll() is not None, timeout_s
+        )
+        if not ok or pilot.poll() is not None:
+            raise RuntimeError(f"no take-off: {Procs.output(pilot)[-3000:]}")
+        start = self.watch.progress()
+        if not wait_until(lambda: self.watch.progress() >= start + 0.2, 40.0):
+            raise RuntimeError(f"the pilot does not move the vehicle: {Procs.output(pilot)[-3000:]}")
+        return pilot
+
+    def close(self) -> None:
+        self.watch.close()
+        self.proxy.close()
+        self.procs.stop_all()
+        self.session.close()
+
+
+def start_rig(procs: Procs, topology: str) -> Rig:
+    """Emulator + edge (+ router), a healthy watcher here; ``topology``: ``p2p`` (everyone connects
+    to the edge's listener) or ``router``."""
+    ports = {"cmd": udp_port(), "state": udp_port(), "video": udp_port()}
+    proxy = UdpProxy(ports["cmd"])
+    router: RouterProc | None = None
+    if topology == "router":
+        router = RouterProc(procs)
+        router.start()
+        flags = router.flags()
+        edge_flags = flags
+    else:
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        flags = ["--no-multicast", "--connect", ep]
+        edge_flags = ["--no-multicast", "--listen", ep]
+    emu_tello = ["--tello-cmd-port", str(ports["cmd"]), "--tello-state-port", str(ports["state"]),
+                 "--tello-video-port", str(ports["video"])]  # fmt: skip
+    edge_tello = ["--tello-cmd-port", str(proxy.port), "--tello-state-port", str(ports["state"]),
+                  "--tello-video-port", str(ports["video"])]  # fmt: skip
+    edge = procs.start(
+        "edge", "-m", "edge", "--tello-ip", "127.0.0.1", "--bind-ip", "127.0.0.1", *edge_tello, *edge_flags
+    )
+    procs.start(
+        "emulator", "-m", "sim", "--tello", "--tello-bind", "127.0.0.1", "--publish-depth", *emu_tello, *flags
+    )
+    mode = "client" if router is not None else "peer"
+    session = open_session(ZenohOptions(mode=mode, connect=[flags[-1]], multicast=False))
+    watch = Watch(session)
+    rig = Rig(procs, topology, proxy, watch, session, flags, router)
+    if not wait_until(lambda: watch.newest is not None and len(watch.camera) > 5, 60.0):
+        rig.close()
+        raise RuntimeError(f"no state or video from the edge: {Procs.output(edge)[-3000:]}")
+    return rig
+
+
+# ---------------------------------------------------------------- scenarios
+
+
+def pilot_fault(rig: Rig, fault: str, frozen_recorder: bool) -> dict[str, Any]:
+    """One trial: fly, (freeze a recorder), kill -9 / kill -STOP the pilot, measure at the drone."""
+    recorder = None
+    if frozen_recorder:
+        recorder = rig.procs.start(
+            "recorder", "-m", "gcs", "record", "--out", str(rig.out / f"rec-{time.monotonic_ns()}.mcap"),
+            "--no-progress", *rig.flags,
+        )  # fmt: skip
+    pilot = rig.fly_until_moving()
+    try:
+        # The healthy subscriber's rates before anything froze: the reference.
+        t_ref = time.monotonic()
+        if recorder is not None:
+            if recorder.poll() is not None:
+                raise RuntimeError(f"the recorder exited: {Procs.output(recorder)[-2000:]}")
+            recorder.send_signal(signal.SIGSTOP)
+            time.sleep(2.0)  # its socket buffers fill: a laptop asleep mid-recording
+        t0 = time.monotonic()
+        pilot.send_signal(signal.SIGKILL if fault == "kill9" else signal.SIGSTOP)
+        wait_until(lambda: rig.proxy.first_after(t0, lambda t: t == "land") is not None, 12.0)
+        hover = rig.proxy.first_after(t0, lambda t: t == "rc 0 0 0 0")
+        land = rig.proxy.first_after(t0, lambda t: t == "land")
+        w = rig.watch
+        out = {
+            "fault": fault,
+            "frozen_recorder": frozen_recorder,
+            "topology": rig.topology,
+            "hover_s": None if hover is None else round(hover - t0, 3),
+            "land_s": None if land is None else round(land - t0, 3),
+            "camera_hz_before": round(w.rate(w.camera, t_ref - 3.0, t_ref), 2),
+            "camera_hz_after": round(w.rate(w.camera, t0, t0 + 5.0), 2),
+            "state_hz_before": round(w.rate(w.state, t_ref - 3.0, t_ref), 2),
+            "state_hz_after": round(w.rate(w.state, t0, t0 + 5.0), 2),
+        }
+        wait_until(lambda: time.monotonic() > t0 + 5.0 and not w.flying(), 10.0)
+        return out
+    finally:
+        pilot.kill()
+        pilot.wait(5)
+        if recorder is not None:
+            Procs.end(recorder)
+
+
+def router_outage(rig: Rig, down_s: float = 3.0) -> dict[str, Any]:
+    """One trial: fly, kill the router, restart it ``down_s`` later, see who comes back."""
+    assert rig.router is not None
+    pilot = rig.fly_until_moving()
+    try:
+        t0 = time.monotonic()
+        rig.router.kill()
+        time.sleep(down_s)
+        rig.router.start()
+        t_back = time.monotonic()
+        back_wall = rig.router.up_wall
+        w = rig.watch
+        wait_until(lambda: w.event(t_back, "pilot_back", "edge") is not None, 10.0)
+        got = w.event(t0, "pilot_back", "edge")
+        reconnect = None if got is None else round(got[1].stamp_ns / 1e9 - back_wall, 3)
+        landed = w.event(t0, "land", "edge")
+        progress = w.progress()
+        resumed = wait_until(lambda: w.event(t0, "pilot_resume", "pilot") is not None, 10.0)
+        moved = wait_until(lambda: w.progress() >= progress + 0.2, 30.0)
+        hold = w.event(t0, "pilot_hold", "pilot")
+        return {
+            "down_s": down_s,
+            "reconnect_s": reconnect,
+            "edge_landed": landed is not None,
+            "still_flying": w.flying(),
+            "pilot_resumed": resumed,
+            "moved_after": moved,
+            "pilot_alive": pilot.poll() is None,
+            "first_hold": None if hold is None else hold[1].hold,
+        }
+    finally:
+        pilot.terminate()
+        try:
+            pilot.wait(30)
+        except subprocess.TimeoutExpired:
+            pilot.kill()
+            pilot.wait(5)
+
+
+# ---------------------------------------------------------------- report
+
+
+def load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def summarize(rows: list[dict[str, Any]], key: str) -> dict[str, Any]:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    if not vals:
+        return {"n": 0}
+    vals.sort()
+    p = lambda q: vals[min(len(vals) - 1, round(q * (len(vals) - 1)))]  # noqa: E731
+    return {"n": len(vals), "p50": statistics.median(vals), "p90": p(0.9), "max": max(vals), "min": min(vals)}
+
+
+def table(results: dict[str, Any]) -> str:
+    lines = []
+    pilot = results.get("pilot", {})
+    if pilot:
+        lines += [
+            "| pilot fault | topology | frozen recorder | trials | hover p50 / max (s) | land p50 / max (s) "
+            "| camera kept (min %) | state kept (min %) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for name, rows in pilot.items():
+            h, la = summarize(rows, "hover_s"), summarize(rows, "land_s")
+            cam = min(
+                (r["camera_hz_after"] / r["camera_hz_before"] for r in rows if r["camera_hz_before"]),
+                default=0,
+            )
+            st = min(
+                (r["state_hz_after"] / r["state_hz_before"] for r in rows if r["state_hz_before"]), default=0
+            )
+            fault, topo, rec = name.split("/")
+            miss = sum(1 for r in rows if r["hover_s"] is None or r["land_s"] is None)
+            lines.append(
+                f"| {fault} | {topo} | {rec} | {len(rows)}{f' ({miss} missing)' if miss else ''} "
+                f"| {h.get('p50', '-')} / {h.get('max', '-')} | {la.get('p50', '-')} / {la.get('max', '-')} "
+                f"| {100 * cam:.0f} | {100 * st:.0f} |"
+            )
+    router = results.get("router", [])
+    if router:
+        r = summarize(router, "reconnect_s")
+        lines += [
+            "",
+            "| router down 3 s | trials | reconnect p50 / max (s) | edge landed | pilot resumed "
+            "| moved after |",
+            "|---|---|---|---|---|---|",
+            f"| through a router | {len(router)} | {r.get('p50', '-')} / {r.get('max', '-')} "
+            f"| {sum(x['edge_landed'] for x in router)} | {sum(x['pilot_resumed'] for x in router)} "
+            f"| {sum(x['moved_after'] for x in router)} |",
+        ]
+    return "\n".join(lines)
+
+
+def run_pilot_faults(trials: int, topologies: list[str], logdir: Path) -> dict[str, list[dict[str, Any]]]:
+    out: dict[str, list[dict[str, Any]]] = {}
+    for topo in topologies:
+        procs = Procs(logdir)
+        rig = start_rig(procs, topo)
+        try:
+            for fault in ("kill9", "stop"):
+                for frozen in (False, True):
+                    name = f"{fault}/{topo}/{'yes' if frozen else 'no'}"
+                    for i in range(trials):
+                        row = pilot_fault(rig, fault, frozen)
+                        print(f"{name} #{i + 1}: {row}  (load {load()})", flush=True)
+                        out.setdefault(name, []).append(row)
+        finally:
+            rig.close()
+    return out
+
+
+def run_router(trials: int, logdir: Path) -> list[dict[str, Any]]:
+    procs = Procs(logdir)
+    rig = start_rig(procs, "router")
+    rows = []
+    try:
+        for i in range(trials):
+            row = router_outage(rig)
+            print(f"router #{i + 1}: {row}  (load {load()})", flush=True)
+            rows.append(row)
+    finally:
+        rig.close()
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trials", type=int, default=10, help="trials per case (default: 10)")
+    ap.add_argument("--scenarios", default="pilot,router", help="comma-separated: pilot, router")
+    ap.add_argument("--topologies", default="p2p,router", help="for the pilot faults: p2p, router")
+    ap.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "chaos", help="where to write")
+    ap.add_argument("--role", help=argparse.SUPPRESS)
+    ap.add_argument("--listen", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.role == "router":
+        return router_main(args.listen)
+    scenarios = [s for s in args.scenarios.split(",") if s]
+    bad = set(scenarios) - {"pilot", "router"}
+    if bad or args.trials < 1:
+        ap.error(f"unknown scenario(s) {sorted(bad)}" if bad else "--trials must be >= 1")
+    logdir = Path(tempfile.mkdtemp(prefix="chaos-logs-"))
+    cmd = "bench/chaos.py " + " ".join(sys.argv[1:])
+    results: dict[str, Any] = {"command": cmd, "load_start": load(), "logs": str(logdir)}
+    t0 = time.monotonic()
+    if "pilot" in scenarios:
+        results["pilot"] = run_pilot_faults(args.trials, args.topologies.split(","), logdir)
+    if "router" in scenarios:
+        results["router"] = run_router(args.trials, logdir)
+    results["load_end"] = load()
+    results["wall_s"] = round(time.monotonic() - t0, 1)
+    text = table(results)
+    print(text)
+    print(f"load average (1/5/15 min): start {results['load_start']}, end {results['load_end']}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "chaos.json").write_text(json.dumps(results, indent=1) + "\n")
+    (args.out / "chaos.md").write_text(
+        f"# Chaos bench\n\n`{cmd}` ({results['wall_s']} s; load average start {results['load_start']}, "
+        f"end {results['load_end']}; 2-core shared machine)\n\n{text}\n"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
