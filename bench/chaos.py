@@ -10,6 +10,13 @@ process's monotonic clock, the same clock that stamps the fault:
   (everyone connects to the edge's listener) or through a router: time from the fault to the first
   ``rc 0 0 0 0`` and to ``land`` at the emulator, and the camera and state rates a healthy
   subscriber (this process) sees in the 5 s after the fault against the 5 s before;
+- ``poison``: a flying pilot and a healthy ``gcs record``; three floods of every poison of the
+  issue (JSON nested 1000 deep, as a payload and as an attachment; ints past 64 bits; 5 MB of
+  random bytes; a JPEG that claims 16000x16000; random bytes) on every key the programs subscribe
+  to: process exits, tracebacks in their logs, RSS after each flood and peak (VmHWM);
+- ``flood``: a bench pilot's ``stop`` at 5 Hz, 10 s without then 10 s with a foreign peer's
+  garbage on cmd/pilot and cmd/operator at 2000/s: valid commands left unanswered, answer latency
+  (the edge's ``accepted``/``completed``/``refused`` for that session and seq) p50 and p99;
 - ``router``: the router (a Zenoh session in router mode, its own process) killed and restarted
   3 s later on the same port: time from its restart to the edge's ``pilot_back`` (both clients
   reconnected and a heartbeat through), whether the vehicle was still flying, and whether the
@@ -27,10 +34,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import os
 import signal
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import tempfile
@@ -47,8 +56,8 @@ sys.path.insert(0, str(REPO))
 import zenoh  # noqa: E402
 
 from shared.keys import Keyspace  # noqa: E402
-from shared.messages import Event, State, decode  # noqa: E402
-from shared.transport import ZenohOptions, free_port, open_session, wait_until  # noqa: E402
+from shared.messages import DropCounter, Event, State, decode  # noqa: E402
+from shared.transport import ZenohOptions, free_port, open_session, safe_callback, wait_until  # noqa: E402
 
 KEYS = Keyspace()
 
@@ -209,10 +218,12 @@ class Watch:
         self.state: list[float] = []
         self.newest: State | None = None
         self.events: list[tuple[float, str, Event]] = []
+        # safe_callback: the poison scenario's own puts reach this session's subscribers too.
+        self.drops = DropCounter("chaos watch", logging.getLogger("chaos"))
         self._subs = [
             session.declare_subscriber(KEYS.camera(), lambda _s: self._arrive(self.camera)),
-            session.declare_subscriber(KEYS.state(), self._on_state),
-            session.declare_subscriber(KEYS.event_any(), self._on_event),
+            session.declare_subscriber(KEYS.state(), safe_callback(self._on_state, self.drops)),
+            session.declare_subscriber(KEYS.event_any(), safe_callback(self._on_event, self.drops)),
         ]
 
     def _arrive(self, times: list[float]) -> None:
@@ -379,43 +390,264 @@ def pilot_fault(rig: Rig, fault: str, frozen_recorder: bool) -> dict[str, Any]:
             Procs.end(recorder)
 
 
-def router_outage(rig: Rig, down_s: float = 3.0) -> dict[str, Any]:
-    """One trial: fly, kill the router, restart it ``down_s`` later, see who comes back."""
+def router_outage(rig: Rig, pilot: subprocess.Popen[bytes], down_s: float = 3.0) -> dict[str, Any]:
+    """One trial with a flying ``pilot``: kill the router, restart it ``down_s`` later, see who
+    comes back (the edge's ``pilot_back``; the pilot's ``pilot_resume`` and a new move)."""
     assert rig.router is not None
-    pilot = rig.fly_until_moving()
+    t0 = time.monotonic()
+    rig.router.kill()
+    time.sleep(down_s)
+    rig.router.start()
+    w = rig.watch
+    wait_until(lambda: w.event(t0, "pilot_back", "edge") is not None, 10.0)
+    got = w.event(t0, "pilot_back", "edge")
+    reconnect = None if got is None else round(got[1].stamp_ns / 1e9 - rig.router.up_wall, 3)
+    progress = w.progress()
+    resumed = wait_until(lambda: w.event(t0, "pilot_resume", "pilot") is not None, 10.0)
+    moved = wait_until(lambda: w.progress() >= progress + 0.2, 30.0)
+    return {
+        "down_s": down_s,
+        "reconnect_s": reconnect,
+        "edge_landed": w.event(t0, "land", "edge") is not None,
+        "still_flying": w.flying(),
+        "pilot_resumed": resumed,
+        "moved_after": moved,
+        "pilot_alive": pilot.poll() is None,
+    }
+
+
+def end_pilot(pilot: subprocess.Popen[bytes]) -> int:
+    """SIGTERM (the pilot lands and writes its summary), SIGKILL if it does not end in 30 s."""
+    pilot.terminate()
     try:
+        return pilot.wait(30)
+    except subprocess.TimeoutExpired:
+        pilot.kill()
+        return pilot.wait(5)
+
+
+GARBAGE = [
+    b"",
+    b"\x00\xff" * 40,
+    b"{",
+    b"null",
+    b'{"kind": "rc"}',
+    json.dumps({"kind": "rc", "lr": 0, "fb": 900, "ud": 0, "yaw": 0, "ttl_ms": 300}).encode(),
+    json.dumps({"kind": "go", "x": 0, "y": 0, "z": 0, "speed": 50}).encode(),
+    json.dumps({"v": 7, "kind": "takeoff"}).encode(),
+    b"[" * 5000,
+]
+
+
+def flood_main(connect: str, rate_hz: float, seconds: float) -> int:
+    """A foreign peer: garbage on cmd/pilot and cmd/operator at ``rate_hz`` for ``seconds``."""
+    with open_session(ZenohOptions(connect=[connect], multicast=False)) as s:
+        pubs = [s.declare_publisher(KEYS.cmd(src)) for src in ("pilot", "operator")]
+        time.sleep(1.0)  # routes form
+        print("flooding", flush=True)
         t0 = time.monotonic()
-        rig.router.kill()
-        time.sleep(down_s)
-        rig.router.start()
-        t_back = time.monotonic()
-        back_wall = rig.router.up_wall
-        w = rig.watch
-        wait_until(lambda: w.event(t_back, "pilot_back", "edge") is not None, 10.0)
-        got = w.event(t0, "pilot_back", "edge")
-        reconnect = None if got is None else round(got[1].stamp_ns / 1e9 - back_wall, 3)
-        landed = w.event(t0, "land", "edge")
-        progress = w.progress()
-        resumed = wait_until(lambda: w.event(t0, "pilot_resume", "pilot") is not None, 10.0)
-        moved = wait_until(lambda: w.progress() >= progress + 0.2, 30.0)
-        hold = w.event(t0, "pilot_hold", "pilot")
-        return {
-            "down_s": down_s,
-            "reconnect_s": reconnect,
-            "edge_landed": landed is not None,
-            "still_flying": w.flying(),
-            "pilot_resumed": resumed,
-            "moved_after": moved,
-            "pilot_alive": pilot.poll() is None,
-            "first_hold": None if hold is None else hold[1].hold,
-        }
+        n = 0
+        while (now := time.monotonic()) - t0 < seconds:
+            pubs[n % 2].put(GARBAGE[n % len(GARBAGE)])
+            n += 1
+            ahead = t0 + n / rate_hz - now
+            if ahead > 0:
+                time.sleep(ahead)
+        print(n, flush=True)
+    return 0
+
+
+class BenchPilot:
+    """A pilot made of this process's session: liveliness, a 10 Hz heartbeat, commands; it waits
+    for each command's answer (matched by session and seq)."""
+
+    def __init__(self, rig: Rig) -> None:
+        from shared.messages import Heartbeat, Sequencer, encode, new_session_id
+        from shared.transport import declare_alive
+
+        self.rig = rig
+        self.seq = Sequencer()
+        self.session_id = new_session_id()
+        self._encode = encode
+        self._pub = rig.session.declare_publisher(KEYS.cmd("pilot"))
+        hb = rig.session.declare_publisher(KEYS.heartbeat())
+        self._token = declare_alive(rig.session, KEYS, "pilot")
+        self._stop = threading.Event()
+
+        def beat() -> None:
+            while not self._stop.wait(0.1):
+                hb.put(encode(self.seq.stamp(Heartbeat())))
+
+        threading.Thread(target=beat, daemon=True).start()
+
+    def send(self, cmd: Any) -> tuple[float, Any]:
+        cmd.session = self.session_id
+        t = time.monotonic()
+        self._pub.put(self._encode(self.seq.stamp(cmd)))
+        return t, cmd
+
+    def answer_s(self, t: float, cmd: Any, timeout_s: float) -> float | None:
+        """Seconds from ``t`` to the vehicle's first answer to ``cmd``, None if none came."""
+
+        def find() -> float | None:
+            with self.rig.watch._lock:
+                for at, origin, ev in self.rig.watch.events:
+                    if at >= t and origin == "edge" and ev.answers(cmd, "pilot"):
+                        return at - t
+            return None
+
+        wait_until(lambda: find() is not None, timeout_s)
+        return find()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._token.undeclare()
+
+
+def command_flood(
+    rig: Rig, rate_hz: float = 2000.0, seconds: float = 10.0, cmd_hz: float = 5.0
+) -> dict[str, Any]:
+    """``stop`` commands at ``cmd_hz`` from a bench pilot, without then with a foreign peer's
+    garbage flood at ``rate_hz`` on cmd/pilot and cmd/operator: answers lost and answer latency."""
+    from shared.messages import LandCmd, StopCmd, TakeoffCmd
+
+    pilot = BenchPilot(rig)
+    try:
+        t, cmd = pilot.send(TakeoffCmd(ttl_ms=3000))
+        if pilot.answer_s(t, cmd, 20.0) is None or not wait_until(rig.watch.flying, 20.0):
+            raise RuntimeError("the bench pilot's take-off was not answered")
+        time.sleep(3.0)  # the take-off ends (the Tello's ok)
+
+        def phase() -> list[float | None]:
+            sent = []
+            t_end = time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                sent.append(pilot.send(StopCmd(ttl_ms=1000)))
+                time.sleep(1.0 / cmd_hz)
+            return [pilot.answer_s(t, c, 5.0) for t, c in sent]
+
+        quiet = phase()
+        flood = rig.procs.start(
+            "flood", __file__, "--role", "flood", "--listen", rig.flags[-1], "--rate", str(rate_hz),
+            "--seconds", str(seconds + 3.0), stdout=subprocess.PIPE,
+        )  # fmt: skip
+        assert flood.stdout is not None
+        flood.stdout.readline()
+        time.sleep(0.5)
+        flooded = phase()
+        flood.wait(30)
+        garbage = int(flood.stdout.readline() or 0)
+        t, cmd = pilot.send(LandCmd())
+        pilot.answer_s(t, cmd, 10.0)
+        wait_until(lambda: not rig.watch.flying(), 15.0)
     finally:
-        pilot.terminate()
+        pilot.close()
+
+    def stats(xs: list[float | None]) -> dict[str, Any]:
+        got = sorted(x * 1000 for x in xs if x is not None)
+        if not got:
+            return {"sent": len(xs), "lost": len(xs)}
+        p99 = got[min(len(got) - 1, round(0.99 * (len(got) - 1)))]
+        return {"sent": len(xs), "lost": len(xs) - len(got), "p50_ms": round(statistics.median(got), 1),
+                "p99_ms": round(p99, 1)}  # fmt: skip
+
+    return {"rate_hz": rate_hz, "garbage_sent": garbage, "quiet": stats(quiet), "flood": stats(flooded)}
+
+
+def poison_payloads() -> list[tuple[str, bytes, bytes | None]]:
+    """(name, payload, attachment): what the issue's attacks sent, one of each."""
+    import numpy as np
+
+    from shared.camera import encode_jpeg
+
+    bomb = bytearray(encode_jpeg(np.zeros((16, 16, 3), np.uint8)))
+    i = bomb.index(b"\xff\xc0")
+    bomb[i + 5 : i + 9] = struct.pack(">HH", 16000, 16000)  # a JPEG that claims 16000x16000
+    deep = b"[" * 1000 + b"]" * 1000
+    huge_int = json.dumps({"v": 1, "kind": "land", "seq": 2**64, "stamp_ns": 10**30, "ttl_ms": 10**20})
+    rng = np.random.default_rng(0)
+    return [
+        ("deep", deep, None),
+        ("deep_attachment", bytes(bomb), deep),
+        ("huge_ints", huge_int.encode(), None),
+        ("5MB", rng.integers(0, 256, 5 * 1024 * 1024, dtype=np.uint8).tobytes(), None),
+        ("jpeg_16000", bytes(bomb), json.dumps({"v": 1, "width": 16000, "height": 16000}).encode()),
+        ("random", rng.integers(0, 256, 4096, dtype=np.uint8).tobytes(), None),
+    ]
+
+
+def poison_keys() -> list[str]:
+    """Every key a program of the rig subscribes to (``shared.keys``)."""
+    k = KEYS
+    return [
+        k.camera(), k.state(), k.cmd("pilot"), k.cmd("operator"), k.event("edge"), k.event("sim"),
+        k.event("pilot"), k.event("operator"), k.heartbeat(), k.depth(), k.decision(), k.truth_depth(),
+        k.arena_map(), k.truth_pose(),
+    ]  # fmt: skip
+
+
+def rss_mb(pid: int) -> tuple[float, float]:
+    """(VmRSS, VmHWM) of a process in MB, from /proc (Linux)."""
+    got = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(("VmRSS:", "VmHWM:")):
+            name, value = line.split(":", 1)
+            got[name] = int(value.split()[0]) / 1024
+    return round(got["VmRSS"], 1), round(got["VmHWM"], 1)
+
+
+def poison_floods(rig: Rig, floods: int = 3, repeat: int = 3) -> dict[str, Any]:
+    """A flying pilot and a healthy recorder; ``floods`` rounds of every poison on every key;
+    process exits, tracebacks and memory (RSS after each flood, peak) of the edge, emulator,
+    pilot and recorder."""
+    recorder = rig.procs.start(
+        "recorder", "-m", "gcs", "record", "--out", str(rig.out / "poison.mcap"), "--no-progress", *rig.flags
+    )
+    pilot = rig.fly_until_moving()
+    named = {"edge": rig.procs.procs[0], "emulator": rig.procs.procs[1], "pilot": pilot, "recorder": recorder}
+    pubs = {
+        key: rig.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        for key in poison_keys()
+    }
+    payloads = poison_payloads()
+    try:
+        base = {n: rss_mb(p.pid)[0] for n, p in named.items()}
+        after: dict[str, list[float]] = {n: [] for n in named}
+        sent = 0
+        for _ in range(floods):
+            for _r in range(repeat):
+                for pub in pubs.values():
+                    for _name, payload, att in payloads:
+                        pub.put(payload, attachment=att)
+                        sent += 1
+            time.sleep(2.0)  # let every process digest it
+            for n, p in named.items():
+                if p.poll() is None:
+                    after[n].append(rss_mb(p.pid)[0])
+        peak = {n: rss_mb(p.pid)[1] for n, p in named.items() if p.poll() is None}
+        alive = {n: p.poll() is None for n, p in named.items()}
+        flying = rig.watch.flying()
+    finally:
+        for pub in pubs.values():
+            pub.undeclare()
+        end_pilot(pilot)
+        recorder.send_signal(signal.SIGINT)
         try:
-            pilot.wait(30)
+            recorder.wait(20)
         except subprocess.TimeoutExpired:
-            pilot.kill()
-            pilot.wait(5)
+            recorder.kill()
+    tracebacks = {n: Procs.output(p).count("Traceback") for n, p in named.items()}
+    return {
+        "messages": sent,
+        "keys": len(pubs),
+        "alive": alive,
+        "still_flying": flying,
+        "tracebacks": tracebacks,
+        "rss_base_mb": base,
+        "rss_after_floods_mb": after,
+        "rss_peak_mb": peak,
+        "recorder_exit": recorder.returncode,
+    }
 
 
 # ---------------------------------------------------------------- report
@@ -471,6 +703,31 @@ def table(results: dict[str, Any]) -> str:
             f"| {sum(x['edge_landed'] for x in router)} | {sum(x['pilot_resumed'] for x in router)} "
             f"| {sum(x['moved_after'] for x in router)} |",
         ]
+    flood = results.get("flood")
+    if flood:
+        q, f = flood["quiet"], flood["flood"]
+        lines += [
+            "",
+            f"| garbage flood ({flood['garbage_sent']} at {flood['rate_hz']:.0f}/s) | valid sent | lost "
+            "| answer p50 (ms) | answer p99 (ms) |",
+            "|---|---|---|---|---|",
+            f"| without | {q['sent']} | {q['lost']} | {q.get('p50_ms', '-')} | {q.get('p99_ms', '-')} |",
+            f"| with | {f['sent']} | {f['lost']} | {f.get('p50_ms', '-')} | {f.get('p99_ms', '-')} |",
+        ]
+    poison = results.get("poison")
+    if poison:
+        lines += [
+            "",
+            f"| poison ({poison['messages']} messages on {poison['keys']} keys, 3 floods) | alive "
+            "| tracebacks | RSS base (MB) | RSS after each flood (MB) | peak (MB) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for n, alive in poison["alive"].items():
+            after = ", ".join(f"{x:.0f}" for x in poison["rss_after_floods_mb"][n])
+            lines.append(
+                f"| {n} | {'yes' if alive else 'NO'} | {poison['tracebacks'][n]} "
+                f"| {poison['rss_base_mb'][n]:.0f} | {after} | {poison['rss_peak_mb'].get(n, 0):.0f} |"
+            )
     return "\n".join(lines)
 
 
@@ -498,7 +755,11 @@ def run_router(trials: int, logdir: Path) -> list[dict[str, Any]]:
     rows = []
     try:
         for i in range(trials):
-            row = router_outage(rig)
+            pilot = rig.fly_until_moving()
+            try:
+                row = router_outage(rig, pilot)
+            finally:
+                end_pilot(pilot)
             print(f"router #{i + 1}: {row}  (load {load()})", flush=True)
             rows.append(row)
     finally:
@@ -509,16 +770,24 @@ def run_router(trials: int, logdir: Path) -> list[dict[str, Any]]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=10, help="trials per case (default: 10)")
-    ap.add_argument("--scenarios", default="pilot,router", help="comma-separated: pilot, router")
+    ap.add_argument(
+        "--scenarios",
+        default="pilot,router,flood,poison",
+        help="comma-separated: pilot, router, flood, poison (default: all)",
+    )
     ap.add_argument("--topologies", default="p2p,router", help="for the pilot faults: p2p, router")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "chaos", help="where to write")
     ap.add_argument("--role", help=argparse.SUPPRESS)
     ap.add_argument("--listen", help=argparse.SUPPRESS)
+    ap.add_argument("--rate", type=float, default=2000.0, help=argparse.SUPPRESS)
+    ap.add_argument("--seconds", type=float, default=10.0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.role == "router":
         return router_main(args.listen)
+    if args.role == "flood":
+        return flood_main(args.listen, args.rate, args.seconds)
     scenarios = [s for s in args.scenarios.split(",") if s]
-    bad = set(scenarios) - {"pilot", "router"}
+    bad = set(scenarios) - {"pilot", "router", "flood", "poison"}
     if bad or args.trials < 1:
         ap.error(f"unknown scenario(s) {sorted(bad)}" if bad else "--trials must be >= 1")
     logdir = Path(tempfile.mkdtemp(prefix="chaos-logs-"))
@@ -529,6 +798,20 @@ def main() -> int:
         results["pilot"] = run_pilot_faults(args.trials, args.topologies.split(","), logdir)
     if "router" in scenarios:
         results["router"] = run_router(args.trials, logdir)
+    if "flood" in scenarios:
+        rig = start_rig(Procs(logdir), "p2p")
+        try:
+            results["flood"] = command_flood(rig)
+        finally:
+            rig.close()
+        print(f"flood: {results['flood']}  (load {load()})", flush=True)
+    if "poison" in scenarios:
+        rig = start_rig(Procs(logdir), "p2p")
+        try:
+            results["poison"] = poison_floods(rig)
+        finally:
+            rig.close()
+        print(f"poison: {results['poison']}  (load {load()})", flush=True)
     results["load_end"] = load()
     results["wall_s"] = round(time.monotonic() - t0, 1)
     text = table(results)

@@ -51,7 +51,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--rc-period", type=float, default=0.5, metavar="S", help="rc mode control period (s)"
     )
     parser.add_argument(
-        "--takeoff", action="store_true", help="take off first (else wait for the vehicle to fly)"
+        "--takeoff",
+        action="store_true",
+        help="take off first, once (else wait for the vehicle to fly); a vehicle that lands later "
+        "(e.g. by the edge's failsafe while the link was down) is not taken off again: the pilot "
+        "says it waits for a take-off",
     )
     parser.add_argument(
         "--duration", type=float, metavar="S", help="flight time after take-off (s); default: until Ctrl-C"

@@ -18,7 +18,19 @@ Hold conditions, all judged on this machine's monotonic clock:
 - ``vehicle_gone``: neither the ``sim`` nor the ``edge`` liveliness token is alive;
 - ``operator``: an operator command was seen on ``cmd/operator``, or the vehicle said
   ``operator_latched``; until the operator's ``release``. The pilot sends nothing then (the
-  operator is flying; the vehicle ignores the pilot anyway).
+  operator is flying; the vehicle ignores the pilot anyway);
+- ``not_flying``: in the flight phase, the vehicle reports that it is on the ground. The text says
+  why and what the pilot waits for: ``vehicle landed while the link was down: waiting for take-off
+  (`gcs op takeoff` then `gcs op release`, or restart with --takeoff)`` after a link hold
+  (``no_frame``/``vehicle_gone``) during which it landed (the edge lands after 5 s without a
+  pilot), the same hint when it landed otherwise or never took off; also one warning log line.
+
+After a link loss (a router down, a cable out) the holds clear when frames and the vehicle's
+liveliness are back: if the vehicle still flies, the pilot resumes on its own (``pilot_resume``),
+no restart. It never takes off again by itself, ``--takeoff`` or not: ``--takeoff`` is one
+take-off at start. A vehicle that landed by a failsafe landed because nobody was in control,
+and people may have walked up to it since; lifting it again is a person's decision (``gcs op
+takeoff``, then ``gcs op release`` hands control back to this pilot, which then flies on).
 
 Publishes (keys from :class:`shared.keys.Keyspace`; every message stamped by one ``Sequencer``;
 commands carry this run's random ``session``, so a restarted pilot's seq counts afresh and is
@@ -37,6 +49,12 @@ never taken for a replay of the previous run's):
 - ``event/pilot``: ``pilot_hold`` with the hold reason, ``pilot_resume``, ``pilot_start`` (take-off),
   ``pilot_exit``;
 - the liveliness token ``alive/pilot`` (declared only after checking that no other pilot is alive).
+
+Commands, heartbeats and events leave from one sender thread (:class:`shared.transport.EventSender`,
+in order), so neither the fly loop nor the heartbeat waits on Zenoh. A heartbeat still queued one
+period after it was made, or a command past its ttl (``land``, which has none: 3 s), is dropped
+and counted (the summary's ``send_stale``), never delivered late: after a stall the vehicle sees
+what is current, not a burst of old heartbeats that would say a hung pilot is alive.
 
 Before waiting for the vehicle, :meth:`Pilot.run` runs depth and policy on ``warmup_frames``
 dummy frames (:meth:`gcs.pilot.pipeline.Pipeline.warm_up`), so a GPU's one-off start-up costs are
