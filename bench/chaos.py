@@ -376,9 +376,9 @@ def pilot_fault(rig: Rig, fault: str, frozen_recorder: bool) -> dict[str, Any]:
             "topology": rig.topology,
             "hover_s": None if hover is None else round(hover - t0, 3),
             "land_s": None if land is None else round(land - t0, 3),
-            "camera_hz_before": round(w.rate(w.camera, t_ref - 3.0, t_ref), 2),
+            "camera_hz_before": round(w.rate(w.camera, t_ref - 5.0, t_ref), 2),
             "camera_hz_after": round(w.rate(w.camera, t0, t0 + 5.0), 2),
-            "state_hz_before": round(w.rate(w.state, t_ref - 3.0, t_ref), 2),
+            "state_hz_before": round(w.rate(w.state, t_ref - 5.0, t_ref), 2),
             "state_hz_after": round(w.rate(w.state, t0, t0 + 5.0), 2),
         }
         wait_until(lambda: time.monotonic() > t0 + 5.0 and not w.flying(), 10.0)
