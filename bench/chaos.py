@@ -426,12 +426,14 @@ def end_pilot(pilot: subprocess.Popen[bytes]) -> int:
         return pilot.wait(5)
 
 
+#: Every one invalid (a valid operator command, even ``{"kind": "rc"}`` with its default ttl, would
+#: rightly latch the pilot out: a forger's job, not a flood's; the secure profile stops that one).
 GARBAGE = [
     b"",
     b"\x00\xff" * 40,
     b"{",
     b"null",
-    b'{"kind": "rc"}',
+    b'{"kind": "rc", "ttl_ms": 60000}',
     json.dumps({"kind": "rc", "lr": 0, "fb": 900, "ud": 0, "yaw": 0, "ttl_ms": 300}).encode(),
     json.dumps({"kind": "go", "x": 0, "y": 0, "z": 0, "speed": 50}).encode(),
     json.dumps({"v": 7, "kind": "takeoff"}).encode(),
