@@ -4,7 +4,8 @@
   emulator on time, seen by a UDP proxy between the edge and the emulator, and a healthy
   subscriber keeps its camera and state, also while a recorder is frozen (SIGSTOP) behind full
   socket buffers;
-- poison on every subscribed key, three floods: no process exits, no traceback, bounded memory.
+- poison on every subscribed key, three floods: no process exits, no traceback, bounded memory;
+- a garbage-command flood from a foreign peer: no valid pilot command goes unanswered.
 
 The issue's bounds are hover <= 1.2 s, land <= 5.5 s, rates >= 90 %, RSS <= baseline + 150 MB
 (bench/chaos.py runs >= 10 trials and reports them); asserted here with margin for a loaded 2-core
@@ -18,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from bench.chaos import Procs, Rig, pilot_fault, poison_floods, start_rig
+from bench.chaos import Procs, Rig, command_flood, pilot_fault, poison_floods, start_rig
 
 log = logging.getLogger(__name__)
 
@@ -57,3 +58,12 @@ def test_poison_on_every_key_three_floods(rig: Rig) -> None:
     for name, after in r["rss_after_floods_mb"].items():
         assert r["rss_peak_mb"][name] <= r["rss_base_mb"][name] + 200, (name, r)
         assert after[-1] - after[0] <= 60, (name, after)  # no growth flood after flood (margin)
+
+
+def test_garbage_flood_loses_no_valid_command(rig: Rig) -> None:
+    r = command_flood(rig, rate_hz=1000.0, seconds=4.0)
+    log.info("garbage flood: %s", r)
+    assert r["garbage_sent"] > 2000, r
+    assert r["quiet"]["lost"] == 0 and r["flood"]["lost"] == 0, r
+    # The bound is p99 <= 2x the quiet p99 (bench/chaos.py reports it); here a loose one.
+    assert r["flood"]["p99_ms"] <= 1000, r

@@ -4,6 +4,7 @@ sender that drops what outlived its use instead of delivering a late burst after
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import threading
@@ -28,7 +29,7 @@ def test_endpoints_that_zenoh_takes(good: str) -> None:
     "bad", ["notanendpoint", "tcp/", "tcp/foo", "tcp/127.0.0.1:99999", "xyz/1.2.3.4:1", "tcp/:7447", "/a:1"]
 )
 def test_endpoints_refused_with_what_one_looks_like(bad: str) -> None:
-    with pytest.raises(ValueError, match="e.g. tcp/10.0.0.2:7447"):
+    with pytest.raises(ValueError, match=re.escape("e.g. tcp/10.0.0.2:7447")):
         check_endpoint(bad)
 
 
