@@ -665,7 +665,20 @@ def summarize(rows: list[dict[str, Any]], key: str) -> dict[str, Any]:
         return {"n": 0}
     vals.sort()
     p = lambda q: vals[min(len(vals) - 1, round(q * (len(vals) - 1)))]  # noqa: E731
-    return {"n": len(vals), "p50": statistics.median(vals), "p90": p(0.9), "max": max(vals), "min": min(vals)}
+    return {
+        "n": len(vals),
+        "p50": round(statistics.median(vals), 3),
+        "p90": p(0.9),
+        "max": max(vals),
+        "min": min(vals),
+    }
+
+
+def _pct(ratios: list[float]) -> str:
+    """Rate after the fault over the rate before, p50 / min, in %."""
+    if not ratios:
+        return "-"
+    return f"{100 * statistics.median(ratios):.0f} / {100 * min(ratios):.0f}"
 
 
 def table(results: dict[str, Any]) -> str:
@@ -674,24 +687,19 @@ def table(results: dict[str, Any]) -> str:
     if pilot:
         lines += [
             "| pilot fault | topology | frozen recorder | trials | hover p50 / max (s) | land p50 / max (s) "
-            "| camera kept (min %) | state kept (min %) |",
+            "| camera kept p50 / min (%) | state kept p50 / min (%) |",
             "|---|---|---|---|---|---|---|---|",
         ]
         for name, rows in pilot.items():
             h, la = summarize(rows, "hover_s"), summarize(rows, "land_s")
-            cam = min(
-                (r["camera_hz_after"] / r["camera_hz_before"] for r in rows if r["camera_hz_before"]),
-                default=0,
-            )
-            st = min(
-                (r["state_hz_after"] / r["state_hz_before"] for r in rows if r["state_hz_before"]), default=0
-            )
+            cam = [r["camera_hz_after"] / r["camera_hz_before"] for r in rows if r["camera_hz_before"]]
+            st = [r["state_hz_after"] / r["state_hz_before"] for r in rows if r["state_hz_before"]]
             fault, topo, rec = name.split("/")
             miss = sum(1 for r in rows if r["hover_s"] is None or r["land_s"] is None)
             lines.append(
                 f"| {fault} | {topo} | {rec} | {len(rows)}{f' ({miss} missing)' if miss else ''} "
                 f"| {h.get('p50', '-')} / {h.get('max', '-')} | {la.get('p50', '-')} / {la.get('max', '-')} "
-                f"| {100 * cam:.0f} | {100 * st:.0f} |"
+                f"| {_pct(cam)} | {_pct(st)} |"
             )
     router = results.get("router", [])
     if router:
