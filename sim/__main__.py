@@ -35,6 +35,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def build_tello_parser() -> argparse.ArgumentParser:
+    """``python -m sim --tello``: only the flags the emulator uses (the world's, truth depth, Zenoh
+    and its own), so a node flag such as ``--rate`` is an error here, not silently ignored."""
+    from shared.transport import add_zenoh_args
+    from sim import node, tello
+
+    parser = _base("python -m sim --tello", tello.__doc__)
+    parser.add_argument("--tello", action="store_true", help="run the Tello SDK emulator (this program)")
+    node.add_world_arguments(parser)
+    node.add_depth_arguments(parser)
+    tello.add_arguments(parser)
+    add_zenoh_args(parser)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # Until a tool installs its own handler (after it has opened its session), Ctrl-C or SIGTERM
@@ -53,11 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     if "--tello" in argv:
         from sim import tello
 
-        # The node's flags (--arena, --seed, ...) apply to the emulator's world too.
-        p = build_parser()
-        p.prog, p.description = "python -m sim --tello", tello.__doc__
-        tello.add_arguments(p)
-        args = p.parse_args(argv)
+        args = build_tello_parser().parse_args(argv)
         setup_logging(args.verbose)
         return int(tello.run(args))
     from sim import node

@@ -123,12 +123,33 @@ def parse_size(text: str) -> tuple[int, int]:
     return wxh_arg(text, 8, 4096)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The node's flags (the dispatcher in sim/__main__.py adds -v)."""
+def add_world_arguments(parser: argparse.ArgumentParser) -> None:
+    """The world's flags, shared by the node and the Tello emulator (``python -m sim --tello``)."""
     parser.add_argument("--arena", default="hallway", choices=ARENAS, help="arena (default: hallway)")
     parser.add_argument("--density", default="medium", choices=DENSITIES, help="testbed obstacle density")
     parser.add_argument("--seed", type=int, default=0, help="arena layout seed")
     parser.add_argument("--start-index", type=int, default=0, help="which fixed start pose of the arena")
+
+
+def add_depth_arguments(parser: argparse.ArgumentParser) -> None:
+    """Ground-truth depth on ``sim/depth``: the node and the emulator publish it the same way."""
+    parser.add_argument(
+        "--publish-depth",
+        action="store_true",
+        help="also publish ground-truth metric depth on the sim/depth key",
+    )
+    parser.add_argument(
+        "--depth-dtype",
+        default="float16",
+        choices=["float16", "float32"],
+        help="dtype of the published depth",
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The node's flags and the Zenoh flags (the dispatcher in sim/__main__.py adds -v)."""
+    add_world_arguments(parser)
+    add_depth_arguments(parser)
     parser.add_argument("--airborne", action="store_true", help="start hovering at 1 m instead of landed")
     parser.add_argument(
         "--camera-size",
@@ -146,17 +167,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="pace simulated time to the wall clock (default on)",
-    )
-    parser.add_argument(
-        "--publish-depth",
-        action="store_true",
-        help="also publish ground-truth metric depth on the sim/depth key",
-    )
-    parser.add_argument(
-        "--depth-dtype",
-        default="float16",
-        choices=["float16", "float32"],
-        help="dtype of the published depth",
     )
     parser.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality 1..100")
     parser.add_argument(
@@ -186,8 +196,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=10.0,
         help="... and this long: land (s, from the same moment; 0: off; default 10)",
     )
-    if "--connect" not in parser._option_string_actions:
-        add_zenoh_args(parser)
+    add_zenoh_args(parser)
 
 
 @dataclass

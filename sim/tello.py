@@ -704,22 +704,17 @@ def run(args: argparse.Namespace) -> int:
         vehicle: Any = Vehicle(OpenSpace())
         render = pattern_renderer(vehicle, cfg.render_size)
     else:
-        vehicle, world = build_vehicle(
-            getattr(args, "arena", "hallway"),
-            getattr(args, "density", "medium"),
-            int(getattr(args, "seed", 0) or 0),
-            int(getattr(args, "start_index", 0) or 0),
-        )
+        vehicle, world = build_vehicle(args.arena, args.density, args.seed, args.start_index)
         sink = None
-        if getattr(args, "publish_depth", False) or getattr(args, "publish_truth", False):
+        if args.publish_depth or args.publish_truth:
             session = _zenoh_session(args)
-        if getattr(args, "publish_depth", False):
+        if args.publish_depth:
             sink = _truth_depth_publisher(args, session)
         render = world_renderer(world, vehicle, cfg.render_size, sink)
-    if getattr(args, "publish_truth", False) and session is None:
+    if args.publish_truth and session is None:
         # The open world has ground truth too (fault tests watch the vehicle with no edge there).
         session = _zenoh_session(args)
-    on_state = _truth_publisher(args, session) if getattr(args, "publish_truth", False) else None
+    on_state = _truth_publisher(args, session) if args.publish_truth else None
     stop = stop_on_signals("stopping the emulator")
     emu = TelloEmulator(vehicle, render, cfg, on_state)
     try:
@@ -782,11 +777,11 @@ def _truth_depth_publisher(args: argparse.Namespace, session: Any) -> DepthSink:
 
     keys = keyspace_from_args(args)
     pub = session.declare_publisher(keys.truth_depth(), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
-    dtype = getattr(args, "depth_dtype", "float16")
+    dtype = args.depth_dtype
 
     def sink(depth: np.ndarray, seq: int) -> None:
         h, w = depth.shape
-        meta = TruthDepthHeader(seq=seq, stamp_ns=time.time_ns(), width=w, height=h, dtype=dtype)  # type: ignore[arg-type]  # argparse choices: float16|float32
+        meta = TruthDepthHeader(seq=seq, stamp_ns=time.time_ns(), width=w, height=h, dtype=dtype)
         pub.put(depth.astype("<f2" if dtype == "float16" else "<f4").tobytes(), attachment=encode(meta))
 
     log.info("publishing ground-truth depth on %s (diagnosis only)", keys.truth_depth())
@@ -796,14 +791,9 @@ def _truth_depth_publisher(args: argparse.Namespace, session: Any) -> DepthSink:
 def main(argv: list[str] | None = None) -> int:
     """``python -m sim.tello``: the emulator alone (``python -m sim --tello`` is the usual door)."""
     from shared.logs import setup_logging
+    from sim.__main__ import build_tello_parser
 
-    parser = argparse.ArgumentParser(prog="python -m sim.tello", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    parser.add_argument("--arena", default="hallway")
-    parser.add_argument("--density", default="medium")
-    parser.add_argument("--seed", type=int, default=0)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
+    args = build_tello_parser().parse_args(argv)
     setup_logging(args.verbose)
     return run(args)
 

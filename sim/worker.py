@@ -58,9 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=None, help="episode step limit (env kwarg)")
     parser.add_argument("--cap-m", type=float, default=None, help="distance cap per episode, m (env kwarg)")
     parser.add_argument("--env-kwargs", default="{}", help="extra env kwargs as a JSON object")
-    # The dispatcher may or may not have added the Zenoh flags to this (sub)parser already.
-    if "--connect" not in parser._option_string_actions:
-        add_zenoh_args(parser)
+    add_zenoh_args(parser)
 
 
 def env_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:

@@ -149,3 +149,26 @@ def test_scheduled_video_stalls_and_their_flag() -> None:
     finally:
         c.close()
         e.stop()
+
+
+def test_tello_emulator_takes_only_the_flags_it_uses() -> None:
+    """``python -m sim --tello`` refuses the node's camera and pacing flags instead of ignoring
+    them, and its help states the defaults the code has."""
+    import subprocess
+    import sys
+
+    from sim.__main__ import build_tello_parser
+
+    p = build_tello_parser()
+    a = p.parse_args(["--tello", "--arena", "warehouse", "--start-index", "2", "--publish-depth"])
+    assert (a.arena, a.start_index, a.publish_depth, a.depth_dtype) == ("warehouse", 2, True, "float16")
+    assert a.tello_cmd_port == 8889 and a.tello_fps == 30.0
+    for flag in (["--rate", "5"], ["--camera-size", "160x120"], ["--no-realtime"], ["--pilot-hover-s", "2"]):
+        r = subprocess.run(
+            [sys.executable, "-m", "sim", "--tello", *flag], capture_output=True, text=True, timeout=60
+        )
+        errors = [ln for ln in r.stderr.splitlines() if "error:" in ln]
+        assert r.returncode == 2 and len(errors) == 1 and flag[0] in errors[0], r.stderr
+        assert "Traceback" not in r.stderr
+    help_text = " ".join(p.format_help().split())
+    assert "(default: hallway)" in help_text and "--tello-video-stall" in help_text

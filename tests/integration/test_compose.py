@@ -46,11 +46,7 @@ def _parse(command: list[str]) -> argparse.Namespace:
             ns = p.parse_args(rest[1:])
             ns.program = "sim worker"
             return ns
-        p = sim_main.build_parser()
-        if "--tello" in rest:
-            from sim import tello
-
-            tello.add_arguments(p)
+        p = sim_main.build_tello_parser() if "--tello" in rest else sim_main.build_parser()
         return p.parse_args(rest)
     if prog == "gcs":
         from gcs.__main__ import build_parser as gcs_parser
