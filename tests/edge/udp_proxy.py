@@ -70,6 +70,11 @@ class LossyProxy:
     def port(self) -> int:
         return int(self.front.getsockname()[1])
 
+    def up_texts(self) -> list[str]:
+        """Every datagram the edge sent towards the drone, in order (whatever became of it)."""
+        with self._lock:
+            return [c.text for c in self.crossings if c.direction == "up"]
+
     def sent_up(self, text: str) -> int:
         """How many times the edge sent ``text`` (whatever became of it)."""
         with self._lock:

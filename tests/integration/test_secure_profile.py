@@ -12,6 +12,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,7 @@ from shared.messages import LandCmd, RcCmd, TakeoffCmd, now_ns
 from shared.transport import PeerTimeout, ZenohOptions, open_session, wait_for_peers, wait_until
 from tests.conftest import REPO, Procs, free_port
 from tests.edge.conftest import TestPilot
+from tests.edge.udp_proxy import LossyProxy
 
 from .conftest import udp_port
 
@@ -55,15 +57,20 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
     ep = f"tls/127.0.0.1:{free_port()}"
     router = _router(certs, ep)
     sessions: list[zenoh.Session] = []
+    closers: list[Callable[[], None]] = []
     try:
         ports = [str(udp_port()) for _ in range(3)]
         tello = ["--tello-cmd-port", ports[0], "--tello-state-port", ports[1], "--tello-video-port", ports[2]]
         procs.start(
             "-m", "sim", "--tello", "--tello-world", "open", "--tello-bind", "127.0.0.1", *tello, name="emu"
         )
+        # What reaches the drone is counted independently, by a UDP proxy on the command link.
+        proxy = LossyProxy(("127.0.0.1", int(ports[0])))
+        closers.append(proxy.close)
+        via_proxy = ["--tello-cmd-port", str(proxy.port), *tello[2:]]
         secure = ["--no-multicast", "--zenoh-mode", "client", "--connect", ep]
         edge = procs.start(
-            "-m", "edge", "--tello-ip", "127.0.0.1", "--bind-ip", "127.0.0.1", "--no-video", *tello,
+            "-m", "edge", "--tello-ip", "127.0.0.1", "--bind-ip", "127.0.0.1", "--no-video", *via_proxy,
             *secure, "--zenoh-config", str(certs / "edge.json5"), name="edge",
         )  # fmt: skip
         pilot_s = _client(certs, "pilot", ep)
@@ -83,6 +90,7 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
         time.sleep(1.5)  # nothing can arrive: there is no condition to wait for, only its absence
         st = pilot.newest_state()
         assert st is not None and not st.flying and pilot.event_since(t0, "took_off") is None
+        assert proxy.sent_up("takeoff") == 0, "an intruder's takeoff reached the drone"
         # ... but it may read telemetry (the "tools" policy).
         assert wait_until(lambda: intruder.newest_state() is not None, 5.0)
         # The pilot can.
@@ -96,6 +104,10 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
         st = pilot.newest_state()
         assert st is not None and st.flying and max(abs(v) for v in st.vel_cm_s) < 15
         assert pilot.event_since(t1, "landed") is None
+        assert proxy.sent_up("land") == 0, "an intruder's land reached the drone"
+        sticks = [t for t in proxy.up_texts() if t.startswith("rc ") and t != "rc 0 0 0 0"]
+        assert not sticks, f"an intruder's sticks reached the drone: {sticks}"
+        assert proxy.sent_up("takeoff") == 1  # the pilot's
         pilot.send(LandCmd())
         pilot.wait_event("landed", "", 20.0, since_ns=t1)
         pilot.close()
@@ -119,6 +131,8 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
     finally:
         for s in sessions:
             s.close()
+        for close in closers:
+            close()
         router.close()
 
 
