@@ -215,6 +215,9 @@ class Pilot:
         #: Seen flying since the flight phase began, and a link hold while it was.
         self._seen_flying = False
         self._link_lost_flying = False
+        #: The last moment a link hold was seen (monotonic): a state that arrived before it is
+        #: the vehicle as it was before the outage, and says nothing about it now.
+        self._link_down_at = -math.inf
         self.hold_log: list[Hold] = []
         self._last_keepalive = 0.0
         self._last_good = time.monotonic()
@@ -297,10 +300,15 @@ class Pilot:
             out["vehicle_gone"] = "vehicle liveliness (sim or edge) is gone"
         if self.watch.operator_latched:
             out["operator"] = f"{self.watch.operator_reason}: the operator has control until release"
-        if out.keys() & LINK_HOLDS and self._seen_flying:
-            self._link_lost_flying = True
+        if out.keys() & LINK_HOLDS:
+            self._link_down_at = now
+            if self._seen_flying:
+                self._link_lost_flying = True
         rec = self.watch.latest()
-        if self._in_flight and rec is not None and not out.keys() & LINK_HOLDS:
+        # Only a state that arrived after the link came back may clear or decide a landing: the
+        # camera often returns first, and the last state before the outage still says flying.
+        fresh = rec is not None and rec.arrival > self._link_down_at
+        if self._in_flight and rec is not None and fresh and not out.keys() & LINK_HOLDS:
             if rec.state.flying:
                 self._seen_flying = True
                 self._link_lost_flying = False
