@@ -222,11 +222,9 @@ class Policy:
         if not self.mirror_average:
             logits, _ = self.net(torch.from_numpy(np.ascontiguousarray(view_u8)).to(dev))
             return torch.softmax(logits[0], dim=-1).cpu().numpy().astype(np.float32)
-        v = np.asarray(view_u8).reshape(VIEW_SIZE, VIEW_SIZE)
-        x = torch.from_numpy(np.ascontiguousarray(np.stack([v, v[:, ::-1]])[:, None])).to(dev)
-        logits, _ = self.net(x)
-        mean = (logits[0] + logits[1][_mirror_index().to(dev)]) / 2
-        return torch.softmax(mean, dim=-1).cpu().numpy().astype(np.float32)
+        v = np.asarray(view_u8).reshape(1, 1, VIEW_SIZE, VIEW_SIZE)
+        mean, _ = mirror_mean(self.net, torch.from_numpy(np.ascontiguousarray(v)).to(dev))
+        return torch.softmax(mean[0], dim=-1).cpu().numpy().astype(np.float32)
 
     def act(self, view_u8: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
         """(action, probs): the most likely action, or a sample when ``rng`` is given."""
@@ -236,10 +234,22 @@ class Policy:
         return int(rng.choice(len(p), p=p / p.sum())), p
 
 
+def mirror_mean(net: DPPONet, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``mirror_average`` acting (module doc) for views ``x`` (B, 1, H, W): the mean of the logits
+    for each view and, mirrored back, for it flipped left-right; the values' mean beside them.
+    One batch of 2B through ``net``; the DAgger student is fitted and flown through this too."""
+    logits, value = net(torch.cat([x, torch.flip(x, dims=[3])]))
+    n = len(x)
+    return (logits[:n] + logits[n:][:, _mirror_index().to(logits.device)]) / 2, (value[:n] + value[n:]) / 2
+
+
 @functools.cache
 def _mirror_index() -> torch.Tensor:
     grid = ActionGrid()
-    return torch.tensor([grid.mirror(a) for a in range(grid.n_actions)])
+    # A normal tensor even when first asked for under inference mode (``Policy.probs``): the
+    # cached index is also used where autograd records it (the DAgger fit).
+    with torch.inference_mode(False):
+        return torch.tensor([grid.mirror(a) for a in range(grid.n_actions)])
 
 
 def _check_json(what: str, obj: Mapping[str, Any]) -> dict[str, Any]:

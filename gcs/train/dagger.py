@@ -274,18 +274,14 @@ def _collect(cfg: DaggerConfig, student_state: bytes, n_steps: int, beta: float,
 
 
 def _student_logits(net: Any, x: Any, equivariant: bool) -> Any:
-    """The student's logits for views ``x``; equivariant: the mean with the mirrored view's, mirrored
-    back (what ``Policy.logits`` does for a ``mirror_average`` file)."""
-    import torch
-
-    from gcs.policy.files import _mirror_index
+    """The student's logits for views ``x``; equivariant: through ``mirror_mean``, as ``gcs fly``
+    acts on a ``mirror_average`` policy file."""
+    from gcs.policy.files import mirror_mean
 
     if not equivariant:
         return net(x)[0]
     x = x if x.ndim == 4 else (x[None, None] if x.ndim == 2 else x[:, None])
-    logits, _ = net(torch.cat([x, torch.flip(x, dims=[3])]))
-    n = len(x)
-    return (logits[:n] + logits[n:][:, _mirror_index()]) / 2
+    return mirror_mean(net, x)[0]
 
 
 def sharpen(probs: np.ndarray, temperature: float) -> np.ndarray:
@@ -311,7 +307,7 @@ def _fit(
     import torch
     from torch.nn import functional as F
 
-    from gcs.policy.files import _mirror_index
+    from gcs.policy.files import _mirror_index, mirror_mean
 
     torch.manual_seed(seed)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
@@ -335,13 +331,7 @@ def _fit(
                 x = torch.cat([x, torch.flip(x, dims=[3])])
                 p = torch.cat([p, p[:, mirror_idx]])
                 v = torch.cat([v, v])
-            if cfg.equivariant:
-                both, vboth = net(torch.cat([x, torch.flip(x, dims=[3])]))
-                b0 = len(x)
-                logits = (both[:b0] + both[b0:][:, mirror_idx]) / 2
-                value = (vboth[:b0] + vboth[b0:]) / 2
-            else:
-                logits, value = net(x)
+            logits, value = mirror_mean(net, x) if cfg.equivariant else net(x)
             ce = -(p * F.log_softmax(logits, -1)).sum(-1).mean()
             vl = F.mse_loss(value, v)
             loss = ce + cfg.value_coef * vl
