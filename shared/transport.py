@@ -257,11 +257,16 @@ def wait_for_peers(session: zenoh.Session, timeout_s: float, what: str = "a peer
 
 
 def declare_control_publisher(
-    session: zenoh.Session, key: str, encoding: zenoh.Encoding = zenoh.Encoding.APPLICATION_JSON
+    session: zenoh.Session,
+    key: str,
+    encoding: zenoh.Encoding = zenoh.Encoding.APPLICATION_JSON,
+    express: bool = True,
 ) -> zenoh.Publisher:
     """A publisher for the pilot's commands, heartbeats and events (all JSON: the default encoding).
 
-    Control traffic goes out at once (express) and ahead of video (high priority). Under congestion
+    Control traffic goes ahead of video (high priority); commands and heartbeats go out at once
+    (express: one message a tick). Events pass ``express=False``: see :func:`declare_event_sender`
+    for why a burst must share batches. Under congestion
     a put is dropped, never waited on: Zenoh drops it only towards the congested subscriber, so a
     frozen recorder (a laptop asleep) cannot stall the pilot's heartbeat and make the edge hover a
     healthy flight (a blocking put waited 5 s there). Towards a congested vehicle link a lost
@@ -272,7 +277,7 @@ def declare_control_publisher(
         encoding=encoding,
         congestion_control=zenoh.CongestionControl.DROP,
         priority=zenoh.Priority.INTERACTIVE_HIGH,
-        express=True,
+        express=express,
     )
 
 
@@ -307,7 +312,7 @@ class EventSender:
     message is dropped and counted (``dropped``), never the caller delayed. Measured with one
     subscriber frozen (SIGSTOP) behind a full TCP buffer: a BLOCK put waited 5.0 s (Zenoh's close
     timeout) and stalled everything behind it; the publisher of :func:`declare_event_sender`
-    (DROP, interactive-high priority, express) returned at once and every event still reached a
+    (DROP, interactive-high priority) returned at once and every event still reached a
     healthy subscriber: the frozen one loses its copies, nobody else does.
 
     A message sent with ``life_s`` (a heartbeat: one period; an ``rc``: its ttl) is dropped and
@@ -426,13 +431,21 @@ class EventSender:
 
 def declare_event_sender(session: zenoh.Session, key: str, name: str = "events") -> EventSender:
     """An :class:`EventSender` on ``key``: DROP towards a congested subscriber only, ahead of video
-    (interactive-high priority) and without batching delay (express)."""
+    (interactive-high priority), batched (not express).
+
+    Not express because events come in bursts (a fault announces several at once): an express
+    message takes a whole batch, Zenoh's queue per priority holds a few batches, and a DROP put
+    waits only 1 ms for room, so on a loaded machine a burst to a *healthy* subscriber lost
+    messages: 20-event bursts with six CPU hogs on two cores lost messages in 28 of 200 bursts
+    express, 0 of 200 batched (the burst shares one batch; CI failed on it once). Batching added
+    no latency to a lone event: p50 0.44 ms either way on loopback (the batch leaves as soon as
+    the transmit task is free)."""
     pub = session.declare_publisher(
         key,
         encoding=zenoh.Encoding.APPLICATION_JSON,
         congestion_control=zenoh.CongestionControl.DROP,
         priority=zenoh.Priority.INTERACTIVE_HIGH,
-        express=True,
+        express=False,
     )
     return EventSender(pub, name)
 

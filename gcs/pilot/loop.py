@@ -189,7 +189,7 @@ class Pilot:
         self.frame_drops = DropCounter("pilot frames", log)
         self.pipeline = Pipeline(depth, actor, self.frame_drops)
         self._pub_cmd = declare_control_publisher(session, keys.cmd("pilot"))
-        self._pub_event = declare_control_publisher(session, keys.event("pilot"))
+        self._pub_event = declare_control_publisher(session, keys.event("pilot"), express=False)
         # Zenoh's default QoS (DROP, data priority) as before; the encodings let recorders and
         # viewers tell the PNG view from the JSON decision without knowing the keys.
         self._pub_depth = session.declare_publisher(keys.depth(), encoding=zenoh.Encoding.IMAGE_PNG)
