@@ -19,7 +19,8 @@ import json
 import re
 import types
 import typing
-from typing import Any, TypeVar
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
 
 T = TypeVar("T")
 
@@ -146,6 +147,10 @@ def coerce_value(tp: Any, value: Any, name: str = "value") -> Any:
         if isinstance(value, str):
             return value
         raise ValueError(f"{name}: expected text, got {value!r}")
+    if tp is Path:
+        if isinstance(value, str | Path) and str(value):
+            return Path(value)
+        raise ValueError(f"{name}: expected a path, got {value!r}")
     if tp is dict or origin is dict:
         if isinstance(value, dict):
             return value
@@ -218,23 +223,31 @@ def parse_set(cls: type, item: str, what: str = "config") -> tuple[str, Any]:
         raise ValueError(f"--set {item!r}: {str(e).split(': ', 1)[1]}") from None
 
 
-def _converter(tp: Any) -> tuple[Any, str]:
-    """(argparse type, metavar) for a field type; bool is handled by the caller."""
+def _converter(tp: Any) -> tuple[Any, str, tuple[Any, ...] | None]:
+    """(argparse type, metavar, choices) for a field type; bool is handled by the caller."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         if len(args) == 1:
             return _converter(args[0])
+    if origin is typing.Literal:
+        choices = typing.get_args(tp)
+        kinds = {type(c) for c in choices}
+        if len(kinds) != 1 or next(iter(kinds)) not in (str, int):
+            raise TypeError(f"no command-line form for {tp!r}: Literal of one type, str or int")
+        return next(iter(kinds)), "{" + ",".join(map(str, choices)) + "}", choices
     if tp is int:
-        return int, "N"
+        return int, "N", None
     if tp is float:
-        return float, "X"
+        return float, "X", None
     if tp is str:
-        return str, "TEXT"
+        return str, "TEXT", None
+    if tp is Path:
+        return Path, "PATH", None
     if origin is tuple:
-        return _wxh_arg, "WxH"
+        return _wxh_arg, "WxH", None
     if tp is dict or origin is dict:
-        return _json_dict, "JSON"
+        return _json_dict, "JSON", None
     raise TypeError(f"no command-line form for a field of type {tp!r}")
 
 
@@ -246,31 +259,62 @@ def _shown(value: Any) -> str:
     return str(value)
 
 
-def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
-    """One flag per field of ``cls`` (module docstring); unset flags parse as None."""
+class ArgumentAdder(Protocol):
+    """An ``argparse.ArgumentParser`` or one of its argument groups."""
+
+    def add_argument(self, *name_or_flags: str, **kwargs: Any) -> Any: ...
+
+
+def flag_of(name: str, prefix: str = "") -> str:
+    """The command-line flag of field ``name`` under ``prefix`` (``tello_``, ``ip`` -> ``--tello-ip``)."""
+    return "--" + (prefix + name).replace("_", "-")
+
+
+def add_dataclass_args(
+    parser: ArgumentAdder, cls: type, skip: tuple[str, ...] = (), prefix: str = ""
+) -> None:
+    """One flag per field of ``cls`` (module docstring); unset flags parse as None.
+
+    ``prefix`` names a nested config's flags (``prefix="tello_"``: field ``ip`` is ``--tello-ip``,
+    read back with the same prefix). A field's ``metadata`` may add ``metavar`` (shown in
+    ``--help``), ``aliases`` (older flag spellings that still work) and ``help_default`` (what
+    ``--help`` says for a default computed at run time, e.g. "the shipped policy"). Fields that
+    are themselves dataclasses are skipped: add them with their own prefix.
+    """
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
     inst = cls()
     for f in dataclasses.fields(cls):
-        if f.name in skip:
+        if f.name in skip or dataclasses.is_dataclass(hints[f.name]):
             continue
-        flag = "--" + f.name.replace("_", "-")
-        default = getattr(inst, f.name)
-        text = f"{docs.get(f.name, f.name)} (default: {_shown(default)})".replace("%", "%%")
+        flags = [flag_of(f.name, prefix), *f.metadata.get("aliases", ())]
+        default = f.metadata.get("help_default", _shown(getattr(inst, f.name)))
+        text = f"{docs.get(f.name, f.name)} (default: {default})".replace("%", "%%")
+        dest = prefix + f.name
         tp = hints[f.name]
         if tp is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=text)
+            parser.add_argument(
+                *flags, action=argparse.BooleanOptionalAction, default=None, help=text, dest=dest
+            )
             continue
-        conv, metavar = _converter(tp)
-        parser.add_argument(flag, type=conv, default=None, metavar=metavar, help=text, dest=f.name)
+        conv, metavar, choices = _converter(tp)
+        parser.add_argument(
+            *flags,
+            type=conv,
+            default=None,
+            metavar=f.metadata.get("metavar", metavar),
+            choices=choices,
+            help=text,
+            dest=dest,
+        )
 
 
-def dataclass_from_args(cls: type[T], args: argparse.Namespace, base: T | None = None) -> T:
+def dataclass_from_args(cls: type[T], args: argparse.Namespace, base: T | None = None, prefix: str = "") -> T:
     """``base`` (or the defaults) with every flag that was given replacing its field."""
     start = base if base is not None else cls()
     changes = {
-        f.name: getattr(args, f.name)
+        f.name: getattr(args, prefix + f.name)
         for f in dataclasses.fields(cls)  # type: ignore[arg-type]
-        if getattr(args, f.name, None) is not None
+        if getattr(args, prefix + f.name, None) is not None
     }
     return dataclasses.replace(start, **changes)  # type: ignore[type-var]

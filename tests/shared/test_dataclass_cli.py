@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
 
 import pytest
 
@@ -146,3 +148,46 @@ def test_coerce_literal_and_optional_numbers() -> None:
     assert coerce_value(float | None, None) is None
     with pytest.raises(ValueError, match="target_kl: expected a number or null"):
         coerce_value(float | None, "x", "target_kl")
+
+
+@dataclass
+class Inner:
+    #: Address of the thing.
+    ip: str = "192.168.10.1"
+    #: Local port (0: any).
+    local_port: int = field(default=0, metadata={"aliases": ("--inner-old-port",), "metavar": "PORT"})
+
+
+@dataclass
+class Outer:
+    inner: Inner = field(default_factory=Inner)
+    #: Command mode.
+    mode: Literal["step", "rc"] = "step"
+    #: Where to write.
+    out: Path | None = None
+    #: The policy file.
+    policy: str = field(default="models/x.pt", metadata={"help_default": "the shipped policy"})
+
+
+def test_nested_configs_take_a_prefix_literals_choices_and_paths() -> None:
+    p = argparse.ArgumentParser(prog="outer")
+    add_dataclass_args(p, Outer)
+    add_dataclass_args(p, Inner, prefix="inner_")
+    text = re.sub(r"\s+", " ", p.format_help())
+    assert "--inner-ip TEXT Address of the thing. (default: 192.168.10.1)" in text
+    assert "--inner-local-port PORT, --inner-old-port PORT" in text
+    assert "--mode {step,rc}" in text and "(default: the shipped policy)" in text
+    assert "--inner " not in text  # the nested dataclass itself is no flag
+
+    def build(argv: list[str]) -> Outer:
+        a = p.parse_args(argv)
+        return dataclass_from_args(Outer, a, Outer(inner=dataclass_from_args(Inner, a, prefix="inner_")))
+
+    assert build([]) == Outer()
+    cfg = build(["--inner-ip", "127.0.0.1", "--inner-old-port", "9000", "--mode", "rc", "--out", "d"])
+    assert cfg == Outer(inner=Inner("127.0.0.1", 9000), mode="rc", out=Path("d"))
+    with pytest.raises(SystemExit):
+        p.parse_args(["--mode", "fast"])
+    assert coerce_value(Path, "a/b") == Path("a/b")
+    with pytest.raises(ValueError, match="expected a path"):
+        coerce_value(Path, 3)
