@@ -355,10 +355,14 @@ COMMAND_TYPES: tuple[type[Command], ...] = (
 
 
 def event_of(note: Note, origin: str, cmd: Command | None = None) -> Event:
-    """The event announcing ``note`` from ``origin``, answering ``cmd`` (its source must be set:
-    receivers set it from the key once the command is admitted) where it answers one."""
+    """The event announcing ``note`` from ``origin``, answering ``cmd`` where it answers one.
+
+    Receivers set a command's source from its key once it is admitted; a command without one is
+    internal (a failsafe's stop or land, made by the vehicle side itself): nobody sent it, so the
+    event answers nobody (no ``cmd_*`` fields) and no pilot mistakes it for the answer to its own
+    command of the same seq. The edge and the simulator both rely on this rule being here."""
     ev = Event(code=note.code, text=note.text, origin=origin, cause=note.cause)
-    if cmd is not None:
+    if cmd is not None and cmd.source:
         ev.cmd_source = cmd.source
         ev.cmd_session = cmd.session
         ev.cmd_seq = cmd.seq

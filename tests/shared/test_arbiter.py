@@ -125,6 +125,14 @@ def test_event_names_the_command_it_answers_and_round_trips() -> None:
     assert not back.answers(RcCmd(seq=7, session="abc"), "pilot")  # same seq, another kind
 
 
+def test_an_internal_command_is_answered_to_nobody() -> None:
+    # A failsafe's own stop (no source) must not read as the answer to a pilot's stop of that seq.
+    internal = StopCmd(seq=7, session="abc")
+    ev = event_of(Note("completed", "ok stop"), "edge", internal)
+    assert (ev.cmd_source, ev.cmd_seq, ev.cmd_kind) == (None, None, None)
+    assert not ev.answers(StopCmd(seq=7, session="abc", source="pilot"), "pilot")
+
+
 def test_rate_limit_is_a_token_bucket() -> None:
     rl = RateLimit(5.0)
     t0 = time.monotonic()
