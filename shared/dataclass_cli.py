@@ -275,11 +275,13 @@ def add_dataclass_args(
 ) -> None:
     """One flag per field of ``cls`` (module docstring); unset flags parse as None.
 
-    ``prefix`` names a nested config's flags (``prefix="tello_"``: field ``ip`` is ``--tello-ip``,
-    read back with the same prefix). A field's ``metadata`` may add ``metavar`` (shown in
-    ``--help``), ``aliases`` (older flag spellings that still work) and ``help_default`` (what
-    ``--help`` says for a default computed at run time, e.g. "the shipped policy"). Fields that
-    are themselves dataclasses are skipped: add them with their own prefix.
+    ``prefix`` names a nested config's flags and their ``args`` attributes (``prefix="tello_"``:
+    field ``ip`` is ``--tello-ip``, read back with the same prefix). A field's ``metadata`` may
+    set ``flag`` (its spelling, where the field name reads badly on a command line),
+    ``aliases`` (older spellings that still work), ``metavar``, ``type`` (an argparse ``type=``
+    that validates each value), ``choices``, and ``help_default`` (what ``--help`` says for a
+    default computed at run time, e.g. "the shipped policy"). A ``list[X]`` field is a repeatable
+    flag. Fields that are themselves dataclasses are skipped: add them with their own prefix.
     """
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
@@ -287,8 +289,9 @@ def add_dataclass_args(
     for f in dataclasses.fields(cls):
         if f.name in skip or dataclasses.is_dataclass(hints[f.name]):
             continue
-        flags = [flag_of(f.name, prefix), *f.metadata.get("aliases", ())]
-        default = f.metadata.get("help_default", _shown(getattr(inst, f.name)))
+        meta = f.metadata
+        flags = [meta.get("flag", flag_of(f.name, prefix)), *meta.get("aliases", ())]
+        default = meta.get("help_default", _shown(getattr(inst, f.name)))
         text = f"{docs.get(f.name, f.name)} (default: {default})".replace("%", "%%")
         dest = prefix + f.name
         tp = hints[f.name]
@@ -297,13 +300,16 @@ def add_dataclass_args(
                 *flags, action=argparse.BooleanOptionalAction, default=None, help=text, dest=dest
             )
             continue
-        conv, metavar, choices = _converter(tp)
+        repeat = typing.get_origin(tp) is list
+        conv, metavar, choices = _converter(typing.get_args(tp)[0] if repeat else tp)
         parser.add_argument(
             *flags,
-            type=conv,
+            action="append" if repeat else "store",
+            type=meta.get("type", conv),
             default=None,
-            metavar=f.metadata.get("metavar", metavar),
-            choices=choices,
+            # Choices given without a metavar show themselves ({peer,client,router}).
+            metavar=meta.get("metavar", None if "choices" in meta else metavar),
+            choices=meta.get("choices", choices),
             help=text,
             dest=dest,
         )

@@ -11,7 +11,7 @@ liveliness ``<prefix>/<vehicle>/alive/<role>``, and the training pool
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, get_args
 
 DEFAULT_PREFIX = "mav"
@@ -71,10 +71,12 @@ def _check_chunk(what: str, value: str) -> str:
 
 @dataclass(frozen=True)
 class Keyspace:
-    """Keys of one vehicle."""
+    """Keys of one vehicle (``--vehicle``, ``--prefix`` on every program: ``add_zenoh_args``)."""
 
-    vehicle: str = DEFAULT_VEHICLE
-    prefix: str = DEFAULT_PREFIX
+    #: Vehicle id in the keyspace.
+    vehicle: str = field(default=DEFAULT_VEHICLE, metadata={"metavar": "ID"})
+    #: Keyspace prefix.
+    prefix: str = field(default=DEFAULT_PREFIX, metadata={"metavar": "TEXT"})
 
     def __post_init__(self) -> None:
         _check_chunk("vehicle id", self.vehicle)

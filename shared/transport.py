@@ -24,7 +24,8 @@ from typing import Any, Protocol
 
 import zenoh
 
-from shared.keys import ATTACHMENT_LIMIT, DEFAULT_PREFIX, DEFAULT_VEHICLE, Keyspace, Role, payload_limit
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
+from shared.keys import ATTACHMENT_LIMIT, Keyspace, Role, payload_limit
 from shared.messages import DropCounter, MessageError, json_depth_over
 
 log = logging.getLogger(__name__)
@@ -83,23 +84,33 @@ class PeerTimeout(RuntimeError):  # noqa: N818 - a timeout, named as users read 
 
 @dataclass
 class ZenohOptions:
-    mode: str = "peer"
-    listen: list[str] = field(default_factory=list)
-    connect: list[str] = field(default_factory=list)
-    multicast: bool = True
-    config_file: Path | None = None
-    #: Extra ``key -> json5 value`` pairs inserted last (e.g. a lease time, TLS settings).
+    """The Zenoh session of every mavnav program; its flags are this class (``add_zenoh_args``)."""
+
+    #: Zenoh mode.
+    mode: str = field(
+        default="peer", metadata={"flag": "--zenoh-mode", "choices": ("peer", "client", "router")}
+    )
+    #: Listen endpoint, e.g. tcp/0.0.0.0:7447 (repeatable).
+    listen: list[str] = field(
+        default_factory=list,
+        metadata={"flag": "--listen", "type": _endpoint_arg, "metavar": "ENDPOINT", "help_default": "none"},
+    )
+    #: Connect endpoint, e.g. tcp/10.0.0.2:7447 (repeatable).
+    connect: list[str] = field(
+        default_factory=list,
+        metadata={"flag": "--connect", "type": _endpoint_arg, "metavar": "ENDPOINT", "help_default": "none"},
+    )
+    #: Multicast scouting (--no-multicast: explicit endpoints only).
+    multicast: bool = field(default=True, metadata={"flag": "--multicast"})
+    #: A Zenoh JSON5 config file (the flags are applied on top).
+    config_file: Path | None = field(default=None, metadata={"flag": "--zenoh-config", "metavar": "FILE"})
+    #: Extra ``key -> json5 value`` pairs inserted last (e.g. a lease time, TLS settings); not a flag.
     extra: dict[str, str] = field(default_factory=dict)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ZenohOptions:
-        return cls(
-            mode=getattr(args, "zenoh_mode", "peer"),
-            listen=list(args.listen or []),
-            connect=list(args.connect or []),
-            multicast=not args.no_multicast,
-            config_file=Path(args.zenoh_config) if args.zenoh_config else None,
-        )
+        """The options of a parser that :func:`add_zenoh_args` built (the defaults for the rest)."""
+        return dataclass_from_args(cls, args, prefix=_ZENOH_DEST)
 
     def to_config(self) -> zenoh.Config:
         if self.config_file is not None:
@@ -124,46 +135,20 @@ class ZenohOptions:
         return conf
 
 
+#: Where the Zenoh flags land in ``argparse.Namespace`` (``args.zenoh_listen`` ...): apart from a
+#: program's own fields (``gcs fly --mode`` is the command mode, not Zenoh's).
+_ZENOH_DEST = "zenoh_"
+
+
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
-    """The common flags of every mavnav program."""
+    """The common flags of every mavnav program: :class:`ZenohOptions` and the :class:`Keyspace`."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument(
-        "--listen",
-        action="append",
-        type=_endpoint_arg,
-        metavar="ENDPOINT",
-        help="listen endpoint, e.g. tcp/0.0.0.0:7447 (repeatable)",
-    )
-    g.add_argument(
-        "--connect",
-        action="append",
-        type=_endpoint_arg,
-        metavar="ENDPOINT",
-        help="connect endpoint, e.g. tcp/10.0.0.2:7447 (repeatable)",
-    )
-    g.add_argument(
-        "--no-multicast", action="store_true", help="turn multicast scouting off (use explicit endpoints)"
-    )
-    g.add_argument(
-        "--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file (flags are applied on top)"
-    )
-    g.add_argument(
-        "--zenoh-mode",
-        default="peer",
-        choices=["peer", "client", "router"],
-        help="Zenoh mode (default: peer)",
-    )
-    g.add_argument(
-        "--vehicle",
-        default=DEFAULT_VEHICLE,
-        metavar="ID",
-        help=f"vehicle id in the keyspace (default: {DEFAULT_VEHICLE})",
-    )
-    g.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"keyspace prefix (default: {DEFAULT_PREFIX})")
+    add_dataclass_args(g, ZenohOptions, skip=("extra",), prefix=_ZENOH_DEST)
+    add_dataclass_args(g, Keyspace)
 
 
 def keyspace_from_args(args: argparse.Namespace) -> Keyspace:
-    return Keyspace(vehicle=args.vehicle, prefix=args.prefix)
+    return dataclass_from_args(Keyspace, args)
 
 
 def init_zenoh_log(level: str = "error") -> None:

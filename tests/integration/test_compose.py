@@ -85,11 +85,12 @@ def test_compose_commands_are_real_invocations_and_endpoints_agree() -> None:
         ns = parsed[name] = _parse(svc["command"])
         if "--tello" in svc["command"]:
             continue  # the emulator speaks UDP only (no Zenoh peers to reach)
-        assert ns.no_multicast, f"{name}: multicast scouting must be off"
+        zo = ZenohOptions.from_args(ns)
+        assert not zo.multicast, f"{name}: multicast scouting must be off"
         host_net = svc.get("network_mode") == "host"
         want = f"tcp/{'127.0.0.1' if host_net else 'router'}:{router_port}"
-        assert ns.connect == [want], f"{name}: connects to {ns.connect}, expected {want}"
-        assert ns.zenoh_mode == "client"
+        assert zo.connect == [want], f"{name}: connects to {zo.connect}, expected {want}"
+        assert zo.mode == "client"
 
     def same_profile(a: str, b: str) -> bool:
         return bool(_profiles(services[a]) & _profiles(services[b])) or "default" in _profiles(services[b])

@@ -1,13 +1,12 @@
 from __future__ import annotations
 
-import sys
 import time
 
 import pytest
 import zenoh
 
 from shared.keys import ROLES, Keyspace, TrainKeys
-from shared.transport import Presence, wait_until
+from shared.transport import Presence, ZenohOptions, keyspace_from_args, wait_until
 from tests.conftest import Procs
 
 
@@ -81,12 +80,28 @@ def test_flags_parse_on_all_programs() -> None:
     ]
     for parser in (em.build_parser(), sm.build_parser()):
         a = parser.parse_args(flags)
-        assert (
-            a.connect == ["tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"] and a.no_multicast and a.vehicle == "v9"
-        )
+        zo = ZenohOptions.from_args(a)
+        assert zo.connect == ["tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"] and not zo.multicast
+        assert keyspace_from_args(a) == Keyspace(vehicle="v9")
     a = gm.build_parser().parse_args(["fly", *flags])
-    assert a.listen == ["tcp/127.0.0.1:7447"] and a.vehicle == "v9"
-    assert sys.executable
+    zo = ZenohOptions.from_args(a)
+    assert zo.listen == ["tcp/127.0.0.1:7447"] and zo.mode == "peer" and zo.config_file is None
+    assert keyspace_from_args(a).vehicle == "v9"
+    # Zenoh's flags land apart from the program's own: fly's --mode is the command mode.
+    a = gm.build_parser().parse_args(["fly", "--mode", "rc", "--zenoh-mode", "client"])
+    assert a.mode == "rc" and ZenohOptions.from_args(a).mode == "client"
+
+
+def test_zenoh_help_states_the_defaults_of_the_code() -> None:
+    import re
+
+    import edge.__main__ as em
+
+    text = re.sub(r"\s+", " ", em.build_parser().format_help())
+    d, k = ZenohOptions(), Keyspace()
+    assert f"--zenoh-mode {{peer,client,router}} Zenoh mode. (default: {d.mode})" in text
+    assert f"(default: {k.vehicle})" in text and f"Keyspace prefix. (default: {k.prefix})" in text
+    assert "--multicast, --no-multicast" in text
 
 
 def test_keyspace_of_a_concrete_key() -> None:
