@@ -57,6 +57,7 @@ import zenoh  # noqa: E402
 
 from shared.keys import Keyspace  # noqa: E402
 from shared.messages import DropCounter, Event, State, decode  # noqa: E402
+from shared.tello_link import TelloPorts  # noqa: E402
 from shared.transport import ZenohOptions, free_port, open_session, safe_callback, wait_until  # noqa: E402
 
 KEYS = Keyspace()
@@ -312,8 +313,8 @@ class Rig:
 def start_rig(procs: Procs, topology: str) -> Rig:
     """Emulator + edge (+ router), a healthy watcher here; ``topology``: ``p2p`` (everyone connects
     to the edge's listener) or ``router``."""
-    ports = {"cmd": udp_port(), "state": udp_port(), "video": udp_port()}
-    proxy = UdpProxy(ports["cmd"])
+    ports = TelloPorts.free()
+    proxy = UdpProxy(ports.cmd)
     router: RouterProc | None = None
     if topology == "router":
         router = RouterProc(procs)
@@ -324,10 +325,8 @@ def start_rig(procs: Procs, topology: str) -> Rig:
         ep = f"tcp/127.0.0.1:{free_port()}"
         flags = ["--no-multicast", "--connect", ep]
         edge_flags = ["--no-multicast", "--listen", ep]
-    emu_tello = ["--tello-cmd-port", str(ports["cmd"]), "--tello-state-port", str(ports["state"]),
-                 "--tello-video-port", str(ports["video"])]  # fmt: skip
-    edge_tello = ["--tello-cmd-port", str(proxy.port), "--tello-state-port", str(ports["state"]),
-                  "--tello-video-port", str(ports["video"])]  # fmt: skip
+    emu_tello = ports.flags()
+    edge_tello = ports.flags(cmd=proxy.port)
     edge = procs.start(
         "edge", "-m", "edge", "--tello-ip", "127.0.0.1", "--bind-ip", "127.0.0.1", *edge_tello, *edge_flags
     )

@@ -58,6 +58,7 @@ from shared.messages import (  # noqa: E402
     encode,
     now_ns,
 )
+from shared.tello_link import TelloPorts  # noqa: E402
 from shared.transport import ZenohOptions, declare_alive, free_port, open_session, wait_until  # noqa: E402
 from sim.tello import EmulatorConfig, OpenSpace, TelloEmulator, pattern_renderer  # noqa: E402
 from sim.vehicle import Vehicle  # noqa: E402
@@ -226,11 +227,8 @@ def _takeover_trial(
 ) -> tuple[dict[str, float], bool]:
     """One flight: take off, held turn, kill -9, new edge. Returns the timings and whether it landed."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-    ports = {"cmd": udp(), "state": udp(), "video": udp()}
-    tello = [
-        "--tello-cmd-port", str(ports["cmd"]), "--tello-state-port", str(ports["state"]),
-        "--tello-video-port", str(ports["video"]),
-    ]  # fmt: skip
+    ports = TelloPorts.free()
+    tello = ports.flags()
     edge_args = [
         sys.executable,
         "-m",

@@ -121,3 +121,31 @@ def exit_watchdog(after_s: float, code: int, done: str) -> threading.Thread:
     t = threading.Thread(target=_fire, name="exit-watchdog", daemon=True)
     t.start()
     return t
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` for ``subprocess.Popen`` that ends the child (SIGTERM) when this process
+    dies, however it dies (kill -9 included); None off Linux, where it is not available.
+
+    A program that starts others in their own session (so a terminal's Ctrl-C reaches only it,
+    and it can land the vehicle first) leaves them running if it is killed outright: a simulator
+    and a pilot flying on with nobody watching. SIGTERM is what each child takes as "land and
+    stop". The kernel sends it when the *thread* that started the child ends: start children from
+    the main thread. The function is made here, before the fork, so the child only calls libc.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:  # the parent died before prctl: nobody will send it
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return preexec

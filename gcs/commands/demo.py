@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Protocol
 
 from gcs.assets import shipped_policy
+from shared.lifecycle import die_with_parent
 
 if TYPE_CHECKING:
     import zenoh
@@ -395,8 +396,15 @@ class Child:
         self.log_path = log_path
         self._log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"}
+        # Its own session (Ctrl-C reaches this process only), ended by the kernel if this one is
+        # killed outright (kill -9: nobody would land the vehicle or stop the simulator).
         self.proc = subprocess.Popen(
-            argv, stdout=self._log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            argv,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+            preexec_fn=die_with_parent(),
         )
 
     @property

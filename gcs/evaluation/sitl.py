@@ -27,7 +27,6 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -39,8 +38,10 @@ from typing import IO, Any
 
 from gcs.evaluation.runner import RunRecord
 from shared.keys import Keyspace
+from shared.lifecycle import die_with_parent
 from shared.messages import DropCounter, Truth, decode
 from shared.msf import FlightAccount
+from shared.tello_link import TelloPorts
 from shared.transport import free_port, safe_callback
 
 log = logging.getLogger(__name__)
@@ -123,7 +124,15 @@ class _Procs:
         f = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop_all
         self._files.append(f)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"}
-        p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        # Ended by the kernel if this process is killed outright (no emulator or edge left behind).
+        p = subprocess.Popen(
+            argv,
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+            preexec_fn=die_with_parent(),
+        )
         self.procs[name] = p
         return p
 
@@ -164,16 +173,7 @@ def fly_one(
     keys = Keyspace(vehicle=vehicle)
     logs = out / "logs" / f"{arena}-{density}-{index}"
     logs.mkdir(parents=True, exist_ok=True)
-    ports = {
-        "cmd": free_port(socket.SOCK_DGRAM),
-        "state": free_port(socket.SOCK_DGRAM),
-        "video": free_port(socket.SOCK_DGRAM),
-    }
-    tello = [
-        "--tello-cmd-port", str(ports["cmd"]),
-        "--tello-state-port", str(ports["state"]),
-        "--tello-video-port", str(ports["video"]),
-    ]  # fmt: skip
+    tello = TelloPorts.free().flags()
     zflags = ["--no-multicast", "--connect", endpoint, "--vehicle", vehicle]
     py = spec.python
     procs = _Procs(logs)

@@ -15,11 +15,12 @@ import zenoh
 
 from shared.keys import Keyspace
 from shared.messages import MoveCmd, RcCmd, State, TakeoffCmd, Truth, decode, now_ns
+from shared.tello_link import TelloPorts
 from shared.transport import wait_until
 from tests.conftest import Procs
 from tests.edge.conftest import TestPilot
 
-from .conftest import FrameCounter, Router, udp_port
+from .conftest import FrameCounter, Router
 
 KEYS = Keyspace()
 log = logging.getLogger(__name__)
@@ -87,12 +88,8 @@ def _yaw_rate(truth: TruthWatch, window_s: float = 0.6) -> float:
 
 @pytest.mark.timeout(150)
 def test_a_restarted_edge_takes_over_the_flying_drone_without_a_takeoff(procs: Procs, router: Router) -> None:
-    ports = {"cmd": udp_port(), "state": udp_port(), "video": udp_port()}
-    tello = [
-        "--tello-cmd-port", str(ports["cmd"]),
-        "--tello-state-port", str(ports["state"]),
-        "--tello-video-port", str(ports["video"]),
-    ]  # fmt: skip
+    ports = TelloPorts.free()
+    tello = ports.flags()
     procs.start(
         "-m", "sim", "--tello", "--tello-world", "open", "--tello-bind", "127.0.0.1", "--publish-truth",
         "--tello-render-size", "160x120", *tello, *router.flags(), name="emulator",

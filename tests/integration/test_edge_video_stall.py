@@ -13,23 +13,20 @@ import zenoh
 
 from shared.keys import Keyspace
 from shared.messages import now_ns
+from shared.tello_link import TelloPorts
 from shared.transport import wait_until
 from tests.conftest import Procs
 from tests.edge.conftest import TestPilot
 
-from .conftest import FrameCounter, Router, udp_port
+from .conftest import FrameCounter, Router
 
 KEYS = Keyspace()
 
 
 @pytest.mark.timeout(120)
 def test_a_stream_stopped_at_the_drone_comes_back(procs: Procs, router: Router) -> None:
-    ports = {"cmd": udp_port(), "state": udp_port(), "video": udp_port()}
-    tello = [
-        "--tello-cmd-port", str(ports["cmd"]),
-        "--tello-state-port", str(ports["state"]),
-        "--tello-video-port", str(ports["video"]),
-    ]  # fmt: skip
+    ports = TelloPorts.free()
+    tello = ports.flags()
     # 4 s after the first streamon the stream stops until the next streamon.
     procs.start(
         "-m", "sim", "--tello", "--tello-world", "open", "--tello-bind", "127.0.0.1",

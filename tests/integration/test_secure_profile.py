@@ -20,6 +20,7 @@ import zenoh
 
 from shared.keys import Keyspace
 from shared.messages import LandCmd, RcCmd, TakeoffCmd, now_ns
+from shared.tello_link import TelloPorts
 from shared.transport import PeerTimeout, ZenohOptions, open_session, wait_for_peers, wait_until
 from tests.conftest import REPO, Procs, free_port
 from tests.edge.conftest import TestPilot
@@ -59,15 +60,15 @@ def test_only_pilot_and_operator_may_command_and_bad_certs_fail_loudly(procs: Pr
     sessions: list[zenoh.Session] = []
     closers: list[Callable[[], None]] = []
     try:
-        ports = [str(udp_port()) for _ in range(3)]
-        tello = ["--tello-cmd-port", ports[0], "--tello-state-port", ports[1], "--tello-video-port", ports[2]]
+        ports = TelloPorts.free()
+        tello = ports.flags()
         procs.start(
             "-m", "sim", "--tello", "--tello-world", "open", "--tello-bind", "127.0.0.1", *tello, name="emu"
         )
         # What reaches the drone is counted independently, by a UDP proxy on the command link.
-        proxy = LossyProxy(("127.0.0.1", int(ports[0])))
+        proxy = LossyProxy(("127.0.0.1", ports.cmd))
         closers.append(proxy.close)
-        via_proxy = ["--tello-cmd-port", str(proxy.port), *tello[2:]]
+        via_proxy = ports.flags(cmd=proxy.port)
         secure = ["--no-multicast", "--zenoh-mode", "client", "--connect", ep]
         edge = procs.start(
             "-m", "edge", "--tello-ip", "127.0.0.1", "--bind-ip", "127.0.0.1", "--no-video", *via_proxy,

@@ -16,22 +16,19 @@ from typing import Any
 
 from shared.keys import Keyspace
 from shared.messages import now_ns
+from shared.tello_link import TelloPorts
 from shared.transport import wait_until
 from tests.conftest import Procs
 from tests.edge.conftest import TestPilot
 
-from .conftest import FrameCounter, Router, udp_port
+from .conftest import FrameCounter, Router
 
 KEYS = Keyspace()
 
 
 def start_sitl(procs: Procs, router: Router, extra_edge: list[str] | None = None) -> dict[str, Any]:
-    ports = {"cmd": udp_port(), "state": udp_port(), "video": udp_port()}
-    tello = [
-        "--tello-cmd-port", str(ports["cmd"]),
-        "--tello-state-port", str(ports["state"]),
-        "--tello-video-port", str(ports["video"]),
-    ]  # fmt: skip
+    ports = TelloPorts.free()
+    tello = ports.flags()
     emu_args = [
         "-m",
         "sim",

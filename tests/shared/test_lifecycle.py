@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from pathlib import Path
@@ -105,3 +106,38 @@ def test_sigterm_sets_the_stop_signal(procs: Procs, tmp_path: Path) -> None:
     p.send_signal(signal.SIGTERM)
     assert Procs.wait_exit(p, 20) == 0, Procs.output(p)
     assert "SIGTERM: closing" in Procs.output(p)
+
+
+STARTS_A_CHILD = """
+import subprocess, sys, time
+from shared.lifecycle import die_with_parent
+child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"],
+                         start_new_session=True, preexec_fn=die_with_parent())
+print("child", child.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is dead too (reaped by init soon): /proc says which.
+    stat = Path(f"/proc/{pid}/stat")
+    return not stat.is_file() or stat.read_text().split(") ")[-1][:1] != "Z"
+
+
+def test_a_child_started_to_die_with_its_parent_ends_when_the_parent_is_killed(procs: Procs) -> None:
+    # What `gcs demo` and `gcs eval-sitl` rely on: kill -9 of them leaves no simulator flying.
+    p = procs.start("-c", STARTS_A_CHILD, name="parent")
+    assert wait_until(lambda: "child " in Procs.output(p), 20.0), Procs.output(p)
+    pid = int(Procs.output(p).split("child ", 1)[1].split()[0])
+    assert _alive(pid)
+    p.kill()
+    p.wait(10)
+    try:
+        assert wait_until(lambda: not _alive(pid), 10.0), "the child outlived its killed parent"
+    finally:
+        if _alive(pid):
+            os.kill(pid, signal.SIGKILL)
