@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import threading
@@ -12,6 +13,7 @@ import zenoh
 from edge.failsafe import FailsafeConfig
 from edge.relay import Edge, EdgeConfig
 from edge.tello import PortInUseError, TelloConfig
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, flag_of
 from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
 from shared.transport import (
@@ -28,107 +30,62 @@ from shared.transport import (
 log = logging.getLogger("edge")
 
 
+#: TelloConfig's flags are ``--tello-*`` (``ip`` is ``--tello-ip``), read back with the same prefix.
+TELLO_PREFIX = "tello_"
+
+# Fields kept off the command line, each for a reason:
+# - TelloConfig local_ip, timeout_s, settle_s, settle_max_s, and EdgeConfig takeoff_timeout_s,
+#   max_reject_events_hz: the link's own timing, tuned to the Tello's SDK and never a flag; a bad
+#   value (a 0 s takeoff timeout fails every takeoff) buys a user nothing.
+# - FailsafeConfig preflight_state_age_s, preflight_video_age_s: they would sit under the
+#   failsafe group's "0 switches a rule off", where 0 refuses every takeoff instead.
+# - FailsafeConfig require_video: derived from EdgeConfig.video (--no-video), see config_from_args.
+TELLO_SKIP = ("local_ip", "timeout_s", "settle_s", "settle_max_s")
+EDGE_SKIP = ("takeoff_timeout_s", "max_reject_events_hz")
+FAILSAFE_SKIP = ("preflight_state_age_s", "preflight_video_age_s", "require_video")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The edge's flags: TelloConfig, EdgeConfig and FailsafeConfig are the CLI (their ``#:``
+    comments the help, their defaults the defaults); the rest is not configuration of the relay."""
     parser = argparse.ArgumentParser(prog="python -m edge", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    parser.add_argument("--tello-ip", default="192.168.10.1")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     parser.add_argument(
         "--insecure",
         action="store_true",
         help="fly a Tello that is not on this machine without the secure Zenoh profile "
         "(anyone on the Zenoh network could then command it)",
     )
-    parser.add_argument("--tello-cmd-port", type=int, default=8889)
-    parser.add_argument("--tello-state-port", type=int, default=8890)
-    parser.add_argument("--tello-video-port", type=int, default=11111)
-    t = parser.add_argument_group("tello link")
-    t.add_argument("--tello-local-port", type=int, default=0, help="local command socket port (0: any)")
-    t.add_argument("--bind-ip", default="0.0.0.0", help="address the state and video sockets listen on")
-    t.add_argument("--no-video", action="store_true", help="do not ask for or relay video")
-    t.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality of the relayed frames (1..100)")
-    e = EdgeConfig()
-    t.add_argument(
-        "--video-stall-s",
-        type=float,
-        default=e.video_stall_s,
-        help="no video datagram for this long while state arrives (or no picture for 4x as long): "
-        "rebuild the video receiver and re-send streamon (s; 0: never)",
+    add_dataclass_args(
+        parser.add_argument_group("tello link"), TelloConfig, skip=TELLO_SKIP, prefix=TELLO_PREFIX
     )
-    t.add_argument(
-        "--video-restart-max-s",
-        type=float,
-        default=e.video_restart_max_s,
-        help="while video stays away, restarts back off (x2) up to this interval (s)",
+    add_dataclass_args(parser.add_argument_group("relay"), EdgeConfig, skip=EDGE_SKIP)
+    add_dataclass_args(
+        parser.add_argument_group("failsafes (0 switches a rule off)"), FailsafeConfig, skip=FAILSAFE_SKIP
     )
-    t.add_argument(
-        "--takeover-s",
-        type=float,
-        default=e.takeover_s,
-        help="a drone read airborne this long at start is taken over as flying, without a takeoff (s)",
-    )
-    d = FailsafeConfig()
-    f = parser.add_argument_group("failsafes (0 switches a rule off)")
-    f.add_argument("--rc-max", type=int, default=d.rc_max, help="largest |stick| relayed (rc is scaled down)")
-    f.add_argument("--pilot-hover-s", type=float, default=d.pilot_hover_s, help="pilot silent: hover (s)")
-    f.add_argument("--pilot-land-s", type=float, default=d.pilot_land_s, help="pilot silent this long: land")
-    f.add_argument(
-        "--operator-hover-s", type=float, default=d.operator_hover_s, help="operator latched and gone: hover"
-    )
-    f.add_argument(
-        "--operator-land-s", type=float, default=d.operator_land_s, help="operator latched and gone: land"
-    )
-    f.add_argument("--battery-land-pct", type=float, default=d.battery_land_pct, help="land at this battery")
-    f.add_argument(
-        "--preflight-battery-pct", type=float, default=d.preflight_battery_pct, help="no takeoff below this"
-    )
-    f.add_argument(
-        "--preflight-max-temp-c", type=float, default=d.preflight_max_temp_c, help="no takeoff above"
-    )
-    f.add_argument("--max-height-cm", type=float, default=d.max_height_cm, help="height envelope (cm)")
-    f.add_argument("--max-flight-s", type=float, default=d.max_flight_s, help="land after this flight time")
-    f.add_argument("--collision-accel-mg", type=float, default=d.collision_accel_mg, help="jolt threshold")
-    f.add_argument("--collision-tilt-deg", type=float, default=d.collision_tilt_deg, help="tilt threshold")
-    f.add_argument("--link-timeout-s", type=float, default=d.link_timeout_s, help="state silence = link lost")
-    f.add_argument("--keepalive-s", type=float, default=d.keepalive_s, help="keep-alive period in flight")
     add_zenoh_args(parser)
     return parser
 
 
 def config_from_args(args: argparse.Namespace) -> EdgeConfig:
-    fs = FailsafeConfig(
-        rc_max=args.rc_max,
-        pilot_hover_s=args.pilot_hover_s,
-        pilot_land_s=args.pilot_land_s,
-        operator_hover_s=args.operator_hover_s,
-        operator_land_s=args.operator_land_s,
-        battery_land_pct=args.battery_land_pct,
-        preflight_battery_pct=args.preflight_battery_pct,
-        preflight_max_temp_c=args.preflight_max_temp_c,
-        require_video=not args.no_video,
-        max_height_cm=args.max_height_cm,
-        max_flight_s=args.max_flight_s,
-        collision_accel_mg=args.collision_accel_mg,
-        collision_tilt_deg=args.collision_tilt_deg,
-        link_timeout_s=args.link_timeout_s,
-        keepalive_s=args.keepalive_s,
-    )
-    tello = TelloConfig(
-        ip=args.tello_ip,
-        cmd_port=args.tello_cmd_port,
-        state_port=args.tello_state_port,
-        video_port=args.tello_video_port,
-        local_cmd_port=args.tello_local_port,
-    )
-    return EdgeConfig(
-        tello=tello,
-        failsafe=fs,
-        video=not args.no_video,
-        jpeg_quality=args.jpeg_quality,
-        bind_ip=args.bind_ip,
-        video_stall_s=args.video_stall_s,
-        video_restart_max_s=args.video_restart_max_s,
-        takeover_s=args.takeover_s,
-    )
+    """The configs' defaults with every flag given replacing its field."""
+    edge = dataclass_from_args(EdgeConfig, args)
+    tello = dataclass_from_args(TelloConfig, args, prefix=TELLO_PREFIX)
+    # require_video is no flag of its own: an edge that asks for no video (--no-video) must not
+    # wait for video before a takeoff, and one that relays video must; one switch says both.
+    failsafe = dataclasses.replace(dataclass_from_args(FailsafeConfig, args), require_video=edge.video)
+    return dataclasses.replace(edge, tello=tello, failsafe=failsafe)
+
+
+def config_error(cfg: EdgeConfig) -> str | None:
+    """What is wrong with a configuration no socket or encoder should see, in one line (else None)."""
+    for name in ("cmd_port", "state_port", "video_port", "local_cmd_port"):
+        port = getattr(cfg.tello, name)
+        if not 0 <= port <= 65535:
+            return f"{flag_of(name, TELLO_PREFIX)} {port} is not a port (0..65535)"
+    if not 1 <= cfg.jpeg_quality <= 100:
+        return f"{flag_of('jpeg_quality')} {cfg.jpeg_quality} is not 1..100"
+    return None
 
 
 def _warn_without_peers(session: zenoh.Session, timeout_s: float = 10.0) -> None:
@@ -144,20 +101,23 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     cfg = config_from_args(args)
+    if (why := config_error(cfg)) is not None:
+        log.error("%s", why)  # before any socket opens: a port out of range is no traceback
+        return 2
     opts = ZenohOptions.from_args(args)
     try:
         conf = opts.to_config()
     except (FileNotFoundError, zenoh.ZError) as e:
         log.error("Zenoh configuration: %s", e)
         return 2
-    if not is_loopback(args.tello_ip) and not is_secured(conf) and not args.insecure:
+    if not is_loopback(cfg.tello.ip) and not is_secured(conf) and not args.insecure:
         # A real drone (or any remote Tello) behind an open Zenoh network: anyone on that network
         # could fly it. Say so and refuse, unless the user says they mean it.
         log.error(
             "--tello-ip %s is not this machine and the Zenoh session is not the secure profile "
             "(a client-mode mTLS session to a router, docs/deployment.md): any peer on the network "
             "could fly the drone. Use the secure profile, or --insecure to fly it anyway",
-            args.tello_ip,
+            cfg.tello.ip,
         )
         return 2
     stop = stop_on_signals("stopping the edge")

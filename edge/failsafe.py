@@ -49,9 +49,11 @@ class FailsafeConfig:
     preflight_battery_pct: float = 25.0
     #: Pre-flight: the hotter of the Tello's two temperatures must be below this (deg C).
     preflight_max_temp_c: float = 85.0
-    #: Pre-flight: state must be this fresh (s); video too unless require_video is off.
+    #: Pre-flight: state must be this fresh (s) ...
     preflight_state_age_s: float = 1.0
+    #: ... and video this fresh, unless require_video is off (s).
     preflight_video_age_s: float = 2.0
+    #: Pre-flight: no takeoff without fresh video (the edge sets it from its own video switch).
     require_video: bool = True
     #: Height envelope from h (barometric/vision height, cm): above it, hover and refuse climbs.
     max_height_cm: float = HEIGHT_MAX_CM + EDGE_CEILING_MARGIN_CM

@@ -100,17 +100,19 @@ log = logging.getLogger(__name__)
 class EdgeConfig:
     tello: TelloConfig = field(default_factory=TelloConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
-    #: Ask the drone for video (``streamon``) and relay it.
+    #: Ask the drone for video (streamon) and relay it; without it (--no-video) a takeoff needs no
+    #: video either.
     video: bool = True
+    #: JPEG quality of the relayed frames (1..100).
     jpeg_quality: int = 85
     #: Address to bind the state and video sockets on.
-    bind_ip: str = "0.0.0.0"
+    bind_ip: str = field(default="0.0.0.0", metadata={"metavar": "IP"})
     #: Longest wait for takeoff/land acknowledgements (s).
     takeoff_timeout_s: float = 20.0
     #: At most this many rejection events per second (a malformed flood must not flood events).
     max_reject_events_hz: float = 5.0
     #: No video datagram for this long (or no picture for 4x as long) while state arrives: rebuild
-    #: the video receiver and re-send ``streamon`` (s; 0 switches the watchdog off) ...
+    #: the video receiver and re-send streamon (s; 0 switches the watchdog off) ...
     video_stall_s: float = 1.0
     #: ... again after 2x, 4x ... that time while video stays away, never more than this apart (s).
     video_restart_max_s: float = 4.0

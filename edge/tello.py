@@ -79,15 +79,18 @@ class SupersededError(RuntimeError):
 class TelloConfig:
     """Where the drone is and where we listen. Defaults are the real Tello's."""
 
-    ip: str = "192.168.10.1"
+    #: The drone's address (the Tello's own Wi-Fi network gives it 192.168.10.1).
+    ip: str = field(default="192.168.10.1", metadata={"metavar": "IP"})
     #: The drone's command port (replies come back to our sending socket).
-    cmd_port: int = 8889
-    #: Where we receive state datagrams and video.
-    state_port: int = 8890
-    video_port: int = 11111
-    #: Local address/port of our command socket (0: any free port).
+    cmd_port: int = field(default=8889, metadata={"metavar": "PORT"})
+    #: Our port for the drone's state datagrams.
+    state_port: int = field(default=8890, metadata={"metavar": "PORT"})
+    #: Our port for the drone's H.264 video datagrams.
+    video_port: int = field(default=11111, metadata={"metavar": "PORT"})
+    #: Local address of our command socket.
     local_ip: str = "0.0.0.0"
-    local_cmd_port: int = 0
+    #: Local port of our command socket (0: any free port).
+    local_cmd_port: int = field(default=0, metadata={"metavar": "PORT", "aliases": ("--tello-local-port",)})
     #: Default wait for a reply (s); moves get their own longer timeouts from the caller.
     timeout_s: float = 7.0
     #: After a timeout, the socket must be quiet this long before the next command (s).

@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
+import subprocess
+import sys
 import time
+import typing
 from typing import Any
 
 import numpy as np
+import pytest
 
+from edge.failsafe import FailsafeConfig
+from edge.relay import EdgeConfig
+from edge.tello import TelloConfig
 from shared.events import Note
 from shared.messages import (
     EmergencyCmd,
@@ -271,3 +280,92 @@ def test_edge_started_under_a_flying_drone_arms_its_failsafes(rig_factory: Any) 
     p.wait_event("airborne", timeout_s=5.0)
     p.wait_event("land", timeout_s=5.0, cause="pilot_lost")
     assert wait_until(lambda: not veh.flying, 8.0)
+
+
+# ------------------------------------------------------------ the program's command line
+
+
+def _edge_help() -> str:
+    from edge.__main__ import build_parser
+
+    return re.sub(r"\s+", " ", build_parser().format_help())
+
+
+@pytest.mark.parametrize(
+    ("cls", "prefix", "skip"),
+    [
+        (TelloConfig, "tello_", "TELLO_SKIP"),
+        (EdgeConfig, "", "EDGE_SKIP"),
+        (FailsafeConfig, "", "FAILSAFE_SKIP"),
+    ],
+)
+def test_edge_help_states_each_config_default_as_the_class_has_it(cls: type, prefix: str, skip: str) -> None:
+    """Every field is a flag (or deliberately skipped), and --help states the dataclass's default."""
+    import edge.__main__ as em
+
+    text = _edge_help()
+    skipped = getattr(em, skip)
+    defaults, hints = cls(), typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):  # EdgeConfig's nested configs: their own flags
+            continue
+        flag = re.compile(rf" {re.escape('--' + (prefix + f.name).replace('_', '-'))}[ ,]")
+        if f.name in skipped:
+            assert not flag.search(text), f"{f.name} is skipped but on the command line"
+            continue
+        m = flag.search(text, text.index("options:"))  # its help entry, not the usage line
+        assert m, f"{f.name} missing from --help"
+        shown = text[m.end() :].split("(default: ", 1)[1].split(")", 1)[0]
+        assert shown == str(getattr(defaults, f.name)), (f.name, shown)
+    assert "failsafes (0 switches a rule off):" in text
+
+
+def test_edge_flags_land_in_their_config_fields() -> None:
+    from edge.__main__ import build_parser, config_from_args
+
+    parser = build_parser()
+    assert config_from_args(parser.parse_args([])) == EdgeConfig()
+    cfg = config_from_args(
+        parser.parse_args(
+            [
+                "--tello-ip", "10.0.0.5", "--tello-cmd-port", "9001", "--tello-state-port", "9002",
+                "--tello-video-port", "9003", "--tello-local-port", "9004", "--bind-ip", "127.0.0.1",
+                "--no-video", "--jpeg-quality", "70", "--video-stall-s", "0.5", "--takeover-s", "1",
+                "--rc-max", "50", "--pilot-hover-s", "0", "--max-height-cm", "180", "--keepalive-s", "3",
+            ]
+        )
+    )  # fmt: skip
+    tello = TelloConfig(ip="10.0.0.5", cmd_port=9001, state_port=9002, video_port=9003, local_cmd_port=9004)
+    # --no-video also lets a takeoff go without video (require_video is derived, not a flag).
+    fs = FailsafeConfig(rc_max=50, pilot_hover_s=0, max_height_cm=180, keepalive_s=3, require_video=False)
+    assert cfg == EdgeConfig(
+        tello=tello,
+        failsafe=fs,
+        bind_ip="127.0.0.1",
+        video=False,
+        jpeg_quality=70,
+        video_stall_s=0.5,
+        takeover_s=1.0,
+    )
+    assert config_from_args(parser.parse_args(["--tello-local-cmd-port", "7"])).tello.local_cmd_port == 7
+    assert config_from_args(parser.parse_args(["--video"])).failsafe.require_video
+
+
+@pytest.mark.parametrize(
+    ("flags", "words"),
+    [
+        (["--tello-cmd-port", "70000"], "--tello-cmd-port 70000 is not a port (0..65535)"),
+        (["--tello-local-port", "-1"], "--tello-local-cmd-port -1 is not a port (0..65535)"),
+        (["--jpeg-quality", "101"], "--jpeg-quality 101 is not 1..100"),
+    ],
+)
+def test_edge_refuses_a_bad_value_in_one_line_with_exit_code_2(flags: list[str], words: str) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "edge", "--tello-ip", "127.0.0.1", "--no-multicast", *flags],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].endswith(words), r.stderr
