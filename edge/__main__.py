@@ -35,8 +35,9 @@ TELLO_PREFIX = "tello_"
 
 # Fields kept off the command line, each for a reason:
 # - TelloConfig local_ip, timeout_s, settle_s, settle_max_s, and EdgeConfig takeoff_timeout_s,
-#   max_reject_events_hz: the link's own timing, tuned to the Tello's SDK and never a flag; a bad
-#   value (a 0 s takeoff timeout fails every takeoff) buys a user nothing.
+#   max_reject_events_hz: the SDK link's timing and the refusal events' rate, tuned to the Tello
+#   and never flags; as flags they would offer only ways to break the link (a 0 s takeoff timeout
+#   fails every takeoff), nothing a flight needs.
 # - FailsafeConfig preflight_state_age_s, preflight_video_age_s: they would sit under the
 #   failsafe group's "0 switches a rule off", where 0 refuses every takeoff instead.
 # - FailsafeConfig require_video: derived from EdgeConfig.video (--no-video), see config_from_args.
@@ -49,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The edge's flags: TelloConfig, EdgeConfig and FailsafeConfig are the CLI (their ``#:``
     comments the help, their defaults the defaults); the rest is not configuration of the relay."""
     parser = argparse.ArgumentParser(prog="python -m edge", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="-vv: debug logging")
     parser.add_argument(
         "--insecure",
         action="store_true",
