@@ -339,8 +339,8 @@ class Edge:
         self._announce(Note(code, text, cause), cmd)
 
     def _announce(self, note: Note, cmd: Command | None = None) -> None:
-        # Internal commands (a failsafe's stop or land) have no source: nobody to answer.
-        ev = self._seq_event.stamp(event_of(note, "edge", cmd if cmd is not None and cmd.source else None))
+        # event_of answers nobody for an internal command (a failsafe's stop or land: no source).
+        ev = self._seq_event.stamp(event_of(note, "edge", cmd))
         warn = note.code in ("hover", "land", "emergency", "error", "collision", "link_lost", "interrupted")
         log.log(logging.WARNING if warn else logging.INFO, "event %s: %s", note.code, note.text)
         if self._events is not None:

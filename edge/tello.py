@@ -30,6 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from shared.messages import State
+from shared.tello_link import TELLO_CMD_PORT, TELLO_IP, TELLO_STATE_PORT, TELLO_VIDEO_PORT
 
 log = logging.getLogger(__name__)
 
@@ -80,13 +81,13 @@ class TelloConfig:
     """Where the drone is and where we listen. Defaults are the real Tello's."""
 
     #: The drone's address (the Tello's own Wi-Fi network gives it 192.168.10.1).
-    ip: str = field(default="192.168.10.1", metadata={"metavar": "IP"})
+    ip: str = field(default=TELLO_IP, metadata={"metavar": "IP"})
     #: The drone's command port (replies come back to our sending socket).
-    cmd_port: int = field(default=8889, metadata={"metavar": "PORT"})
+    cmd_port: int = field(default=TELLO_CMD_PORT, metadata={"metavar": "PORT"})
     #: Our port for the drone's state datagrams.
-    state_port: int = field(default=8890, metadata={"metavar": "PORT"})
+    state_port: int = field(default=TELLO_STATE_PORT, metadata={"metavar": "PORT"})
     #: Our port for the drone's H.264 video datagrams.
-    video_port: int = field(default=11111, metadata={"metavar": "PORT"})
+    video_port: int = field(default=TELLO_VIDEO_PORT, metadata={"metavar": "PORT"})
     #: Local address of our command socket.
     local_ip: str = "0.0.0.0"
     #: Local port of our command socket (0: any free port).
