@@ -39,14 +39,24 @@ def build_tello_parser() -> argparse.ArgumentParser:
     """``python -m sim --tello``: only the flags the emulator uses (the world's, truth depth, Zenoh
     and its own), so a node flag such as ``--rate`` is an error here, not silently ignored."""
     from shared.transport import add_zenoh_args
-    from sim import node, tello
+    from sim import tello
+    from sim.config import TruthDepthConfig, WorldConfig, add_config_args
 
     parser = _base("python -m sim --tello", tello.__doc__)
     parser.add_argument("--tello", action="store_true", help="run the Tello SDK emulator (this program)")
-    node.add_world_arguments(parser)
-    node.add_depth_arguments(parser)
+    add_config_args(parser, WorldConfig)
+    add_config_args(parser, TruthDepthConfig)
     tello.add_arguments(parser)
     add_zenoh_args(parser)
+    return parser
+
+
+def build_worker_parser() -> argparse.ArgumentParser:
+    """``python -m sim worker``: ``WorkerConfig``'s flags and the Zenoh flags."""
+    from sim import worker
+
+    parser = _base("python -m sim worker", worker.__doc__)
+    worker.add_arguments(parser)
     return parser
 
 
@@ -57,25 +67,25 @@ def main(argv: list[str] | None = None) -> int:
     exit_on_signals(0)
     # The box has 2 cores shared by many processes: keep numpy/OpenCV single-threaded.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from sim.config import parse_config
+
     if argv and argv[0] == "worker":
         from sim import worker
 
-        p = _base("python -m sim worker", worker.__doc__)
-        worker.add_arguments(p)
-        args = p.parse_args(argv[1:])
+        wcfg, args = parse_config(build_worker_parser(), argv[1:], worker.WorkerConfig.from_args)
         setup_logging(args.verbose)
-        return int(worker.run(args))
+        return int(worker.run(wcfg, args))
     if "--tello" in argv:
         from sim import tello
 
-        args = build_tello_parser().parse_args(argv)
+        tcfg, args = parse_config(build_tello_parser(), argv, tello.config_from_args)
         setup_logging(args.verbose)
-        return int(tello.run(args))
+        return int(tello.run(tcfg, args))
     from sim import node
 
-    args = build_parser().parse_args(argv)
+    ncfg, args = parse_config(build_parser(), argv, node.NodeConfig.from_args)
     setup_logging(args.verbose)
-    return node.run(args)
+    return node.run(ncfg, args)
 
 
 if __name__ == "__main__":

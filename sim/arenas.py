@@ -17,15 +17,17 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from shared.grid import HEIGHT_MAX_CM, HEIGHT_MIN_CM
 
-ARENAS = ("hallway", "testbed", "warehouse", "meta")
+ArenaName = Literal["hallway", "testbed", "warehouse", "meta"]
 Density = Literal["low", "medium", "high"]
-DENSITIES: tuple[str, ...] = ("low", "medium", "high")
+# The names from the Literals: the CLI's choices (a Literal field) and these cannot drift apart.
+ARENAS: tuple[str, ...] = get_args(ArenaName)
+DENSITIES: tuple[str, ...] = get_args(Density)
 
 #: Material index -> texture name index in sim.textures.NAMES (kept here as plain ints: data).
 MAT_NOISE, MAT_BRICKS, MAT_PLANKS, MAT_TILES, MAT_STRIPES, MAT_CONCRETE, MAT_CHECKER, MAT_PANELS = range(8)

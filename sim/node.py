@@ -58,14 +58,14 @@ import argparse
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
 
 from shared.arbiter import CommandGate, CommandLanes, lane_of
 from shared.camera import encode_jpeg
-from shared.dataclass_cli import wxh_arg
+from shared.dataclass_cli import dataclass_from_args
 from shared.events import Note, RateLimit
 from shared.failsafe import Action, OperatorLoss, PilotLoss
 from shared.keys import Keyspace
@@ -103,7 +103,8 @@ from shared.transport import (
     safe_callback,
     sample_sent_ns,
 )
-from sim.arenas import ARENAS, DENSITIES, StartSampler, build_arena, outline_boxes
+from sim.arenas import StartSampler, build_arena, outline_boxes
+from sim.config import TruthDepthConfig, WorldConfig, add_config_args, check_size
 from sim.vehicle import Vehicle, VehicleConfig
 from sim.world import World
 
@@ -118,84 +119,58 @@ PILOT_TICK_S = 0.05
 MAP_PERIOD_S = 1.0
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """``--camera-size``: WxH, each side 8..4096 (``shared.dataclass_cli``'s one WxH parser)."""
-    return wxh_arg(text, 8, 4096)
+@dataclass(frozen=True)
+class NodeConfig:
+    """``python -m sim``: the node's options (the Zenoh flags are ``shared.transport``'s)."""
 
+    world: WorldConfig = field(default_factory=WorldConfig)
+    depth: TruthDepthConfig = field(default_factory=TruthDepthConfig)
+    #: Start hovering at 1 m instead of landed.
+    airborne: bool = False
+    #: Published frame size (each side 8..4096).
+    camera_size: tuple[int, int] = (320, 240)
+    #: Camera frames per second (0: only the first frame).
+    rate: float = 15.0
+    #: State messages per second (0: only the first).
+    state_rate: float = 20.0
+    #: Pace simulated time to the wall clock (--no-realtime: as fast as the CPU allows).
+    realtime: bool = True
+    #: JPEG quality 1..100.
+    jpeg_quality: int = 85
+    #: Collision margin around the 10x10x4 cm body (m).
+    margin: float = 0.05
+    #: No pilot heartbeat or liveliness this long while flying: hover (s; 0: off).
+    pilot_hover_s: float = 1.0
+    #: ... and this long: land (s, from the same moment; 0: off).
+    pilot_land_s: float = 5.0
+    #: While an operator holds control: its liveliness gone this long: hover (s; 0: off).
+    operator_hover_s: float = 1.0
+    #: ... and this long: land (s, from the same moment; 0: off).
+    operator_land_s: float = 10.0
 
-def add_world_arguments(parser: argparse.ArgumentParser) -> None:
-    """The world's flags, shared by the node and the Tello emulator (``python -m sim --tello``)."""
-    parser.add_argument("--arena", default="hallway", choices=ARENAS, help="arena (default: hallway)")
-    parser.add_argument("--density", default="medium", choices=DENSITIES, help="testbed obstacle density")
-    parser.add_argument("--seed", type=int, default=0, help="arena layout seed")
-    parser.add_argument("--start-index", type=int, default=0, help="which fixed start pose of the arena")
+    def __post_init__(self) -> None:
+        check_size("--camera-size", self.camera_size)
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"--jpeg-quality {self.jpeg_quality}: must be 1..100")
 
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """The node's flags: the world's, truth depth's and its own (no Zenoh flags)."""
+        add_config_args(parser, WorldConfig)
+        add_config_args(parser, TruthDepthConfig)
+        add_config_args(parser, cls)
 
-def add_depth_arguments(parser: argparse.ArgumentParser) -> None:
-    """Ground-truth depth on ``sim/depth``: the node and the emulator publish it the same way."""
-    parser.add_argument(
-        "--publish-depth",
-        action="store_true",
-        help="also publish ground-truth metric depth on the sim/depth key",
-    )
-    parser.add_argument(
-        "--depth-dtype",
-        default="float16",
-        choices=["float16", "float32"],
-        help="dtype of the published depth",
-    )
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> NodeConfig:
+        """The config of parsed flags (a ``ValueError`` line for a value the node refuses)."""
+        world = dataclass_from_args(WorldConfig, args)
+        base = cls(world=world, depth=dataclass_from_args(TruthDepthConfig, args))
+        return dataclass_from_args(cls, args, base=base)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The node's flags and the Zenoh flags (the dispatcher in sim/__main__.py adds -v)."""
-    add_world_arguments(parser)
-    add_depth_arguments(parser)
-    parser.add_argument("--airborne", action="store_true", help="start hovering at 1 m instead of landed")
-    parser.add_argument(
-        "--camera-size",
-        type=parse_size,
-        default=(320, 240),
-        metavar="WxH",
-        help="published frame size (default 320x240)",
-    )
-    parser.add_argument("--rate", type=float, default=15.0, help="camera frames per second (default 15)")
-    parser.add_argument(
-        "--state-rate", type=float, default=20.0, help="state messages per second (default 20)"
-    )
-    parser.add_argument(
-        "--realtime",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="pace simulated time to the wall clock (default on)",
-    )
-    parser.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality 1..100")
-    parser.add_argument(
-        "--margin", type=float, default=0.05, help="collision margin around the 10x10x4 cm body (m)"
-    )
-    parser.add_argument(
-        "--pilot-hover-s",
-        type=float,
-        default=1.0,
-        help="no pilot heartbeat or liveliness this long while flying: hover (s; 0: off; default 1)",
-    )
-    parser.add_argument(
-        "--pilot-land-s",
-        type=float,
-        default=5.0,
-        help="... and this long: land (s, from the same moment; 0: off; default 5)",
-    )
-    parser.add_argument(
-        "--operator-hover-s",
-        type=float,
-        default=1.0,
-        help="while an operator holds control: its liveliness gone this long: hover (s; 0: off; default 1)",
-    )
-    parser.add_argument(
-        "--operator-land-s",
-        type=float,
-        default=10.0,
-        help="... and this long: land (s, from the same moment; 0: off; default 10)",
-    )
+    NodeConfig.add_arguments(parser)
     add_zenoh_args(parser)
 
 
@@ -214,17 +189,18 @@ class SimNode:
         self,
         session: zenoh.Session,
         keys: Keyspace,
-        args: argparse.Namespace,
+        cfg: NodeConfig,
         stop: threading.Event | None = None,
     ) -> None:
         self.session = session
         self.keys = keys
-        self.args = args
-        spec = build_arena(args.arena, args.density, args.seed)
+        self.cfg = cfg
+        w = cfg.world
+        spec = build_arena(w.arena, w.density, w.seed)
         self.world = World(spec)
-        self.vehicle = Vehicle(self.world, VehicleConfig(margin_m=args.margin))
-        pose = StartSampler(spec).fixed(args.start_index, seed=args.seed)
-        self.vehicle.reset((pose.x, pose.y, pose.z), pose.yaw_deg, flying=bool(args.airborne))
+        self.vehicle = Vehicle(self.world, VehicleConfig(margin_m=cfg.margin))
+        pose = StartSampler(spec).fixed(w.start_index, seed=w.seed)
+        self.vehicle.reset((pose.x, pose.y, pose.z), pose.yaw_deg, flying=cfg.airborne)
         self.stop = stop or threading.Event()
         self.lanes: CommandLanes[_Inbox] = CommandLanes(per_lane=64)
         self.drops = DropCounter("sim cmd", log)
@@ -241,12 +217,12 @@ class SimNode:
         self.events = declare_event_sender(session, keys.event("sim"), "sim events")
         self.pub_depth = (
             declare_telemetry_publisher(session, keys.truth_depth(), zenoh.Encoding.APPLICATION_OCTET_STREAM)
-            if args.publish_depth
+            if cfg.depth.publish_depth
             else None
         )
         self.sub_cmd = session.declare_subscriber(keys.cmd_any(), safe_callback(self._on_cmd, self.drops))
         # The pilot's pulse, read on the simulation thread; heartbeat arrivals come from Zenoh's.
-        self.pilot_loss = PilotLoss(args.pilot_hover_s, args.pilot_land_s, require_seen=True)
+        self.pilot_loss = PilotLoss(cfg.pilot_hover_s, cfg.pilot_land_s, require_seen=True)
         self._pilot_lock = threading.Lock()
         self._pilot_key = keys.alive("pilot")
         self._pilot_tick = 0.0
@@ -256,7 +232,7 @@ class SimNode:
         )
         self.pilot_presence = Presence(session, self._pilot_key)
         # The operator-loss rule (shared with the edge): a console that holds the latch and dies.
-        self.operator_loss = OperatorLoss(args.operator_hover_s, args.operator_land_s)
+        self.operator_loss = OperatorLoss(cfg.operator_hover_s, cfg.operator_land_s)
         self._operator_key = keys.alive("operator")
         self.operator_presence = Presence(session, self._operator_key)
         self.pub_map = declare_telemetry_publisher(session, keys.arena_map(), zenoh.Encoding.APPLICATION_JSON)
@@ -316,20 +292,21 @@ class SimNode:
         self.states += 1
 
     def publish_frame(self) -> None:
-        w, h = self.args.camera_size
+        w, h = self.cfg.camera_size
         v = self.vehicle
         rgb, depth = self.world.render_rgbd(v.pos, v.yaw_deg, w, h)
         header = self.seq_frame.stamp(CameraHeader(width=w, height=h))
         # Depth first: a subscriber pairing each frame with the newest depth (``gcs fly --depth
         # sim-truth``) then holds this render's depth when the frame arrives, not the previous one.
         if self.pub_depth is not None:
-            dtype = "<f2" if self.args.depth_dtype == "float16" else "<f4"
+            depth_dtype = self.cfg.depth.depth_dtype
+            dtype = "<f2" if depth_dtype == "float16" else "<f4"
             meta = TruthDepthHeader(
-                seq=header.seq, stamp_ns=header.stamp_ns, width=w, height=h, dtype=self.args.depth_dtype
+                seq=header.seq, stamp_ns=header.stamp_ns, width=w, height=h, dtype=depth_dtype
             )
             self.pub_depth.put(depth.astype(dtype).tobytes(), attachment=encode(meta))
         self.pub_camera.put(
-            encode_jpeg(np.ascontiguousarray(rgb), self.args.jpeg_quality), attachment=encode(header)
+            encode_jpeg(np.ascontiguousarray(rgb), self.cfg.jpeg_quality), attachment=encode(header)
         )
         self.frames += 1
 
@@ -403,7 +380,7 @@ class SimNode:
     # ------------------------------------------------------------ loop
 
     def run(self) -> None:
-        a = self.args
+        a = self.cfg
         dt = PHYSICS_DT_S
         frame_dt = 1.0 / a.rate if a.rate > 0 else float("inf")
         state_dt = 1.0 / a.state_rate if a.state_rate > 0 else float("inf")
@@ -480,14 +457,15 @@ class SimNode:
             log.info("dropped commands: %s", dict(self.drops.counts))
 
 
-def run(args: argparse.Namespace) -> int:
+def run(cfg: NodeConfig, args: argparse.Namespace) -> int:
+    """The node with ``cfg`` on the Zenoh session and keys of ``args`` (``add_zenoh_args``'s flags)."""
     keys = keyspace_from_args(args)
     # Before anything is declared: a signal during start-up still ends in a clean exit.
     stop = stop_on_signals("stopping the simulator")
     session = open_session(ZenohOptions.from_args(args))
     node: SimNode | None = None
     try:
-        node = SimNode(session, keys, args, stop)
+        node = SimNode(session, keys, cfg, stop)
         node.run()
         log.info("sim stopped after %d frames, %d states", node.frames, node.states)
     finally:

@@ -36,14 +36,14 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from fractions import Fraction
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import av
 import numpy as np
 
-from shared.dataclass_cli import wxh_arg
+from shared.dataclass_cli import dataclass_from_args, field_docs
 from shared.events import Note
 from shared.lifecycle import stop_on_signals
 from shared.messages import (
@@ -58,6 +58,7 @@ from shared.messages import (
     decode_command,
     encode,
 )
+from sim.config import DepthDtype, TruthDepthConfig, WorldConfig, add_config_args, check_size
 
 log = logging.getLogger(__name__)
 
@@ -96,21 +97,61 @@ Renderer = Callable[[], np.ndarray]
 
 @dataclass
 class EmulatorConfig:
+    """The emulator's own settings; on ``python -m sim --tello`` each is a ``--tello-*`` flag
+    (``add_dataclass_args(..., prefix="tello_")``) but those in :data:`NOT_FLAGS`."""
+
+    #: UDP port to listen for SDK commands on.
     cmd_port: int = 8889
+    #: Client's UDP port for state datagrams.
     state_port: int = 8890
+    #: Client's UDP port for H.264 video.
     video_port: int = 11111
-    bind_ip: str = "0.0.0.0"
-    #: Rendered camera size (the stream is upscaled from it) and the stream's size.
+    #: Address to listen on.
+    bind_ip: str = field(default="0.0.0.0", metadata={"aliases": ("--tello-bind",), "metavar": "IP"})
+    #: Camera render size (the stream is upscaled from it; each side 8..4096).
     render_size: tuple[int, int] = (320, 240)
+    #: The stream's size (the Tello's).
     video_size: tuple[int, int] = (960, 720)
-    #: Stream frame rate; rendering may run slower (the newest render is re-encoded).
+    #: H.264 stream frame rate.
     fps: float = 30.0
+    #: Render rate (the stream repeats renders).
     render_fps: float = 15.0
+    #: State datagrams per second (the Tello's).
     state_hz: float = 10.0
+    #: Physics steps per second.
     physics_hz: float = 50.0
-    #: Video stalls: (seconds after the first ``streamon``, duration in s or None: until the next
-    #: ``streamon``), for fault tests (``--tello-video-stall``).
+    #: Fault test: AT s after the first streamon, send no video for FOR s (FOR = 'streamon': until
+    #: the client sends streamon again); repeatable.
     video_stalls: tuple[tuple[float, float | None], ...] = ()
+
+    def __post_init__(self) -> None:
+        # A list from the repeatable flag (or a caller) is kept as the immutable tuple it is typed as.
+        self.video_stalls = tuple(self.video_stalls)
+        check_size("--tello-render-size", self.render_size)
+        for flag, value in (("--tello-fps", self.fps), ("--tello-render-fps", self.render_fps)):
+            if not value > 0:
+                raise ValueError(f"{flag} {value:g}: must be > 0")
+
+
+#: EmulatorConfig fields that are no flag: the Tello's fixed rates and sizes, and ``video_stalls``
+#: (a repeatable AT:FOR flag, a form ``shared.dataclass_cli`` has not: added by hand from its field).
+NOT_FLAGS = ("video_size", "state_hz", "physics_hz", "video_stalls")
+#: The hand-made flag of ``EmulatorConfig.video_stalls`` (see :func:`add_arguments`).
+VIDEO_STALL_FLAG = "--tello-video-stall"
+
+
+@dataclass(frozen=True)
+class TelloProgramConfig:
+    """``python -m sim --tello``: everything it takes but ``-v`` and the Zenoh flags."""
+
+    world: WorldConfig = field(default_factory=WorldConfig)
+    depth: TruthDepthConfig = field(default_factory=TruthDepthConfig)
+    emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
+    #: arena: the simulator's pybullet arena and camera; open: an empty floor and a test pattern.
+    tello_world: Literal["arena", "open"] = "arena"
+    #: Publish the vehicle's true pose and collision count on <prefix>/<vid>/sim/truth over Zenoh
+    #: (evaluation's ground truth; the Tello itself has none).
+    publish_truth: bool = False
 
 
 def video_stall_arg(text: str) -> tuple[float, float | None]:
@@ -644,77 +685,58 @@ def world_renderer(
 # ---------------------------------------------------------------- CLI (dispatched by sim/__main__.py)
 
 
-def _size(text: str) -> tuple[int, int]:
-    return wxh_arg(text, 8, 4096)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The emulator's flags (the arena, seed and Zenoh flags belong to ``python -m sim``)."""
+    """The emulator's flags (``TelloProgramConfig`` but the world's and truth depth's, which
+    ``python -m sim --tello`` adds as the node does; the Zenoh flags are ``shared.transport``'s)."""
     g = parser.add_argument_group("tello emulator (--tello)")
-    g.add_argument("--tello-cmd-port", type=int, default=8889, help="UDP port to listen for SDK commands on")
-    g.add_argument("--tello-state-port", type=int, default=8890, help="client's UDP port for state datagrams")
-    g.add_argument("--tello-video-port", type=int, default=11111, help="client's UDP port for H.264 video")
-    g.add_argument("--tello-bind", default="0.0.0.0", metavar="IP", help="address to listen on")
+    add_config_args(parser, EmulatorConfig, g, skip=NOT_FLAGS, prefix="tello_")
+    # Repeatable AT:FOR pairs: not a form of shared.dataclass_cli, so the one flag made here,
+    # its help the field's own comment.
     g.add_argument(
-        "--tello-render-size", type=_size, default=(320, 240), metavar="WxH", help="camera render size"
-    )
-    g.add_argument("--tello-fps", type=float, default=30.0, help="H.264 stream frame rate")
-    g.add_argument(
-        "--tello-render-fps", type=float, default=15.0, help="render rate (the stream repeats renders)"
-    )
-    g.add_argument(
-        "--tello-video-stall",
+        VIDEO_STALL_FLAG,
         type=video_stall_arg,
         action="append",
-        default=[],
+        default=[],  # argparse appends to a copy: the parser's default stays empty
         metavar="AT:FOR",
-        help="fault test: AT s after the first streamon, send no video for FOR s "
-        "(FOR = 'streamon': until the client sends streamon again); repeatable",
+        dest="tello_video_stalls",
+        help=field_docs(EmulatorConfig)["video_stalls"] + " (default: none)",
     )
-    g.add_argument(
-        "--publish-truth",
-        action="store_true",
-        help="publish the vehicle's true pose and collision count on <prefix>/<vid>/sim/truth over Zenoh "
-        "(evaluation's ground truth; the Tello itself has none)",
-    )
-    g.add_argument(
-        "--tello-world",
-        choices=["arena", "open"],
-        default="arena",
-        help="arena: the simulator's pybullet arena and camera; open: an empty floor and a test pattern",
-    )
+    add_config_args(parser, TelloProgramConfig, g)
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = EmulatorConfig(
-        cmd_port=args.tello_cmd_port,
-        state_port=args.tello_state_port,
-        video_port=args.tello_video_port,
-        bind_ip=args.tello_bind,
-        render_size=args.tello_render_size,
-        fps=args.tello_fps,
-        render_fps=args.tello_render_fps,
-        video_stalls=tuple(args.tello_video_stall),
+def config_from_args(args: argparse.Namespace) -> TelloProgramConfig:
+    """The program's config of parsed flags (a ``ValueError`` line for a value it refuses)."""
+    base = TelloProgramConfig(
+        world=dataclass_from_args(WorldConfig, args),
+        depth=dataclass_from_args(TruthDepthConfig, args),
+        emulator=dataclass_from_args(EmulatorConfig, args, prefix="tello_"),
     )
+    return dataclass_from_args(TelloProgramConfig, args, base=base)
+
+
+def run(config: TelloProgramConfig, args: argparse.Namespace) -> int:
+    """The emulator with ``config``; ``args`` holds the Zenoh flags (``add_zenoh_args``'s)."""
+    cfg = config.emulator
     world: Any = None
     session: Any = None
-    if args.tello_world == "open":
+    if config.tello_world == "open":
         from sim.vehicle import Vehicle
 
         vehicle: Any = Vehicle(OpenSpace())
         render = pattern_renderer(vehicle, cfg.render_size)
     else:
-        vehicle, world = build_vehicle(args.arena, args.density, args.seed, args.start_index)
+        w = config.world
+        vehicle, world = build_vehicle(w.arena, w.density, w.seed, w.start_index)
         sink = None
-        if args.publish_depth or args.publish_truth:
+        if config.depth.publish_depth or config.publish_truth:
             session = _zenoh_session(args)
-        if args.publish_depth:
-            sink = _truth_depth_publisher(args, session)
+        if config.depth.publish_depth:
+            sink = _truth_depth_publisher(args, session, config.depth.depth_dtype)
         render = world_renderer(world, vehicle, cfg.render_size, sink)
-    if args.publish_truth and session is None:
+    if config.publish_truth and session is None:
         # The open world has ground truth too (fault tests watch the vehicle with no edge there).
         session = _zenoh_session(args)
-    on_state = _truth_publisher(args, session) if args.publish_truth else None
+    on_state = _truth_publisher(args, session) if config.publish_truth else None
     stop = stop_on_signals("stopping the emulator")
     emu = TelloEmulator(vehicle, render, cfg, on_state)
     try:
@@ -768,7 +790,7 @@ def _truth_publisher(args: argparse.Namespace, session: Any) -> Callable[[Emulat
     return publish
 
 
-def _truth_depth_publisher(args: argparse.Namespace, session: Any) -> DepthSink:
+def _truth_depth_publisher(args: argparse.Namespace, session: Any, dtype: DepthDtype) -> DepthSink:
     """Ground-truth depth on Zenoh beside the UDP protocol (diagnosis only: a Tello has none), so
     ``gcs fly --depth sim-truth`` can fly the emulator through the edge. Same format as the node's."""
     import zenoh
@@ -777,7 +799,6 @@ def _truth_depth_publisher(args: argparse.Namespace, session: Any) -> DepthSink:
 
     keys = keyspace_from_args(args)
     pub = session.declare_publisher(keys.truth_depth(), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
-    dtype = args.depth_dtype
 
     def sink(depth: np.ndarray, seq: int) -> None:
         h, w = depth.shape
@@ -792,10 +813,11 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m sim.tello``: the emulator alone (``python -m sim --tello`` is the usual door)."""
     from shared.logs import setup_logging
     from sim.__main__ import build_tello_parser
+    from sim.config import parse_config
 
-    args = build_tello_parser().parse_args(argv)
+    config, args = parse_config(build_tello_parser(), argv, config_from_args)
     setup_logging(args.verbose)
-    return run(args)
+    return run(config, args)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ is only ever touched by one thread and Ctrl-C / SIGTERM stop the worker cleanly.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import queue
@@ -21,16 +20,19 @@ import secrets
 import socket
 import sys
 import threading
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import gymnasium as gym
 import zenoh
 
 from shared import trainproto as tp
+from shared.dataclass_cli import dataclass_from_args
 from shared.keys import TrainKeys
 from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
 from shared.transport import ZenohOptions, add_zenoh_args, open_session
+from sim.config import add_config_args
 
 log = logging.getLogger(__name__)
 
@@ -40,36 +42,65 @@ jsonable = tp.jsonable
 DEFAULT_ENV_ID = "sim:MavNav-v0"
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--pool", default="default", help="worker pool name (train/<pool>/... keys)")
-    parser.add_argument(
-        "--index",
-        type=int,
+#: Env kwargs that have a flag of their own (``WorkerConfig`` fields of the same name).
+ENV_KWARG_FLAGS = ("arena", "density", "obs", "mode", "max_steps", "cap_m")
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """``python -m sim worker``: the worker's options (the Zenoh flags are ``shared.transport``'s).
+
+    ``arena`` .. ``cap_m`` are env kwargs: unset, the env's own default holds."""
+
+    #: Worker pool name (train/<pool>/... keys).
+    pool: str = "default"
+    #: Worker number in the pool.
+    index: int | None = field(
         default=None,
-        help="worker number in the pool (default: lowest number not alive now)",
+        metadata={"help_default": "a random number from 1000 up, so replicas started at once never collide"},
     )
-    parser.add_argument(
-        "--env-id", default=DEFAULT_ENV_ID, help=f"Gymnasium env id (default: {DEFAULT_ENV_ID})"
-    )
-    parser.add_argument("--arena", default=None, help="arena name (env kwarg)")
-    parser.add_argument("--density", default=None, help="obstacle density (env kwarg)")
-    parser.add_argument("--obs", default=None, choices=["depth", "rgb"], help="observation kind (env kwarg)")
-    parser.add_argument("--mode", default=None, choices=["step", "rc"], help="motion mode (env kwarg)")
-    parser.add_argument("--max-steps", type=int, default=None, help="episode step limit (env kwarg)")
-    parser.add_argument("--cap-m", type=float, default=None, help="distance cap per episode, m (env kwarg)")
-    parser.add_argument("--env-kwargs", default="{}", help="extra env kwargs as a JSON object")
+    #: Gymnasium env id.
+    env_id: str = DEFAULT_ENV_ID
+    #: Arena name, or an arena JSON file (env kwarg).
+    arena: str | None = field(default=None, metadata={"help_default": "the env's"})
+    #: Obstacle density (env kwarg).
+    density: str | None = field(default=None, metadata={"help_default": "the env's"})
+    #: Observation kind (env kwarg).
+    obs: Literal["depth", "rgb"] | None = field(default=None, metadata={"help_default": "the env's"})
+    #: Motion mode (env kwarg).
+    mode: Literal["step", "rc"] | None = field(default=None, metadata={"help_default": "the env's"})
+    #: Episode step limit (env kwarg).
+    max_steps: int | None = field(default=None, metadata={"help_default": "the env's"})
+    #: Distance cap per episode, m (env kwarg).
+    cap_m: float | None = field(default=None, metadata={"help_default": "the env's"})
+    #: Extra env kwargs as a JSON object (the flags above win over its keys).
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # A pool name that cannot be a key (``--pool 'a/b'``): one line now, before the env is built.
+        TrainKeys(self.pool)
+        if self.index is not None and self.index < 0:
+            raise ValueError(f"--index {self.index}: must be >= 0")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> WorkerConfig:
+        """The config of parsed flags (a ``ValueError`` line for a value the worker refuses)."""
+        return dataclass_from_args(cls, args)
+
+    def make_kwargs(self) -> dict[str, Any]:
+        """The env's kwargs: ``env_kwargs`` with every env-kwarg flag that was given on top."""
+        kw = dict(self.env_kwargs)
+        for name in ENV_KWARG_FLAGS:
+            v = getattr(self, name)
+            if v is not None:
+                kw[name] = v
+        return kw
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``WorkerConfig``'s flags and the Zenoh flags (the dispatcher adds -v)."""
+    add_config_args(parser, WorkerConfig)
     add_zenoh_args(parser)
-
-
-def env_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    kw: dict[str, Any] = json.loads(args.env_kwargs or "{}")
-    if not isinstance(kw, dict):
-        raise ValueError("--env-kwargs must be a JSON object")
-    for name in ("arena", "density", "obs", "mode", "max_steps", "cap_m"):
-        v = getattr(args, name, None)
-        if v is not None:
-            kw[name] = v
-    return kw
 
 
 class Worker:
@@ -203,27 +234,27 @@ def _settings(env: gym.Env[Any, Any]) -> dict[str, Any]:
     return {"policy_settings": fn().to_dict()} if callable(fn) else {}
 
 
-def run(args: argparse.Namespace) -> int:
-    TrainKeys(args.pool)  # refuse a bad pool name before the env is built
+def run(cfg: WorkerConfig, args: argparse.Namespace) -> int:
+    """Serve one env of ``cfg`` on the Zenoh session of ``args`` (``add_zenoh_args``'s flags)."""
     # Handlers first, before the env is built and long before the liveliness token says "here":
     # a SIGTERM at any point after this (a trainer or compose stopping a worker it just saw)
     # exits cleanly with 0, never -15. The handler only sets the event, which the serve loop
     # polls (taking the queue's lock inside a handler could deadlock against the main thread).
     stop = stop_on_signals("worker stopping")
-    kwargs = env_kwargs_from_args(args)
-    log.info("worker: building env %s", args.env_id)
-    env = gym.make(args.env_id, **kwargs)
+    kwargs = cfg.make_kwargs()
+    log.info("worker: building env %s", cfg.env_id)
+    env = gym.make(cfg.env_id, **kwargs)
     if stop.is_set():
         env.close()
         return 0
     with open_session(ZenohOptions.from_args(args)) as session:
-        index = args.index if args.index is not None else pick_index()
+        index = cfg.index if cfg.index is not None else pick_index()
         worker = Worker(
             session,
-            args.pool,
+            cfg.pool,
             index,
             env,
-            {"env_id": args.env_id, "env_kwargs": jsonable(kwargs), **_settings(env)},
+            {"env_id": cfg.env_id, "env_kwargs": jsonable(kwargs), **_settings(env)},
             stop,
         )
         try:
@@ -234,12 +265,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m sim.worker``: the worker alone (``python -m sim worker`` is the usual door)."""
+    from sim.config import parse_config
+
     parser = argparse.ArgumentParser(prog="python -m sim.worker", description=__doc__)
     parser.add_argument("-v", "--verbose", action="count", default=0)
     add_arguments(parser)
-    args = parser.parse_args(argv)
+    cfg, args = parse_config(parser, argv, WorkerConfig.from_args)
     setup_logging(args.verbose)
-    return run(args)
+    return run(cfg, args)
 
 
 if __name__ == "__main__":
