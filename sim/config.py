@@ -14,7 +14,7 @@ import dataclasses
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, NoReturn, TypeVar
+from typing import Any, Literal, TypeVar
 
 from shared.dataclass_cli import ArgumentAdder, add_dataclass_args
 from sim.arenas import ArenaName, Density
@@ -98,8 +98,4 @@ def parse_config(
     try:
         return build(args), args
     except ValueError as e:
-        _usage_error(parser, str(e))
-
-
-def _usage_error(parser: argparse.ArgumentParser, text: str) -> NoReturn:
-    parser.error(text)
+        parser.error(str(e))
