@@ -411,8 +411,8 @@ class SimNode:
             self.vehicle.step(dt)
             sim_t += dt
             for note, answered in self.vehicle.pop_events():
-                # Internal commands (a failsafe's stop or land) have no source: nobody to answer.
-                self.announce(note, answered if answered is not None and answered.source else None)
+                # event_of answers nobody for an internal command (a failsafe's: no source).
+                self.announce(note, answered)
             if sim_t >= next_state:
                 self.publish_state()
                 next_state += state_dt

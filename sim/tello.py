@@ -58,6 +58,7 @@ from shared.messages import (
     decode_command,
     encode,
 )
+from shared.tello_link import TELLO_CMD_PORT, TELLO_STATE_PORT, TELLO_VIDEO_PORT
 from sim.config import DepthDtype, TruthDepthConfig, WorldConfig, add_config_args, check_size
 
 log = logging.getLogger(__name__)
@@ -101,11 +102,11 @@ class EmulatorConfig:
     (``add_dataclass_args(..., prefix="tello_")``) but those in :data:`NOT_FLAGS`."""
 
     #: UDP port to listen for SDK commands on.
-    cmd_port: int = 8889
+    cmd_port: int = TELLO_CMD_PORT
     #: Client's UDP port for state datagrams.
-    state_port: int = 8890
+    state_port: int = TELLO_STATE_PORT
     #: Client's UDP port for H.264 video.
-    video_port: int = 11111
+    video_port: int = TELLO_VIDEO_PORT
     #: Address to listen on.
     bind_ip: str = field(default="0.0.0.0", metadata={"aliases": ("--tello-bind",), "metavar": "IP"})
     #: Camera render size (the stream is upscaled from it; each side 8..4096).
