@@ -1,7 +1,8 @@
 """The one place that picks where torch runs: ``--device auto|cpu|cuda[:N]`` for every GCS program.
 
 ``gcs fly``, ``gcs eval``, ``gcs train``, ``gcs depth-*`` and the benchmarks take the same flag
-(:func:`add_device_arg`) and resolve it here (:func:`resolve_device`, :func:`device_from_args`):
+(:class:`DeviceOptions`, :func:`add_device_arg`) and resolve it here (:func:`resolve_device`,
+:func:`device_from_args`):
 ``auto`` (the default) is the first CUDA device when torch sees one, else the CPU; ``cuda`` or
 ``cuda:N`` without such a device is a :class:`DeviceError` whose message is one line saying why
 (a CPU-only torch build, or no GPU visible), which the programs print and exit with status 2
@@ -22,8 +23,11 @@ import argparse
 import logging
 import re
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from shared.dataclass_cli import ArgumentAdder, add_dataclass_args, dataclass_from_args
 
 if TYPE_CHECKING:
     import torch
@@ -106,22 +110,41 @@ def describe_device(device: torch.device) -> str:
     return f"cpu ({torch.get_num_threads()} torch threads; torch {torch.__version__})"
 
 
-def add_device_arg(parser: argparse.ArgumentParser) -> None:
-    """The ``--device`` flag, the same in every program (its default is :data:`DEFAULT_DEVICE`)."""
-    parser.add_argument(
-        "--device",
+@dataclass(frozen=True)
+class DeviceOptions:
+    """The ``--device`` option, a config that is its own CLI (:mod:`shared.dataclass_cli`)."""
+
+    #: Where torch runs depth, policy and learner: auto, cpu, cuda or cuda:N.
+    device: str = field(
         default=DEFAULT_DEVICE,
-        metavar="auto|cpu|cuda[:N]",
-        help=f"where torch runs depth, policy and learner (default: {DEFAULT_DEVICE}: "
-        "the first CUDA device when torch sees one, else the CPU)",
+        metadata={
+            "metavar": "auto|cpu|cuda[:N]",
+            "help_default": f"{DEFAULT_DEVICE}: the first CUDA device when torch sees one, else the CPU",
+        },
     )
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> DeviceOptions:
+        """The option as given (``auto`` where ``--device`` was not)."""
+        return dataclass_from_args(cls, args)
+
+    def resolve(self, what: str = "") -> torch.device:
+        """The torch device this means here, logged with its name; raises :class:`DeviceError`."""
+        device = resolve_device(self.device or DEFAULT_DEVICE)
+        log.info("device%s: %s", f" for {what}" if what else "", describe_device(device))
+        return device
+
+
+def add_device_arg(parser: ArgumentAdder) -> None:
+    """The ``--device`` flag, the same in every program: :class:`DeviceOptions` as flags."""
+    add_dataclass_args(parser, DeviceOptions)
 
 
 def device_from_args(args: argparse.Namespace, what: str = "") -> torch.device:
-    """Resolve ``args.device`` and log it with the device's name; raises :class:`DeviceError`."""
-    device = resolve_device(getattr(args, "device", DEFAULT_DEVICE) or DEFAULT_DEVICE)
-    log.info("device%s: %s", f" for {what}" if what else "", describe_device(device))
-    return device
+    """Resolve ``--device`` (:class:`DeviceOptions`) and log it with the device's name.
+
+    Raises :class:`DeviceError` where this machine has no such device."""
+    return DeviceOptions.from_args(args).resolve(what)
 
 
 def autocast_dtype(device: torch.device | str, bf16: bool | None) -> torch.dtype | None:

@@ -11,109 +11,152 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
-import json
 import logging
 import time
-from dataclasses import replace
+import typing
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from gcs.assets import shipped_policy
+from gcs.depth import DepthOptions, add_depth_args
+from gcs.device import DeviceOptions, add_device_arg
+from gcs.evaluation.spec import EvalSpec, default_policies
+from shared.dataclass_cli import ArgumentAdder, add_dataclass_args, dataclass_from_args, field_docs, flag_of
 
 log = logging.getLogger(__name__)
 
 #: The shipped policy, flown with the baselines when no --policy is given.
 DEFAULT_POLICY = shipped_policy()
 
+#: EvalSpec's fields that are not flags: the arenas and policies come from the repeatable
+#: --arena and --policy, the device from --device (resolved before it goes into the spec).
+_SPEC_NOT_FLAGS = ("arenas", "policies", "device")
+#: EvalConfig's list fields: repeatable flags (:func:`add_repeatable_args`).
+_REPEATABLE = ("policy", "arena", "training_log")
 
-def _arena(text: str) -> tuple[str, str | None]:
-    name, _, density = text.partition(":")
-    return name, density or None
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Everything ``gcs eval`` is told, and its command line: these fields, :class:`EvalSpec`'s
+    (what is flown), the depth options and ``--device``."""
+
+    #: Policy to fly; all share the start poses.
+    policy: list[str] = field(
+        default_factory=list,
+        metadata={
+            "metavar": "PATH|random|straight|heuristic",
+            "help_default": "the shipped policy models/policy/dppo.pt and the random, straight and "
+            "heuristic baselines",
+        },
+    )
+    #: Arena, with its obstacle density or not, e.g. testbed:low.
+    arena: list[str] = field(
+        default_factory=list, metadata={"metavar": "NAME[:DENSITY]", "help_default": "hallway"}
+    )
+    #: Obstacle density when an --arena names none.
+    density: str = "medium"
+    #: Also plot this run's return curve (alone: the return curves only, no flights).
+    training_log: list[Path] = field(
+        default_factory=list, metadata={"metavar": "RUN_DIR", "help_default": "none"}
+    )
+    #: Moving-average window of the return curve (episodes).
+    window: int = 100
+    #: Write the plots (--no-plots: JSON and table only).
+    plots: bool = True
+    #: Processes flying (arena, policy) cells side by side; same records as 1.
+    jobs: int = 1
+    #: Output directory (JSON, table, plots); required.
+    out: Path | None = field(default=None, metadata={"metavar": "DIR", "help_default": "none: required"})
+    #: What is flown (arenas and policies from the fields above).
+    spec: EvalSpec = field(default_factory=EvalSpec)
+    #: The depth backend's options (``--depth-model`` ...); the backend is ``spec.depth``.
+    depth_options: DepthOptions = field(default_factory=DepthOptions)
+    #: Where policies and depth run (``--device``; ``spec.device`` is its resolved form).
+    device_options: DeviceOptions = field(default_factory=DeviceOptions)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> EvalConfig:
+        """The config of :func:`add_arguments`' flags (defaults where a flag was not given)."""
+        cfg = dataclass_from_args(cls, args)
+        # EvalSpec.device is skipped as a flag, but its name is --device's: keep it off the spec
+        # until run() resolves --device.
+        spec = replace(dataclass_from_args(EvalSpec, args), device=EvalSpec().device)
+        arenas = [_arena(a, cfg.density) for a in cfg.arena or ["hallway"]]
+        spec = replace(spec, arenas=arenas, policies=list(cfg.policy) or default_policies())
+        return replace(
+            cfg,
+            spec=spec,
+            depth_options=DepthOptions.from_args(args),
+            device_options=DeviceOptions.from_args(args),
+        )
+
+    def check(self) -> None:
+        """Refuse (ValueError, one line naming the flag) what would fail or mean nothing later."""
+        spec = self.spec
+        if spec.jpeg_quality is not None and not 0 <= spec.jpeg_quality <= 100:
+            raise ValueError(f"--jpeg-quality {spec.jpeg_quality} is not 0..100")
+        if spec.runs < 1:
+            raise ValueError(f"--runs {spec.runs}: need at least one run")
+        if not spec.cap_m > 0:
+            raise ValueError(f"--cap-m {spec.cap_m}: the distance cap must be > 0")
+        if self.jobs < 1:
+            raise ValueError(f"--jobs {self.jobs}: need at least one process")
+        if spec.step_m is not None and not spec.step_m > 0:
+            raise ValueError(f"--step-m {spec.step_m}: the step must be > 0 m")
+        if self.out is None:
+            raise ValueError("--out DIR is required: where the results go")
+        self.depth_options.check(spec.depth)
+
+
+def _arena(text: str, density: str) -> tuple[str, str]:
+    name, _, given = text.partition(":")
+    return name, given or density
+
+
+def add_repeatable_args(parser: ArgumentAdder, cls: type, names: tuple[str, ...]) -> None:
+    """The ``list[T]`` fields ``names`` of ``cls`` as repeatable flags (each use adds one item).
+
+    shared.dataclass_cli has no list fields (yet): this does the same for them, help from the
+    ``#:`` comment and default from the field's ``help_default``; unset, the flag parses as None.
+    """
+    docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name not in names:
+            continue
+        (item,) = typing.get_args(hints[f.name])
+        default = f.metadata.get("help_default", "none")
+        parser.add_argument(
+            flag_of(f.name),
+            *f.metadata.get("aliases", ()),
+            action="append",
+            type=item,
+            default=None,
+            dest=f.name,
+            metavar=f.metadata.get("metavar", "VALUE"),
+            help=f"{docs.get(f.name, f.name)} (repeatable; default: {default})".replace("%", "%%"),
+        )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from gcs.depth import add_depth_args
-    from gcs.device import add_device_arg
-
-    parser.add_argument(
-        "--policy",
-        action="append",
-        metavar="PATH|random|straight|heuristic",
-        help="policy to fly (repeatable; default: the shipped policy models/policy/dppo.pt and the random, "
-        "straight and heuristic baselines); all share the start poses",
-    )
-    parser.add_argument(
-        "--arena",
-        action="append",
-        metavar="NAME[:DENSITY]",
-        help="arena (repeatable; default hallway), e.g. testbed:low",
-    )
-    parser.add_argument(
-        "--density", default="medium", help="obstacle density when an --arena names none (default medium)"
-    )
-    parser.add_argument(
-        "--runs", type=int, default=10, help="seeded runs per arena and policy (default 10, the paper's)"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="base seed: run i uses seed + i and start pose i")
-    parser.add_argument("--cap-m", type=float, default=5000.0, help="distance cap per run, m (default 5000)")
-    parser.add_argument(
-        "--start-yaw-offset",
-        type=float,
-        default=0.0,
-        metavar="DEG",
-        help="turn every start pose by DEG (180: each start flown the other way round; default 0)",
-    )
-    parser.add_argument(
-        "--max-steps", type=int, default=None, help="step limit per run (default: from the cap)"
-    )
-    parser.add_argument("--mode", choices=["step", "rc"], default="step", help="motion mode (default step)")
-    parser.add_argument(
-        "--step-m",
-        type=float,
-        metavar="M",
-        help="horizontal length of one step (default: the step the learnt policies were trained with, "
-        "all the same, else 0.4); the baselines fly it too",
-    )
-    parser.add_argument(
-        "--frame-size", default="320x240", help="RGB render size for non-sim-truth depth (WxH)"
-    )
-    parser.add_argument(
-        "--jpeg-quality",
-        type=int,
-        default=85,
-        help="JPEG quality of the rendered frame before a non-sim-truth depth backend, as the "
-        "simulator's camera stream sends it (default 85; 0 = no JPEG)",
-    )
-    parser.add_argument("--env-id", default="sim:MavNav-v0", help="Gymnasium env id")
-    parser.add_argument("--env-kwargs", default="{}", help="extra env kwargs as JSON (e.g. randomisation)")
-    parser.add_argument(
-        "--training-log", metavar="RUN_DIR", action="append", help="also plot this run's return curve"
-    )
-    parser.add_argument(
-        "--window", type=int, default=100, help="moving-average window of the return curve (episodes)"
-    )
-    parser.add_argument("--no-plots", action="store_true", help="JSON and table only")
-    parser.add_argument(
-        "--jobs",
-        type=int,
-        default=1,
-        help="processes flying (arena, policy) cells side by side; same records as 1 (default 1)",
-    )
-    parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    add_repeatable_args(parser, EvalConfig, _REPEATABLE)
+    add_dataclass_args(parser, EvalConfig, skip=_REPEATABLE)
+    add_dataclass_args(parser, EvalSpec, skip=_SPEC_NOT_FLAGS)
     add_device_arg(parser)
-    # Evaluation's default input is the simulator's own depth; the pilot's backends are opt-in.
-    add_depth_args(parser, default="sim-truth")
+    add_depth_args(parser)
 
 
-def _plot_curves(args: argparse.Namespace, out: Path) -> int:
+def _plot_curves(cfg: EvalConfig, out: Path) -> int:
     """The return curve of each ``--training-log`` run into ``out`` (made here); 2 if one is missing."""
     from gcs.evaluation.report import plot_return_curve
 
     out.mkdir(parents=True, exist_ok=True)
-    for i, run_dir in enumerate(args.training_log or []):
+    for i, run_dir in enumerate(cfg.training_log):
         name = "return_curve.png" if i == 0 else f"return_curve_{i}.png"
         try:
-            p = plot_return_curve(Path(run_dir), out / name, window=args.window)
+            p = plot_return_curve(Path(run_dir), out / name, window=cfg.window)
             log.info("return curve: %s", p)
         except FileNotFoundError as e:
             log.error("%s", e)
@@ -122,63 +165,23 @@ def _plot_curves(args: argparse.Namespace, out: Path) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs.depth import DepthModelError, backend_from_args, check_depth_args
-    from gcs.device import DeviceError, cuda_contexts_note, device_from_args
+    from gcs.depth import DepthModelError
+    from gcs.device import DeviceError, cuda_contexts_note
     from gcs.evaluation.report import RunProgress, write_outputs
-    from gcs.evaluation.runner import (
-        BASELINES,
-        EvalSpec,
-        RunRecord,
-        env_kwargs_for,
-        evaluate,
-        evaluate_parallel,
-        resolve_step_m,
-    )
+    from gcs.evaluation.runner import RunRecord, env_kwargs_for, evaluate, evaluate_parallel, resolve_step_m
     from gcs.train.envs import probe_env
-    from shared.dataclass_cli import parse_wxh
 
+    cfg = EvalConfig.from_args(args)
     try:
-        w, h = parse_wxh(args.frame_size)
-        try:
-            env_kwargs = json.loads(args.env_kwargs)
-        except ValueError as e:
-            raise ValueError(f"--env-kwargs is not JSON ({e}): {args.env_kwargs!r}") from None
-        if not isinstance(env_kwargs, dict):
-            raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
-        if not 0 <= args.jpeg_quality <= 100:
-            raise ValueError(f"--jpeg-quality {args.jpeg_quality} is not 0..100")
-        if args.runs < 1:
-            raise ValueError(f"--runs {args.runs}: need at least one run")
-        if not args.cap_m > 0:
-            raise ValueError(f"--cap-m {args.cap_m}: the distance cap must be > 0")
-        if args.jobs < 1:
-            raise ValueError(f"--jobs {args.jobs}: need at least one process")
-        if args.step_m is not None and not args.step_m > 0:
-            raise ValueError(f"--step-m {args.step_m}: the step must be > 0 m")
-        check_depth_args(args)
+        cfg.check()
     except ValueError as e:
         log.error("%s", e)
         return 2
-    out = Path(args.out)
-    if args.training_log and not args.policy and not args.arena:
-        return _plot_curves(args, out)  # the return curves only
-    arenas = [(n, d or args.density) for n, d in map(_arena, args.arena or ["hallway"])]
-    spec = EvalSpec(
-        arenas=arenas,
-        policies=args.policy or [str(DEFAULT_POLICY), *BASELINES],
-        runs=args.runs,
-        seed=args.seed,
-        cap_m=args.cap_m,
-        mode=args.mode,
-        depth=args.depth,
-        frame_size=(w, h),
-        jpeg_quality=args.jpeg_quality or None,
-        start_yaw_offset_deg=args.start_yaw_offset,
-        env_id=args.env_id,
-        env_kwargs=env_kwargs,
-        max_steps=args.max_steps,
-        step_m=args.step_m,
-    )
+    assert cfg.out is not None  # check() refused None
+    out = cfg.out
+    if cfg.training_log and not cfg.policy and not cfg.arena:
+        return _plot_curves(cfg, out)  # the return curves only
+    spec = cfg.spec
     try:
         # Before any work: the policies' step (or a refusal naming theirs), then one env per
         # arena, so a misspelt arena or env kwarg is one line (with the valid names), not a traceback.
@@ -189,29 +192,26 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", e)
         return 2
     try:
-        device = device_from_args(args, "policies and depth")
+        device = cfg.device_options.resolve("policies and depth")
     except DeviceError as e:
         log.error("%s", e)
         return 2
-    # Resolved once, as a string: worker processes get the same device through the spec and flags.
-    args.device = str(device)
-    spec = replace(spec, device=args.device)
+    # Resolved once, as a string: worker processes get the same device through the spec.
+    spec = replace(spec, device=str(device))
     backend = None
     factory = None
-    if args.depth != "sim-truth":
-        # Workers rebuild the backend from the flags (a loaded network does not cross processes);
-        # the namespace loses the subcommand's module object, which does not pickle.
-        flags = argparse.Namespace(**{k: v for k, v in vars(args).items() if not k.startswith("_")})
-        factory = functools.partial(backend_from_args, flags)
+    if spec.depth != "sim-truth":
+        # Workers rebuild the backend from the options (a loaded network does not cross processes).
+        factory = functools.partial(cfg.depth_options.build, spec.depth, spec.device)
         try:
             backend = factory()  # here too, so a missing model file fails at start with its path
         except (DepthModelError, FileNotFoundError, ValueError) as e:
             log.error("%s", e)
             return 2
-    rc = _plot_curves(args, out)
+    rc = _plot_curves(cfg, out)
     if rc:
         return rc
-    note = cuda_contexts_note(args.device, args.jobs, len(spec.arenas) * len(spec.policies))
+    note = cuda_contexts_note(spec.device, cfg.jobs, len(spec.arenas) * len(spec.policies))
     if note:
         log.info("%s", note)
     t0 = time.monotonic()
@@ -222,15 +222,15 @@ def run(args: argparse.Namespace) -> int:
         log.info("%s", runs.line(rec, " (collision)" if rec.collided else ""))
 
     try:
-        if args.jobs > 1:
+        if cfg.jobs > 1:
             records, maps = evaluate_parallel(
-                spec, args.jobs, factory, progress=lambda line: log.info("%s", line)
+                spec, cfg.jobs, factory, progress=lambda line: log.info("%s", line)
             )
         else:
             records, maps = evaluate(spec, backend, progress=progress)
             from gcs.device import cuda_memory, format_cuda_memory
 
-            mem = format_cuda_memory("eval", cuda_memory(args.device))
+            mem = format_cuda_memory("eval", cuda_memory(spec.device))
             if mem:
                 log.info("%s", mem)
     except (FileNotFoundError, ValueError) as e:
@@ -251,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": round(time.monotonic() - t0, 1),
         "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    written = write_outputs(records, maps, out, meta, plots=not args.no_plots)
+    written = write_outputs(records, maps, out, meta, plots=cfg.plots)
     log.info("wrote %s", ", ".join(str(p) for p in written.values()))
     log.info("\n%s", (out / "msf.md").read_text())
     return 0

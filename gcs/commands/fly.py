@@ -18,16 +18,25 @@ error); 2 bad configuration (policy or depth model missing, contract mismatch, n
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import threading
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, ClassVar, Literal
 
 from gcs.assets import shipped_policy
-from gcs.device import add_device_arg
+from gcs.depth import DepthName, DepthOptions, add_depth_args
+from gcs.device import DeviceOptions, add_device_arg
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, flag_of
 from shared.grid import ActionGrid
 from shared.lifecycle import on_stop_signals
 from shared.transport import add_zenoh_args
+
+if TYPE_CHECKING:
+    from gcs.pilot.loop import PilotConfig
+    from shared.grid import RcCalibration
 
 log = logging.getLogger(__name__)
 
@@ -35,122 +44,160 @@ log = logging.getLogger(__name__)
 DEFAULT_POLICY = shipped_policy()
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from gcs.depth import add_depth_args
+@dataclass(frozen=True)
+class FlyConfig:
+    """Everything ``gcs fly`` is told, and its command line (one flag per field; Zenoh's apart)."""
 
-    parser.add_argument(
-        "--policy",
+    #: A policy file (.pt from export_sb3/save_policy, or a stamped SB3 .zip), or 'heuristic'
+    #: (steer to the free-space centre: the baseline).
+    policy: str = field(
         default=str(DEFAULT_POLICY),
-        metavar="PATH|heuristic",
-        help="a policy file (.pt from export_sb3/save_policy, or a stamped SB3 .zip), or 'heuristic' "
-        "(steer to the free-space centre: the baseline); default: the shipped D-PPO policy "
-        "models/policy/dppo.pt",
+        metadata={
+            "metavar": "PATH|heuristic",
+            "help_default": "the shipped D-PPO policy models/policy/dppo.pt",
+        },
     )
-    parser.add_argument("--mode", choices=["step", "rc"], default="step", help="command mode (default: step)")
-    parser.add_argument(
-        "--rc-period", type=float, default=0.5, metavar="S", help="rc mode control period (s)"
-    )
-    parser.add_argument(
-        "--step-m",
-        type=float,
-        default=ActionGrid().step_m,
-        metavar="M",
-        help=f"step mode: horizontal length of one step (m, >= 0.2; default {ActionGrid().step_m}); "
-        "a policy trained with another step is refused, naming its step",
-    )
-    parser.add_argument(
-        "--takeoff",
-        action="store_true",
-        help="take off first, once (else wait for the vehicle to fly); a vehicle that lands later "
-        "(e.g. by the edge's failsafe while the link was down) is not taken off again: the pilot "
-        "says it waits for a take-off",
-    )
-    parser.add_argument(
-        "--duration", type=float, metavar="S", help="flight time after take-off (s); default: until Ctrl-C"
-    )
-    parser.add_argument(
-        "--out", type=Path, metavar="DIR", help="write flight_summary.json and flight_path.png here"
-    )
-    parser.add_argument("--end-on-collision", action="store_true", help="land at the first collision")
-    parser.add_argument(
-        "--vehicle-wait", type=float, default=30.0, metavar="S", help="wait this long for the vehicle"
-    )
-    parser.add_argument(
-        "--sample", type=int, metavar="SEED", help="sample actions (seeded) instead of the most likely"
-    )
-    parser.add_argument(
-        "--threads", type=int, default=1, help="torch threads for depth and policy (default 1)"
-    )
-    parser.add_argument(
-        "--bf16", action="store_true", help="policy trunk under bf16 autocast (logits stay fp32)"
-    )
-    parser.add_argument(
-        "--warmup-frames",
-        type=int,
-        default=3,
-        metavar="N",
-        help="dummy frames through depth and policy before take-off (GPU warm-up; default 3)",
-    )
+    #: Command mode: step (one move per decision) or rc (stick commands every --rc-period).
+    mode: Literal["step", "rc"] = "step"
+    #: rc mode only: the control period (s); refused in step mode, where nothing reads it.
+    rc_period: float = field(default=0.5, metadata={"metavar": "S"})
+    #: Step mode: horizontal length of one step (m, >= 0.2); a policy trained with another step is
+    #: refused, naming its step.
+    step_m: float = field(default=ActionGrid().step_m, metadata={"metavar": "M"})
+    #: Take off first, once (else wait for the vehicle to fly); a vehicle that lands later (e.g. by
+    #: the edge's failsafe while the link was down) is not taken off again: the pilot says it waits
+    #: for a take-off.
+    takeoff: bool = False
+    #: Flight time after take-off (s).
+    duration: float | None = field(default=None, metadata={"metavar": "S", "help_default": "until Ctrl-C"})
+    #: Write flight_summary.json and flight_path.png here.
+    out: Path | None = field(default=None, metadata={"metavar": "DIR", "help_default": "nowhere"})
+    #: Land at the first collision.
+    end_on_collision: bool = False
+    #: Wait this long for the vehicle (s).
+    vehicle_wait: float = field(default=30.0, metadata={"metavar": "S"})
+    #: Sample actions with this seed instead of flying the most likely.
+    sample: int | None = field(default=None, metadata={"metavar": "SEED", "help_default": "the most likely"})
+    #: Torch threads for depth and policy.
+    threads: int = 1
+    #: Policy trunk under bf16 autocast (logits stay fp32).
+    bf16: bool = False
+    #: Dummy frames through depth and policy before take-off (GPU warm-up).
+    warmup_frames: int = 3
+    #: Depth backend (sim-truth needs `python -m sim --publish-depth` and is for diagnosis only).
+    depth: DepthName = "student"
+    #: The depth backend's options (``--depth-model`` ...).
+    depth_options: DepthOptions = field(default_factory=DepthOptions)
+    #: Where depth and policy run (``--device``).
+    device_options: DeviceOptions = field(default_factory=DeviceOptions)
+
+    #: Fields only rc mode reads: given in step mode they are refused (they would do nothing).
+    RC_ONLY: ClassVar[tuple[str, ...]] = ("rc_period",)
+
+    def pilot_config(self, calib: RcCalibration) -> PilotConfig:
+        """What the pilot loop takes of this (its other settings keep their defaults)."""
+        from gcs.pilot.loop import PilotConfig
+
+        return PilotConfig(
+            mode=self.mode,
+            takeoff=self.takeoff,
+            duration_s=self.duration,
+            out_dir=self.out,
+            rc_period_s=self.rc_period,
+            rc_calibration=calib,
+            end_on_collision=self.end_on_collision,
+            vehicle_wait_s=self.vehicle_wait,
+            warmup_frames=self.warmup_frames,
+        )
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> FlyConfig:
+        """The config of :func:`add_arguments`' flags (defaults where a flag was not given)."""
+        return dataclasses.replace(
+            dataclass_from_args(cls, args),
+            depth_options=DepthOptions.from_args(args),
+            device_options=DeviceOptions.from_args(args),
+        )
+
+
+def rc_only_given(args: argparse.Namespace) -> list[str]:
+    """The rc-only flags given on the command line, with their values (unset flags parse as None)."""
+    given = [(name, getattr(args, name, None)) for name in FlyConfig.RC_ONLY]
+    return [f"{flag_of(name)} {value}" for name, value in given if value is not None]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_dataclass_args(parser, FlyConfig)
     add_device_arg(parser)
     add_depth_args(parser)
     add_zenoh_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    fly = FlyConfig.from_args(args)
+    rc_only = rc_only_given(args)
+    if fly.mode == "step" and rc_only:
+        # A new user's `--rc-period 5` in step mode flew as if never given: refused, before any work.
+        log.error(
+            "%s: only --mode rc reads it (this flight is --mode step); add --mode rc or leave it out",
+            ", ".join(rc_only),
+        )
+        return 2
+    os.environ.setdefault("OMP_NUM_THREADS", str(fly.threads))
     import torch
 
-    from gcs.depth import DepthModelError, backend_from_args, check_depth_args
-    from gcs.device import DeviceError, device_from_args
+    from gcs.depth import DepthModelError
+    from gcs.device import DeviceError
     from gcs.pilot.heuristic import HeuristicPolicy
-    from gcs.pilot.loop import Pilot, PilotConfig
+    from gcs.pilot.loop import Pilot
     from gcs.pilot.pipeline import Actor
     from gcs.policy.files import ContractMismatchError, PolicyFileError, load_policy, make_contract
     from shared.grid import RcCalibration
     from shared.transport import ZenohOptions, keyspace_from_args, open_session
 
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(max(1, fly.threads))
     try:
-        check_depth_args(args)
+        fly.depth_options.check(fly.depth)
         try:
-            grid = ActionGrid(step_m=args.step_m)
+            grid = ActionGrid(step_m=fly.step_m)
         except ValueError as e:
-            raise ValueError(f"--step-m {args.step_m}: {e}") from None
+            raise ValueError(f"--step-m {fly.step_m}: {e}") from None
     except ValueError as e:
         log.error("%s", e)
         return 2
     try:
-        device = device_from_args(args, "depth and policy")
+        device = fly.device_options.resolve("depth and policy")
     except DeviceError as e:
         log.error("%s", e)
         return 2
-    args.device = str(device)  # resolved once: the depth backend gets the same device
     calib = RcCalibration()
-    if args.mode == "rc":
+    if fly.mode == "rc":
         try:
             for a in range(grid.n_actions):
-                grid.rc_command(a, args.rc_period, calib)
+                grid.rc_command(a, fly.rc_period, calib)
         except ValueError as e:
-            log.error("--rc-period %s: %s", args.rc_period, e)
+            log.error("--rc-period %s: %s", fly.rc_period, e)
             return 2
     actor: Actor
     try:
-        if args.policy == "heuristic":
+        if fly.policy == "heuristic":
             actor = HeuristicPolicy(grid)
         else:
             contract = make_contract(
                 grid=grid,
-                motion=args.mode,
-                rc_period_s=args.rc_period if args.mode == "rc" else None,
+                motion=fly.mode,
+                rc_period_s=fly.rc_period if fly.mode == "rc" else None,
                 rc_calibration=calib,
             )
-            actor = load_policy(args.policy, contract, bf16=args.bf16, channels_last=True, device=device)
+            actor = load_policy(fly.policy, contract, bf16=fly.bf16, channels_last=True, device=device)
             # Which file flies, in full: the default depends on where mavnav is installed (gcs/assets.py).
-            log.info("policy %s loaded", Path(args.policy).resolve())
-        depth = backend_from_args(args, **({"threads": args.threads} if args.depth == "student" else {}))
+            log.info("policy %s loaded", Path(fly.policy).resolve())
+        # The depth backend runs on the device resolved once above, beside the policy.
+        extra = {"threads": fly.threads} if fly.depth == "student" else {}
+        depth = fly.depth_options.build(fly.depth, device, **extra)
     except ContractMismatchError as e:
         # The step is the one difference a flag can make right: say which value the policy needs.
-        trained = load_policy(args.policy, None).contract.get("grid", {}).get("step_m")
+        trained = load_policy(fly.policy, None).contract.get("grid", {}).get("step_m")
         hint = f" (fly it with --step-m {trained})" if trained not in (None, grid.step_m) else ""
         log.error("%s%s", e, hint)
         return 2
@@ -160,17 +207,7 @@ def run(args: argparse.Namespace) -> int:
     if getattr(depth, "diagnosis_only", False):
         log.warning("depth %s is for diagnosis only: never fly a real vehicle with it", depth.name)
 
-    cfg = PilotConfig(
-        mode=args.mode,
-        takeoff=args.takeoff,
-        duration_s=args.duration,
-        out_dir=args.out,
-        rc_period_s=args.rc_period,
-        rc_calibration=calib,
-        end_on_collision=args.end_on_collision,
-        vehicle_wait_s=args.vehicle_wait,
-        warmup_frames=args.warmup_frames,
-    )
+    cfg = fly.pilot_config(calib)
     stop = threading.Event()
     keys = keyspace_from_args(args)
     pilot: Pilot | None = None
@@ -192,10 +229,10 @@ def run(args: argparse.Namespace) -> int:
             if callable(attach):
                 attach(session, keys.truth_depth())
             pilot = Pilot(session, keys, depth, actor, cfg, grid, stop)
-            if args.sample is not None:
+            if fly.sample is not None:
                 import numpy as np
 
-                pilot.pipeline.rng = np.random.default_rng(args.sample)
+                pilot.pipeline.rng = np.random.default_rng(fly.sample)
             try:
                 rc = pilot.run()
                 pilot.write_outputs()

@@ -18,11 +18,15 @@ from pathlib import Path
 
 from gcs.device import add_device_arg  # light: no torch until called
 from gcs.train.config import TrainConfig  # light: a dataclass, no torch
-from shared.dataclass_cli import parse_set
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, parse_set
 from shared.lifecycle import interrupt_on_signals
 from shared.transport import add_zenoh_args
 
 log = logging.getLogger(__name__)
+
+
+#: Flags of ``gcs train`` that set a key of ``TrainConfig.env_kwargs`` (not fields themselves).
+ENV_KWARG_FLAGS = ("arena", "density", "mode")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,44 +39,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its latest checkpoint"
     )
-    parser.add_argument("--total-steps", type=int, help="env steps to train for, all workers together")
-    parser.add_argument(
-        "--workers", type=int, help="local simulator processes (spawn, one torch thread each)"
-    )
-    parser.add_argument("--remote-workers", type=int, help="use N remote `python -m sim worker` envs instead")
-    parser.add_argument("--pool", help="remote worker pool name")
-    parser.add_argument(
-        "--worker-timeout",
-        type=float,
-        dest="worker_timeout_s",
-        help="s before a silent worker counts as lost",
-    )
-    parser.add_argument("--obs", choices=["depth", "rgb"], help="policy input")
-    parser.add_argument("--seed", type=int, help="base seed (env i gets seed + i)")
-    parser.add_argument("--init", metavar="PATH", help="start from these weights (policy .pt or SB3 .zip)")
-    parser.add_argument(
-        "--train-layers", help="all | heads | lastK | comma list of layer names (rest frozen)"
-    )
-    parser.add_argument("--checkpoint-every", type=int, help="env steps between checkpoints")
-    parser.add_argument(
-        "--keep-checkpoints", type=int, metavar="K", help="numbered checkpoints to keep (0 = all; default 3)"
-    )
-    parser.add_argument("--n-steps", type=int, help="steps per env per rollout")
-    parser.add_argument("--batch-size", type=int, help="PPO minibatch size")
-    parser.add_argument("--n-epochs", type=int, help="PPO epochs per rollout")
-    parser.add_argument("--arena", help="env arena (sets env_kwargs.arena)")
-    parser.add_argument("--density", help="env obstacle density (sets env_kwargs.density)")
-    parser.add_argument("--mode", choices=["step", "rc"], help="motion mode (sets env_kwargs.mode)")
-    parser.add_argument("--env-id", help="Gymnasium env id (default sim:MavNav-v0)")
     parser.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="KEY=VALUE",
         help="any config field, typed as the field (JSON or plain text), e.g. --set bf16=false "
-        '--set \'env_kwargs={"arena": "hallway", "step_m": 0.5}\'',
+        '--set \'env_kwargs={"arena": "hallway", "step_m": 0.5}\'; the flags below override it',
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    # The config's fields, one flag each; their defaults are TrainConfig's (a --config file's
+    # value, or --set's, wins over those, and a flag given wins over both).
+    cfg = parser.add_argument_group(
+        "training config (TrainConfig's fields, also --config and --set keys; a default shown is "
+        "the class's: a --config file or --set changes it, a flag given wins over both)"
+    )
+    add_dataclass_args(cfg, TrainConfig)
+    env = parser.add_argument_group("env kwargs (each sets one key of env_kwargs)")
+    env.add_argument("--arena", help="env arena (sets env_kwargs.arena)")
+    env.add_argument("--density", help="env obstacle density (sets env_kwargs.density)")
+    env.add_argument("--mode", choices=["step", "rc"], help="motion mode (sets env_kwargs.mode)")
     # Not a config field: the device is the machine's, so a GPU run can resume on a CPU.
     add_device_arg(parser)
     add_zenoh_args(parser)
@@ -91,29 +77,13 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
         # Typed per field: --set bf16=maybe is refused here (it used to train anyway).
         key, value = parse_set(TrainConfig, item, "training config")
         cfg = TrainConfig.from_dict({**cfg.to_dict(), key: value})
+    cfg = dataclass_from_args(TrainConfig, args, base=cfg)
     env_kwargs = dict(cfg.env_kwargs)
-    for name in ("arena", "density", "mode"):
+    for name in ENV_KWARG_FLAGS:
         v = getattr(args, name, None)
         if v is not None:
             env_kwargs[name] = v
-    return cfg.replace(
-        env_kwargs=env_kwargs,
-        env_id=args.env_id,
-        total_steps=args.total_steps,
-        workers=args.workers,
-        remote_workers=args.remote_workers,
-        pool=args.pool,
-        worker_timeout_s=args.worker_timeout_s,
-        obs=args.obs,
-        seed=args.seed,
-        init=args.init,
-        train_layers=args.train_layers,
-        checkpoint_every=args.checkpoint_every,
-        keep_checkpoints=args.keep_checkpoints,
-        n_steps=args.n_steps,
-        batch_size=args.batch_size,
-        n_epochs=args.n_epochs,
-    )
+    return cfg.replace(env_kwargs=env_kwargs)
 
 
 def run(args: argparse.Namespace) -> int:

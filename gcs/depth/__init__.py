@@ -45,19 +45,23 @@ Every backend but ``sim-truth`` takes ``device`` (a ``torch.device`` or ``"cpu"`
 default the CPU): the torch backends run there, onnxruntime picks its CUDA provider for a CUDA
 device when it has one (:mod:`gcs.device`).
 
-``add_depth_args(parser)`` gives the common flags (``--depth``, ``--depth-model``, ``--depth-size``,
-``--depth-bf16``, ``--depth-engine``) and ``backend_from_args(args)`` builds from them, on the
-device of ``args.device`` (``--device``, :func:`gcs.device.add_device_arg`) when it has one.
+:class:`DepthOptions` is the programs' common depth options and their flags (``--depth-model``,
+``--depth-size``, ``--depth-bf16``, ``--depth-engine``; :func:`add_depth_args`);
+``DepthOptions.build(name, device)`` makes the backend ``name`` (a program's ``--depth``) with
+them, on the program's ``--device`` (:class:`gcs.device.DeviceOptions`).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from gcs.depth.base import DepthBackend, DepthInputError, DepthModelError, DepthOutput, check_rgb
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 
 __all__ = [
     "BACKENDS",
@@ -65,14 +69,19 @@ __all__ = [
     "DepthBackend",
     "DepthInputError",
     "DepthModelError",
+    "DepthName",
+    "DepthOptions",
     "DepthOutput",
     "add_depth_args",
-    "backend_from_args",
     "check_rgb",
     "make_backend",
 ]
 
-BACKENDS: tuple[str, ...] = ("student", "depth-anything", "onnx", "sim-truth")
+#: A depth backend's name (a program's ``--depth``).
+DepthName = Literal["student", "depth-anything", "onnx", "sim-truth"]
+BACKENDS: tuple[str, ...] = typing.get_args(DepthName)
+#: The flags of :class:`DepthOptions` are its fields under this prefix (``--depth-model``).
+PREFIX = "depth_"
 DEFAULT_BACKEND = "student"
 #: Environment variables naming model files when no path is given.
 ENV_VARS = {
@@ -107,68 +116,66 @@ def make_backend(
     return OnnxBackend(model_path, **opts)
 
 
-def add_depth_args(parser: argparse.ArgumentParser, default: str = DEFAULT_BACKEND) -> None:
-    """The depth flags shared by ``gcs fly``, ``gcs eval`` and the depth tools (``default``: the backend)."""
-    g = parser.add_argument_group("depth")
-    g.add_argument(
-        "--depth",
-        default=default,
-        choices=BACKENDS,
-        help=f"depth backend (default: {default})",
-    )
-    g.add_argument(
-        "--depth-model",
-        metavar="PATH",
-        help="model file or directory (default: $MAVNAV_STUDENT_MODEL, $MAVNAV_DEPTH_MODEL or "
-        "$MAVNAV_DEPTH_ONNX by backend, else the shipped student)",
-    )
-    g.add_argument(
-        "--depth-size", type=int, metavar="PX", help="depth-anything/onnx input short side, a multiple of 14"
-    )
-    g.add_argument(
-        "--depth-bf16",
-        choices=["auto", "on", "off"],
-        default="auto",
-        help="reduced precision for depth-anything: on = bf16 autocast, off = fp32 (default: auto: "
-        "bf16 where the CPU supports it, fp16 autocast on CUDA)",
-    )
-    g.add_argument(
-        "--depth-engine",
-        choices=["torch", "onnxruntime"],
-        default="torch",
-        help="how the student runs (default: torch; onnxruntime is faster and steadier on a busy CPU)",
-    )
+@dataclass(frozen=True)
+class DepthOptions:
+    """The depth backend's options shared by ``gcs fly`` and ``gcs eval``: a config that is its CLI.
 
-
-def check_depth_args(args: argparse.Namespace) -> None:
-    """Refuse (ValueError) a ``--depth-model`` the chosen backend would never read.
-
-    ``--depth sim-truth`` (``gcs eval``'s default) uses the simulator's depth: a model named beside
-    it would be silently ignored, and a missing one would not even be noticed.
+    Flags under the prefix ``depth_`` (:data:`PREFIX`): field ``model`` is ``--depth-model``. The
+    backend's name (``--depth``) is each program's own field, for its default differs (``gcs fly``:
+    ``student``; ``gcs eval``: ``sim-truth``).
     """
-    model = getattr(args, "depth_model", None)
-    if model and args.depth == "sim-truth":
-        from pathlib import Path
 
-        state = "" if Path(model).exists() else " (no such file either)"
-        raise ValueError(
-            f"--depth-model {model}{state}: --depth sim-truth reads no model file; name the backend "
-            "that reads it (--depth student: a .safetensors, --depth onnx: a .onnx, "
-            "--depth depth-anything: a model directory)"
-        )
+    #: Model file or directory of the depth backend.
+    model: Path | None = field(
+        default=None,
+        metadata={
+            "help_default": "$MAVNAV_STUDENT_MODEL, $MAVNAV_DEPTH_MODEL or $MAVNAV_DEPTH_ONNX by "
+            "backend, else the shipped student"
+        },
+    )
+    #: depth-anything/onnx input short side (px), a multiple of 14.
+    size: int | None = field(default=None, metadata={"metavar": "PX", "help_default": "the model's own"})
+    #: Reduced precision for depth-anything: on = bf16 autocast, off = fp32, auto = bf16 where the
+    #: CPU supports it, fp16 autocast on CUDA.
+    bf16: Literal["auto", "on", "off"] = "auto"
+    #: How the student runs (onnxruntime is faster and steadier on a busy CPU).
+    engine: Literal["torch", "onnxruntime"] = "torch"
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> DepthOptions:
+        return dataclass_from_args(cls, args, prefix=PREFIX)
+
+    def check(self, backend: str) -> None:
+        """Refuse (ValueError) a ``--depth-model`` the chosen backend would never read.
+
+        ``--depth sim-truth`` (``gcs eval``'s default) uses the simulator's depth: a model named
+        beside it would be silently ignored, and a missing one would not even be noticed.
+        """
+        if self.model is not None and backend == "sim-truth":
+            state = "" if self.model.exists() else " (no such file either)"
+            raise ValueError(
+                f"--depth-model {self.model}{state}: --depth sim-truth reads no model file; name the "
+                "backend that reads it (--depth student: a .safetensors, --depth onnx: a .onnx, "
+                "--depth depth-anything: a model directory)"
+            )
+
+    def build(self, backend: str, device: Any = None, **extra: Any) -> DepthBackend:
+        """:func:`make_backend` ``backend`` with these options, on ``device`` (a torch device or
+        its string; None: the CPU)."""
+        opts: dict[str, Any] = dict(extra)
+        if backend in ("depth-anything", "onnx") and self.size:
+            opts["input_size"] = self.size
+        if backend == "depth-anything":
+            opts["bf16"] = {"auto": None, "on": True, "off": False}[self.bf16]
+        if backend == "student" and self.engine != "torch":
+            opts["engine"] = self.engine
+        if backend != "sim-truth" and device is not None:
+            from gcs.device import resolve_device
+
+            opts["device"] = resolve_device(str(device))
+        return make_backend(backend, self.model, **opts)
 
 
-def backend_from_args(args: argparse.Namespace, **extra: Any) -> DepthBackend:
-    """:func:`make_backend` from the flags of :func:`add_depth_args`."""
-    opts: dict[str, Any] = dict(extra)
-    if args.depth in ("depth-anything", "onnx") and getattr(args, "depth_size", None):
-        opts["input_size"] = args.depth_size
-    if args.depth == "depth-anything":
-        opts["bf16"] = {"auto": None, "on": True, "off": False}[getattr(args, "depth_bf16", "auto")]
-    if args.depth == "student" and getattr(args, "depth_engine", "torch") != "torch":
-        opts["engine"] = args.depth_engine
-    if args.depth != "sim-truth" and getattr(args, "device", None):
-        from gcs.device import resolve_device
-
-        opts["device"] = resolve_device(args.device)
-    return make_backend(args.depth, getattr(args, "depth_model", None), **opts)
+def add_depth_args(parser: argparse.ArgumentParser) -> None:
+    """The :class:`DepthOptions` flags, in a group ``depth`` of ``parser``."""
+    add_dataclass_args(parser.add_argument_group("depth"), DepthOptions, prefix=PREFIX)

@@ -25,14 +25,12 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
+from gcs.evaluation.spec import BASELINES, EvalSpec
 from shared.baselines import RandomActor, StraightActor
 from shared.grid import ActionGrid
 from shared.msf import FlightAccount
 
 log = logging.getLogger(__name__)
-
-DEFAULT_ENV_ID = "sim:MavNav-v0"
-BASELINES = ("random", "straight", "heuristic")
 
 
 class Actor(Protocol):
@@ -259,36 +257,6 @@ def fly(
         path=[(round(p[0], 3), round(p[1], 3)) for p in acc.path],
         collision_xy=collision,
     )
-
-
-@dataclass
-class EvalSpec:
-    """What to evaluate: arenas x policies, N runs each from the same seeded start poses."""
-
-    arenas: list[tuple[str, str]]
-    policies: list[str]
-    runs: int = 10
-    seed: int = 0
-    cap_m: float = 5000.0
-    mode: str = "step"
-    depth: str = "sim-truth"
-    frame_size: tuple[int, int] = (320, 240)
-    #: JPEG quality of the rendered frame before the depth backend (the camera stream's; None: raw).
-    jpeg_quality: int | None = 85
-    env_id: str = DEFAULT_ENV_ID
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    max_steps: int | None = None
-    #: Horizontal length of one step (m); None: the learnt policies' (:func:`resolve_step_m`), else 0.4.
-    step_m: float | None = None
-    #: Turn every start pose by this much (deg; 180 flies each start the other way round).
-    start_yaw_offset_deg: float = 0.0
-    #: Where learnt policies run (a resolved ``gcs.device`` string: ``cpu``, ``cuda:0``).
-    device: str = "cpu"
-
-    def steps_limit(self) -> int:
-        # Every action flies one step_m horizontally: the cap is reached in cap/step_m steps (+ margin).
-        step = self.step_m if self.step_m is not None else ActionGrid().step_m
-        return self.max_steps or math.ceil(self.cap_m / step * 1.2) + 10
 
 
 def eval_contract(spec: EvalSpec) -> dict[str, Any]:

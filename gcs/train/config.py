@@ -1,6 +1,7 @@
-"""The training configuration: one dataclass is the config file format and the CLI's defaults.
+"""The training configuration: one dataclass is the config file format and the command line.
 
-A config file (YAML or JSON) sets any field; command-line flags override the file. Every field
+A config file (YAML or JSON) sets any field; ``gcs train`` has one flag per field
+(:func:`shared.dataclass_cli.add_dataclass_args`), and a flag given overrides the file. Every field
 has a one-line doc with its unit. Kept light (no torch import) so ``--help`` stays fast.
 """
 
@@ -10,7 +11,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from shared.dataclass_cli import checked_fields
 
@@ -26,7 +27,7 @@ class TrainConfig:
     #: Extra env kwargs (arena, density, mode, max_steps, cap_m ...), passed to ``gymnasium.make``.
     env_kwargs: dict[str, Any] = field(default_factory=lambda: {"arena": "meta", "mode": "step"})
     #: Policy input: ``depth`` (the 1x128x128 view) or ``rgb`` (the paper's slow baseline).
-    obs: str = "depth"
+    obs: Literal["depth", "rgb"] = "depth"
     #: Train on estimated depth: each worker turns the rendered frame into the pilot's view
     #: (camera JPEG -> depth backend -> view), e.g. ``{"depth": "student", "engine": "onnxruntime",
     #: "frame_size": [320, 240], "jpeg_quality": 85}`` (``gcs.train.estimated``); None = the
@@ -41,7 +42,7 @@ class TrainConfig:
     #: Pool name of the remote workers (``train/<pool>/...`` keys).
     pool: str = "default"
     #: Seconds a remote worker may take to answer one query before it counts as lost.
-    worker_timeout_s: float = 10.0
+    worker_timeout_s: float = field(default=10.0, metadata={"aliases": ("--worker-timeout",)})
     #: Seconds to wait at start for enough remote workers to appear.
     discover_timeout_s: float = 60.0
     #: Base seed: env i is seeded ``seed + i``; torch, numpy and random are seeded with it.
@@ -55,7 +56,7 @@ class TrainConfig:
     #: Adam learning rate at the start.
     learning_rate: float = 3e-4
     #: ``constant`` or ``linear`` (to 0 at ``total_steps``).
-    lr_schedule: str = "linear"
+    lr_schedule: Literal["constant", "linear"] = "linear"
     #: Discount factor.
     gamma: float = 0.99
     #: GAE lambda.
@@ -88,7 +89,7 @@ class TrainConfig:
     #: Which layers train: ``all``, ``lastK`` (last K trunk layers + heads), ``heads``, or names.
     train_layers: str = "all"
     #: Weights to start from (an SB3 checkpoint .zip or a policy file); None = random init.
-    init: str | None = None
+    init: str | None = field(default=None, metadata={"metavar": "PATH"})
     #: Experiment name used in the run name ``{env}__{exp}__{seed}__{time}``.
     exp_name: str = "dppo"
 

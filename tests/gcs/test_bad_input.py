@@ -49,6 +49,10 @@ CASES: dict[str, tuple[list[str], str]] = {
     ),
     "eval-negative-cap": (["eval", "--policy", "random", "--cap-m", "-5"], "--cap-m -5.0"),
     "eval-no-runs": (["eval", "--policy", "random", "--runs", "0"], "--runs 0: need at least one run"),
+    "fly-rc-period-in-step-mode": (
+        ["fly", "--policy", "heuristic", "--rc-period", "5"],
+        "--rc-period 5.0: only --mode rc reads it (this flight is --mode step)",
+    ),
     "fly-missing-student": (
         ["fly", "--policy", "heuristic", "--depth-model", "/nope"],
         "/nope not found or incomplete; expected a student .safetensors file",

@@ -8,21 +8,24 @@ against a fake onnxruntime session that records what it was asked for.
 from __future__ import annotations
 
 import argparse
+import importlib
 import subprocess
 import sys
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
 import torch
 
-from gcs.__main__ import build_parser, main
+from gcs.__main__ import COMMANDS, main
 from gcs.device import (
     CPU_PROVIDER,
     CUDA_PROVIDER,
     DEFAULT_DEVICE,
     DeviceError,
+    DeviceOptions,
     autocast_dtype,
     cpu_has_bf16,
     cuda_contexts_note,
@@ -35,6 +38,7 @@ from gcs.device import (
     resolve_device,
 )
 from tests.conftest import REPO
+from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
 GPU = torch.cuda.is_available()
 no_gpu_only = pytest.mark.skipif(GPU, reason="this machine has a CUDA device")
@@ -95,21 +99,29 @@ def test_this_machine_auto_is_the_cpu_and_cuda_is_refused() -> None:
 # ---------------------------------------------------------------- the programs
 
 
-def _subparsers() -> dict[str, argparse.ArgumentParser]:
-    parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return dict(sub.choices)
+def _add_arguments(name: str) -> Callable[[argparse.ArgumentParser], None]:
+    """The subcommand's own ``add_arguments`` (as ``python -m gcs`` builds it)."""
+    add: Callable[[argparse.ArgumentParser], None] = importlib.import_module(
+        f"gcs.commands.{COMMANDS[name][0]}"
+    ).add_arguments
+    return add
 
 
 DEVICE_COMMANDS = ("fly", "eval", "train", "depth-train", "depth-distill", "depth-export")
 
 
 @pytest.mark.parametrize("name", DEVICE_COMMANDS)
-def test_every_torch_command_takes_device_with_the_default_its_help_states(name: str) -> None:
-    p = _subparsers()[name]
-    action = next(a for a in p._actions if "--device" in a.option_strings)
-    assert action.default == DEFAULT_DEVICE
-    assert f"default: {DEFAULT_DEVICE}" in (action.help or "")
+def test_every_torch_command_takes_device_with_the_default_its_help_states(name: str, tmp_path: Path) -> None:
+    add = _add_arguments(name)
+    assert assert_help_states_defaults(add, DeviceOptions) == 1  # "(default: auto: ...)"
+    assert DeviceOptions().device == DEFAULT_DEVICE
+    assert f"default: {DEFAULT_DEVICE}" in help_lines(add)["--device"]
+    # Not given, it is the default; given, it lands in DeviceOptions.
+    parser = argparse.ArgumentParser()
+    add(parser)
+    argv = [a.format(tmp=tmp_path) for a in CUDA_ARGV[name][1:] if a not in ("--device", "cuda")]
+    assert DeviceOptions.from_args(parser.parse_args(argv)).device == DEFAULT_DEVICE
+    assert DeviceOptions.from_args(parser.parse_args([*argv, "--device", "cuda:1"])).device == "cuda:1"
 
 
 CUDA_ARGV = {

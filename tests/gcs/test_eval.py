@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 from pathlib import Path
@@ -150,19 +151,56 @@ def test_start_yaw_offset_flies_the_same_start_the_other_way() -> None:
     assert float(np.dot(step0, step180)) < -0.9 * float(np.dot(step0, step0))
 
 
-def test_eval_help_states_the_real_defaults() -> None:
-    import argparse
-    import re
-
+def _eval_args(argv: list[str]) -> argparse.Namespace:
     from gcs.commands import evaluate as ev
 
     p = argparse.ArgumentParser()
     ev.add_arguments(p)
-    args = p.parse_args(["--out", "x"])
-    text = re.sub(r"\s+", " ", p.format_help())
-    assert args.depth == "sim-truth" and "depth backend (default: sim-truth)" in text
-    assert "the shipped policy models/policy/dppo.pt" in text and ev.DEFAULT_POLICY.is_file()
-    assert args.jpeg_quality == 85 and "(default 85" in text
+    return p.parse_args(argv)
+
+
+def test_eval_help_states_the_real_defaults() -> None:
+    from gcs.commands import evaluate as ev
+    from gcs.depth import PREFIX, DepthOptions
+    from gcs.device import DeviceOptions
+    from gcs.evaluation.spec import EvalSpec
+    from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
+
+    assert assert_help_states_defaults(ev.add_arguments, ev.EvalConfig) == 8
+    assert assert_help_states_defaults(ev.add_arguments, EvalSpec, skip=("arenas", "policies", "device")) == 12
+    assert assert_help_states_defaults(ev.add_arguments, DepthOptions, prefix=PREFIX) == 4
+    assert assert_help_states_defaults(ev.add_arguments, DeviceOptions) == 1
+    lines = help_lines(ev.add_arguments)
+    cfg = ev.EvalConfig.from_args(_eval_args(["--out", "x"]))
+    assert cfg.spec.depth == "sim-truth" and "(default: sim-truth)" in lines["--depth"]
+    assert "the shipped policy models/policy/dppo.pt" in lines["--policy"] and ev.DEFAULT_POLICY.is_file()
+    assert cfg.spec.policies == [str(ev.DEFAULT_POLICY), "random", "straight", "heuristic"]
+    assert cfg.spec.arenas == [("hallway", "medium")] and "(repeatable; default: hallway)" in lines["--arena"]
+    assert cfg.spec.jpeg_quality == 85 and "(default: 85)" in lines["--jpeg-quality"]
+    assert cfg.spec.device == "cpu" and cfg.device_options.device == "auto"  # resolved in run()
+
+
+def test_eval_flags_land_in_their_config_fields() -> None:
+    from gcs.commands import evaluate as ev
+
+    cfg = ev.EvalConfig.from_args(
+        _eval_args(
+            ["--policy", "random", "--policy", "p.pt", "--arena", "testbed:low", "--arena", "hallway",
+             "--density", "high", "--runs", "3", "--cap-m", "50", "--start-yaw-offset", "180",
+             "--frame-size", "160x120", "--jpeg-quality", "0", "--env-kwargs", '{"a": 1}', "--no-plots",
+             "--jobs", "2", "--depth", "student", "--depth-engine", "onnxruntime", "--device", "cpu",
+             "--training-log", "r1", "--training-log", "r2", "--out", "o"]
+        )
+    )  # fmt: skip
+    spec = cfg.spec
+    assert spec.policies == ["random", "p.pt"] and spec.arenas == [("testbed", "low"), ("hallway", "high")]
+    assert (spec.runs, spec.cap_m, spec.start_yaw_offset_deg, spec.frame_size) == (3, 50.0, 180.0, (160, 120))
+    assert spec.jpeg_quality is None and spec.env_kwargs == {"a": 1} and spec.depth == "student"
+    assert (cfg.plots, cfg.jobs, cfg.out, cfg.training_log) == (False, 2, Path("o"), [Path("r1"), Path("r2")])
+    assert cfg.depth_options.engine == "onnxruntime" and cfg.device_options.device == "cpu"
+    # --device is not the spec's device until run() resolves it.
+    assert spec.device == "cpu"
+    assert ev.EvalConfig.from_args(_eval_args(["--device", "cuda"])).spec.device == "cpu"
 
 
 @pytest.mark.parametrize(
@@ -170,10 +208,9 @@ def test_eval_help_states_the_real_defaults() -> None:
     [
         (["--cap-m", "-5"], "--cap-m -5.0: the distance cap must be > 0"),
         (["--runs", "0"], "--runs 0: need at least one run"),
-        (["--frame-size", "320by240"], "expected a size WxH"),
-        (["--env-kwargs", "{nope"], "--env-kwargs is not JSON"),
         (["--depth", "student", "--depth-model", "/nope"], "/nope"),
         (["--policy", "/nope.pt"], "/nope.pt"),
+        (["--jpeg-quality", "101"], "--jpeg-quality 101 is not 0..100"),
     ],
 )
 def test_eval_refuses_bad_input_in_one_line(
@@ -184,3 +221,22 @@ def test_eval_refuses_bad_input_in_one_line(
     assert rc == 2
     errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
     assert len(errors) == 1 and says in errors[0], errors
+
+
+@pytest.mark.parametrize(
+    ("flags", "says"),
+    [
+        (["--frame-size", "320by240"], "argument --frame-size: expected a size WxH"),
+        (["--env-kwargs", "{nope"], "argument --env-kwargs: not JSON"),
+        (["--mode", "fast"], "argument --mode: invalid choice: 'fast'"),
+    ],
+)
+def test_eval_refuses_a_malformed_flag_in_one_line(
+    tmp_path: Path, flags: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "--arena", "hallway", *flags, "--out", str(tmp_path / "o")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.splitlines()
+    assert says in err[-1] and err[-1].startswith("python -m gcs eval: error:"), err
+    assert not (tmp_path / "o").exists()

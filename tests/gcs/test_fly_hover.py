@@ -533,3 +533,73 @@ def test_heartbeat_is_withheld_while_the_loop_is_stalled(
     finally:
         pilot.close()
         sub.undeclare()
+
+
+# ---------------------------------------------------------------- the command line (FlyConfig)
+
+
+def _fly_args(argv: list[str]) -> Any:
+    import argparse
+
+    from gcs.commands import fly
+
+    parser = argparse.ArgumentParser()
+    fly.add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+@pytest.mark.timeout(60)
+def test_fly_help_states_each_config_fields_default() -> None:
+    from gcs.commands import fly
+    from gcs.depth import PREFIX, DepthOptions
+    from gcs.device import DeviceOptions
+    from shared.grid import ActionGrid
+    from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
+
+    assert assert_help_states_defaults(fly.add_arguments, fly.FlyConfig) == 14
+    assert assert_help_states_defaults(fly.add_arguments, DepthOptions, prefix=PREFIX) == 4
+    assert assert_help_states_defaults(fly.add_arguments, DeviceOptions) == 1
+    lines = help_lines(fly.add_arguments)
+    # The defaults a person reads, and the code's (the shipped file, the grid's step, student depth).
+    assert "(default: the shipped D-PPO policy models/policy/dppo.pt)" in lines["--policy"]
+    assert fly.FlyConfig().policy == str(fly.DEFAULT_POLICY) and fly.DEFAULT_POLICY.is_file()
+    assert fly.DEFAULT_POLICY.parts[-2:] == ("policy", "dppo.pt")
+    assert f"(default: {ActionGrid().step_m})" in lines["--step-m"]
+    assert "(default: student)" in lines["--depth"] and "(default: auto" in lines["--device"]
+    # Nothing given: the dataclass's defaults, nested configs included.
+    assert fly.FlyConfig.from_args(_fly_args([])) == fly.FlyConfig()
+
+
+@pytest.mark.timeout(60)
+def test_fly_flags_land_in_their_config_fields() -> None:
+    from gcs.commands import fly
+
+    cfg = fly.FlyConfig.from_args(
+        _fly_args(
+            ["--policy", "heuristic", "--mode", "rc", "--rc-period", "0.7", "--duration", "12", "--takeoff",
+             "--out", "o", "--sample", "3", "--depth", "onnx", "--depth-model", "m.onnx", "--depth-size", "252",
+             "--depth-engine", "onnxruntime", "--depth-bf16", "off", "--device", "cpu", "--vehicle", "v2"]
+        )
+    )  # fmt: skip
+    assert (cfg.policy, cfg.mode, cfg.rc_period, cfg.duration, cfg.takeoff) == ("heuristic", "rc", 0.7, 12.0, True)
+    assert (cfg.out, cfg.sample, cfg.depth) == (Path("o"), 3, "onnx")
+    d = cfg.depth_options
+    assert (d.model, d.size, d.engine, d.bf16) == (Path("m.onnx"), 252, "onnxruntime", "off")
+    assert cfg.device_options.device == "cpu"
+    p = cfg.pilot_config(PilotConfig().rc_calibration)
+    assert (p.mode, p.rc_period_s, p.duration_s, p.takeoff, p.out_dir) == ("rc", 0.7, 12.0, True, Path("o"))
+
+
+@pytest.mark.timeout(120)
+def test_an_rc_only_flag_in_step_mode_is_refused(caplog: pytest.LogCaptureFixture) -> None:
+    """A new user's ``gcs fly --rc-period 5`` flew step mode as if the flag were never given."""
+    from gcs.__main__ import main
+    from gcs.commands import fly
+
+    assert fly.rc_only_given(_fly_args(["--rc-period", "5"])) == ["--rc-period 5.0"]
+    assert fly.rc_only_given(_fly_args(["--mode", "step"])) == []
+    assert main(["fly", "--policy", "heuristic", "--rc-period", "5"]) == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert errors == [
+        "--rc-period 5.0: only --mode rc reads it (this flight is --mode step); add --mode rc or leave it out"
+    ]

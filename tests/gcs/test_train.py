@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import subprocess
 import threading
 import zipfile
@@ -298,3 +299,37 @@ def test_cli_reads_the_config_file_then_flags(tmp_path: Path) -> None:
     assert cfg.total_steps == 2_000_000  # from the file
     assert main(["train", "--out", str(tmp_path), "--set", "n_step=5"]) == 2  # a typo is refused
     assert main(["train", "--out", str(tmp_path / "none"), "--resume"]) == 3  # nothing to resume
+
+
+def test_train_help_states_each_config_fields_default() -> None:
+    from gcs.commands.train import add_arguments
+    from gcs.train.config import TrainConfig
+    from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
+
+    n = assert_help_states_defaults(add_arguments, TrainConfig)
+    assert n == len(dataclasses.fields(TrainConfig)) == 33
+    lines = help_lines(add_arguments)
+    assert lines["--worker-timeout"] == lines["--worker-timeout-s"]  # the old spelling still works
+    assert "{depth,rgb}" in lines["--obs"] and "(default: 200000)" in lines["--total-steps"]
+    for flag in ("--config", "--out", "--resume", "--set", "--arena", "--density", "--mode", "--device"):
+        assert flag in lines
+
+
+def test_train_flags_land_in_their_config_fields(tmp_path: Path) -> None:
+    from gcs.commands.train import add_arguments, build_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = build_config(parser.parse_args(["--out", str(tmp_path)]))
+    assert cfg == TrainConfig()  # no flag, no file: the class's defaults
+    args = parser.parse_args(
+        ["--out", str(tmp_path), "--worker-timeout", "3", "--no-bf16", "--learning-rate", "1e-4",
+         "--target-kl", "0.05", "--obs", "rgb", "--set", "n_epochs=9", "--n-epochs", "7", "--mode", "rc",
+         "--env-kwargs", '{"arena": "testbed"}', "--init", "w.pt", "--exp-name", "e1"]
+    )  # fmt: skip
+    cfg = build_config(args)
+    assert (cfg.worker_timeout_s, cfg.bf16, cfg.learning_rate, cfg.target_kl) == (3.0, False, 1e-4, 0.05)
+    assert (cfg.obs, cfg.n_epochs, cfg.init, cfg.exp_name) == ("rgb", 7, "w.pt", "e1")  # a flag wins over --set
+    assert cfg.env_kwargs == {"arena": "testbed", "mode": "rc"}
+    with pytest.raises(ValueError, match="batch_size >= 2"):
+        build_config(parser.parse_args(["--batch-size", "1"]))  # validated as before
