@@ -11,8 +11,8 @@ import argparse
 import importlib
 import subprocess
 import sys
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np

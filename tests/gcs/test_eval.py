@@ -96,12 +96,12 @@ def test_eval_feeds_rendered_rgb_through_the_depth_backend() -> None:
         policies=["heuristic"],
         runs=1,
         cap_m=2.0,
-        depth="fake",
+        depth="onnx",  # a backend name (the CLI's choices); the fake stands in for it
         frame_size=(160, 120),
     )
     records, maps = evaluate(spec, backend=fake)
     assert fake.frames and set(fake.frames) == {(120, 160)}
-    assert records[0].depth == "fake" and len(fake.frames) == records[0].steps
+    assert records[0].depth == "onnx" and len(fake.frames) == records[0].steps
     assert maps["hallway:medium"] is not None
 
 
@@ -167,7 +167,8 @@ def test_eval_help_states_the_real_defaults() -> None:
     from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
     assert assert_help_states_defaults(ev.add_arguments, ev.EvalConfig) == 8
-    assert assert_help_states_defaults(ev.add_arguments, EvalSpec, skip=("arenas", "policies", "device")) == 12
+    not_flags = ("arenas", "policies", "device")  # from --arena, --policy and --device
+    assert assert_help_states_defaults(ev.add_arguments, EvalSpec, skip=not_flags) == 12
     assert assert_help_states_defaults(ev.add_arguments, DepthOptions, prefix=PREFIX) == 4
     assert assert_help_states_defaults(ev.add_arguments, DeviceOptions) == 1
     lines = help_lines(ev.add_arguments)

@@ -576,12 +576,13 @@ def test_fly_flags_land_in_their_config_fields() -> None:
 
     cfg = fly.FlyConfig.from_args(
         _fly_args(
-            ["--policy", "heuristic", "--mode", "rc", "--rc-period", "0.7", "--duration", "12", "--takeoff",
-             "--out", "o", "--sample", "3", "--depth", "onnx", "--depth-model", "m.onnx", "--depth-size", "252",
-             "--depth-engine", "onnxruntime", "--depth-bf16", "off", "--device", "cpu", "--vehicle", "v2"]
+            ["--policy", "heuristic", "--mode", "rc", "--rc-period", "0.7", "--duration", "12",
+             "--takeoff", "--out", "o", "--sample", "3", "--depth", "onnx", "--depth-model", "m.onnx",
+             "--depth-size", "252", "--depth-engine", "onnxruntime", "--depth-bf16", "off", "--device", "cpu"]
         )
     )  # fmt: skip
-    assert (cfg.policy, cfg.mode, cfg.rc_period, cfg.duration, cfg.takeoff) == ("heuristic", "rc", 0.7, 12.0, True)
+    assert (cfg.policy, cfg.mode, cfg.rc_period) == ("heuristic", "rc", 0.7)
+    assert (cfg.duration, cfg.takeoff) == (12.0, True)
     assert (cfg.out, cfg.sample, cfg.depth) == (Path("o"), 3, "onnx")
     d = cfg.depth_options
     assert (d.model, d.size, d.engine, d.bf16) == (Path("m.onnx"), 252, "onnxruntime", "off")

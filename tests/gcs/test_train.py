@@ -329,7 +329,8 @@ def test_train_flags_land_in_their_config_fields(tmp_path: Path) -> None:
     )  # fmt: skip
     cfg = build_config(args)
     assert (cfg.worker_timeout_s, cfg.bf16, cfg.learning_rate, cfg.target_kl) == (3.0, False, 1e-4, 0.05)
-    assert (cfg.obs, cfg.n_epochs, cfg.init, cfg.exp_name) == ("rgb", 7, "w.pt", "e1")  # a flag wins over --set
+    # A flag wins over --set (n_epochs).
+    assert (cfg.obs, cfg.n_epochs, cfg.init, cfg.exp_name) == ("rgb", 7, "w.pt", "e1")
     assert cfg.env_kwargs == {"arena": "testbed", "mode": "rc"}
     with pytest.raises(ValueError, match="batch_size >= 2"):
         build_config(parser.parse_args(["--batch-size", "1"]))  # validated as before
