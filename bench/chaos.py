@@ -70,6 +70,9 @@ def udp_port() -> int:
 # ---------------------------------------------------------------- processes
 
 
+log = logging.getLogger("chaos")
+
+
 class Procs:
     """Child processes with their output in log files; always cleaned up (SIGCONT first)."""
 
@@ -220,7 +223,7 @@ class Watch:
         self.newest: State | None = None
         self.events: list[tuple[float, str, Event]] = []
         # safe_callback: the poison scenario's own puts reach this session's subscribers too.
-        self.drops = DropCounter("chaos watch", logging.getLogger("chaos"))
+        self.drops = DropCounter("chaos watch", log)
         self._subs = [
             session.declare_subscriber(KEYS.camera(), lambda _s: self._arrive(self.camera)),
             session.declare_subscriber(KEYS.state(), safe_callback(self._on_state, self.drops)),
@@ -500,6 +503,36 @@ class BenchPilot:
         wait_until(lambda: find() is not None, timeout_s)
         return find()
 
+    def answers(self, t: float, cmd: Any) -> list[Event]:
+        """The vehicle's answers to ``cmd`` since ``t`` (refusals name their cause)."""
+        with self.rig.watch._lock:
+            return [
+                ev
+                for at, o, ev in self.rig.watch.events
+                if at >= t and o == "edge" and ev.answers(cmd, "pilot")
+            ]
+
+    def take_off(self, timeout_s: float = 60.0) -> None:
+        """Take off, again while the edge refuses for a passing reason (its preflight: no video or
+        state for a moment, as on a loaded machine); a RuntimeError naming what it said else."""
+        from shared.messages import TakeoffCmd
+
+        t_end = time.monotonic() + timeout_s
+        said: list[str] = []
+        while time.monotonic() < t_end:
+            t, cmd = self.send(TakeoffCmd(ttl_ms=3000))
+            self.answer_s(t, cmd, 20.0)
+            got = self.answers(t, cmd)
+            said += [f"{ev.code} ({ev.cause}): {ev.text}" for ev in got]
+            if any(ev.code == "refused" and ev.cause == "preflight" for ev in got):
+                log.warning("take-off refused by the preflight (%s): again in 1 s", said[-1])
+                time.sleep(1.0)
+                continue
+            if got and wait_until(self.rig.watch.flying, 20.0):
+                return
+            break
+        raise RuntimeError(f"the bench pilot's take-off failed; the edge said: {said or 'nothing'}")
+
     def close(self) -> None:
         self._stop.set()
         self._token.undeclare()
@@ -510,13 +543,11 @@ def command_flood(
 ) -> dict[str, Any]:
     """``stop`` commands at ``cmd_hz`` from a bench pilot, without then with a foreign peer's
     garbage flood at ``rate_hz`` on cmd/pilot and cmd/operator: answers lost and answer latency."""
-    from shared.messages import LandCmd, StopCmd, TakeoffCmd
+    from shared.messages import LandCmd, StopCmd
 
     pilot = BenchPilot(rig)
     try:
-        t, cmd = pilot.send(TakeoffCmd(ttl_ms=3000))
-        if pilot.answer_s(t, cmd, 20.0) is None or not wait_until(rig.watch.flying, 20.0):
-            raise RuntimeError("the bench pilot's take-off was not answered")
+        pilot.take_off()
         time.sleep(3.0)  # the take-off ends (the Tello's ok)
 
         def phase() -> list[float | None]:

@@ -25,6 +25,7 @@ from typing import Any, Protocol, TypeVar
 T = TypeVar("T")
 
 _FIELD = re.compile(r"^\s*(\w+)\s*:")
+_MARKUP = re.compile(r"``([^`]+)``|:\w+:`~?([^`]+)`")
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -292,7 +293,9 @@ def add_dataclass_args(
         meta = f.metadata
         flags = [meta.get("flag", flag_of(f.name, prefix)), *meta.get("aliases", ())]
         default = meta.get("help_default", _shown(getattr(inst, f.name)))
-        text = f"{docs.get(f.name, f.name)} (default: {default})".replace("%", "%%")
+        # Docstring markup (``x``, :class:`X`) reads as noise in a terminal.
+        doc = _MARKUP.sub(lambda m: m.group(1) or m.group(2), docs.get(f.name, f.name))
+        text = f"{doc} (default: {default})".replace("%", "%%")
         dest = prefix + f.name
         tp = hints[f.name]
         if tp is bool:

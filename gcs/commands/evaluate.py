@@ -11,11 +11,9 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import logging
 import time
-import typing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -23,7 +21,7 @@ from gcs.assets import shipped_policy
 from gcs.depth import DepthOptions, add_depth_args
 from gcs.device import DeviceOptions, add_device_arg
 from gcs.evaluation.spec import EvalSpec, default_policies
-from shared.dataclass_cli import ArgumentAdder, add_dataclass_args, dataclass_from_args, field_docs, flag_of
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 
 log = logging.getLogger(__name__)
 
@@ -33,8 +31,6 @@ DEFAULT_POLICY = shipped_policy()
 #: EvalSpec's fields that are not flags: the arenas and policies come from the repeatable
 #: --arena and --policy, the device from --device (resolved before it goes into the spec).
 _SPEC_NOT_FLAGS = ("arenas", "policies", "device")
-#: EvalConfig's list fields: repeatable flags (:func:`add_repeatable_args`).
-_REPEATABLE = ("policy", "arena", "training_log")
 
 
 @dataclass(frozen=True)
@@ -42,7 +38,7 @@ class EvalConfig:
     """Everything ``gcs eval`` is told, and its command line: these fields, :class:`EvalSpec`'s
     (what is flown), the depth options and ``--device``."""
 
-    #: Policy to fly; all share the start poses.
+    #: Policy to fly (repeatable); all share the start poses.
     policy: list[str] = field(
         default_factory=list,
         metadata={
@@ -51,13 +47,13 @@ class EvalConfig:
             "heuristic baselines",
         },
     )
-    #: Arena, with its obstacle density or not, e.g. testbed:low.
+    #: Arena (repeatable), with its obstacle density or not, e.g. testbed:low.
     arena: list[str] = field(
         default_factory=list, metadata={"metavar": "NAME[:DENSITY]", "help_default": "hallway"}
     )
     #: Obstacle density when an --arena names none.
     density: str = "medium"
-    #: Also plot this run's return curve (alone: the return curves only, no flights).
+    #: Also plot this run's return curve (repeatable; alone: the return curves only, no flights).
     training_log: list[Path] = field(
         default_factory=list, metadata={"metavar": "RUN_DIR", "help_default": "none"}
     )
@@ -115,34 +111,8 @@ def _arena(text: str, density: str) -> tuple[str, str]:
     return name, given or density
 
 
-def add_repeatable_args(parser: ArgumentAdder, cls: type, names: tuple[str, ...]) -> None:
-    """The ``list[T]`` fields ``names`` of ``cls`` as repeatable flags (each use adds one item).
-
-    shared.dataclass_cli has no list fields (yet): this does the same for them, help from the
-    ``#:`` comment and default from the field's ``help_default``; unset, the flag parses as None.
-    """
-    docs = field_docs(cls)
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if f.name not in names:
-            continue
-        (item,) = typing.get_args(hints[f.name])
-        default = f.metadata.get("help_default", "none")
-        parser.add_argument(
-            flag_of(f.name),
-            *f.metadata.get("aliases", ()),
-            action="append",
-            type=item,
-            default=None,
-            dest=f.name,
-            metavar=f.metadata.get("metavar", "VALUE"),
-            help=f"{docs.get(f.name, f.name)} (repeatable; default: {default})".replace("%", "%%"),
-        )
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_repeatable_args(parser, EvalConfig, _REPEATABLE)
-    add_dataclass_args(parser, EvalConfig, skip=_REPEATABLE)
+    add_dataclass_args(parser, EvalConfig)  # its list fields are repeatable flags
     add_dataclass_args(parser, EvalSpec, skip=_SPEC_NOT_FLAGS)
     add_device_arg(parser)
     add_depth_args(parser)

@@ -115,6 +115,11 @@ COMMAND_LIFE_S = 3.0
 LINK_HOLDS = frozenset({"no_frame", "vehicle_gone"})
 #: What the pilot waits for on the ground: it never takes off again by itself (module doc).
 TAKEOFF_HINT = "waiting for take-off (`gcs op takeoff` then `gcs op release`, or restart with --takeoff)"
+#: Refusals of a take-off that may pass (the edge's preflight: video or state a moment late; the
+#: Tello's ``error busy``).
+RETRIED_TAKEOFF_CAUSES = frozenset({"preflight", "busy"})
+#: How often a take-off refused for such a reason is asked again (s).
+TAKEOFF_RETRY_S = 1.0
 #: Holds that stop motion but not decoding: only a frame that goes through can clear them.
 DECODING_HOLDS = frozenset({"bad_frames", "device_error"})
 
@@ -390,9 +395,10 @@ class Pilot:
         self._token = declare_alive(self.session, self.keys, "pilot")
         return not self.stop.is_set()
 
-    def _wait_settled(self, timeout_s: float, pred_flying: bool) -> bool:
+    def _wait_settled(self, timeout_s: float, pred_flying: bool, cmd: Command | None = None) -> bool:
         """Wait for ``flying == pred_flying``; for a take-off also its end: the vehicle's
-        ``takeoff`` event, or (no such event) the climb seen and then two still states."""
+        ``takeoff`` event, or (no such event) the climb seen and then two still states. False at
+        once when the vehicle refuses ``cmd``."""
         t0 = time.monotonic()
         tracker: MoveTracker | None = None
         while time.monotonic() - t0 < timeout_s:
@@ -402,6 +408,8 @@ class Pilot:
             if pred_flying and self.watch.operator_latched:
                 log.error("no take-off: %s", self.watch.operator_reason)
                 self._finish("operator")
+                return False
+            if cmd is not None and (answer := self.watch.outcome(cmd)) is not None and not answer[0]:
                 return False
             rec = self.watch.latest()
             if rec is not None and rec.state.flying == pred_flying:
@@ -417,18 +425,48 @@ class Pilot:
         return False
 
     def _takeoff(self) -> bool:
+        """Take off once. A take-off the vehicle refuses for a passing reason (its preflight: no
+        video or state for a moment, as on a loaded machine or while the stream starts) is asked
+        again every :data:`TAKEOFF_RETRY_S` within ``takeoff_timeout_s``; any other refusal
+        (battery, temperature, an operator) ends the flight at once, naming it."""
         if self.watch.flying():
             log.info("the vehicle is already flying: no take-off")
             return True
         self._event("pilot_start", "take-off")
-        self._send(TakeoffCmd(ttl_ms=3000))
-        if not self._wait_settled(self.cfg.takeoff_timeout_s, True):
-            if not self.stop.is_set():
+        deadline = time.monotonic() + self.cfg.takeoff_timeout_s
+        told = False
+        while True:
+            cmd = TakeoffCmd(ttl_ms=3000)
+            self._send(cmd)
+            if self._wait_settled(max(0.0, deadline - time.monotonic()), True, cmd):
+                self.took_off = True
+                return True
+            if self.stop.is_set() or self.abort.is_set():
+                return False
+            answer = self.watch.outcome(cmd)
+            cause = self.watch.refusal_cause(cmd)
+            refused = answer is not None and not answer[0]
+            if refused and cause == "already_flying" and self.watch.flying():
+                log.info("the vehicle is already flying: no take-off")
+                self.took_off = True
+                return True
+            if refused and cause in RETRIED_TAKEOFF_CAUSES and time.monotonic() + TAKEOFF_RETRY_S < deadline:
+                if not told:
+                    log.warning(
+                        "take-off refused (%s): %s; asking again every %.0f s for up to %.0f s",
+                        cause, answer[1] if answer else "", TAKEOFF_RETRY_S, self.cfg.takeoff_timeout_s,
+                    )  # fmt: skip
+                    told = True
+                self.stop.wait(TAKEOFF_RETRY_S)
+                continue
+            if answer is not None and not answer[0]:
+                log.error("take-off refused by the vehicle (%s): %s", cause or "-", answer[1])
+            elif not self.watch.vehicle_alive():
+                log.error("take-off failed: the vehicle is gone")
+            else:
                 log.error("take-off did not complete within %.0f s", self.cfg.takeoff_timeout_s)
-                self._finish("takeoff_failed")
+            self._finish("takeoff_failed")
             return False
-        self.took_off = True
-        return True
 
     def _land(self) -> None:
         if not self.watch.flying() or not self.watch.vehicle_alive():

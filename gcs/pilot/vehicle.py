@@ -90,6 +90,8 @@ class VehicleWatch:
         self.operator_reason = ""
         #: The vehicle's answers to pilot commands, by (session, seq, kind): (ok, text).
         self._answers: OrderedDict[tuple[str, int, str], tuple[bool, str]] = OrderedDict()
+        #: The cause of each refusal in ``_answers`` (same keys): whether trying again may help.
+        self._refusal_causes: dict[tuple[str, int, str], str | None] = {}
         self._takeoffs: deque[float] = deque(maxlen=8)
         #: The simulator's arena outline (``sim/map``), for the flight plot; None on the drone.
         self.outline: ArenaOutline | None = None
@@ -182,8 +184,11 @@ class VehicleWatch:
                 if ev.cmd_seq is not None and ev.cmd_kind is not None:
                     key = (ev.cmd_session or "", ev.cmd_seq, ev.cmd_kind)
                     self._answers[key] = (code == "completed", ev.text)
+                    if code == "refused":
+                        self._refusal_causes[key] = ev.cause
                     while len(self._answers) > 256:
-                        self._answers.popitem(last=False)
+                        old, _ = self._answers.popitem(last=False)
+                        self._refusal_causes.pop(old, None)
                 if code == "completed":
                     self._acks_seen += 1
         if code in ("refused", "interrupted", "hover", "land", "emergency", "error"):
@@ -234,6 +239,12 @@ class VehicleWatch:
         and kind: a late answer to the previous move, or somebody else's, never ends this one."""
         with self._lock:
             return self._answers.get((cmd.session, cmd.seq, cmd.KIND))
+
+    def refusal_cause(self, cmd: Command) -> str | None:
+        """The typed cause of the vehicle's refusal of ``cmd`` (e.g. ``preflight``); None when it
+        was not refused (yet) or the refusal named none."""
+        with self._lock:
+            return self._refusal_causes.get((cmd.session, cmd.seq, cmd.KIND))
 
     def took_off_since(self, t: float) -> bool:
         """The vehicle announced a completed take-off (event ``takeoff``) after ``t``."""

@@ -176,7 +176,7 @@ def test_eval_help_states_the_real_defaults() -> None:
     assert cfg.spec.depth == "sim-truth" and "(default: sim-truth)" in lines["--depth"]
     assert "the shipped policy models/policy/dppo.pt" in lines["--policy"] and ev.DEFAULT_POLICY.is_file()
     assert cfg.spec.policies == [str(ev.DEFAULT_POLICY), "random", "straight", "heuristic"]
-    assert cfg.spec.arenas == [("hallway", "medium")] and "(repeatable; default: hallway)" in lines["--arena"]
+    assert cfg.spec.arenas == [("hallway", "medium")] and "Arena (repeatable)" in lines["--arena"]
     assert cfg.spec.jpeg_quality == 85 and "(default: 85)" in lines["--jpeg-quality"]
     assert cfg.spec.device == "cpu" and cfg.device_options.device == "auto"  # resolved in run()
 

@@ -29,6 +29,7 @@ from gcs.depth.sim_truth import SimTruthBackend
 from gcs.pilot.heuristic import HeuristicPolicy
 from gcs.pilot.loop import Pilot, PilotConfig
 from shared.camera import encode_jpeg
+from shared.events import Note
 from shared.keys import Keyspace
 from shared.messages import (
     Decision,
@@ -45,6 +46,7 @@ from shared.messages import (
     decode,
     decode_command,
     encode,
+    event_of,
 )
 from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching, wait_until
 from tests.conftest import Procs, free_port, zenoh_flags
@@ -72,6 +74,9 @@ class FakeVehicle:
         self.collided = False
         self.frames_on = True
         self.bad_frames: str | None = None
+        #: Refuse this many take-offs, each with this cause (as the edge's preflight would).
+        self.refuse_takeoffs = 0
+        self.refusal_cause = "preflight"
         self.cmds: list[tuple[float, Any]] = []
         self.stop_ev = threading.Event()
         self.pub_cam = session.declare_publisher(keys.camera())
@@ -104,6 +109,12 @@ class FakeVehicle:
             return
         now = time.monotonic()
         self.cmds.append((now, cmd))
+        cmd.source = self.keys.cmd_source(str(sample.key_expr))  # type: ignore[assignment]
+        if cmd.KIND == "takeoff" and self.refuse_takeoffs > 0:
+            self.refuse_takeoffs -= 1
+            why = Note("refused", "takeoff refused: no video frame for 2.5 s", self.refusal_cause)  # type: ignore[arg-type]
+            self.pub_event.put(encode(self.seq.stamp(event_of(why, "sim", cmd))))
+            return
         with self.lock:
             if cmd.KIND == "takeoff":
                 self.flying = True
@@ -500,6 +511,57 @@ def test_rc_mode_hovers_with_a_zero_rc_when_frames_stop(tmp_path: Path) -> None:
         vehicle.close()
         for s in subs:
             s.undeclare()
+        session.close()
+
+
+def _pilot_against(
+    tmp_path: Path, vehicle_name: str, refusals: int, cause: str, *flags: str
+) -> tuple[FakeVehicle, Any, Procs, zenoh.Session]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keyspace(vehicle=vehicle_name)
+    session = open_session(ZenohOptions(listen=[endpoint], multicast=False))
+    vehicle = FakeVehicle(session, keys)
+    vehicle.refuse_takeoffs, vehicle.refusal_cause = refusals, cause
+    procs = Procs(tmp_path)
+    pilot = procs.start(
+        "-m", "gcs", "fly", "--policy", "heuristic", "--depth", "sim-truth", "--takeoff",
+        "--vehicle", keys.vehicle, *flags, *zenoh_flags(endpoint, listen=False), name="pilot",
+    )  # fmt: skip
+    return vehicle, pilot, procs, session
+
+
+def _takeoffs(vehicle: FakeVehicle) -> int:
+    return sum(1 for _, c in list(vehicle.cmds) if c.KIND == "takeoff")
+
+
+@pytest.mark.timeout(120)
+def test_a_takeoff_refused_by_the_preflight_is_asked_again(tmp_path: Path) -> None:
+    # The edge refuses a take-off while video or state is a moment late (a loaded machine, the
+    # stream starting): the pilot asks again instead of giving up on the first refusal.
+    vehicle, pilot, procs, session = _pilot_against(tmp_path, "fakepre", 2, "preflight")
+    try:
+        assert wait_until(lambda: vehicle.flying or pilot.poll() is not None, 60), Procs.output(pilot)[-3000:]
+        assert pilot.poll() is None and vehicle.flying, Procs.output(pilot)[-3000:]
+        assert _takeoffs(vehicle) == 3 and vehicle.refuse_takeoffs == 0
+        assert "take-off refused (preflight)" in Procs.output(pilot)
+    finally:
+        procs.stop_all()
+        vehicle.close()
+        session.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_takeoff_refused_for_good_ends_the_flight_at_once_naming_why(tmp_path: Path) -> None:
+    vehicle, pilot, procs, session = _pilot_against(tmp_path, "fakebat", 5, "battery")
+    try:
+        t0 = time.monotonic()
+        assert Procs.wait_exit(pilot, 60) == 1, Procs.output(pilot)[-3000:]
+        # At once, not after the 20 s take-off timeout; asked once.
+        assert time.monotonic() - t0 < 45 and _takeoffs(vehicle) == 1 and not vehicle.flying
+        assert "take-off refused by the vehicle (battery)" in Procs.output(pilot)
+    finally:
+        procs.stop_all()
+        vehicle.close()
         session.close()
 
 
