@@ -15,7 +15,17 @@ from dataclasses import dataclass
 
 # The pilot-loss rule and its vocabulary are shared with the simulator node (same semantics);
 # re-exported here so the relay and its tests keep importing them from the edge.
-from shared.failsafe import Action, OperatorLoss, PilotLoss, PilotWatch, Verdict
+from shared.failsafe import (
+    OPERATOR_HOVER_S,
+    OPERATOR_LAND_S,
+    PILOT_HOVER_S,
+    PILOT_LAND_S,
+    Action,
+    OperatorLoss,
+    PilotLoss,
+    PilotWatch,
+    Verdict,
+)
 from shared.grid import EDGE_CEILING_MARGIN_CM, HEIGHT_MAX_CM
 
 __all__ = [
@@ -36,13 +46,13 @@ class FailsafeConfig:
     #: Largest |stick| relayed; bigger rc vectors are scaled down as a whole (same direction).
     rc_max: int = 100
     #: No pilot heartbeat, or no pilot liveliness, for this long while flying: hover.
-    pilot_hover_s: float = 1.0
+    pilot_hover_s: float = PILOT_HOVER_S
     #: ... and for this long (from the same moment): land.
-    pilot_land_s: float = 5.0
+    pilot_land_s: float = PILOT_LAND_S
     #: While an operator holds the latch: its liveliness (the console's token) gone this long: hover.
-    operator_hover_s: float = 1.0
+    operator_hover_s: float = OPERATOR_HOVER_S
     #: ... and this long: land (time to reopen a console that crashed).
-    operator_land_s: float = 10.0
+    operator_land_s: float = OPERATOR_LAND_S
     #: Battery at or below this while flying: land.
     battery_land_pct: float = 15.0
     #: Pre-flight: battery must be above this to take off.

@@ -24,7 +24,25 @@ from enum import Enum
 
 from shared.events import Cause, EventCode, Note
 
-__all__ = ["Action", "OperatorLoss", "PilotLoss", "PilotWatch", "Stage", "Verdict"]
+__all__ = [
+    "OPERATOR_HOVER_S",
+    "OPERATOR_LAND_S",
+    "PILOT_HOVER_S",
+    "PILOT_LAND_S",
+    "Action",
+    "OperatorLoss",
+    "PilotLoss",
+    "PilotWatch",
+    "Stage",
+    "Verdict",
+]
+
+#: The contract's times (design.md), the defaults of the edge and of the simulator alike:
+#: the pilot silent 1 s -> hover, 5 s -> land; a latched operator gone 1 s -> hover, 10 s -> land.
+PILOT_HOVER_S = 1.0
+PILOT_LAND_S = 5.0
+OPERATOR_HOVER_S = 1.0
+OPERATOR_LAND_S = 10.0
 
 
 class Action(Enum):
@@ -103,8 +121,8 @@ class PilotLoss:
 
     def __init__(
         self,
-        hover_s: float = 1.0,
-        land_s: float = 5.0,
+        hover_s: float = PILOT_HOVER_S,
+        land_s: float = PILOT_LAND_S,
         require_seen: bool = False,
         who: str = "pilot",
         needs_heartbeat: bool = True,
@@ -208,7 +226,7 @@ class OperatorLoss(PilotLoss):
     :attr:`watch` with the operator's liveliness and call :meth:`follow` every tick.
     """
 
-    def __init__(self, hover_s: float = 1.0, land_s: float = 10.0) -> None:
+    def __init__(self, hover_s: float = OPERATOR_HOVER_S, land_s: float = OPERATOR_LAND_S) -> None:
         super().__init__(hover_s, land_s, require_seen=True, who="operator", needs_heartbeat=False)
         self._held = False
 

@@ -67,7 +67,15 @@ from shared.arbiter import CommandGate, CommandLanes, lane_of
 from shared.camera import encode_jpeg
 from shared.dataclass_cli import dataclass_from_args
 from shared.events import Note, RateLimit
-from shared.failsafe import Action, OperatorLoss, PilotLoss
+from shared.failsafe import (
+    OPERATOR_HOVER_S,
+    OPERATOR_LAND_S,
+    PILOT_HOVER_S,
+    PILOT_LAND_S,
+    Action,
+    OperatorLoss,
+    PilotLoss,
+)
 from shared.keys import Keyspace
 from shared.lifecycle import stop_on_signals
 from shared.messages import (
@@ -140,13 +148,13 @@ class NodeConfig:
     #: Collision margin around the 10x10x4 cm body (m).
     margin: float = 0.05
     #: No pilot heartbeat or liveliness this long while flying: hover (s; 0: off).
-    pilot_hover_s: float = 1.0
+    pilot_hover_s: float = PILOT_HOVER_S
     #: ... and this long: land (s, from the same moment; 0: off).
-    pilot_land_s: float = 5.0
+    pilot_land_s: float = PILOT_LAND_S
     #: While an operator holds control: its liveliness gone this long: hover (s; 0: off).
-    operator_hover_s: float = 1.0
+    operator_hover_s: float = OPERATOR_HOVER_S
     #: ... and this long: land (s, from the same moment; 0: off).
-    operator_land_s: float = 10.0
+    operator_land_s: float = OPERATOR_LAND_S
 
     def __post_init__(self) -> None:
         check_size("--camera-size", self.camera_size)
