@@ -194,13 +194,17 @@ class Truth(Message, kw_only=True):
     sim_time_s: float = 0.0
 
 
+#: The pixel types of a truth-depth sample (``shared.truth_depth``).
+DepthDtype = Literal["float16", "float32"]
+
+
 class TruthDepthHeader(Message, kw_only=True):
     """Simulator only: the JSON attachment of a ``sim/depth`` sample (raw little-endian metric
     depth, row-major ``height`` x ``width``); ``seq`` is the camera frame's it was rendered with."""
 
     width: Annotated[int, Meta(gt=0, le=8192)]
     height: Annotated[int, Meta(gt=0, le=8192)]
-    dtype: Literal["float16", "float32"] = "float16"
+    dtype: DepthDtype = "float16"
     unit: Literal["m"] = "m"
 
 

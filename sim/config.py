@@ -14,14 +14,13 @@ import dataclasses
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 
 from shared.dataclass_cli import ArgumentAdder, add_dataclass_args
+from shared.messages import DepthDtype  # the header's dtypes, re-exported for sim
 from sim.arenas import ArenaName, Density
 
 T = TypeVar("T")
-#: The dtypes of ``shared.messages.TruthDepthHeader``.
-DepthDtype = Literal["float16", "float32"]
 
 #: Rendered sizes the programs accept (a side under 8 px cannot be encoded; over 4096 is a typo).
 SIZE_MIN, SIZE_MAX = 8, 4096

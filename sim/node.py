@@ -92,7 +92,6 @@ from shared.messages import (
     ReleaseCmd,
     Sequencer,
     StopCmd,
-    TruthDepthHeader,
     decode_command,
     decode_heartbeat,
     encode,
@@ -111,6 +110,7 @@ from shared.transport import (
     safe_callback,
     sample_sent_ns,
 )
+from shared.truth_depth import encode_truth_depth
 from sim.arenas import StartSampler, build_arena, outline_boxes
 from sim.config import TruthDepthConfig, WorldConfig, add_config_args, check_size
 from sim.vehicle import Vehicle, VehicleConfig
@@ -307,12 +307,8 @@ class SimNode:
         # Depth first: a subscriber pairing each frame with the newest depth (``gcs fly --depth
         # sim-truth``) then holds this render's depth when the frame arrives, not the previous one.
         if self.pub_depth is not None:
-            depth_dtype = self.cfg.depth.depth_dtype
-            dtype = "<f2" if depth_dtype == "float16" else "<f4"
-            meta = TruthDepthHeader(
-                seq=header.seq, stamp_ns=header.stamp_ns, width=w, height=h, dtype=depth_dtype
-            )
-            self.pub_depth.put(depth.astype(dtype).tobytes(), attachment=encode(meta))
+            payload, att = encode_truth_depth(depth, header.seq, header.stamp_ns, self.cfg.depth.depth_dtype)
+            self.pub_depth.put(payload, attachment=att)
         self.pub_camera.put(
             encode_jpeg(np.ascontiguousarray(rgb), self.cfg.jpeg_quality), attachment=encode(header)
         )

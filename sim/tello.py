@@ -54,11 +54,11 @@ from shared.messages import (
     RcCmd,
     State,
     StopCmd,
-    TruthDepthHeader,
     decode_command,
     encode,
 )
 from shared.tello_link import TELLO_CMD_PORT, TELLO_STATE_PORT, TELLO_VIDEO_PORT
+from shared.truth_depth import encode_truth_depth
 from sim.config import DepthDtype, TruthDepthConfig, WorldConfig, add_config_args, check_size
 
 log = logging.getLogger(__name__)
@@ -763,7 +763,7 @@ def _truth_publisher(args: argparse.Namespace, session: Any) -> Callable[[Emulat
     """The vehicle's true pose on ``sim/truth`` at the state rate, dropped (never queued) under congestion."""
     import zenoh
 
-    from shared.messages import Sequencer, Truth, encode, now_ns
+    from shared.messages import Sequencer, Truth, now_ns
     from shared.transport import keyspace_from_args
 
     keys = keyspace_from_args(args)
@@ -802,9 +802,8 @@ def _truth_depth_publisher(args: argparse.Namespace, session: Any, dtype: DepthD
     pub = session.declare_publisher(keys.truth_depth(), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
 
     def sink(depth: np.ndarray, seq: int) -> None:
-        h, w = depth.shape
-        meta = TruthDepthHeader(seq=seq, stamp_ns=time.time_ns(), width=w, height=h, dtype=dtype)
-        pub.put(depth.astype("<f2" if dtype == "float16" else "<f4").tobytes(), attachment=encode(meta))
+        payload, att = encode_truth_depth(depth, seq, time.time_ns(), dtype)
+        pub.put(payload, attachment=att)
 
     log.info("publishing ground-truth depth on %s (diagnosis only)", keys.truth_depth())
     return sink

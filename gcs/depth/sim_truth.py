@@ -6,11 +6,11 @@ The GCS cannot render; ``python -m sim --publish-depth`` publishes each frame's 
 It is labelled ``diagnosis_only``: a real vehicle has no such source.
 
 Payloads understood by :func:`decode_truth_depth`:
-- what ``sim/node.py`` publishes: raw little-endian pixels with a JSON attachment
-  ``{"width", "height", "dtype", "seq", ...}``, dtype ``float16`` (its default), ``float32`` or
-  ``uint16`` (then millimetres, or ``"scale"`` metres per unit); ``seq`` is the camera frame's
-  header ``seq``, kept as :attr:`SimTruthBackend.seq` so the pilot can pair truth and frame;
-- ``.npy`` bytes (``numpy.save`` of a float16/float32 (H, W) array in metres).
+- what the simulator node and the Tello emulator publish (``shared.truth_depth``, the one
+  format: raw little-endian float16/float32 with a typed ``TruthDepthHeader`` attachment);
+  its ``seq`` is the camera frame's header ``seq``, kept as :attr:`SimTruthBackend.seq` so the
+  pilot can pair truth and frame;
+- ``.npy`` bytes (``numpy.save`` of a float16/float32 (H, W) array in metres: test rigs).
 
 Nothing in a payload is trusted before it is checked: the key's size limit
 (``shared.keys.PAYLOAD_LIMITS``) in the Zenoh callback, the attachment's size and nesting, and
@@ -21,7 +21,6 @@ length, before any array is made (``np.load`` would allocate what a forged heade
 from __future__ import annotations
 
 import io
-import json
 import logging
 import threading
 import time
@@ -30,9 +29,9 @@ from typing import Any
 import numpy as np
 
 from gcs.depth.base import DepthOutput
-from shared.keys import ATTACHMENT_LIMIT
-from shared.messages import DropCounter, json_depth_over
+from shared.messages import DropCounter, MessageError
 from shared.transport import safe_callback
+from shared.truth_depth import decode_truth_depth as shared_decode_truth_depth
 from shared.view import METRIC_SPAN_MIN
 
 log = logging.getLogger(__name__)
@@ -49,44 +48,21 @@ class TruthUnavailableError(RuntimeError):
     """``estimate`` was called before any truth depth arrived (or the newest is too old)."""
 
 
-def decode_truth_depth(payload: bytes, attachment: bytes | str | dict[str, Any] | None = None) -> np.ndarray:
+def decode_truth_depth(payload: bytes, attachment: bytes | str | None = None) -> np.ndarray:
     """Metric depth (float32, metres, (H, W)) from a simulator truth-depth payload."""
+    return decode_truth_sample(payload, attachment)[0]
+
+
+def decode_truth_sample(payload: bytes, attachment: bytes | str | None) -> tuple[np.ndarray, int | None]:
+    """(metric depth, the camera frame's seq, None for a ``.npy`` payload); TruthDepthError else."""
     if payload[:6] == _NPY_MAGIC:
-        return _decode_npy(payload)
-    if attachment is None:
-        raise TruthDepthError("raw truth depth needs a JSON attachment {width, height, dtype}")
-    head = attachment if isinstance(attachment, dict) else _attachment_dict(attachment)
+        return _decode_npy(payload), None
+    raw = attachment.encode() if isinstance(attachment, str) else attachment
     try:
-        w, h, dtype = int(head["width"]), int(head["height"]), str(head.get("dtype", "float32"))
-    except (KeyError, TypeError, ValueError, OverflowError) as e:
-        raise TruthDepthError(f"bad truth-depth header {str(head)[:200]}: {e}") from e
-    if not (0 < w * h <= _MAX_PIXELS):
-        raise TruthDepthError(f"bad truth-depth size {w}x{h}")
-    if dtype not in ("float32", "float16", "uint16"):
-        raise TruthDepthError(f"unsupported truth-depth dtype {dtype!r}")
-    np_dtype = np.dtype(dtype).newbyteorder("<")
-    if len(payload) != w * h * np_dtype.itemsize:
-        raise TruthDepthError(f"truth depth of {len(payload)} bytes does not match {w}x{h} {dtype}")
-    arr = np.frombuffer(payload, dtype=np_dtype).reshape(h, w).astype(np.float32)
-    if dtype == "uint16":
-        try:
-            arr *= float(head.get("scale", 0.001))
-        except (TypeError, ValueError, OverflowError) as e:
-            raise TruthDepthError(f"bad truth-depth scale: {e}") from e
-    return arr
-
-
-def _attachment_dict(attachment: bytes | str) -> dict[str, Any]:
-    raw = attachment.encode() if isinstance(attachment, str) else bytes(attachment)
-    if len(raw) > ATTACHMENT_LIMIT or json_depth_over(raw):
-        raise TruthDepthError(f"truth-depth attachment of {len(raw)} bytes is too large or too deep")
-    try:
-        head = json.loads(raw)
-    except (ValueError, RecursionError) as e:
-        raise TruthDepthError(f"truth-depth attachment is not JSON: {e}") from e
-    if not isinstance(head, dict):
-        raise TruthDepthError("truth-depth attachment is not a JSON object")
-    return head
+        depth, head = shared_decode_truth_depth(payload, raw)
+    except MessageError as e:
+        raise TruthDepthError(f"truth depth: {e.reason}") from None
+    return depth, head.seq
 
 
 def _decode_npy(payload: bytes) -> np.ndarray:
@@ -168,13 +144,9 @@ class SimTruthBackend:
         def on_sample(sample: Any) -> None:
             att = None if sample.attachment is None else sample.attachment.to_bytes()
             try:
-                head = _attachment_dict(att) if att else None
-                depth = decode_truth_depth(sample.payload.to_bytes(), head)
-                seq = None
-                if head is not None and "seq" in head:
-                    seq = int(head["seq"])
+                depth, seq = decode_truth_sample(sample.payload.to_bytes(), att)
                 self.set_truth(depth, seq)
-            except (TruthDepthError, ValueError, TypeError, OverflowError) as e:
+            except TruthDepthError as e:
                 self.dropped += 1
                 self.drops.drop("bad_truth", str(e))
 

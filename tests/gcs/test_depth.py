@@ -148,24 +148,30 @@ def test_sim_truth_fed_by_the_pilot() -> None:
 
 
 def test_truth_payload_formats() -> None:
-    from gcs.depth.sim_truth import TruthDepthError, decode_truth_depth
+    from gcs.depth.sim_truth import TruthDepthError, decode_truth_depth, decode_truth_sample
+    from shared.truth_depth import encode_truth_depth
 
     depth = RNG.uniform(0.5, 9.0, (24, 32)).astype(np.float32)
     buf = io.BytesIO()
     np.save(buf, depth.astype(np.float16))
     np.testing.assert_allclose(decode_truth_depth(buf.getvalue()), depth, rtol=1e-3)
-    raw = decode_truth_depth(depth.tobytes(), json.dumps({"width": 32, "height": 24, "dtype": "float32"}))
-    np.testing.assert_array_equal(raw, depth)
-    mm = np.round(depth * 1000).astype("<u2")
-    np.testing.assert_allclose(
-        decode_truth_depth(mm.tobytes(), {"width": 32, "height": 24, "dtype": "uint16"}), depth, atol=1e-3
-    )
-    with pytest.raises(TruthDepthError):
+    # What the simulator publishes (shared.truth_depth), read back exactly (float32) or to fp16.
+    payload, att = encode_truth_depth(depth, seq=7, stamp_ns=1, dtype="float32")
+    np.testing.assert_array_equal(decode_truth_depth(payload, att), depth)
+    assert decode_truth_sample(payload, att)[1] == 7
+    payload16, att16 = encode_truth_depth(depth, seq=8, stamp_ns=1)
+    assert len(payload16) == 24 * 32 * 2
+    np.testing.assert_allclose(decode_truth_depth(payload16, att16), depth, rtol=1e-3)
+    with pytest.raises(TruthDepthError, match="header"):
         decode_truth_depth(depth.tobytes())
-    with pytest.raises(TruthDepthError):
-        decode_truth_depth(depth.tobytes()[:-4], {"width": 32, "height": 24, "dtype": "float32"})
-    with pytest.raises(TruthDepthError):
-        decode_truth_depth(depth.tobytes(), {"width": 32, "height": 24, "dtype": "float64"})
+    with pytest.raises(TruthDepthError, match="its header says 32x24"):
+        decode_truth_depth(payload[:-4], att)
+    for head in (
+        {"width": 32, "height": 24, "dtype": "float64"},
+        {"width": 32, "height": 24, "dtype": "uint16"},
+    ):
+        with pytest.raises(TruthDepthError):  # only the header's own dtypes
+            decode_truth_depth(depth.tobytes(), json.dumps(head))
 
 
 def test_sim_truth_attach_over_zenoh(zenoh_pair: tuple) -> None:
