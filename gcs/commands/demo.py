@@ -322,8 +322,12 @@ class Display:
             self.out.write("\r\x1b[2K" + line[:width])
             self._open = True
         elif phase != self._last_phase or time.monotonic() - self._last_plain >= PLAIN_PERIOD_S:
-            self.out.write(line + "\n")
-            self._last_plain = time.monotonic()
+            # The closing line only when it tells something new (not the landed line again, later).
+            body = line.split("s ", 1)[-1]
+            if phase != "end" or body != self._last_line:
+                self.out.write(line + "\n")
+                self._last_plain = time.monotonic()
+            self._last_line = body
         self._last_phase = phase
         self.out.flush()
 

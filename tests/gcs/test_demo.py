@@ -274,3 +274,20 @@ def test_a_landed_pilot_gets_the_time_to_write_its_summary(short_waits: None) ->
     assert pilot.sent == [signal.SIGTERM]
     _tick_for(ending, 0.4, landed=True)
     assert pilot.sent[:2] == [signal.SIGTERM, signal.SIGTERM]
+
+
+def test_the_closing_progress_line_is_not_the_last_one_again() -> None:
+    import io
+
+    from gcs.commands.demo import Display
+
+    out = io.StringIO()
+    d = Display(out)
+    d.progress("t=  69s landed dec 41 dist 15.1m", "landed")
+    d.progress("t=  74s landed dec 41 dist 15.1m", "end")  # nothing new since: not printed
+    assert out.getvalue().splitlines() == ["t=  69s landed dec 41 dist 15.1m"]
+    out2 = io.StringIO()
+    d2 = Display(out2)
+    d2.progress("t=  69s landing dec 41 dist 15.1m", "landing")
+    d2.progress("t=  74s landed dec 42 dist 15.3m", "end")  # something new: printed
+    assert out2.getvalue().splitlines()[-1] == "t=  74s landed dec 42 dist 15.3m"
