@@ -35,11 +35,14 @@ import sys
 import threading
 import time
 from collections import Counter, deque
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, Protocol
+from typing import IO, TYPE_CHECKING, Any, Literal, Protocol
 
 from gcs.assets import shipped_policy
+from gcs.depth import DepthName
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 from shared.lifecycle import die_with_parent
 
 if TYPE_CHECKING:
@@ -76,46 +79,42 @@ QUIET_EVENTS = frozenset({"accepted", "completed", "rc_scaled", "sender_session"
 COLLISION_MERGE_S = 1.0
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from gcs.depth import BACKENDS
+@dataclass(frozen=True)
+class DemoConfig:
+    """What ``gcs demo`` is told; its command line (``shared.dataclass_cli``)."""
 
-    parser.add_argument(
-        "--duration",
-        type=float,
-        default=DEFAULT_DURATION_S,
-        metavar="S",
-        help=f"flight time after take-off (s; default {DEFAULT_DURATION_S:g})",
-    )
-    parser.add_argument(
-        "--arena",
-        default=DEFAULT_ARENA,
-        help=f"simulator arena, passed to python -m sim (default {DEFAULT_ARENA})",
-    )
-    parser.add_argument(
-        "--seed", type=int, default=0, help="arena layout seed, passed to python -m sim (default 0)"
-    )
-    parser.add_argument(
-        "--start-index",
-        type=int,
-        default=0,
-        help="fixed start pose, passed to python -m sim (default 0: held-out evaluation run 0)",
-    )
-    parser.add_argument(
-        "--policy",
+    #: Flight time after take-off (s).
+    duration: float = field(default=DEFAULT_DURATION_S, metadata={"metavar": "S"})
+    #: Simulator arena, passed to python -m sim.
+    arena: str = DEFAULT_ARENA
+    #: Arena layout seed, passed to python -m sim.
+    seed: int = 0
+    #: Fixed start pose, passed to python -m sim (0: held-out evaluation run 0).
+    start_index: int = 0
+    #: Policy file or 'heuristic'.
+    policy: str = field(
         default=str(shipped_policy()),
-        metavar="PATH|heuristic",
-        help="policy file or 'heuristic' (default: the shipped D-PPO policy, models/policy/dppo.pt)",
+        metadata={
+            "metavar": "PATH|heuristic",
+            "help_default": "the shipped D-PPO policy, models/policy/dppo.pt",
+        },
     )
-    parser.add_argument(
-        "--depth", default="student", choices=BACKENDS, help="depth backend of the pilot (default student)"
+    #: Depth backend of the pilot.
+    depth: DepthName = "student"
+    #: Command mode.
+    mode: Literal["step", "rc"] = "step"
+    #: Output folder.
+    out: Path | None = field(
+        default=None,
+        metadata={
+            "metavar": "DIR",
+            "help_default": f"{DEFAULT_OUT_ROOT}/<UTC time>, under the current folder",
+        },
     )
-    parser.add_argument("--mode", default="step", choices=["step", "rc"], help="command mode (default step)")
-    parser.add_argument(
-        "--out",
-        type=Path,
-        metavar="DIR",
-        help=f"output folder (default {DEFAULT_OUT_ROOT}/<UTC time>, under the current folder)",
-    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_dataclass_args(parser, DemoConfig)
 
 
 # ---------------------------------------------------------------- what the keys say
@@ -476,7 +475,7 @@ class Ending:
 # ---------------------------------------------------------------- the job
 
 
-def _check(args: argparse.Namespace) -> str | None:
+def _check(args: DemoConfig) -> str | None:
     """Why the arguments cannot fly (one line), or None."""
     if not (args.duration > 0 and math.isfinite(args.duration)):
         return f"--duration {args.duration:g}: must be a positive number of seconds"
@@ -489,13 +488,14 @@ def _check(args: argparse.Namespace) -> str | None:
     return None
 
 
-def run(args: argparse.Namespace) -> int:
+def run(ns: argparse.Namespace) -> int:
     from shared.keys import Keyspace
     from shared.lifecycle import stop_on_signals
     from shared.transport import ZenohOptions, free_port, open_session
 
     # First: a Ctrl-C from here on ends in the clean path below (children stopped, session closed).
     stop = stop_on_signals("landing the vehicle and stopping (send it again not to wait for the landing)")
+    args = dataclass_from_args(DemoConfig, ns)
     why = _check(args)
     if why is not None:
         log.error("%s", why)

@@ -291,3 +291,13 @@ def test_the_closing_progress_line_is_not_the_last_one_again() -> None:
     d2.progress("t=  69s landing dec 41 dist 15.1m", "landing")
     d2.progress("t=  74s landed dec 42 dist 15.3m", "end")  # something new: printed
     assert out2.getvalue().splitlines()[-1] == "t=  74s landed dec 42 dist 15.3m"
+
+
+def test_demo_help_states_each_config_fields_default() -> None:
+    from gcs.commands.demo import DemoConfig, add_arguments
+    from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
+
+    assert assert_help_states_defaults(add_arguments, DemoConfig) == 8
+    lines = help_lines(add_arguments)
+    assert "(default: the shipped D-PPO policy, models/policy/dppo.pt)" in lines["--policy"]
+    assert "(default: 60.0)" in lines["--duration"] and "(default: student)" in lines["--depth"]
