@@ -145,6 +145,15 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("zenoh")
     add_dataclass_args(g, ZenohOptions, skip=("extra",), prefix=_ZENOH_DEST)
     add_dataclass_args(g, Keyspace)
+    # No config file layers under these flags: the parsed values are what the program runs with
+    # (``args.vehicle`` is the default vehicle, not None). The lists stay None: argparse appends
+    # to a default list in place.
+    zo, ks = ZenohOptions(), Keyspace()
+    parser.set_defaults(
+        **{_ZENOH_DEST + k: getattr(zo, k) for k in ("mode", "multicast", "config_file")},
+        vehicle=ks.vehicle,
+        prefix=ks.prefix,
+    )
 
 
 def keyspace_from_args(args: argparse.Namespace) -> Keyspace:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from gymnasium.envs.registration import register, registry
 
-ENV_ID = "MavNav-v0"
+from shared.sim_env import ENV_NAME as ENV_ID  # the one declaration of the id
 
 if ENV_ID not in registry:
     register(id=ENV_ID, entry_point="sim.env:MavNavEnv")

@@ -31,6 +31,7 @@ from shared.dataclass_cli import dataclass_from_args
 from shared.keys import TrainKeys
 from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
+from shared.sim_env import ENV_ID
 from shared.transport import ZenohOptions, add_zenoh_args, open_session
 from sim.config import add_config_args
 
@@ -39,7 +40,7 @@ log = logging.getLogger(__name__)
 PROTOCOL_V = tp.PROTOCOL_V
 #: Kept here for callers of the worker module; the one definition is ``shared.trainproto``.
 jsonable = tp.jsonable
-DEFAULT_ENV_ID = "sim:MavNav-v0"
+DEFAULT_ENV_ID = ENV_ID
 
 
 #: Env kwargs that have a flag of their own (``WorkerConfig`` fields of the same name).

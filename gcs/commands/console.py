@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from gcs.console.server import Console, ConsoleConfig
     from shared.lifecycle import stop_on_signals
     from shared.messages import RC_TTL_MAX_MS
-    from shared.transport import ZenohOptions, open_session
+    from shared.transport import ZenohOptions, keyspace_from_args, open_session
 
     if not 1 <= args.rc_ttl_ms <= RC_TTL_MAX_MS:
         log.error("--rc-ttl-ms %d: must be 1..%d (the wire's rc limit)", args.rc_ttl_ms, RC_TTL_MAX_MS)
@@ -110,11 +110,12 @@ def run(args: argparse.Namespace) -> int:
         log.error("cannot serve on %s:%d: %s", args.bind, args.port, e)
         return 2
     port = sock.getsockname()[1]
+    keys = keyspace_from_args(args)
     cfg = ConsoleConfig(
         bind=args.bind,
         port=port,
-        vehicle=args.vehicle,
-        prefix=args.prefix,
+        vehicle=keys.vehicle,
+        prefix=keys.prefix,
         fps=args.fps,
         rc_ttl_ms=args.rc_ttl_ms,
         hosts=tuple(args.host_name),

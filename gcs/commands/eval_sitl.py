@@ -156,9 +156,11 @@ def _maps(arenas: list[tuple[str, str]], seed: int) -> dict[str, object]:
     """The arenas' maps for the path plots, from the env the simulator builds them with."""
     import gymnasium as gym
 
+    from shared.sim_env import ENV_ID
+
     maps: dict[str, object] = {}
     for arena, density in arenas:
-        env = gym.make("sim:MavNav-v0", arena=arena, density=density, seed=seed, obs="depth")
+        env = gym.make(ENV_ID, arena=arena, density=density, seed=seed, obs="depth")
         try:
             maps[f"{arena}:{density}"] = env.unwrapped.arena_map()  # type: ignore[attr-defined]
         finally:

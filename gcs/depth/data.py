@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from shared.camera import decode_jpeg, encode_jpeg
+from shared.sim_env import ENV_ID, extras
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +105,7 @@ def collect_sim(
     """
     import gymnasium as gym
 
-    env = gym.make("sim:MavNav-v0", arena=arena, **(env_kwargs or {}))
+    env = gym.make(ENV_ID, arena=arena, **(env_kwargs or {}))
     env.action_space.seed(seed)
     out_hw = (in_hw[0] // 2, in_hw[1] // 2)
     rgbs = np.empty((frames, *in_hw, 3), np.uint8)
@@ -118,7 +119,7 @@ def collect_sim(
             env.reset(seed=seed * 100_003 + episode)
             episode += 1
             for _ in range(steps_per_episode):
-                rgb, depth = env.unwrapped.render_rgbd(render_wh[0], render_wh[1])  # type: ignore[attr-defined]
+                rgb, depth = extras(env).render_rgbd(render_wh[0], render_wh[1])
                 rgbs[n] = camera_pipeline(rgb, in_hw)
                 invs[n], masks[n] = inverse_target(depth, out_hw)
                 depths[n] = metric_at(depth, in_hw)

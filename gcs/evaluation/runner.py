@@ -29,6 +29,7 @@ from gcs.evaluation.spec import BASELINES, EvalSpec
 from shared.baselines import RandomActor, StraightActor
 from shared.grid import ActionGrid
 from shared.msf import FlightAccount
+from shared.sim_env import extras, pose_xy
 
 log = logging.getLogger(__name__)
 
@@ -217,12 +218,11 @@ def fly(
     t0 = time.monotonic()
     options: dict[str, Any] = {"start_index": start_index}
     if start_yaw_offset_deg:
-        p = env.unwrapped.start_pose(start_index)
+        p = extras(env).start_pose(start_index)
         options = {"pose": (p.x, p.y, p.z, (p.yaw_deg + start_yaw_offset_deg) % 360.0)}
     obs, info = env.reset(seed=seed, options=options)
     acc = FlightAccount(cap_m=cap_m)
-    x, y = float(info["pose"][0]), float(info["pose"][1])
-    acc.add(x, y)
+    acc.add(*pose_xy(info))
     env_sf = 0.0
     steps = 0
     collision: tuple[float, float] | None = None
@@ -233,7 +233,7 @@ def fly(
             observer(view, int(action), probs, info)
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
-        x, y = float(info["pose"][0]), float(info["pose"][1])
+        x, y = pose_xy(info)
         acc.add(x, y)
         env_sf = float(info.get("safe_flight_m", info.get("distance_m", math.nan)))
         if terminated:

@@ -10,8 +10,9 @@ from typing import Any, Literal
 from gcs.assets import shipped_policy
 from gcs.depth import DepthName
 from shared.grid import ActionGrid
+from shared.sim_env import ENV_ID
 
-DEFAULT_ENV_ID = "sim:MavNav-v0"
+DEFAULT_ENV_ID = ENV_ID
 BASELINES = ("random", "straight", "heuristic")
 
 

@@ -14,8 +14,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from shared.dataclass_cli import checked_fields
+from shared.sim_env import ENV_ID
 
-DEFAULT_ENV_ID = "sim:MavNav-v0"
+DEFAULT_ENV_ID = ENV_ID
 
 
 @dataclass

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from gcs.assets import shipped_policy
+from shared.sim_env import ENV_ID
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +57,7 @@ class DaggerConfig:
     #: Weights the student policy starts from (default: the teacher's).
     init: str | None = None
     #: Gymnasium id of the simulator env (reached through the registry).
-    env_id: str = "sim:MavNav-v0"
+    env_id: str = ENV_ID
     #: Extra env kwargs: arena, randomisation, meta generator... (obs and mode are fixed: depth, step).
     env_kwargs: dict[str, Any] = field(
         default_factory=lambda: {

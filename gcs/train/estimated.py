@@ -27,6 +27,7 @@ import numpy as np
 from gcs.pilot.pipeline import Depth, frame_view, view_of_rgb
 from shared.camera import encode_jpeg
 from shared.messages import DropCounter
+from shared.sim_env import extras
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ class PilotView:
 
     def render(self, env: gym.Env[Any, Any]) -> np.ndarray:
         """The pilot's view at the env's current pose (renders RGB at :attr:`frame_size`)."""
-        rgb, _ = env.unwrapped.render_rgbd(*self.frame_size)  # type: ignore[attr-defined]
+        rgb, _ = extras(env).render_rgbd(*self.frame_size)
         return self(rgb)
 
 

@@ -17,7 +17,7 @@ import zenoh
 
 from shared.keys import Keyspace
 from shared.messages import Event, now_ns
-from shared.transport import ZenohOptions, open_session, wait_until
+from shared.transport import ZenohOptions, keyspace_from_args, open_session, wait_until
 from tests.conftest import REPO, Procs, free_port
 from tests.edge.conftest import TestPilot
 
@@ -104,10 +104,12 @@ def test_compose_commands_are_real_invocations_and_endpoints_agree() -> None:
                 if services[n]["command"][0] in ("sim", "edge")
                 and "--tello" not in services[n]["command"]
                 and services[n]["command"][1:2] != ["worker"]
-                and o.vehicle == ns.vehicle
+                and keyspace_from_args(o).vehicle == keyspace_from_args(ns).vehicle
                 and same_profile(name, n)
             ]
-            assert servers, f"{name} flies {ns.vehicle}, which no service of its profile serves"
+            assert servers, (
+                f"{name} flies {keyspace_from_args(ns).vehicle}, which no service of its profile serves"
+            )
     # The SITL edge points at the emulator service, on the emulator's ports.
     edge, emu = parsed["edge-sitl"], parsed["sim-tello"]
     assert edge.tello_ip == "sim-tello" and edge.tello_cmd_port == emu.tello_cmd_port
