@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from shared.transport import (
     ZenohOptions,
+    declare_control_publisher,
     declare_event_sender,
     free_port,
     open_session,
@@ -96,14 +97,9 @@ def main() -> int:
         p.start()
     rows = []
     try:
-        # The events' QoS before (express: each message its own batch), then the product's sender.
-        pub = a.declare_publisher(
-            KEY,
-            encoding=zenoh.Encoding.APPLICATION_JSON,
-            congestion_control=zenoh.CongestionControl.DROP,
-            priority=zenoh.Priority.INTERACTIVE_HIGH,
-            express=True,
-        )
+        # The events' QoS before (the control publisher, express: each message its own batch),
+        # then the product's sender (the same publisher, batched).
+        pub = declare_control_publisher(a, KEY)
         wait_matching(pub, 5.0)
         log.info("express: %d bursts of %d with %d hogs", args.rounds, args.burst, args.hogs)
         rows.append(("express publisher", *run(pub.put, got, lock, args.rounds, args.burst)))

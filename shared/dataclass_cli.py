@@ -272,9 +272,16 @@ def flag_of(name: str, prefix: str = "") -> str:
 
 
 def add_dataclass_args(
-    parser: ArgumentAdder, cls: type, skip: tuple[str, ...] = (), prefix: str = ""
+    parser: ArgumentAdder,
+    cls: type,
+    skip: tuple[str, ...] = (),
+    prefix: str = "",
+    fill_defaults: bool = False,
 ) -> None:
-    """One flag per field of ``cls`` (module docstring); unset flags parse as None.
+    """One flag per field of ``cls`` (module docstring); unset flags parse as None, or with
+    ``fill_defaults`` as the class's defaults (for a program with no config file under its flags:
+    the parsed Namespace then holds what it runs with; ``list`` fields stay None, as argparse
+    appends to a default list in place).
 
     ``prefix`` names a nested config's flags and their ``args`` attributes (``prefix="tello_"``:
     field ``ip`` is ``--tello-ip``, read back with the same prefix). A field's ``metadata`` may
@@ -298,18 +305,19 @@ def add_dataclass_args(
         text = f"{doc} (default: {default})".replace("%", "%%")
         dest = prefix + f.name
         tp = hints[f.name]
+        repeat = typing.get_origin(tp) is list
+        unset = getattr(inst, f.name) if fill_defaults and not repeat else None
         if tp is bool:
             parser.add_argument(
-                *flags, action=argparse.BooleanOptionalAction, default=None, help=text, dest=dest
+                *flags, action=argparse.BooleanOptionalAction, default=unset, help=text, dest=dest
             )
             continue
-        repeat = typing.get_origin(tp) is list
         conv, metavar, choices = _converter(typing.get_args(tp)[0] if repeat else tp)
         parser.add_argument(
             *flags,
             action="append" if repeat else "store",
             type=meta.get("type", conv),
-            default=None,
+            default=unset,
             # Choices given without a metavar show themselves ({peer,client,router}).
             metavar=meta.get("metavar", None if "choices" in meta else metavar),
             choices=meta.get("choices", choices),

@@ -143,17 +143,10 @@ _ZENOH_DEST = "zenoh_"
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """The common flags of every mavnav program: :class:`ZenohOptions` and the :class:`Keyspace`."""
     g = parser.add_argument_group("zenoh")
-    add_dataclass_args(g, ZenohOptions, skip=("extra",), prefix=_ZENOH_DEST)
-    add_dataclass_args(g, Keyspace)
     # No config file layers under these flags: the parsed values are what the program runs with
-    # (``args.vehicle`` is the default vehicle, not None). The lists stay None: argparse appends
-    # to a default list in place.
-    zo, ks = ZenohOptions(), Keyspace()
-    parser.set_defaults(
-        **{_ZENOH_DEST + k: getattr(zo, k) for k in ("mode", "multicast", "config_file")},
-        vehicle=ks.vehicle,
-        prefix=ks.prefix,
-    )
+    # (``args.vehicle`` is the default vehicle, not None).
+    add_dataclass_args(g, ZenohOptions, skip=("extra",), prefix=_ZENOH_DEST, fill_defaults=True)
+    add_dataclass_args(g, Keyspace, fill_defaults=True)
 
 
 def keyspace_from_args(args: argparse.Namespace) -> Keyspace:
@@ -430,18 +423,11 @@ def declare_event_sender(session: zenoh.Session, key: str, name: str = "events")
     Not express because events come in bursts (a fault announces several at once): an express
     message takes a whole batch, Zenoh's queue per priority holds a few batches, and a DROP put
     waits only 1 ms for room, so on a loaded machine a burst to a *healthy* subscriber lost
-    messages: 20-event bursts with six CPU hogs on two cores lost messages in 28 of 200 bursts
-    express, 0 of 200 batched (the burst shares one batch; CI failed on it once). Batching added
-    no latency to a lone event: p50 0.44 ms either way on loopback (the batch leaves as soon as
-    the transmit task is free)."""
-    pub = session.declare_publisher(
-        key,
-        encoding=zenoh.Encoding.APPLICATION_JSON,
-        congestion_control=zenoh.CongestionControl.DROP,
-        priority=zenoh.Priority.INTERACTIVE_HIGH,
-        express=False,
-    )
-    return EventSender(pub, name)
+    messages: ``bench/event_bursts.py`` (20-event bursts, six CPU hogs on two cores) lost messages
+    in 41 of 200 bursts express, 0 of 200 batched (the burst shares one batch; CI failed on it
+    once). Batching added no latency to a lone event: p50 0.44 ms either way on loopback (the
+    batch leaves as soon as the transmit task is free)."""
+    return EventSender(declare_control_publisher(session, key, express=False), name)
 
 
 def safe_callback(

@@ -38,14 +38,15 @@ def build_parser() -> argparse.ArgumentParser:
 def build_tello_parser() -> argparse.ArgumentParser:
     """``python -m sim --tello``: only the flags the emulator uses (the world's, truth depth, Zenoh
     and its own), so a node flag such as ``--rate`` is an error here, not silently ignored."""
+    from shared.dataclass_cli import add_dataclass_args
     from shared.transport import add_zenoh_args
     from sim import tello
-    from sim.config import TruthDepthConfig, WorldConfig, add_config_args
+    from sim.config import TruthDepthConfig, WorldConfig
 
     parser = _base("python -m sim --tello", tello.__doc__)
     parser.add_argument("--tello", action="store_true", help="run the Tello SDK emulator (this program)")
-    add_config_args(parser, WorldConfig)
-    add_config_args(parser, TruthDepthConfig)
+    add_dataclass_args(parser, WorldConfig, fill_defaults=True)
+    add_dataclass_args(parser, TruthDepthConfig, fill_defaults=True)
     tello.add_arguments(parser)
     add_zenoh_args(parser)
     return parser

@@ -10,13 +10,10 @@ argparse's own error (usage, one ``error:`` line, exit 2).
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import TypeVar
 
-from shared.dataclass_cli import ArgumentAdder, add_dataclass_args
 from shared.messages import DepthDtype  # the header's dtypes, re-exported for sim
 from sim.arenas import ArenaName, Density
 
@@ -61,31 +58,6 @@ class TruthDepthConfig:
     publish_depth: bool = False
     #: Dtype of the published depth.
     depth_dtype: DepthDtype = "float16"
-
-
-def config_defaults(cls: type, skip: tuple[str, ...] = (), prefix: str = "") -> dict[str, Any]:
-    """``{dest: default}`` of the flags ``add_dataclass_args(..., cls, skip, prefix)`` makes."""
-    hints = typing.get_type_hints(cls)
-    inst = cls()
-    return {
-        prefix + f.name: getattr(inst, f.name)
-        for f in dataclasses.fields(cls)
-        if f.name not in skip and not dataclasses.is_dataclass(hints[f.name])
-    }
-
-
-def add_config_args(
-    parser: argparse.ArgumentParser,
-    cls: type,
-    group: ArgumentAdder | None = None,
-    skip: tuple[str, ...] = (),
-    prefix: str = "",
-) -> None:
-    """``add_dataclass_args`` (into ``group`` if given), then the class's defaults as the parser's:
-    a parsed Namespace then holds what the program runs with (``args.tello_cmd_port`` is 8889,
-    not None), and the config built from it is the same (a default replaces itself)."""
-    add_dataclass_args(group if group is not None else parser, cls, skip=skip, prefix=prefix)
-    parser.set_defaults(**config_defaults(cls, skip, prefix))
 
 
 def parse_config(

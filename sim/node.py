@@ -65,7 +65,7 @@ import zenoh
 
 from shared.arbiter import CommandGate, CommandLanes, lane_of
 from shared.camera import encode_jpeg
-from shared.dataclass_cli import dataclass_from_args
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 from shared.events import Note, RateLimit
 from shared.failsafe import (
     OPERATOR_HOVER_S,
@@ -112,7 +112,7 @@ from shared.transport import (
 )
 from shared.truth_depth import encode_truth_depth
 from sim.arenas import StartSampler, build_arena, outline_boxes
-from sim.config import TruthDepthConfig, WorldConfig, add_config_args, check_size
+from sim.config import TruthDepthConfig, WorldConfig, check_size
 from sim.vehicle import Vehicle, VehicleConfig
 from sim.world import World
 
@@ -164,9 +164,9 @@ class NodeConfig:
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         """The node's flags: the world's, truth depth's and its own (no Zenoh flags)."""
-        add_config_args(parser, WorldConfig)
-        add_config_args(parser, TruthDepthConfig)
-        add_config_args(parser, cls)
+        add_dataclass_args(parser, WorldConfig, fill_defaults=True)
+        add_dataclass_args(parser, TruthDepthConfig, fill_defaults=True)
+        add_dataclass_args(parser, cls, fill_defaults=True)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> NodeConfig:

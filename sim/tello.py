@@ -43,7 +43,7 @@ from typing import Any, Literal, Protocol
 import av
 import numpy as np
 
-from shared.dataclass_cli import dataclass_from_args, field_docs
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, field_docs
 from shared.events import Note
 from shared.lifecycle import stop_on_signals
 from shared.messages import (
@@ -59,7 +59,7 @@ from shared.messages import (
 )
 from shared.tello_link import TELLO_CMD_PORT, TELLO_STATE_PORT, TELLO_VIDEO_PORT
 from shared.truth_depth import encode_truth_depth
-from sim.config import DepthDtype, TruthDepthConfig, WorldConfig, add_config_args, check_size
+from sim.config import DepthDtype, TruthDepthConfig, WorldConfig, check_size
 
 log = logging.getLogger(__name__)
 
@@ -690,7 +690,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The emulator's flags (``TelloProgramConfig`` but the world's and truth depth's, which
     ``python -m sim --tello`` adds as the node does; the Zenoh flags are ``shared.transport``'s)."""
     g = parser.add_argument_group("tello emulator (--tello)")
-    add_config_args(parser, EmulatorConfig, g, skip=NOT_FLAGS, prefix="tello_")
+    add_dataclass_args(g, EmulatorConfig, skip=NOT_FLAGS, prefix="tello_", fill_defaults=True)
     # Repeatable AT:FOR pairs: not a form of shared.dataclass_cli, so the one flag made here,
     # its help the field's own comment.
     g.add_argument(
@@ -702,7 +702,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         dest="tello_video_stalls",
         help=field_docs(EmulatorConfig)["video_stalls"] + " (default: none)",
     )
-    add_config_args(parser, TelloProgramConfig, g)
+    add_dataclass_args(g, TelloProgramConfig, fill_defaults=True)
 
 
 def config_from_args(args: argparse.Namespace) -> TelloProgramConfig:

@@ -27,13 +27,12 @@ import gymnasium as gym
 import zenoh
 
 from shared import trainproto as tp
-from shared.dataclass_cli import dataclass_from_args
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 from shared.keys import TrainKeys
 from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
 from shared.sim_env import ENV_ID
 from shared.transport import ZenohOptions, add_zenoh_args, open_session
-from sim.config import add_config_args
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +99,7 @@ class WorkerConfig:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``WorkerConfig``'s flags and the Zenoh flags (the dispatcher adds -v)."""
-    add_config_args(parser, WorkerConfig)
+    add_dataclass_args(parser, WorkerConfig, fill_defaults=True)
     add_zenoh_args(parser)
 
 
