@@ -593,6 +593,11 @@ class Edge:
             video_age = 0.0  # no video asked for: nothing to check
         return self.rules.preflight(bat, temp, self.state_rx.age_s(), video_age)
 
+    def _rc_live(self) -> bool:
+        """A pilot's rc is being flown now (its ttl not yet run out)."""
+        with self._lock:
+            return self._rc_deadline is not None
+
     def _reads_airborne(self) -> bool:
         fields = self.state_rx.newest()
         if fields is None or self.state_rx.age_s() > 1.0:
@@ -664,8 +669,7 @@ class Edge:
                 takeover = not self._ground_seen
                 self._ground_seen = True
                 self._set_flying(True)
-                with self._lock:
-                    live_rc = self._rc_deadline is not None
+                live_rc = self._rc_live()
                 if not live_rc:
                     self._hover_now()  # act first: whatever sticks it holds, it hovers now
                 what = "taken over by this edge: hovering" if takeover else "failsafes armed"
@@ -747,9 +751,7 @@ class Edge:
                 continue
             try:
                 self.client.command("command", 1.0)
-                with self._lock:
-                    live_rc = self._rc_deadline is not None
-                if not live_rc and not self.client.busy:
+                if not self._rc_live() and not self.client.busy:
                     # The Tello holds the last sticks: a drone left flying by a dead edge (or through a
                     # link cut) hovers from now; on the ground this does nothing. It is also a command
                     # for the drone's 15 s auto-land timer, which "command" may not be.

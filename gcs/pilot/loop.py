@@ -409,7 +409,7 @@ class Pilot:
                 log.error("no take-off: %s", self.watch.operator_reason)
                 self._finish("operator")
                 return False
-            if cmd is not None and (answer := self.watch.outcome(cmd)) is not None and not answer[0]:
+            if cmd is not None and (answer := self.watch.outcome(cmd)) is not None and not answer.ok:
                 return False
             rec = self.watch.latest()
             if rec is not None and rec.state.flying == pred_flying:
@@ -444,23 +444,23 @@ class Pilot:
             if self.stop.is_set() or self.abort.is_set():
                 return False
             answer = self.watch.outcome(cmd)
-            cause = self.watch.refusal_cause(cmd)
-            refused = answer is not None and not answer[0]
-            if refused and cause == "already_flying" and self.watch.flying():
+            refused = answer if answer is not None and not answer.ok else None
+            if refused is not None and refused.cause == "already_flying" and self.watch.flying():
                 log.info("the vehicle is already flying: no take-off")
                 self.took_off = True
                 return True
-            if refused and cause in RETRIED_TAKEOFF_CAUSES and time.monotonic() + TAKEOFF_RETRY_S < deadline:
+            retry = refused is not None and refused.cause in RETRIED_TAKEOFF_CAUSES
+            if refused is not None and retry and time.monotonic() + TAKEOFF_RETRY_S < deadline:
                 if not told:
                     log.warning(
                         "take-off refused (%s): %s; asking again every %.0f s for up to %.0f s",
-                        cause, answer[1] if answer else "", TAKEOFF_RETRY_S, self.cfg.takeoff_timeout_s,
+                        refused.cause, refused.text, TAKEOFF_RETRY_S, self.cfg.takeoff_timeout_s,
                     )  # fmt: skip
                     told = True
                 self.stop.wait(TAKEOFF_RETRY_S)
                 continue
-            if answer is not None and not answer[0]:
-                log.error("take-off refused by the vehicle (%s): %s", cause or "-", answer[1])
+            if refused is not None:
+                log.error("take-off refused by the vehicle (%s): %s", refused.cause or "-", refused.text)
             elif not self.watch.vehicle_alive():
                 log.error("take-off failed: the vehicle is gone")
             else:
@@ -564,11 +564,10 @@ class Pilot:
                 return False
             outcome = self.watch.outcome(cmd)
             if outcome is not None:
-                ok, why = outcome
-                if not ok:
-                    log.warning("vehicle refused %s: %s", cmd.KIND, why)
+                if not outcome.ok:
+                    log.warning("vehicle refused %s: %s", cmd.KIND, outcome.text)
                     self._settle()
-                return ok
+                return outcome.ok
             done = tracker.feed(self.watch.states_after(tracker.after_index), time.monotonic())
             if done and not self.watch.acknowledges:
                 return True

@@ -35,6 +35,7 @@ import threading
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import zenoh
 
@@ -64,6 +65,15 @@ class StateRecord:
     state: State
 
 
+class Answer(NamedTuple):
+    """The vehicle's answer to one pilot command."""
+
+    ok: bool
+    text: str
+    #: The typed cause of a refusal (e.g. ``preflight``: trying again may help), if it named one.
+    cause: str | None = None
+
+
 @dataclass
 class VehicleWatch:
     """Subscriptions on state, the vehicle's events, the operator's commands and liveliness."""
@@ -88,10 +98,8 @@ class VehicleWatch:
         self._last_collision_at: float | None = None
         self.operator_latched = False
         self.operator_reason = ""
-        #: The vehicle's answers to pilot commands, by (session, seq, kind): (ok, text).
-        self._answers: OrderedDict[tuple[str, int, str], tuple[bool, str]] = OrderedDict()
-        #: The cause of each refusal in ``_answers`` (same keys): whether trying again may help.
-        self._refusal_causes: dict[tuple[str, int, str], str | None] = {}
+        #: The vehicle's answers to pilot commands, by (session, seq, kind).
+        self._answers: OrderedDict[tuple[str, int, str], Answer] = OrderedDict()
         self._takeoffs: deque[float] = deque(maxlen=8)
         #: The simulator's arena outline (``sim/map``), for the flight plot; None on the drone.
         self.outline: ArenaOutline | None = None
@@ -183,12 +191,9 @@ class VehicleWatch:
             if code in ("completed", "refused", "interrupted") and ev.cmd_source == "pilot":
                 if ev.cmd_seq is not None and ev.cmd_kind is not None:
                     key = (ev.cmd_session or "", ev.cmd_seq, ev.cmd_kind)
-                    self._answers[key] = (code == "completed", ev.text)
-                    if code == "refused":
-                        self._refusal_causes[key] = ev.cause
+                    self._answers[key] = Answer(code == "completed", ev.text, ev.cause)
                     while len(self._answers) > 256:
-                        old, _ = self._answers.popitem(last=False)
-                        self._refusal_causes.pop(old, None)
+                        self._answers.popitem(last=False)
                 if code == "completed":
                     self._acks_seen += 1
         if code in ("refused", "interrupted", "hover", "land", "emergency", "error"):
@@ -233,18 +238,12 @@ class VehicleWatch:
         with self._lock:
             return self._acks_seen > 0
 
-    def outcome(self, cmd: Command) -> tuple[bool, str] | None:
-        """The vehicle's answer to this pilot command: (True, text) when ``completed``, (False,
-        text) when ``refused`` or ``interrupted``, None while none came. Matched by session, seq
-        and kind: a late answer to the previous move, or somebody else's, never ends this one."""
+    def outcome(self, cmd: Command) -> Answer | None:
+        """The vehicle's answer to this pilot command (``ok`` when ``completed``; not when
+        ``refused`` or ``interrupted``), None while none came. Matched by session, seq and kind:
+        a late answer to the previous move, or somebody else's, never ends this one."""
         with self._lock:
             return self._answers.get((cmd.session, cmd.seq, cmd.KIND))
-
-    def refusal_cause(self, cmd: Command) -> str | None:
-        """The typed cause of the vehicle's refusal of ``cmd`` (e.g. ``preflight``); None when it
-        was not refused (yet) or the refusal named none."""
-        with self._lock:
-            return self._refusal_causes.get((cmd.session, cmd.seq, cmd.KIND))
 
     def took_off_since(self, t: float) -> bool:
         """The vehicle announced a completed take-off (event ``takeoff``) after ``t``."""
