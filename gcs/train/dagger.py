@@ -421,28 +421,32 @@ def run_dagger(cfg: DaggerConfig, out: Path) -> Path:
             pools["probs"].append(d["probs"])
             pools["values"].append(d["values"])
         log.info("pooled %d labelled samples from %s", len(pools["views"][-1]), npz)
-    if cfg.fit_first:
+
+    def fit_and_save(iteration: int, seed: int) -> tuple[Path, dict[str, Any]]:
+        """Fit on every pooled sample, save ``policy_iter<iteration>.pt`` and the final policy;
+        the path and the record's fit fields (samples, fit_s, fit_*)."""
         t1 = time.monotonic()
         views, probs, values = (np.concatenate(pools[key]) for key in ("views", "probs", "values"))
-        fit = _fit(net, views, probs, values, cfg, cfg.seed)
+        fit = _fit(net, views, probs, values, cfg, seed)
+        meta = meta_for(iteration, len(views))
         path = save_policy(
-            out / "policy_iter0.pt",
-            net,
-            teacher.contract,
-            meta_for(0, len(views)),
-            mirror_average=cfg.equivariant,
+            out / f"policy_iter{iteration}.pt", net, teacher.contract, meta, mirror_average=cfg.equivariant
         )
-        save_policy(final, net, teacher.contract, meta_for(0, len(views)), mirror_average=cfg.equivariant)
-        rec0 = {
-            "iteration": 0,
+        save_policy(final, net, teacher.contract, meta, mirror_average=cfg.equivariant)
+        return path, {
             "samples": len(views),
             "fit_s": round(time.monotonic() - t1, 1),
             **{f"fit_{k2}": round(v2, 4) for k2, v2 in fit.items()},
-            "policy": path.name,
         }
+
+    def write_record(rec: dict[str, Any]) -> None:
         with log_path.open("a") as fh:
-            fh.write(json.dumps(rec0) + "\n")
-        log.info("fit on the pooled data: %s (%.0f s)", path, rec0["fit_s"])
+            fh.write(json.dumps(rec) + "\n")
+
+    if cfg.fit_first:
+        path, fitted = fit_and_save(0, cfg.seed)
+        write_record({"iteration": 0, **fitted, "policy": path.name})
+        log.info("fit on the pooled data: %s (%.0f s)", path, fitted["fit_s"])
     for k in range(cfg.iterations):
         beta = cfg.beta(k)
         t0 = time.monotonic()
@@ -495,42 +499,30 @@ def run_dagger(cfg: DaggerConfig, out: Path) -> Path:
             float(np.mean(eps)) if eps else float("nan"),
             100 * agree,
         )
-        views = np.concatenate(pools["views"])
-        probs = np.concatenate(pools["probs"])
-        values = np.concatenate(pools["values"])
-        t1 = time.monotonic()
-        fit = _fit(net, views, probs, values, cfg, cfg.seed + k)
-        t_fit = time.monotonic() - t1
-        meta = meta_for(k + 1, len(views))
-        path = save_policy(
-            out / f"policy_iter{k + 1}.pt", net, teacher.contract, meta, mirror_average=cfg.equivariant
+        path, fitted = fit_and_save(k + 1, cfg.seed + k)
+        write_record(
+            {
+                "iteration": k + 1,
+                "beta": beta,
+                "new_steps": n_new,
+                "collect_s": round(t_collect, 1),
+                "collect_steps_per_s": round(n_new / max(t_collect, 1e-9), 1),
+                "episodes": len(eps),
+                "collisions": collisions,
+                "rollout_mean_safe_flight_m": round(float(np.mean(eps)), 2) if eps else None,
+                "rollout_student_agreement": round(agree, 4),
+                "teacher_flown": sum(b.teacher_flown for b in batches),
+                **fitted,
+                "policy": path.name,
+            }
         )
-        save_policy(final, net, teacher.contract, meta, mirror_average=cfg.equivariant)
-        rec = {
-            "iteration": k + 1,
-            "beta": beta,
-            "new_steps": n_new,
-            "samples": len(views),
-            "collect_s": round(t_collect, 1),
-            "collect_steps_per_s": round(n_new / max(t_collect, 1e-9), 1),
-            "fit_s": round(t_fit, 1),
-            "episodes": len(eps),
-            "collisions": collisions,
-            "rollout_mean_safe_flight_m": round(float(np.mean(eps)), 2) if eps else None,
-            "rollout_student_agreement": round(agree, 4),
-            "teacher_flown": sum(b.teacher_flown for b in batches),
-            **{f"fit_{k2}": round(v2, 4) for k2, v2 in fit.items()},
-            "policy": path.name,
-        }
-        with log_path.open("a") as f:
-            f.write(json.dumps(rec) + "\n")
         elapsed = time.monotonic() - t_run
         log.info(
             "iteration %d/%d done: %s (fit %.0f s); %.1f min elapsed, about %.1f min to go",
             k + 1,
             cfg.iterations,
             path,
-            t_fit,
+            fitted["fit_s"],
             elapsed / 60,
             elapsed / (k + 1) * (cfg.iterations - k - 1) / 60,
         )
