@@ -25,12 +25,12 @@ import functools
 import itertools
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -63,10 +63,6 @@ from shared.transport import ZenohOptions, declare_alive, free_port, open_sessio
 from sim.tello import EmulatorConfig, OpenSpace, TelloEmulator, pattern_renderer  # noqa: E402
 from sim.vehicle import Vehicle  # noqa: E402
 from tests.edge.udp_proxy import LossyProxy  # noqa: E402
-
-
-def udp() -> int:
-    return free_port(socket.SOCK_DGRAM)
 
 
 def pct(xs: list[float], q: float) -> float:
@@ -142,29 +138,48 @@ class Bus:
             s.undeclare()
 
 
-def in_process_rig(
-    session: zenoh.Session, keys: Keyspace, fps: float, cmd_link: Any = None
-) -> tuple[Edge, TelloEmulator, Vehicle, threading.Event]:
-    ports = {"cmd": udp(), "state": udp(), "video": udp()}
+@dataclass
+class InProcessRig:
+    """An emulator and an edge in this process, on one Zenoh session, with a bench bus."""
+
+    session: zenoh.Session
+    bus: Bus
+    edge: Edge
+    emu: TelloEmulator
+    veh: Vehicle
+    stop: threading.Event
+
+    def close(self) -> None:
+        self.stop.set()
+        self.edge.close()
+        self.emu.stop()
+        self.bus.close()
+        self.session.close()
+
+
+def in_process_rig(vehicle: str, fps: float, cmd_link: Any = None) -> InProcessRig:
+    """``cmd_link(port) -> port``: what the edge's commands go through (a lossy proxy)."""
+    session = open_session(ZenohOptions(multicast=False))
+    keys = Keyspace(vehicle=vehicle)
+    bus = Bus(session, keys)
+    ports = TelloPorts.free()
     veh = Vehicle(OpenSpace())
     emu = TelloEmulator(
         veh,
         pattern_renderer(veh, (160, 120)),
         EmulatorConfig(
-            cmd_port=ports["cmd"], state_port=ports["state"], video_port=ports["video"], bind_ip="127.0.0.1",
+            cmd_port=ports.cmd, state_port=ports.state, video_port=ports.video, bind_ip="127.0.0.1",
             render_size=(160, 120), fps=fps, render_fps=15.0,
         ),
     ).start()  # fmt: skip
-    cmd_port = cmd_link(ports["cmd"]) if cmd_link is not None else ports["cmd"]
-    tello = TelloConfig(
-        ip="127.0.0.1", cmd_port=cmd_port, state_port=ports["state"], video_port=ports["video"]
-    )
+    cmd_port = cmd_link(ports.cmd) if cmd_link is not None else ports.cmd
+    tello = TelloConfig(ip="127.0.0.1", cmd_port=cmd_port, state_port=ports.state, video_port=ports.video)
     edge = Edge(
         session, keys, EdgeConfig(tello=tello, failsafe=FailsafeConfig(), bind_ip="127.0.0.1")
     ).start()
     stop = threading.Event()
     threading.Thread(target=edge.run, args=(stop,), daemon=True).start()
-    return edge, emu, veh, stop
+    return InProcessRig(session, bus, edge, emu, veh, stop)
 
 
 def _answered(bus: Bus, cmd: Any) -> bool:
@@ -176,10 +191,8 @@ def _newer(rx: Any, t: float) -> bool:
 
 
 def bench_video(n: int) -> None:
-    session = open_session(ZenohOptions(multicast=False))
-    keys = Keyspace(vehicle="benchvideo")
-    bus = Bus(session, keys)
-    edge, emu, _veh, stop = in_process_rig(session, keys, fps=30.0)
+    rig = in_process_rig("benchvideo", fps=30.0)
+    edge, emu = rig.edge, rig.emu
     state_times: list[float] = []
     edge.state_rx.callbacks.append(lambda _f, now: state_times.append(now))
     backs: dict[str, list[float]] = {"2.5 s": [], "until streamon": []}
@@ -206,11 +219,7 @@ def bench_video(n: int) -> None:
             gaps.append(max(b - a for a, b in itertools.pairwise(ts)))
             time.sleep(1.0)
     finally:
-        stop.set()
-        edge.close()
-        emu.stop()
-        bus.close()
-        session.close()
+        rig.close()
     print(f"video stalls: {n} trials ({failed} without recovery)")
     for kind, xs in backs.items():
         if xs:
@@ -331,9 +340,6 @@ def bench_takeover(n: int) -> None:
 
 
 def bench_lossy(n: int, loss: float, jitter_ms: float) -> None:
-    session = open_session(ZenohOptions(multicast=False))
-    keys = Keyspace(vehicle="benchlossy")
-    bus = Bus(session, keys)
     proxies: list[LossyProxy] = []
 
     def link(port: int) -> int:
@@ -341,7 +347,8 @@ def bench_lossy(n: int, loss: float, jitter_ms: float) -> None:
         proxies.append(px)
         return px.port
 
-    edge, emu, veh, stop = in_process_rig(session, keys, fps=15.0, cmd_link=link)
+    rig = in_process_rig("benchlossy", fps=15.0, cmd_link=link)
+    edge, veh, bus = rig.edge, rig.veh, rig.bus
     px = proxies[0]
     answers: dict[str, int] = {}
     try:
@@ -357,11 +364,7 @@ def bench_lossy(n: int, loss: float, jitter_ms: float) -> None:
             key = "no answer" if ans is None else f"{ans.code}" + (f" ({ans.cause})" if ans.cause else "")
             answers[key] = answers.get(key, 0) + 1
     finally:
-        stop.set()
-        edge.close()
-        emu.stop()
-        bus.close()
-        session.close()
+        rig.close()
         for x in proxies:
             x.close()
     texts = [f"{'cw' if i % 2 == 0 else 'ccw'} {20 + i}" for i in range(n)]
