@@ -17,6 +17,14 @@ from shared.transport import ZenohOptions, free_port, open_session, wait_for_pee
 REPO = Path(__file__).resolve().parents[1]
 
 
+def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A test's publisher whose every sample reaches a live subscriber (BLOCK): the tests judge
+    what the receiver does with each sample sent. With Zenoh's default (DROP) a loaded machine's
+    send queue discards some before they leave (seen in CI: a 5 MB poison heartbeat), which is not
+    the receiver's doing."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 @pytest.fixture
 def zenoh_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"

@@ -21,7 +21,7 @@ from shared.messages import Command, Event, Heartbeat, Sequencer, State, decode,
 from shared.transport import declare_alive, wait_until
 from sim.tello import EmulatorConfig, OpenSpace, TelloEmulator, pattern_renderer
 from sim.vehicle import Vehicle
-from tests.conftest import free_port
+from tests.conftest import free_port, reliable_publisher
 
 
 class TestPilot:
@@ -33,14 +33,13 @@ class TestPilot:
         self.session = session
         self.keys = keys
         self.seq = Sequencer()
-        # BLOCK: the tests judge what the edge does with every command sent. With the default (DROP),
-        # Zenoh's own send queue discards samples under a flood on a loaded machine (seen: 370 of 400
-        # gone before reaching the edge, the one valid rc among them), which is not the edge's doing.
-        cc = zenoh.CongestionControl.BLOCK
-        self._pubs = {src: session.declare_publisher(keys.cmd(src), congestion_control=cc) for src in SOURCES}
+        # Reliable: the tests judge what the edge does with every command and heartbeat sent. With
+        # the default (DROP), Zenoh's own send queue discards samples under a flood on a loaded
+        # machine (seen: 370 of 400 gone before reaching the edge, the one valid rc among them).
+        self._pubs = {src: reliable_publisher(session, keys.cmd(src)) for src in SOURCES}
         #: One session per source, as a pilot and an operator each have their own.
         self.sessions = {src: f"test-{src}" for src in SOURCES}
-        self._hb = session.declare_publisher(keys.heartbeat())
+        self._hb = reliable_publisher(session, keys.heartbeat())
         self.events: list[Event] = []
         self.states: list[State] = []
         self._lock = threading.Lock()

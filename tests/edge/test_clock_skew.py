@@ -15,6 +15,7 @@ import pytest
 
 from shared.messages import Heartbeat, LandCmd, RcCmd, Sequencer, encode, now_ns
 from shared.transport import wait_until
+from tests.conftest import reliable_publisher
 from tests.edge.conftest import Rig
 
 
@@ -22,7 +23,7 @@ class SkewedBeats:
     """Pilot heartbeats at 10 Hz stamped ``skew_ns`` off this host's clock."""
 
     def __init__(self, rig: Rig, skew_ns: int) -> None:
-        self._pub = rig.pilot.session.declare_publisher(rig.keys.heartbeat())
+        self._pub = reliable_publisher(rig.pilot.session, rig.keys.heartbeat())
         self._skew = skew_ns
         self._stop = threading.Event()
         self.last_sent_ns = 0

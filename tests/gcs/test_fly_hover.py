@@ -49,7 +49,7 @@ from shared.messages import (
     event_of,
 )
 from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching, wait_until
-from tests.conftest import Procs, free_port, zenoh_flags
+from tests.conftest import Procs, free_port, reliable_publisher, zenoh_flags
 
 VEHICLE = "fakeveh"
 
@@ -415,7 +415,7 @@ def test_hover_when_vehicle_gone(flight: Flight) -> None:
 
 def test_operator_takes_over_and_releases(flight: Flight) -> None:
     f = flight
-    pub = f.session.declare_publisher(f.keys.cmd("operator"))
+    pub = reliable_publisher(f.session, f.keys.cmd("operator"))
     assert wait_matching(pub, 10)
     seq = Sequencer(start=1000)
     t = time.monotonic()

@@ -33,7 +33,7 @@ from shared.messages import (
     encode,
 )
 from shared.transport import wait_matching, wait_until
-from tests.conftest import Procs, zenoh_flags
+from tests.conftest import Procs, reliable_publisher, zenoh_flags
 
 
 class Watch:
@@ -198,7 +198,7 @@ def test_operator_latch_taken_before_the_pilot_started(
     keys = Keyspace(vehicle="simop")
     w = Watch(hub, keys)
     z = [*zenoh_flags(zenoh_endpoint, listen=False), "--vehicle", keys.vehicle]
-    pub = hub.declare_publisher(keys.cmd("operator"))
+    pub = reliable_publisher(hub, keys.cmd("operator"))
     seq = Sequencer()
     try:
         procs.start("-m", "sim", "--arena", "hallway", "--publish-depth", "--airborne", *z, name="sim")

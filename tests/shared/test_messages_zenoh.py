@@ -37,6 +37,7 @@ from shared.messages import (
     encode,
 )
 from shared.transport import MessageInbox, wait_matching, wait_until
+from tests.conftest import reliable_publisher
 
 KEYS = Keyspace()
 
@@ -104,7 +105,7 @@ def test_every_message_kind_round_trips(zenoh_pair: tuple[zenoh.Session, zenoh.S
 
     leaves = sorted(set(k for k, _ in ALL_MESSAGES))
     inboxes = [MessageInbox(b, KEY_OF[leaf], DECODERS[leaf], on) for leaf in leaves]
-    pubs = {leaf: a.declare_publisher(KEY_OF[leaf]) for leaf in leaves}
+    pubs = {leaf: reliable_publisher(a, KEY_OF[leaf]) for leaf in leaves}
     for p in pubs.values():
         assert wait_matching(p, 5.0)
     sent = []
@@ -207,7 +208,7 @@ def test_handler_exception_does_not_kill_subscription(
             raise RuntimeError("boom")
 
     inbox = MessageInbox(b, KEYS.heartbeat(), partial(decode, type_=Heartbeat), handler)
-    pub = a.declare_publisher(KEYS.heartbeat())
+    pub = reliable_publisher(a, KEYS.heartbeat())
     assert wait_matching(pub, 5.0)
     seq = Sequencer()
     for _ in range(3):

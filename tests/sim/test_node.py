@@ -29,7 +29,7 @@ from shared.messages import (
     now_ns,
 )
 from shared.transport import Newest, Presence, attachment_json, declare_alive, wait_matching, wait_until
-from tests.conftest import Procs, zenoh_flags
+from tests.conftest import Procs, reliable_publisher, zenoh_flags
 
 
 class Seen:
@@ -137,8 +137,8 @@ def test_sim_node_end_to_end(hub: zenoh.Session, zenoh_endpoint: str, procs: Pro
     st = seen.last_state()
     assert st.flying is False and st.pose_m is not None and st.collided is False and st.battery_pct > 90
 
-    pub = hub.declare_publisher(keys.cmd("pilot"))
-    op = hub.declare_publisher(keys.cmd("operator"))
+    pub = reliable_publisher(hub, keys.cmd("pilot"))
+    op = reliable_publisher(hub, keys.cmd("operator"))
     assert wait_matching(pub, 10) and wait_matching(op, 10)
     seq = Sequencer()
 
@@ -235,11 +235,12 @@ import sys, time
 from shared.keys import Keyspace, payload_limit
 from shared.messages import Heartbeat, RcCmd, Sequencer, TakeoffCmd, encode
 from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching
+from tests.conftest import reliable_publisher
 endpoint, vehicle = sys.argv[1:3]
 s = open_session(ZenohOptions(connect=[endpoint], multicast=False))
 keys = Keyspace(vehicle=vehicle)
 token = declare_alive(s, keys, "pilot")
-hb, cmd = s.declare_publisher(keys.heartbeat()), s.declare_publisher(keys.cmd("pilot"))
+hb, cmd = reliable_publisher(s, keys.heartbeat()), reliable_publisher(s, keys.cmd("pilot"))
 assert wait_matching(cmd, 30)
 seq, hb_seq = Sequencer(), Sequencer()
 cmd.put(encode(seq.stamp(TakeoffCmd())))
@@ -320,7 +321,7 @@ def test_sim_without_a_pilot_is_not_landed_and_flags_configure_the_rule(
         "--vehicle", "plain", *zenoh_flags(zenoh_endpoint, listen=False), name="sim",
     )  # fmt: skip
     assert wait_until(lambda: len(seen.states) >= 2, 30), Procs.output(sim)
-    pub = hub.declare_publisher(keys.cmd("pilot"))
+    pub = reliable_publisher(hub, keys.cmd("pilot"))
     assert wait_matching(pub, 10)
     seq = Sequencer()
     pub.put(encode(seq.stamp(TakeoffCmd())))
@@ -332,7 +333,7 @@ def test_sim_without_a_pilot_is_not_landed_and_flags_configure_the_rule(
 
     # Now a pilot appears (its token), beats twice and hangs: landed 1.5 s later, no hover step.
     token = declare_alive(hub, keys, "pilot")
-    hb = hub.declare_publisher(keys.heartbeat())
+    hb = reliable_publisher(hub, keys.heartbeat())
     # The two beats must reach the simulator (routes form asynchronously): wait for its subscriber.
     assert wait_matching(hb, 10)
     hb_seq = Sequencer()
@@ -359,11 +360,12 @@ import sys, time
 from shared.keys import Keyspace, payload_limit
 from shared.messages import RcCmd, Sequencer, TakeoffCmd, encode, new_session_id
 from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching
+from tests.conftest import reliable_publisher
 endpoint, vehicle = sys.argv[1:3]
 s = open_session(ZenohOptions(connect=[endpoint], multicast=False))
 keys = Keyspace(vehicle=vehicle)
 token = declare_alive(s, keys, "operator")
-cmd = s.declare_publisher(keys.cmd("operator"))
+cmd = reliable_publisher(s, keys.cmd("operator"))
 assert wait_matching(cmd, 30)
 seq, session = Sequencer(), new_session_id()
 cmd.put(encode(seq.stamp(TakeoffCmd(session=session))))

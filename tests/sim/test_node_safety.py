@@ -137,11 +137,12 @@ import sys, time
 from shared.keys import Keyspace
 from shared.messages import Heartbeat, RcCmd, Sequencer, TakeoffCmd, encode
 from shared.transport import ZenohOptions, declare_alive, open_session, wait_matching
+from tests.conftest import reliable_publisher
 endpoint, vehicle = sys.argv[1:3]
 s = open_session(ZenohOptions(connect=[endpoint], multicast=False))
 keys = Keyspace(vehicle=vehicle)
 token = declare_alive(s, keys, "pilot")
-hb, cmd = s.declare_publisher(keys.heartbeat()), s.declare_publisher(keys.cmd("pilot"))
+hb, cmd = reliable_publisher(s, keys.heartbeat()), reliable_publisher(s, keys.cmd("pilot"))
 assert wait_matching(cmd, 30)
 seq, hb_seq = Sequencer(), Sequencer()
 cmd.put(encode(seq.stamp(TakeoffCmd())))
