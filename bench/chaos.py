@@ -618,14 +618,18 @@ def poison_keys() -> list[str]:
     ]  # fmt: skip
 
 
-def rss_mb(pid: int) -> tuple[float, float]:
-    """(VmRSS, VmHWM) of a process in MB, from /proc (Linux)."""
+def memory_mb(pid: int) -> dict[str, float]:
+    """A process's memory in MB, from /proc (Linux): ``rss`` (VmRSS), ``peak`` (VmHWM), and the
+    resident set split into ``anon`` (its own heap) and ``shmem`` (shared memory it mapped: on one
+    host Zenoh carries samples over 3 KB in each sender's shared-memory pool, 16 MB by default,
+    which every receiver maps and counts in its RSS as it reads them)."""
+    fields = {"VmRSS:": "rss", "VmHWM:": "peak", "RssAnon:": "anon", "RssShmem:": "shmem"}
     got = {}
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(("VmRSS:", "VmHWM:")):
-            name, value = line.split(":", 1)
-            got[name] = int(value.split()[0]) / 1024
-    return round(got["VmRSS"], 1), round(got["VmHWM"], 1)
+        name = line.split(None, 1)[0] if line else ""
+        if name in fields:
+            got[fields[name]] = round(int(line.split()[1]) / 1024, 1)
+    return got
 
 
 def poison_floods(rig: Rig, floods: int = 3, repeat: int = 3) -> dict[str, Any]:
@@ -643,8 +647,8 @@ def poison_floods(rig: Rig, floods: int = 3, repeat: int = 3) -> dict[str, Any]:
     }
     payloads = poison_payloads()
     try:
-        base = {n: rss_mb(p.pid)[0] for n, p in named.items()}
-        after: dict[str, list[float]] = {n: [] for n in named}
+        base = {n: memory_mb(p.pid) for n, p in named.items()}
+        after: dict[str, list[dict[str, float]]] = {n: [] for n in named}
         sent = 0
         for _ in range(floods):
             for _r in range(repeat):
@@ -655,8 +659,8 @@ def poison_floods(rig: Rig, floods: int = 3, repeat: int = 3) -> dict[str, Any]:
             time.sleep(2.0)  # let every process digest it
             for n, p in named.items():
                 if p.poll() is None:
-                    after[n].append(rss_mb(p.pid)[0])
-        peak = {n: rss_mb(p.pid)[1] for n, p in named.items() if p.poll() is None}
+                    after[n].append(memory_mb(p.pid))
+        peak = {n: memory_mb(p.pid)["peak"] for n, p in named.items() if p.poll() is None}
         alive = {n: p.poll() is None for n, p in named.items()}
         flying = rig.watch.flying()
     finally:
@@ -675,9 +679,13 @@ def poison_floods(rig: Rig, floods: int = 3, repeat: int = 3) -> dict[str, Any]:
         "alive": alive,
         "still_flying": flying,
         "tracebacks": tracebacks,
-        "rss_base_mb": base,
-        "rss_after_floods_mb": after,
+        "rss_base_mb": {n: m["rss"] for n, m in base.items()},
+        "rss_after_floods_mb": {n: [m["rss"] for m in ms] for n, ms in after.items()},
         "rss_peak_mb": peak,
+        # The split of each figure above (memory_mb): growth in ``anon`` is the process's own.
+        "anon_base_mb": {n: m["anon"] for n, m in base.items()},
+        "anon_after_floods_mb": {n: [m["anon"] for m in ms] for n, ms in after.items()},
+        "shmem_after_floods_mb": {n: [m["shmem"] for m in ms] for n, ms in after.items()},
         "recorder_exit": recorder.returncode,
     }
 
@@ -758,15 +766,24 @@ def table(results: dict[str, Any]) -> str:
     if poison:
         lines += [
             "",
-            f"| poison ({poison['messages']} messages on {poison['keys']} keys, 3 floods) | alive "
-            "| tracebacks | RSS base (MB) | RSS after each flood (MB) | peak (MB) |",
-            "|---|---|---|---|---|---|",
+            f"| poison ({poison['messages']} messages on {poison['keys']} keys, "
+            f"{len(next(iter(poison['rss_after_floods_mb'].values()), []))} floods) | alive "
+            "| tracebacks | RSS base (MB) | RSS after each flood (MB) | peak (MB) "
+            "| own heap (RssAnon) base; after each flood (MB) "
+            "| shared memory (RssShmem) after each flood (MB) |",
+            "|---|---|---|---|---|---|---|---|",
         ]
+
+        def row(xs: list[float]) -> str:
+            return ", ".join(f"{x:.0f}" for x in xs)
+
         for n, alive in poison["alive"].items():
-            after = ", ".join(f"{x:.0f}" for x in poison["rss_after_floods_mb"][n])
             lines.append(
                 f"| {n} | {'yes' if alive else 'NO'} | {poison['tracebacks'][n]} "
-                f"| {poison['rss_base_mb'][n]:.0f} | {after} | {poison['rss_peak_mb'].get(n, 0):.0f} |"
+                f"| {poison['rss_base_mb'][n]:.0f} | {row(poison['rss_after_floods_mb'][n])} "
+                f"| {poison['rss_peak_mb'].get(n, 0):.0f} "
+                f"| {poison['anon_base_mb'][n]:.0f}; {row(poison['anon_after_floods_mb'][n])} "
+                f"| {row(poison['shmem_after_floods_mb'][n])} |"
             )
     return "\n".join(lines)
 
@@ -816,6 +833,7 @@ def main() -> int:
         help="comma-separated: pilot, router, flood, poison (default: all)",
     )
     ap.add_argument("--topologies", default="p2p,router", help="for the pilot faults: p2p, router")
+    ap.add_argument("--floods", type=int, default=3, help="poison floods, one after another (default: 3)")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "chaos", help="where to write")
     ap.add_argument("--role", help=argparse.SUPPRESS)
     ap.add_argument("--listen", help=argparse.SUPPRESS)
@@ -828,8 +846,8 @@ def main() -> int:
         return flood_main(args.listen, args.rate, args.seconds)
     scenarios = [s for s in args.scenarios.split(",") if s]
     bad = set(scenarios) - {"pilot", "router", "flood", "poison"}
-    if bad or args.trials < 1:
-        ap.error(f"unknown scenario(s) {sorted(bad)}" if bad else "--trials must be >= 1")
+    if bad or args.trials < 1 or args.floods < 1:
+        ap.error(f"unknown scenario(s) {sorted(bad)}" if bad else "--trials and --floods must be >= 1")
     logdir = Path(tempfile.mkdtemp(prefix="chaos-logs-"))
     cmd = "bench/chaos.py " + " ".join(sys.argv[1:])
     results: dict[str, Any] = {"command": cmd, "load_start": load(), "logs": str(logdir)}
@@ -848,7 +866,7 @@ def main() -> int:
     if "poison" in scenarios:
         rig = start_rig(Procs(logdir), "p2p")
         try:
-            results["poison"] = poison_floods(rig)
+            results["poison"] = poison_floods(rig, floods=args.floods)
         finally:
             rig.close()
         print(f"poison: {results['poison']}  (load {load()})", flush=True)

@@ -44,6 +44,12 @@ PAYLOAD_LIMITS: dict[str, int] = {
 DEFAULT_PAYLOAD_LIMIT = 256 * _KIB
 #: Attachments (camera and depth headers, JSON) are at most this many bytes.
 ATTACHMENT_LIMIT = 4 * _KIB
+#: The largest message a session reassembles (Zenoh's ``transport/link/rx/max_message_size``,
+#: set by ``shared.transport``): the largest payload limit, its attachment and room for Zenoh's
+#: own header. A larger message is dropped inside Zenoh before it is reassembled, instead of
+#: Zenoh's default of 1 GiB: fourteen 100 MB messages left a bare subscriber 190 MB larger
+#: (the per-key limits above are checked only once a sample is whole).
+REASSEMBLY_LIMIT = max(PAYLOAD_LIMITS.values()) + ATTACHMENT_LIMIT + 64 * _KIB
 
 
 def payload_limit(key: str) -> int:

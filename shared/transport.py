@@ -25,7 +25,7 @@ from typing import Any, Protocol
 import zenoh
 
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
-from shared.keys import ATTACHMENT_LIMIT, Keyspace, Role, payload_limit
+from shared.keys import ATTACHMENT_LIMIT, REASSEMBLY_LIMIT, Keyspace, Role, payload_limit
 from shared.messages import DropCounter, MessageError, json_depth_over
 
 log = logging.getLogger(__name__)
@@ -41,6 +41,8 @@ _log_lock = threading.Lock()
 #: a dead loopback or LAN endpoint every 0.5 s costs nothing worth saving on a control link.
 #: A config file's own ``connect/retry`` wins.
 CONTROL_LINK_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+#: Zenoh 1.x's default ``transport/link/rx/max_message_size`` (1 GiB), replaced by ours.
+_ZENOH_MAX_MESSAGE = 1 << 30
 
 #: Zenoh's link protocols (``<protocol>/<address>``); those of IP carry ``host:port``.
 ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
@@ -130,6 +132,9 @@ class ZenohOptions:
         conf.insert_json5("timestamping/enabled", "true")
         if conf.get_json("connect/retry") in ("null", ""):
             conf.insert_json5("connect/retry", json.dumps(CONTROL_LINK_RETRY))
+        # Bound reassembly (shared.keys.REASSEMBLY_LIMIT); a config file's own bound wins.
+        if json.loads(conf.get_json("transport/link/rx/max_message_size")) == _ZENOH_MAX_MESSAGE:
+            conf.insert_json5("transport/link/rx/max_message_size", str(REASSEMBLY_LIMIT))
         for k, v in self.extra.items():
             conf.insert_json5(k, v)
         return conf

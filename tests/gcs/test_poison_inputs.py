@@ -15,7 +15,7 @@ from gcs.depth.sim_truth import SimTruthBackend, TruthDepthError, decode_truth_d
 from gcs.pilot.pipeline import Frame, FrameSlot, Pipeline
 from gcs.pilot.vehicle import VehicleWatch
 from shared.camera import encode_jpeg
-from shared.keys import Keyspace
+from shared.keys import PAYLOAD_LIMITS, Keyspace
 from shared.messages import CameraHeader, encode
 from shared.transport import wait_matching, wait_until
 
@@ -104,7 +104,7 @@ def test_pilot_subscriptions_count_poison(
             p.put(payload)
     cam.put(big)
     cam.put(b"\xff\xd8", attachment=b" " * 10_000)
-    dep.put(bytes(20_000_000))
+    dep.put(bytes(PAYLOAD_LIMITS["sim/depth"] + 1))  # one over the key's limit, under reassembly's
     dep.put(forged_npy((100_000, 100_000)))
     dep.put(b"\x00" * 64, attachment=DEEP)
     assert wait_until(lambda: watch.drops.total == 12, 10.0), dict(watch.drops.counts)

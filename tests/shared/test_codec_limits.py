@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import struct
 import threading
 import time
@@ -18,7 +19,7 @@ import pytest
 import zenoh
 
 from shared.camera import MAX_PIXELS, decode_jpeg, decode_png, encode_jpeg, jpeg_size, png_size
-from shared.keys import ATTACHMENT_LIMIT, PAYLOAD_LIMITS, Keyspace, payload_limit
+from shared.keys import ATTACHMENT_LIMIT, PAYLOAD_LIMITS, REASSEMBLY_LIMIT, Keyspace, payload_limit
 from shared.messages import (
     INT64_MAX,
     MAX_JSON_DEPTH,
@@ -37,7 +38,15 @@ from shared.messages import (
     encode,
     json_depth_over,
 )
-from shared.transport import EventSender, MessageInbox, safe_callback, wait_matching, wait_until
+from shared.transport import (
+    EventSender,
+    MessageInbox,
+    ZenohOptions,
+    safe_callback,
+    wait_matching,
+    wait_until,
+)
+from tests.conftest import REPO
 
 KEYS = Keyspace(vehicle="codec")
 
@@ -234,7 +243,44 @@ def test_payload_limits_table() -> None:
         assert KEYS.leaf(getattr(KEYS, leaf)()) in PAYLOAD_LIMITS
 
 
+def test_reassembly_limit_covers_every_key_and_is_the_routers() -> None:
+    """Zenoh reassembles no message larger than our largest key's payload and attachment (not
+    its 1 GiB default); the routers we ship (zenohd reads their files) say the same number."""
+    assert max(PAYLOAD_LIMITS.values()) + ATTACHMENT_LIMIT <= REASSEMBLY_LIMIT
+    conf = ZenohOptions(multicast=False).to_config()
+    assert int(conf.get_json("transport/link/rx/max_message_size")) == REASSEMBLY_LIMIT
+    for path in ("deploy/zenoh/router.json5", "deploy/zenoh-secure/router.json5"):
+        text = (REPO / path).read_text()
+        got = re.findall(r"max_message_size:\s*(\d+)", text)
+        assert got == [str(REASSEMBLY_LIMIT)], (path, got)
+
+
+def test_a_config_files_own_reassembly_limit_wins(tmp_path: Any) -> None:
+    f = tmp_path / "z.json5"
+    f.write_text("{ transport: { link: { rx: { max_message_size: 123456 } } } }")
+    conf = ZenohOptions(multicast=False, config_file=f).to_config()
+    assert int(conf.get_json("transport/link/rx/max_message_size")) == 123456
+
+
 # ---------------------------------------------------------------- receiving side
+
+
+def test_a_message_over_the_reassembly_limit_never_reaches_a_callback(
+    zenoh_pair: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """Dropped inside Zenoh before it is whole (no 1 GiB buffer for a hostile peer to fill); the
+    link stays up: the small message after it arrives."""
+    a, b = zenoh_pair
+    sizes: list[int] = []
+    sub = b.declare_subscriber(KEYS.camera(), lambda s: sizes.append(len(s.payload)))
+    pub = a.declare_publisher(KEYS.camera(), congestion_control=zenoh.CongestionControl.BLOCK)
+    assert wait_matching(pub, 5.0)
+    pub.put(bytes(REASSEMBLY_LIMIT + (1 << 20)))
+    pub.put(b"after")
+    assert wait_until(lambda: 5 in sizes, 10.0), sizes
+    time.sleep(0.2)
+    assert sizes == [5]
+    sub.undeclare()
 
 
 def test_poison_on_a_real_subscription_is_counted_never_raised(

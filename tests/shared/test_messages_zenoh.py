@@ -161,7 +161,9 @@ BAD_COMMANDS: list[tuple[bytes, str]] = [
     (b'{"kind": "warp"}', "bad_value"),
     (b'{"kind": "rc", "fb": 10, "ttl_ms": 1001}', "out_of_range"),  # rc on the wire: ttl <= 1000
     (b'{"v": 1, "kind": "land"}', "version"),  # commands are at version 2
-    (b"x" * (50 * 1024 * 1024), "too_large"),
+    # Over the command limit, under the reassembly limit (a larger one never leaves Zenoh:
+    # tests/shared/test_codec_limits.py).
+    (b"x" * (5 * 1024 * 1024), "too_large"),
 ]
 
 
@@ -179,7 +181,7 @@ def test_receiver_counts_bad_input_and_keeps_working(zenoh_pair: tuple[zenoh.Ses
     a, b = zenoh_pair
     good: list[Any] = []
     inbox = MessageInbox(b, KEYS.cmd("pilot"), decode_command, lambda m, _s: good.append(m))
-    # BLOCK, so that the 50 MB payload really reaches the receiver instead of being dropped by
+    # BLOCK, so that the 5 MB payload really reaches the receiver instead of being dropped by
     # Zenoh's congestion control: the receiver, not the transport, must be what rejects it.
     pub = a.declare_publisher(KEYS.cmd("pilot"), congestion_control=zenoh.CongestionControl.BLOCK)
     assert wait_matching(pub, 5.0)
