@@ -10,6 +10,8 @@ such source (the edge never sends it, and never imports this module).
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 from shared.keys import ATTACHMENT_LIMIT
@@ -28,11 +30,22 @@ def encode_truth_depth(
     return np.ascontiguousarray(depth, dtype=NUMPY_DTYPES[dtype]).tobytes(), encode(head)
 
 
-def decode_truth_depth(payload: bytes, attachment: bytes | None) -> tuple[np.ndarray, TruthDepthHeader]:
+class Payload(Protocol):
+    """A sample's payload not yet copied out (``zenoh.ZBytes``): its length is known for free."""
+
+    def __len__(self) -> int: ...
+
+    def to_bytes(self) -> bytes: ...
+
+
+def decode_truth_depth(
+    payload: bytes | Payload, attachment: bytes | None
+) -> tuple[np.ndarray, TruthDepthHeader]:
     """(metric depth float32 (H, W), its header); a :class:`MessageError` for anything else.
 
     The header is checked (size, nesting, types, the size bounds of ``TruthDepthHeader``) and the
-    payload's length against it before any array is made."""
+    payload's length against it before any array is made, and before a Zenoh payload is copied
+    out: a forged sample up to the key's 16 MB limit costs a length check, not a copy."""
     if attachment is None:
         raise MessageError("missing", "truth depth without its header attachment {width, height, dtype}")
     head = decode(attachment, TruthDepthHeader, ATTACHMENT_LIMIT)
@@ -43,5 +56,6 @@ def decode_truth_depth(payload: bytes, attachment: bytes | None) -> tuple[np.nda
             "size", f"truth depth of {len(payload)} bytes, its header says {head.width}x{head.height} "
             f"{head.dtype} ({want} bytes)",
         )  # fmt: skip
-    depth = np.frombuffer(payload, dtype=np_dtype).reshape(head.height, head.width).astype(np.float32)
+    raw = payload if isinstance(payload, bytes) else payload.to_bytes()
+    depth = np.frombuffer(raw, dtype=np_dtype).reshape(head.height, head.width).astype(np.float32)
     return depth, head

@@ -31,6 +31,7 @@ import numpy as np
 from gcs.depth.base import DepthOutput
 from shared.messages import DropCounter, MessageError
 from shared.transport import safe_callback
+from shared.truth_depth import Payload
 from shared.truth_depth import decode_truth_depth as shared_decode_truth_depth
 from shared.view import METRIC_SPAN_MIN
 
@@ -53,11 +54,19 @@ def decode_truth_depth(payload: bytes, attachment: bytes | str | None = None) ->
     return decode_truth_sample(payload, attachment)[0]
 
 
-def decode_truth_sample(payload: bytes, attachment: bytes | str | None) -> tuple[np.ndarray, int | None]:
-    """(metric depth, the camera frame's seq, None for a ``.npy`` payload); TruthDepthError else."""
-    if payload[:6] == _NPY_MAGIC:
-        return _decode_npy(payload), None
+def decode_truth_sample(
+    payload: bytes | Payload, attachment: bytes | str | None
+) -> tuple[np.ndarray, int | None]:
+    """(metric depth, the camera frame's seq, None for a ``.npy`` payload); TruthDepthError else.
+
+    A Zenoh payload (``Payload``) with a header is copied out only once its length matches the
+    header; one without (a ``.npy`` file's bytes) is copied to be read."""
     raw = attachment.encode() if isinstance(attachment, str) else attachment
+    if raw is None:
+        data = payload if isinstance(payload, bytes) else payload.to_bytes()
+        if data[:6] == _NPY_MAGIC:
+            return _decode_npy(data), None
+        payload = data
     try:
         depth, head = shared_decode_truth_depth(payload, raw)
     except MessageError as e:
@@ -144,7 +153,7 @@ class SimTruthBackend:
         def on_sample(sample: Any) -> None:
             att = None if sample.attachment is None else sample.attachment.to_bytes()
             try:
-                depth, seq = decode_truth_sample(sample.payload.to_bytes(), att)
+                depth, seq = decode_truth_sample(sample.payload, att)
                 self.set_truth(depth, seq)
             except TruthDepthError as e:
                 self.dropped += 1
