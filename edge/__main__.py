@@ -13,6 +13,7 @@ import zenoh
 from edge.failsafe import FailsafeConfig
 from edge.relay import Edge, EdgeConfig
 from edge.tello import PortInUseError, TelloConfig
+from shared.camera import jpeg_quality_problem
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, flag_of
 from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
@@ -84,8 +85,8 @@ def config_error(cfg: EdgeConfig) -> str | None:
         port = getattr(cfg.tello, name)
         if not 0 <= port <= 65535:
             return f"{flag_of(name, TELLO_PREFIX)} {port} is not a port (0..65535)"
-    if not 1 <= cfg.jpeg_quality <= 100:
-        return f"{flag_of('jpeg_quality')} {cfg.jpeg_quality} is not 1..100"
+    if problem := jpeg_quality_problem(cfg.jpeg_quality):
+        return f"{flag_of('jpeg_quality')} {problem}"
     return None
 
 

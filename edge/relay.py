@@ -59,7 +59,7 @@ from edge.tello import (
 )
 from edge.video import AccessUnit, VideoReceiver
 from shared.arbiter import CommandGate
-from shared.camera import encode_jpeg
+from shared.camera import STREAM_JPEG_QUALITY, encode_jpeg
 from shared.events import Cause, EventCode, Note, RateLimit, tello_cause
 from shared.keys import Keyspace
 from shared.messages import (
@@ -104,7 +104,7 @@ class EdgeConfig:
     #: video either.
     video: bool = True
     #: JPEG quality of the relayed frames (1..100).
-    jpeg_quality: int = 85
+    jpeg_quality: int = STREAM_JPEG_QUALITY
     #: Address to bind the state and video sockets on.
     bind_ip: str = field(default="0.0.0.0", metadata={"metavar": "IP"})
     #: Longest wait for takeoff/land acknowledgements (s).

@@ -86,7 +86,17 @@ def check_size(w: int, h: int, what: str, max_pixels: int = MAX_PIXELS) -> None:
         raise MessageError("too_large", f"{what} of {w}x{h} pixels is over the limit ({max_pixels} pixels)")
 
 
-def encode_jpeg(rgb: np.ndarray, quality: int = 85) -> bytes:
+#: The camera stream's JPEG quality (the edge's and the simulator's default); the views made the
+#: pilot's way (evaluation, training, DAgger, the depth network's data) go through the same.
+STREAM_JPEG_QUALITY = 85
+
+
+def jpeg_quality_problem(quality: int) -> str | None:
+    """Why ``quality`` is no JPEG quality (OpenCV would clamp it silently), else None."""
+    return None if 1 <= quality <= 100 else f"{quality} is not a JPEG quality (1..100)"
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = STREAM_JPEG_QUALITY) -> bytes:
     """JPEG bytes of an RGB uint8 image (H, W, 3)."""
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {rgb.dtype} {rgb.shape}")

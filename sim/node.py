@@ -64,7 +64,7 @@ import numpy as np
 import zenoh
 
 from shared.arbiter import CommandGate, CommandLanes, lane_of
-from shared.camera import encode_jpeg
+from shared.camera import STREAM_JPEG_QUALITY, encode_jpeg, jpeg_quality_problem
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 from shared.events import Note, RateLimit
 from shared.failsafe import (
@@ -144,7 +144,7 @@ class NodeConfig:
     #: Pace simulated time to the wall clock (--no-realtime: as fast as the CPU allows).
     realtime: bool = True
     #: JPEG quality 1..100.
-    jpeg_quality: int = 85
+    jpeg_quality: int = STREAM_JPEG_QUALITY
     #: Collision margin around the 10x10x4 cm body (m).
     margin: float = 0.05
     #: No pilot heartbeat or liveliness this long while flying: hover (s; 0: off).
@@ -158,8 +158,8 @@ class NodeConfig:
 
     def __post_init__(self) -> None:
         check_size("--camera-size", self.camera_size)
-        if not 1 <= self.jpeg_quality <= 100:
-            raise ValueError(f"--jpeg-quality {self.jpeg_quality}: must be 1..100")
+        if problem := jpeg_quality_problem(self.jpeg_quality):
+            raise ValueError(f"--jpeg-quality {problem}")
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:

@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from shared.camera import decode_jpeg, encode_jpeg
+from shared.camera import STREAM_JPEG_QUALITY, decode_jpeg, encode_jpeg
 from shared.sim_env import ENV_ID, extras
 
 log = logging.getLogger(__name__)
@@ -81,7 +81,9 @@ def metric_at(depth_m: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return np.where(good, 1.0 / np.maximum(inv, 1e-6), np.inf).astype(np.float16)
 
 
-def camera_pipeline(rgb: np.ndarray, in_hw: tuple[int, int], jpeg_quality: int = 85) -> np.ndarray:
+def camera_pipeline(
+    rgb: np.ndarray, in_hw: tuple[int, int], jpeg_quality: int = STREAM_JPEG_QUALITY
+) -> np.ndarray:
     """What the GCS sees: JPEG round trip at stream size, then squashed to the network input."""
     img = decode_jpeg(encode_jpeg(np.ascontiguousarray(rgb), jpeg_quality))
     h, w = in_hw

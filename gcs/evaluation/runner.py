@@ -27,6 +27,7 @@ import numpy as np
 
 from gcs.evaluation.spec import BASELINES, EvalSpec
 from shared.baselines import RandomActor, StraightActor
+from shared.camera import STREAM_JPEG_QUALITY
 from shared.grid import ActionGrid
 from shared.msf import FlightAccount
 from shared.sim_env import extras, pose_xy
@@ -181,7 +182,9 @@ def sim_truth_view(env: Any, obs: np.ndarray) -> np.ndarray:
     return np.asarray(obs)[0]
 
 
-def backend_view(backend: Any, frame_size: tuple[int, int], jpeg_quality: int | None = 85) -> ViewFn:
+def backend_view(
+    backend: Any, frame_size: tuple[int, int], jpeg_quality: int | None = STREAM_JPEG_QUALITY
+) -> ViewFn:
     """A view function that renders RGB at the current pose and makes the pilot's view of it.
 
     The frame goes through the camera JPEG at ``jpeg_quality`` (the simulator's stream: 85) and

@@ -9,6 +9,7 @@ from typing import Any, Literal
 
 from gcs.assets import shipped_policy
 from gcs.depth import DepthName
+from shared.camera import STREAM_JPEG_QUALITY
 from shared.grid import ActionGrid
 from shared.sim_env import ENV_ID
 
@@ -48,7 +49,7 @@ class EvalSpec:
     frame_size: tuple[int, int] = (320, 240)
     #: JPEG quality of the rendered frame before a depth backend other than sim-truth, as the
     #: simulator's camera stream sends it (0: no JPEG).
-    jpeg_quality: int | None = 85
+    jpeg_quality: int | None = STREAM_JPEG_QUALITY
     #: Gymnasium env id.
     env_id: str = DEFAULT_ENV_ID
     #: Extra env kwargs (e.g. randomisation), as JSON on the command line.

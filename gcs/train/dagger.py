@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from gcs.assets import shipped_policy
+from shared.camera import STREAM_JPEG_QUALITY, jpeg_quality_problem
 from shared.sim_env import ENV_ID
 
 log = logging.getLogger(__name__)
@@ -80,7 +81,7 @@ class DaggerConfig:
     depth_engine: str = "onnxruntime"
     #: Rendered frame (WxH) and its camera JPEG quality: the simulator's stream, what the pilot sees.
     frame_size: tuple[int, int] = (320, 240)
-    jpeg_quality: int = 85
+    jpeg_quality: int = STREAM_JPEG_QUALITY
     #: DAgger iterations (collect, aggregate, fit).
     iterations: int = 2
     #: Env steps collected per iteration, all workers together.
@@ -151,8 +152,8 @@ class DaggerConfig:
             raise ValueError("epochs must be >= 1, batch_size >= 2 and learning_rate > 0")
         if not 0.0 <= self.beta0 <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
             raise ValueError("beta0 and beta_decay must be in [0, 1]")
-        if not 1 <= self.jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality must be 1..100, got {self.jpeg_quality}")
+        if problem := jpeg_quality_problem(self.jpeg_quality):
+            raise ValueError(f"jpeg_quality: {problem}")
         if self.depth == "sim-truth":
             raise ValueError("the student policy must see an estimator, not sim-truth")
         if self.max_episode_steps < 1 or self.value_coef < 0:

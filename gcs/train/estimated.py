@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 from gcs.pilot.pipeline import Depth, frame_view, view_of_rgb
-from shared.camera import encode_jpeg
+from shared.camera import STREAM_JPEG_QUALITY, encode_jpeg
 from shared.messages import DropCounter
 from shared.sim_env import extras
 
@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 #: The simulator's camera stream defaults (``python -m sim``: ``--camera-size 320x240``,
 #: ``--jpeg-quality 85``): what the pilot sees when it flies the simulator.
 PILOT_FRAME_SIZE = (320, 240)
-PILOT_JPEG_QUALITY = 85
+PILOT_JPEG_QUALITY = STREAM_JPEG_QUALITY
 
 
 class EstimatorFailedError(RuntimeError):

@@ -356,7 +356,7 @@ def test_edge_flags_land_in_their_config_fields() -> None:
     [
         (["--tello-cmd-port", "70000"], "--tello-cmd-port 70000 is not a port (0..65535)"),
         (["--tello-local-port", "-1"], "--tello-local-cmd-port -1 is not a port (0..65535)"),
-        (["--jpeg-quality", "101"], "--jpeg-quality 101 is not 1..100"),
+        (["--jpeg-quality", "101"], "--jpeg-quality 101 is not a JPEG quality (1..100)"),
     ],
 )
 def test_edge_refuses_a_bad_value_in_one_line_with_exit_code_2(flags: list[str], words: str) -> None:
