@@ -56,7 +56,7 @@ sys.path.insert(0, str(REPO))
 import zenoh  # noqa: E402
 
 from shared.keys import Keyspace  # noqa: E402
-from shared.messages import DropCounter, Event, State, decode  # noqa: E402
+from shared.messages import CameraHeader, DropCounter, Event, State, decode  # noqa: E402
 from shared.tello_link import TelloPorts  # noqa: E402
 from shared.transport import ZenohOptions, free_port, open_session, safe_callback, wait_until  # noqa: E402
 
@@ -214,18 +214,22 @@ class UdpProxy:
 
 
 class Watch:
-    """A healthy subscriber: camera and state arrival times, the newest state, every event."""
+    """A healthy subscriber: camera and state arrival times, the newest state, every event, and
+    each camera frame's seq (its header's), to tell frames the edge never sent from frames that
+    did not reach this subscriber."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self._lock = threading.Lock()
         self.camera: list[float] = []
+        #: (arrival, seq) of every camera frame whose header decoded.
+        self.camera_seq: list[tuple[float, int]] = []
         self.state: list[float] = []
         self.newest: State | None = None
         self.events: list[tuple[float, str, Event]] = []
         # safe_callback: the poison scenario's own puts reach this session's subscribers too.
         self.drops = DropCounter("chaos watch", log)
         self._subs = [
-            session.declare_subscriber(KEYS.camera(), lambda _s: self._arrive(self.camera)),
+            session.declare_subscriber(KEYS.camera(), safe_callback(self._on_camera, self.drops)),
             session.declare_subscriber(KEYS.state(), safe_callback(self._on_state, self.drops)),
             session.declare_subscriber(KEYS.event_any(), safe_callback(self._on_event, self.drops)),
         ]
@@ -233,6 +237,22 @@ class Watch:
     def _arrive(self, times: list[float]) -> None:
         with self._lock:
             times.append(time.monotonic())
+
+    def _on_camera(self, s: zenoh.Sample) -> None:
+        self._arrive(self.camera)
+        if s.attachment is not None:
+            head = decode(s.attachment.to_bytes(), CameraHeader)
+            with self._lock:
+                self.camera_seq.append((time.monotonic(), head.seq))
+
+    def delivered(self, t0: float, t1: float) -> float | None:
+        """Of the frames the edge numbered between the first and the last one that arrived here in
+        [t0, t1), the fraction that arrived (None: fewer than two arrived)."""
+        with self._lock:
+            seqs = [q for t, q in self.camera_seq if t0 <= t < t1]
+        if len(seqs) < 2:
+            return None
+        return len(set(seqs)) / (max(seqs) - min(seqs) + 1)
 
     def _on_state(self, s: zenoh.Sample) -> None:
         st = decode(s.payload.to_bytes(), State)
@@ -380,6 +400,9 @@ def pilot_fault(rig: Rig, fault: str, frozen_recorder: bool) -> dict[str, Any]:
             "land_s": None if land is None else round(land - t0, 3),
             "camera_hz_before": round(w.rate(w.camera, t_ref - 5.0, t_ref), 2),
             "camera_hz_after": round(w.rate(w.camera, t0, t0 + 5.0), 2),
+            # Rate is the source's too (on 2 cores the emulator and the edge's codec slow down
+            # with the load); delivery is the subscriber's share of what the edge sent.
+            "camera_delivered_after": w.delivered(t0, t0 + 5.0),
             "state_hz_before": round(w.rate(w.state, t_ref - 5.0, t_ref), 2),
             "state_hz_after": round(w.rate(w.state, t0, t0 + 5.0), 2),
         }
@@ -713,7 +736,7 @@ def summarize(rows: list[dict[str, Any]], key: str) -> dict[str, Any]:
 
 
 def _pct(ratios: list[float]) -> str:
-    """Rate after the fault over the rate before, p50 / min, in %."""
+    """Ratios (a rate after the fault over the rate before, a share delivered) p50 / min, in %."""
     if not ratios:
         return "-"
     return f"{100 * statistics.median(ratios):.0f} / {100 * min(ratios):.0f}"
@@ -725,19 +748,20 @@ def table(results: dict[str, Any]) -> str:
     if pilot:
         lines += [
             "| pilot fault | topology | frozen recorder | trials | hover p50 / max (s) | land p50 / max (s) "
-            "| camera kept p50 / min (%) | state kept p50 / min (%) |",
-            "|---|---|---|---|---|---|---|---|",
+            "| camera kept p50 / min (%) | camera delivered p50 / min (%) | state kept p50 / min (%) |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for name, rows in pilot.items():
             h, la = summarize(rows, "hover_s"), summarize(rows, "land_s")
             cam = [r["camera_hz_after"] / r["camera_hz_before"] for r in rows if r["camera_hz_before"]]
             st = [r["state_hz_after"] / r["state_hz_before"] for r in rows if r["state_hz_before"]]
+            dl = [r["camera_delivered_after"] for r in rows if r.get("camera_delivered_after") is not None]
             fault, topo, rec = name.split("/")
             miss = sum(1 for r in rows if r["hover_s"] is None or r["land_s"] is None)
             lines.append(
                 f"| {fault} | {topo} | {rec} | {len(rows)}{f' ({miss} missing)' if miss else ''} "
                 f"| {h.get('p50', '-')} / {h.get('max', '-')} | {la.get('p50', '-')} / {la.get('max', '-')} "
-                f"| {_pct(cam)} | {_pct(st)} |"
+                f"| {_pct(cam)} | {_pct(dl)} | {_pct(st)} |"
             )
     router = results.get("router", [])
     if router:

@@ -63,6 +63,12 @@ def synthetic_frame(i: int) -> tuple[bytes, np.ndarray]:
     return encode_jpeg(rgb), dist.astype(np.float16)
 
 
+def _shm() -> bool:
+    """``--zenoh-shm``: both sessions with Zenoh's shared-memory transport (the publisher child
+    reads it from the environment)."""
+    return os.environ.get("MAVNAV_BENCH_SHM") == "1"
+
+
 def publisher(endpoint: str, fps: float, seconds: float, truth: bool) -> None:
     """The frame source (run in its own process): camera at ``fps`` (+ truth depth)."""
     import zenoh
@@ -71,7 +77,7 @@ def publisher(endpoint: str, fps: float, seconds: float, truth: bool) -> None:
     from shared.transport import ZenohOptions, open_session, wait_for_peers, wait_matching
 
     frames = [synthetic_frame(i) for i in range(30)]
-    with open_session(ZenohOptions(connect=[endpoint], multicast=False)) as s:
+    with open_session(ZenohOptions(connect=[endpoint], multicast=False, shared_memory=_shm())) as s:
         wait_for_peers(s, 10)
         cam = s.declare_publisher(
             KEYS.camera(), encoding=zenoh.Encoding.IMAGE_JPEG, congestion_control=zenoh.CongestionControl.DROP
@@ -136,7 +142,7 @@ def run_pipeline(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     lat: list[float] = []
     stages: dict[str, list[float]] = {}
-    with open_session(ZenohOptions(listen=[endpoint], multicast=False)) as s:
+    with open_session(ZenohOptions(listen=[endpoint], multicast=False, shared_memory=_shm())) as s:
         if hasattr(depth, "attach"):
             depth.attach(s, KEYS.truth_depth())
         slot = FrameSlot(s, KEYS.camera())
@@ -255,7 +261,11 @@ def main() -> int:
     ap.add_argument("--fps", nargs="+", type=float, default=[15.0, 30.0])
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--device", default="auto", help="the GPU for the CUDA rows (default: auto)")
+    ap.add_argument(
+        "--zenoh-shm", action="store_true", help="Zenoh's shared-memory transport on (default: off)"
+    )
     args = ap.parse_args()
+    os.environ["MAVNAV_BENCH_SHM"] = "1" if args.zenoh_shm else "0"
     from gcs.device import describe_device, resolve_device
 
     gpu = resolve_device(args.device)
@@ -264,7 +274,8 @@ def main() -> int:
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     load0 = os.getloadavg()
-    print(f"# bench/pilot.py  commit {commit or '?'}  cpus {os.cpu_count()}  {cpu_flags()}")
+    shm = "on" if args.zenoh_shm else "off"
+    print(f"# bench/pilot.py  commit {commit or '?'}  cpus {os.cpu_count()}  {cpu_flags()}  zenoh shm {shm}")
     print(f"# load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} (the machine is shared)")
     print(
         f"# device: {describe_device(gpu)}" if gpu.type == "cuda" else "# no CUDA device: CUDA rows skipped"
