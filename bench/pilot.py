@@ -64,8 +64,8 @@ def synthetic_frame(i: int) -> tuple[bytes, np.ndarray]:
 
 
 def _shm() -> bool:
-    """``--zenoh-shm``: both sessions with Zenoh's shared-memory transport (the publisher child
-    reads it from the environment)."""
+    """Both sessions with Zenoh's shared-memory transport unless ``--no-zenoh-shm`` (the publisher
+    child reads it from the environment)."""
     return os.environ.get("MAVNAV_BENCH_SHM") == "1"
 
 
@@ -262,10 +262,10 @@ def main() -> int:
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--device", default="auto", help="the GPU for the CUDA rows (default: auto)")
     ap.add_argument(
-        "--zenoh-shm", action="store_true", help="Zenoh's shared-memory transport on (default: off)"
+        "--no-zenoh-shm", action="store_true", help="Zenoh's shared-memory transport off (default: on)"
     )
     args = ap.parse_args()
-    os.environ["MAVNAV_BENCH_SHM"] = "1" if args.zenoh_shm else "0"
+    os.environ["MAVNAV_BENCH_SHM"] = "0" if args.no_zenoh_shm else "1"
     from gcs.device import describe_device, resolve_device
 
     gpu = resolve_device(args.device)
@@ -274,7 +274,7 @@ def main() -> int:
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     load0 = os.getloadavg()
-    shm = "on" if args.zenoh_shm else "off"
+    shm = "off" if args.no_zenoh_shm else "on"
     print(f"# bench/pilot.py  commit {commit or '?'}  cpus {os.cpu_count()}  {cpu_flags()}  zenoh shm {shm}")
     print(f"# load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} (the machine is shared)")
     print(

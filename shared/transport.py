@@ -104,9 +104,9 @@ class ZenohOptions:
     )
     #: Multicast scouting (--no-multicast: explicit endpoints only).
     multicast: bool = field(default=True, metadata={"flag": "--multicast"})
-    #: Zenoh's shared-memory transport to processes on this host (off: every sample crosses the
-    #: link; a peer on this host cannot make us map its memory pool).
-    shared_memory: bool = field(default=False, metadata={"flag": "--zenoh-shm"})
+    #: Zenoh's shared-memory transport to processes on this host (--no-zenoh-shm: every sample
+    #: crosses the link, and no local peer can make us map its memory pool).
+    shared_memory: bool = field(default=True, metadata={"flag": "--zenoh-shm"})
     #: A Zenoh JSON5 config file (the flags are applied on top).
     config_file: Path | None = field(default=None, metadata={"flag": "--zenoh-config", "metavar": "FILE"})
     #: Extra ``key -> json5 value`` pairs inserted last (e.g. a lease time, TLS settings); not a flag.
@@ -131,9 +131,10 @@ class ZenohOptions:
             conf.insert_json5("connect/endpoints", json.dumps(self.connect))
         if not self.multicast:
             conf.insert_json5("scouting/multicast/enabled", "false")
-        # Off by default: on one host each sender's 16 MB pool is mapped by every receiver, which
-        # counts the pages it reads as its own RSS (a poison flood added 17 MB to the pilot), and
-        # our samples (JPEG frames, views, 128x128 depth) are small enough to copy.
+        # On (Zenoh's default): one host's 960x720 camera frames (about 150 KB, fragmented without
+        # it) reached a healthy subscriber at 27.6 fps p50 against 18.7 off (bench/chaos.py). Off,
+        # each process is 17-35 MB smaller and its RSS stops counting the pages it read from each
+        # local sender's 16 MB pool (a poison flood added 17 MB to the pilot that way).
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
         # Timestamps let receivers measure latency with Zenoh's HLC instead of wall clocks.
         conf.insert_json5("timestamping/enabled", "true")
