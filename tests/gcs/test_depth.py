@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import zenoh
 
 from gcs.depth import BACKENDS, DepthBackend, DepthInputError, DepthModelError, make_backend
 from gcs.depth.student import (
@@ -22,6 +21,7 @@ from gcs.depth.student import (
     save_student,
 )
 from shared.view import VIEW_SIZE, depth_to_view
+from tests.conftest import reliable_publisher
 
 RNG = np.random.default_rng(0)
 FRAME = RNG.integers(0, 256, (240, 320, 3), dtype=np.uint8)
@@ -185,7 +185,7 @@ def test_sim_truth_attach_over_zenoh(zenoh_pair: tuple) -> None:
     backend = make_backend("sim-truth")
     assert isinstance(backend, SimTruthBackend)
     backend.attach(b, keys.truth_depth())
-    pub = a.declare_publisher(keys.truth_depth(), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = reliable_publisher(a, keys.truth_depth())
     assert wait_matching(pub, 15.0)
     depth = np.linspace(0.5, 8.0, 96 * 128, dtype=np.float32).reshape(96, 128)
     buf = io.BytesIO()

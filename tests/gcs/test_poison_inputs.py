@@ -18,6 +18,7 @@ from shared.camera import encode_jpeg
 from shared.keys import PAYLOAD_LIMITS, Keyspace
 from shared.messages import CameraHeader, encode
 from shared.transport import wait_matching, wait_until
+from tests.conftest import reliable_publisher
 
 KEYS = Keyspace(vehicle="poisonpilot")
 DEEP = b"[" * 1000 + b"]" * 1000
@@ -89,13 +90,9 @@ def test_pilot_subscriptions_count_poison(
     slot = FrameSlot(b, KEYS.camera())
     truth = SimTruthBackend()
     truth.attach(b, KEYS.truth_depth())
-    cc = zenoh.CongestionControl.BLOCK
-    pubs = {
-        k: a.declare_publisher(k, congestion_control=cc)
-        for k in (KEYS.state(), KEYS.event("sim"), KEYS.cmd("operator"))
-    }
-    cam = a.declare_publisher(KEYS.camera(), congestion_control=cc)
-    dep = a.declare_publisher(KEYS.truth_depth(), congestion_control=cc)
+    pubs = {k: reliable_publisher(a, k) for k in (KEYS.state(), KEYS.event("sim"), KEYS.cmd("operator"))}
+    cam = reliable_publisher(a, KEYS.camera())
+    dep = reliable_publisher(a, KEYS.truth_depth())
     for p in [*pubs.values(), cam, dep]:
         assert wait_matching(p, 5.0)
     big = bytes(5_000_000)

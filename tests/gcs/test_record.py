@@ -15,7 +15,7 @@ import zenoh
 from gcs.recording import Recorded, Recorder, read_recording, recording_info
 from shared.keys import Keyspace
 from shared.transport import wait_matching, wait_until
-from tests.conftest import Procs, zenoh_flags
+from tests.conftest import Procs, reliable_publisher, zenoh_flags
 
 KEYS = Keyspace()
 
@@ -45,7 +45,7 @@ def _publish(session: zenoh.Session, msgs: list[tuple[str, bytes, str, bytes | N
     pubs: dict[str, zenoh.Publisher] = {}
     for key, payload, enc, att in msgs:
         if key not in pubs:
-            pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            pubs[key] = reliable_publisher(session, key)
             assert wait_matching(pubs[key], 15.0), f"no subscriber for {key}"
         pubs[key].put(payload, encoding=zenoh.Encoding(enc), attachment=att)
     for p in pubs.values():
@@ -223,7 +223,7 @@ def test_recorder_stops_at_size_cap_and_duration(
 ) -> None:
     capped = tmp_path / "capped.mcap"
     rec = _start_recorder(procs, zenoh_endpoint, capped, "--max-mb", "0.02", "--flush-s", "0.05")
-    pub = hub.declare_publisher(KEYS.camera(), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = reliable_publisher(hub, KEYS.camera())
     assert wait_matching(pub, 15.0)
     payload = bytes(range(256)) * 40  # ~10 KB, incompressible enough
 

@@ -46,7 +46,7 @@ from shared.transport import (
     wait_matching,
     wait_until,
 )
-from tests.conftest import REPO
+from tests.conftest import REPO, reliable_publisher
 
 KEYS = Keyspace(vehicle="codec")
 
@@ -273,7 +273,7 @@ def test_a_message_over_the_reassembly_limit_never_reaches_a_callback(
     a, b = zenoh_pair
     sizes: list[int] = []
     sub = b.declare_subscriber(KEYS.camera(), lambda s: sizes.append(len(s.payload)))
-    pub = a.declare_publisher(KEYS.camera(), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = reliable_publisher(a, KEYS.camera())
     assert wait_matching(pub, 5.0)
     pub.put(bytes(REASSEMBLY_LIMIT + (1 << 20)))
     pub.put(b"after")
@@ -298,8 +298,8 @@ def test_poison_on_a_real_subscription_is_counted_never_raised(
 
     sub = b.declare_subscriber(KEYS.camera(), safe_callback(on_frame, drops))
     # BLOCK: every poison sample must really reach the receiver (the receiver is under test).
-    cmd = a.declare_publisher(KEYS.cmd("pilot"), congestion_control=zenoh.CongestionControl.BLOCK)
-    cam = a.declare_publisher(KEYS.camera(), congestion_control=zenoh.CongestionControl.BLOCK)
+    cmd = reliable_publisher(a, KEYS.cmd("pilot"))
+    cam = reliable_publisher(a, KEYS.camera())
     assert wait_matching(cmd, 5.0) and wait_matching(cam, 5.0)
     poison_cmds = [deep_command(), b'{"kind": "land", "seq": 18446744073709551616}', bytes(5_000_000),
                    np.random.default_rng(3).bytes(512)]  # fmt: skip

@@ -183,7 +183,7 @@ def test_receiver_counts_bad_input_and_keeps_working(zenoh_pair: tuple[zenoh.Ses
     inbox = MessageInbox(b, KEYS.cmd("pilot"), decode_command, lambda m, _s: good.append(m))
     # BLOCK, so that the 5 MB payload really reaches the receiver instead of being dropped by
     # Zenoh's congestion control: the receiver, not the transport, must be what rejects it.
-    pub = a.declare_publisher(KEYS.cmd("pilot"), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = reliable_publisher(a, KEYS.cmd("pilot"))
     assert wait_matching(pub, 5.0)
     for payload, _ in BAD_COMMANDS:
         pub.put(payload)

@@ -16,7 +16,7 @@ from shared.transport import (
     wait_matching,
     wait_until,
 )
-from tests.conftest import free_port
+from tests.conftest import free_port, reliable_publisher
 
 KEYS = Keyspace()
 
@@ -24,7 +24,7 @@ KEYS = Keyspace()
 def test_newest_keeps_only_the_latest_sample(zenoh_pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = zenoh_pair
     newest = Newest(b, KEYS.camera())
-    pub = a.declare_publisher(KEYS.camera(), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = reliable_publisher(a, KEYS.camera())
     assert wait_matching(pub, 5.0)
     for i in range(50):
         pub.put(b"frame-%d" % i)

@@ -16,7 +16,7 @@ import zenoh
 from shared.keys import Keyspace
 from shared.messages import Event, MessageError, Sequencer, State, TakeoffCmd, decode, encode
 from shared.transport import Presence, wait_matching, wait_until
-from tests.conftest import Procs, zenoh_flags
+from tests.conftest import Procs, reliable_publisher, zenoh_flags
 
 
 class Arrivals:
@@ -81,9 +81,8 @@ def test_sim_survives_poison_on_every_key_it_reads(
     )  # fmt: skip
     assert alive.wait_for(lambda a: keys.alive("sim") in a, 30), Procs.output(sim)
     # BLOCK: the poison must reach the simulator (it, not the transport, is under test).
-    cc = zenoh.CongestionControl.BLOCK
-    cmd = hub.declare_publisher(keys.cmd("pilot"), congestion_control=cc)
-    hb = hub.declare_publisher(keys.heartbeat(), congestion_control=cc)
+    cmd = reliable_publisher(hub, keys.cmd("pilot"))
+    hb = reliable_publisher(hub, keys.heartbeat())
     assert wait_matching(cmd, 10) and wait_matching(hb, 10)
     rng = np.random.default_rng(5)
     poison = [
