@@ -698,6 +698,7 @@ def poison_floods(rig: Rig, floods: int = 3, repeat: int = 3) -> dict[str, Any]:
     tracebacks = {n: Procs.output(p).count("Traceback") for n, p in named.items()}
     return {
         "messages": sent,
+        "floods": floods,
         "keys": len(pubs),
         "alive": alive,
         "still_flying": flying,
@@ -791,7 +792,7 @@ def table(results: dict[str, Any]) -> str:
         lines += [
             "",
             f"| poison ({poison['messages']} messages on {poison['keys']} keys, "
-            f"{len(next(iter(poison['rss_after_floods_mb'].values()), []))} floods) | alive "
+            f"{poison['floods']} floods) | alive "
             "| tracebacks | RSS base (MB) | RSS after each flood (MB) | peak (MB) "
             "| own heap (RssAnon) base; after each flood (MB) "
             "| shared memory (RssShmem) after each flood (MB) |",

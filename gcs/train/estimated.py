@@ -31,10 +31,9 @@ from shared.sim_env import extras
 
 log = logging.getLogger(__name__)
 
-#: The simulator's camera stream defaults (``python -m sim``: ``--camera-size 320x240``,
-#: ``--jpeg-quality 85``): what the pilot sees when it flies the simulator.
+#: The simulator's camera stream size (``python -m sim --camera-size 320x240``; its JPEG quality is
+#: ``shared.camera.STREAM_JPEG_QUALITY``): what the pilot sees when it flies the simulator.
 PILOT_FRAME_SIZE = (320, 240)
-PILOT_JPEG_QUALITY = STREAM_JPEG_QUALITY
 
 
 class EstimatorFailedError(RuntimeError):
@@ -52,7 +51,7 @@ class PilotView:
         self,
         depth: Depth,
         frame_size: tuple[int, int] = PILOT_FRAME_SIZE,
-        jpeg_quality: int | None = PILOT_JPEG_QUALITY,
+        jpeg_quality: int | None = STREAM_JPEG_QUALITY,
     ) -> None:
         if jpeg_quality is not None and not 1 <= jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be 1..100 or None, got {jpeg_quality}")
@@ -110,7 +109,7 @@ ESTIMATOR_DEFAULTS: dict[str, Any] = {
     "model": None,
     "engine": "onnxruntime",
     "frame_size": list(PILOT_FRAME_SIZE),
-    "jpeg_quality": PILOT_JPEG_QUALITY,
+    "jpeg_quality": STREAM_JPEG_QUALITY,
 }
 
 
