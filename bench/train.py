@@ -122,7 +122,15 @@ def run_train(
                 w.wait(10)
             except subprocess.TimeoutExpired:
                 w.kill()
-    return {"setting": setting, "sps": res.sps, "learn_s": res.wall_s, "total_s": total, "steps": res.steps}
+    return {
+        "setting": setting,
+        "sps": res.sps,
+        "learn_s": res.wall_s,
+        "collect_s": res.collect_s,
+        "update_s": res.update_s,
+        "total_s": total,
+        "steps": res.steps,
+    }
 
 
 #: The trainer's ``estimator`` for the "student in the loop" rows: the pilot's own path.
@@ -156,27 +164,42 @@ def env_rate(steps: int, arena: str, seed: int, estimator: dict[str, Any] | None
 
 
 def te_rows(steps: int, arena: str, seed: int) -> list[dict[str, Any]]:
-    """E and T side by side (sim-truth, then the student in the loop), each with the load after it."""
+    """E and T side by side (sim-truth, then the student in the loop), each with the load after it.
+
+    T is measured twice on each depth, back to back: the update on 1 torch thread (the trainer
+    before ``update_threads``) and on every CPU (the shipped default), with the split of the
+    learner's time between collecting and updating.
+    """
     rows = []
     for depth, est in (("sim-truth", None), ("student (pilot path)", STUDENT_ESTIMATOR)):
         e = env_rate(steps, arena, seed, est)
         load_e = load()
-        t = run_train("2 local", {"estimator": est} if est else {}, steps, arena, seed)
-        rows.append(
-            {
-                "depth": depth,
-                "E": e["eps"],
-                "T": t["sps"],
-                "ratio": t["sps"] / e["eps"],
-                "load_e": load_e,
-                "load_t": load(),
-            }
-        )
-        r = rows[-1]
-        print(
-            f"| {depth} | {r['E']:.1f} | {r['T']:.1f} | {r['ratio']:.2f} | {load_e} / {r['load_t']} |",
-            flush=True,
-        )
+        for threads in (1, 0):
+            opts: dict[str, Any] = {"update_threads": threads}
+            if est:
+                opts["estimator"] = est
+            t = run_train("2 local", opts, steps, arena, seed)
+            rows.append(
+                {
+                    "depth": depth,
+                    "update_threads": threads or os.cpu_count(),
+                    "E": e["eps"],
+                    "T": t["sps"],
+                    "ratio": t["sps"] / e["eps"],
+                    "collect_s": t["collect_s"],
+                    "update_s": t["update_s"],
+                    "learn_s": t["learn_s"],
+                    "load_e": load_e,
+                    "load_t": load(),
+                }
+            )
+            r = rows[-1]
+            print(
+                f"| {depth} | {r['update_threads']} | {r['E']:.1f} | {r['T']:.1f} | {r['ratio']:.2f} "
+                f"| {r['collect_s']:.1f} / {r['update_s']:.1f} / {r['learn_s']:.1f} "
+                f"| {load_e} / {r['load_t']} |",
+                flush=True,
+            )
     return rows
 
 
@@ -298,8 +321,11 @@ def main() -> int:
         print(
             f"\nT/E: env-only E (2 spawned workers, random actions) and end-to-end PPO T, arena {args.arena}:"
         )
-        print("| depth | E env steps/s | T PPO steps/s | T/E | load avg (after E / after T) |")
-        print("|---|---|---|---|---|")
+        print(
+            "| depth | update threads | E env steps/s | T PPO steps/s | T/E "
+            "| collect / update / learn (s) | load avg (after E / after T) |"
+        )
+        print("|---|---|---|---|---|---|---|")
         results["te"] = te_rows(args.steps, args.arena, args.seed)
         if args.te:
             results["load_end"] = load()

@@ -80,8 +80,13 @@ class TrainConfig:
     channels_last: bool = True
     #: Keep observations uint8 in the rollout buffer (False stores float32: 4x the memory).
     uint8_buffer: bool = True
-    #: Torch threads of the trainer process.
+    #: Torch threads of the trainer process while it collects (its rollout forward passes share
+    #: the CPU with the simulator workers).
     torch_threads: int = 1
+    #: Torch threads of the PPO update; 0 = every CPU of the machine. The workers wait for actions
+    #: while the learner updates, so the update can use the cores they leave idle (on 2 cores one
+    #: epoch over 512 samples takes 1.9 s on 2 threads against 3.2 s on 1).
+    update_threads: int = 0
     #: Write a checkpoint every this many env steps (at the next rollout boundary).
     checkpoint_every: int = 20_000
     #: How many numbered checkpoints (``step_<N>.zip``) to keep, newest first; 0 keeps every one
@@ -144,6 +149,8 @@ class TrainConfig:
             raise ValueError("keep_checkpoints must be >= 0 (0 keeps every checkpoint)")
         if self.worker_timeout_s <= 0:
             raise ValueError("worker_timeout_s must be > 0")
+        if self.torch_threads < 1 or self.update_threads < 0:
+            raise ValueError("torch_threads must be >= 1 and update_threads >= 0 (0 = every CPU)")
         if self.estimator is not None:
             if self.obs != "depth":
                 raise ValueError("estimator needs obs 'depth' (it makes the depth view from the render)")

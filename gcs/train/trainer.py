@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import platform
 import random
 import socket
@@ -60,6 +61,10 @@ class TrainResult:
     sps: float
     checkpoint: Path | None
     policy: Path | None
+    #: Seconds of ``wall_s`` spent collecting rollouts and in the PPO update (the rest: start-up,
+    #: checkpoints, callbacks).
+    collect_s: float = 0.0
+    update_s: float = 0.0
 
 
 def git_commit() -> dict[str, Any]:
@@ -154,13 +159,51 @@ def to_cpu(obj: Any) -> Any:
 
 
 class LearnerPPO(PPO):
-    """SB3's PPO whose saved checkpoints hold CPU tensors, wherever the learner runs.
+    """SB3's PPO whose saved checkpoints hold CPU tensors, wherever the learner runs, and whose
+    update uses the CPU cores the waiting workers leave idle.
 
     SB3 saves the policy's and Adam's state dicts as they are, on the learner's device; a
     checkpoint of a GPU run would then need ``map_location`` in every reader. Mapping them to the
     CPU at save time makes the file the same whatever device wrote it (readers still map
     explicitly: :func:`load_checkpoint`, :func:`gcs.policy.files.load_policy`).
+
+    Collection and update alternate: while :meth:`train` runs, every worker waits for its next
+    action, so a CPU learner updates on ``update_threads`` torch threads (0 = every CPU) and goes
+    back to its collection thread count after. The seconds spent in each phase are kept in
+    ``phase_s`` and logged as ``time/collect_s`` and ``time/update_s`` for each rollout.
     """
+
+    #: Torch threads during the update (0 = every CPU); :func:`train` sets it from the config.
+    update_threads: int = 0
+
+    def _excluded_save_params(self) -> list[str]:
+        # Timing belongs to this process's run, not to the checkpoint a resume continues.
+        return [*super()._excluded_save_params(), "phase_s"]
+
+    def _phase(self, name: str, seconds: float) -> None:
+        phase: dict[str, float] = self.__dict__.setdefault("phase_s", {"collect": 0.0, "update": 0.0})
+        phase[name] += seconds
+        self.logger.record(f"time/{name}_s", seconds)
+
+    def collect_rollouts(self, *args: Any, **kwargs: Any) -> bool:
+        t0 = time.perf_counter()
+        try:
+            return super().collect_rollouts(*args, **kwargs)
+        finally:
+            self._phase("collect", time.perf_counter() - t0)
+
+    def train(self) -> None:
+        on_cpu = self.device.type == "cpu"
+        before = torch.get_num_threads()
+        if on_cpu:
+            torch.set_num_threads(self.update_threads or os.cpu_count() or 1)
+        t0 = time.perf_counter()
+        try:
+            super().train()
+        finally:
+            if on_cpu:
+                torch.set_num_threads(before)
+            self._phase("update", time.perf_counter() - t0)
 
     def get_parameters(self) -> dict[str, dict[str, Any]]:
         return {name: to_cpu(sd) for name, sd in super().get_parameters().items()}
@@ -330,6 +373,8 @@ def train(
             if cfg.init:
                 load_init_weights(model, cfg.init)
         apply_train_layers(model.policy, cfg.train_layers)
+        if isinstance(model, LearnerPPO):
+            model.update_threads = cfg.update_threads
         steps0 = int(model.num_timesteps)
 
         writer = SummaryWriter(log_dir=str(out / "tb"), purge_step=steps0 + 1 if steps0 > 0 else None)
@@ -416,7 +461,18 @@ def train(
                     "obs": cfg.obs,
                 },
             )
-        return TrainResult(out, int(model.num_timesteps), monitor.episodes, wall, sps, last, policy_path)
+        phase = getattr(model, "phase_s", {})
+        return TrainResult(
+            out,
+            int(model.num_timesteps),
+            monitor.episodes,
+            wall,
+            sps,
+            last,
+            policy_path,
+            collect_s=phase.get("collect", 0.0),
+            update_s=phase.get("update", 0.0),
+        )
     except KeyboardInterrupt:
         _stop_local_workers(venv)
         raise
