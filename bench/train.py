@@ -15,7 +15,9 @@ T/E (``--te``, also part of the full table): the env-only rate E of the same 2 s
 (random actions, no learner) and the end-to-end PPO rate T ("ours", 2 local workers), measured
 back to back on sim-truth and with the student depth network in the loop (the trainer's
 ``estimator``: the pilot's 320x240 JPEG path). T/E is how much of the simulators' speed training
-keeps; collect-then-update cannot pass about 0.37 here (the update's share of a rollout).
+keeps. Collection and update alternate (SB3's ``learn``), so T/E is bounded by the update's share
+of the learner's time, printed beside it (collect / update seconds). T is measured twice on each
+depth: the update on 1 torch thread, and on every CPU (``update_threads=0``, the default).
 
 Also measured in isolation: one PPO epoch over a 512-sample rollout (forward + backward +
 Adam) for bf16 / channels-last on and off, and the rollout buffer's observation memory.
