@@ -170,7 +170,8 @@ class LearnerPPO(PPO):
     Collection and update alternate: while :meth:`train` runs, every worker waits for its next
     action, so a CPU learner updates on ``update_threads`` torch threads (0 = every CPU) and goes
     back to its collection thread count after. The seconds spent in each phase are kept in
-    ``phase_s`` and logged as ``time/collect_s`` and ``time/update_s`` for each rollout.
+    ``phase_s`` and logged as ``time/collect_s`` and ``time/update_s`` for each rollout (and the
+    update's thread count as ``time/update_threads``).
     """
 
     #: Torch threads during the update (0 = every CPU); :func:`train` sets it from the config.
@@ -197,6 +198,7 @@ class LearnerPPO(PPO):
         before = torch.get_num_threads()
         if on_cpu:
             torch.set_num_threads(self.update_threads or os.cpu_count() or 1)
+            self.logger.record("time/update_threads", torch.get_num_threads())
         t0 = time.perf_counter()
         try:
             super().train()

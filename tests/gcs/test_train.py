@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import os
 import subprocess
 import threading
 import zipfile
@@ -55,6 +56,9 @@ TAGS = {
     "losses/entropy",
     "losses/approx_kl",
     "losses/clipfrac",
+    "time/collect_s",
+    "time/update_s",
+    "time/update_threads",
 }
 
 
@@ -105,6 +109,17 @@ def test_short_run_writes_checkpoint_tensorboard_and_policy(short_run: TrainResu
     assert raw[0] == pytest.approx(float(r["return_raw"]), rel=1e-5)  # raw, not scaled, is what is logged
     assert "hyperparameters" in str(ea.Tags().get("tensors", [])) or (out / "runs.jsonl").is_file()
     assert "commit" in (out / "runs.jsonl").read_text()
+
+
+def test_the_update_runs_on_every_cpu_and_collection_keeps_its_threads(short_run: TrainResult) -> None:
+    # The workers wait while the learner updates, so the update takes every core
+    # (update_threads=0); collection goes back to torch_threads.
+    assert TrainConfig().update_threads == 0
+    threads = [e.value for e in scalars(short_run.out).Scalars("time/update_threads")]
+    assert threads and set(threads) == {float(os.cpu_count() or 1)}
+    assert torch.get_num_threads() == TrainConfig().torch_threads
+    assert short_run.collect_s > 0 and short_run.update_s > 0
+    assert short_run.collect_s + short_run.update_s <= short_run.wall_s
 
 
 def test_numbered_checkpoints_kept_newest_k_or_all(short_run: TrainResult, tmp_path: Path) -> None:
@@ -307,7 +322,7 @@ def test_train_help_states_each_config_fields_default() -> None:
     from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
     n = assert_help_states_defaults(add_arguments, TrainConfig)
-    assert n == len(dataclasses.fields(TrainConfig)) == 33
+    assert n == len(dataclasses.fields(TrainConfig)) == 34
     lines = help_lines(add_arguments)
     assert lines["--worker-timeout"] == lines["--worker-timeout-s"]  # the old spelling still works
     assert "{depth,rgb}" in lines["--obs"] and "(default: 200000)" in lines["--total-steps"]
