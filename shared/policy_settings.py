@@ -54,7 +54,7 @@ class PolicySettings:
                 motion=data["motion"],
                 rc_period_s=None if data.get("rc_period_s") is None else float(data["rc_period_s"]),
                 rc_calibration=RcCalibration(**data.get("rc_calibration", {})),
-                view=ViewContract(**data.get("view", {})),
+                view=ViewContract.from_dict(data.get("view", {})),
             )
         except (KeyError, TypeError) as e:
             raise ValueError(f"not policy settings ({type(e).__name__}: {e}): {data!r}") from None

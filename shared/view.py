@@ -2,13 +2,31 @@
 
 Input is metric depth (metres; the simulator) or relative inverse depth (Depth Anything, the
 student: their raw output). Output is relative inverse depth in [0, 1]: 1 = nearest in this
-frame, 0 = farthest, ``v = clip((inv - p2) / max(p98 - p2, span_min), 0, 1)``. The 4:3 image is
-squashed to 128x128 (full field of view), the same way for every source.
+frame, 0 = farthest, ``v = clip((inv - lo) / max(hi - lo, span_min), 0, 1)`` with ``lo, hi`` the
+frame's 2nd and 98th percentiles of inverse depth. The 4:3 image is squashed to 128x128 (full
+field of view), the same way for every source.
+
+The view contract is versioned (:class:`ViewContract`, recorded in every policy file):
+
+- **version 1** (``inverse-p2-p98``): as above. A flat wall filling the frame square-on has
+  ``hi - lo`` near 0, so the whole frame sits at ``lo`` and reads as *far* (testbed-high crashes,
+  docs/results.md): per-frame normalisation throws the scale away.
+- **version 2** (``inverse-p2-p98-far-ref``): the far reference is never nearer than
+  ``far_ref_m``: ``lo = min(p2, 1 / far_ref_m)``. A frame that sees anything beyond ``far_ref_m``
+  gets exactly the version-1 view; a frame whose every point is nearer (the wall filling it) is
+  shown near, in proportion to how near it is. It needs metric depth (the simulator, or a metric
+  estimator): relative depth has no scale to compare ``far_ref_m`` with, so a version-2 view of
+  it is refused (:func:`check_view_source`), never silently made.
+
+Policy files written before versioning carry no ``version`` and read as version 1
+(:meth:`ViewContract.from_dict`); a version this build does not know is refused, naming the ones
+it reads.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
 import cv2
@@ -22,21 +40,92 @@ MIN_METRIC_M = 0.05
 METRIC_SPAN_MIN = 0.05
 
 
+#: View contract versions this build makes and reads (module docstring).
+VIEW_VERSIONS = (1, 2)
+#: The normalisation named by each version.
+NORMALISATIONS = {1: "inverse-p2-p98", 2: "inverse-p2-p98-far-ref"}
+#: Version 2's far reference (m): a frame seeing nothing beyond it is shown by how near it is.
+FAR_REF_M = 5.0
+
+
+class ViewContractError(ValueError):
+    """A view contract this build cannot make or read (unknown version, inconsistent fields)."""
+
+
 @dataclass(frozen=True)
 class ViewContract:
     """What a trained policy saw; recorded in every policy file and checked at load."""
 
     size: int = VIEW_SIZE
-    normalisation: str = "inverse-p2-p98"
+    normalisation: str = NORMALISATIONS[1]
     low_pct: float = 2.0
     high_pct: float = 98.0
     resize: str = "squash-area"
+    #: The contract's version (:data:`VIEW_VERSIONS`).
+    version: int = 1
+    #: Version 2: the far reference (m) that caps the low percentile; 0 in version 1.
+    far_ref_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.version not in VIEW_VERSIONS:
+            raise ViewContractError(
+                f"view contract version {self.version!r}: this build makes and reads versions "
+                f"{', '.join(map(str, VIEW_VERSIONS))} (a newer mavnav wrote it?)"
+            )
+        if self.normalisation != NORMALISATIONS[self.version]:
+            raise ViewContractError(
+                f"view contract version {self.version} normalises {NORMALISATIONS[self.version]!r}, "
+                f"not {self.normalisation!r}"
+            )
+        if (self.far_ref_m > 0) != (self.version >= 2):
+            raise ViewContractError(
+                f"view contract version {self.version}: far_ref_m must be "
+                f"{'> 0' if self.version >= 2 else '0'}, got {self.far_ref_m}"
+            )
+
+    @property
+    def needs_metric(self) -> bool:
+        """Whether the view needs metric depth (version 2 compares depth with ``far_ref_m``)."""
+        return self.version >= 2
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ViewContract:
+        """A recorded contract; one without ``version`` was written before versioning: version 1."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ViewContractError(f"unknown view contract fields {unknown}; known: {sorted(known)}")
+        try:
+            return cls(**data)
+        except TypeError as e:
+            raise ViewContractError(f"not a view contract ({e}): {dict(data)!r}") from None
+
 
 DEFAULT_CONTRACT = ViewContract()
+#: Version 2 (module docstring).
+FAR_REF_CONTRACT = ViewContract(version=2, normalisation=NORMALISATIONS[2], far_ref_m=FAR_REF_M)
+
+
+def contract_for_version(version: int) -> ViewContract:
+    """This build's contract of ``version`` (1 or 2)."""
+    if version == 1:
+        return DEFAULT_CONTRACT
+    if version == 2:
+        return FAR_REF_CONTRACT
+    raise ViewContractError(f"view contract version {version!r}: this build makes versions {VIEW_VERSIONS}")
+
+
+def check_view_source(contract: ViewContract, kind: DepthKind, source: str = "this depth source") -> None:
+    """Refuse (ViewContractError) a view ``contract`` that depth of ``kind`` cannot make."""
+    if contract.needs_metric and kind != "metric":
+        raise ViewContractError(
+            f"view contract version {contract.version} compares depth with {contract.far_ref_m} m, "
+            f"so it needs metric depth; {source} gives {kind} depth (no scale): fly a version-1 "
+            "policy on it, or a metric depth source"
+        )
 
 
 def resize_to_view(img: np.ndarray, size: int = VIEW_SIZE) -> np.ndarray:
@@ -73,9 +162,13 @@ def depth_to_view(
         raise ValueError(f"depth must be 2-D (H, W), got shape {depth.shape}")
     if span_min <= 0:
         raise ValueError("span_min must be > 0")
+    check_view_source(contract, kind)
     inv = resize_to_view(to_inverse(depth, kind), size)
-    lo, hi = np.percentile(inv, [contract.low_pct, contract.high_pct])
-    span = max(float(hi - lo), span_min)
+    lo, hi = (float(x) for x in np.percentile(inv, [contract.low_pct, contract.high_pct]))
+    if contract.far_ref_m > 0:
+        # Version 2: nothing nearer than far_ref_m can be the frame's "farthest".
+        lo = min(lo, 1.0 / contract.far_ref_m)
+    span = max(hi - lo, span_min)
     out = (inv - np.float32(lo)) / np.float32(span)
     return np.clip(out, 0.0, 1.0).astype(np.float32, copy=False)
 

@@ -1,11 +1,12 @@
 """``MavNav-v0``: the Gymnasium env the trainer and the evaluation use (through the registry).
 
 Observation: the policy view from the shared contract, uint8 (1, 128, 128): metric depth of a
-128x96 render -> ``depth_to_view(kind="metric")`` -> ``view_to_uint8``; or with ``obs="rgb"`` the
-render squashed to (3, 128, 128) uint8. Action: ``Discrete(49)``, the shared 7x7 grid. Reward:
-``shared.reward.reward_metric`` on the ground-truth metric depth of the frame after the action
-(never the noised observation). ``terminated`` on collision; ``truncated`` at ``max_steps`` or
-when the flown distance reaches ``cap_m``.
+128x96 render -> ``depth_to_view(kind="metric")`` -> ``view_to_uint8``, in the view contract of
+``view_version`` (1 by default; 2 anchors the far reference at ``shared.view.FAR_REF_M``); or with
+``obs="rgb"`` the render squashed to (3, 128, 128) uint8. Action: ``Discrete(49)``, the shared
+7x7 grid. Reward: ``shared.reward.reward_metric`` on the ground-truth metric depth of the frame
+after the action (never the noised observation). ``terminated`` on collision; ``truncated`` at
+``max_steps`` or when the flown distance reaches ``cap_m``.
 
 Motion modes: ``step`` turns in place by the grid's yaw, then teleports one ``step_m`` step (0.4 m
 by default; climb clipped to the height envelope) with the body swept along the segment; ``rc``
@@ -41,7 +42,16 @@ from shared.grid import ActionGrid, GridMove, RcCalibration
 from shared.msf import FlightAccount
 from shared.policy_settings import PolicySettings
 from shared.reward import DEFAULT_FREE_M, reward_metric
-from shared.view import METRIC_SPAN_MIN, VIEW_SIZE, depth_to_view, resize_to_view, to_inverse, view_to_uint8
+from shared.view import (
+    METRIC_SPAN_MIN,
+    VIEW_SIZE,
+    ViewContract,
+    contract_for_version,
+    depth_to_view,
+    resize_to_view,
+    to_inverse,
+    view_to_uint8,
+)
 from sim.arenas import ArenaMap, ArenaSpec, MetaConfig, Pose, StartSampler, arena_map, build_arena
 from sim.vehicle import Vehicle, VehicleConfig
 from sim.world import Lighting, World
@@ -227,6 +237,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         render_mode: str | None = None,
         vehicle: VehicleConfig | None = None,
         meta: MetaConfig | dict[str, Any] | None = None,
+        view_version: int = 1,
     ) -> None:
         if obs not in ("depth", "rgb"):
             raise ValueError(f"obs must be 'depth' or 'rgb', got {obs!r}")
@@ -245,6 +256,14 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         self.max_steps = int(max_steps)
         self.cap_m = cap_m
         self.rand = Randomisation.coerce(randomisation)
+        # The depth view's contract (shared.view): version 2 needs metric depth, and the estimator
+        # error model imitates a relative estimator, so the two do not go together.
+        self.view_contract: ViewContract = contract_for_version(int(view_version))
+        if self.view_contract.needs_metric and self.rand.estimator.active:
+            raise ValueError(
+                f"view_version {view_version} needs metric depth; the randomisation's estimator "
+                "error model imitates relative depth (use view_version 1 with it)"
+            )
         self.layout_every = int(layout_every)
         self.rc_period_s = float(rc_period_s)
         self.rc_substep_s = float(rc_substep_s)
@@ -379,6 +398,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
             motion=self.mode,
             rc_period_s=self.rc_period_s if self.mode == "rc" else None,
             rc_calibration=self.vcfg.rc,
+            view=self.view_contract,
         )
 
     def render_rgbd(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -449,7 +469,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
             d = np.where(rng.random(d.shape) < r.pixel_dropout, np.float32(0.0), d)
         e = r.estimator
         if not e.active:
-            return depth_to_view(d, kind="metric", span_min=METRIC_SPAN_MIN)
+            return depth_to_view(d, kind="metric", span_min=METRIC_SPAN_MIN, contract=self.view_contract)
         inv = to_inverse(d, "metric")
         if e.blur_px > 0:
             inv = cv2.GaussianBlur(inv, (0, 0), e.blur_px)

@@ -151,9 +151,16 @@ def run(args: argparse.Namespace) -> int:
     from gcs.pilot.heuristic import HeuristicPolicy
     from gcs.pilot.loop import Pilot
     from gcs.pilot.pipeline import Actor
-    from gcs.policy.files import ContractMismatchError, PolicyFileError, load_policy, make_contract
+    from gcs.policy.files import (
+        ContractMismatchError,
+        PolicyFileError,
+        contract_diff,
+        load_policy,
+        make_contract,
+    )
     from shared.grid import RcCalibration
     from shared.transport import ZenohOptions, keyspace_from_args, open_session
+    from shared.view import DEFAULT_CONTRACT, ViewContractError, check_view_source
 
     torch.set_num_threads(max(1, fly.threads))
     try:
@@ -183,25 +190,36 @@ def run(args: argparse.Namespace) -> int:
         if fly.policy == "heuristic":
             actor = HeuristicPolicy(grid)
         else:
+            policy = load_policy(fly.policy, None, bf16=fly.bf16, channels_last=True, device=device)
+            # The pilot makes the view the policy was trained on (its contract's version); the
+            # grid, step and motion must be the ones flown here.
             contract = make_contract(
                 grid=grid,
+                view=policy.view,
                 motion=fly.mode,
                 rc_period_s=fly.rc_period if fly.mode == "rc" else None,
                 rc_calibration=calib,
             )
-            actor = load_policy(fly.policy, contract, bf16=fly.bf16, channels_last=True, device=device)
+            diffs = contract_diff(contract, policy.contract)
+            if diffs:
+                raise ContractMismatchError(policy.path, diffs)
+            actor = policy
             # Which file flies, in full: the default depends on where mavnav is installed (gcs/assets.py).
-            log.info("policy %s loaded", Path(fly.policy).resolve())
+            log.info(
+                "policy %s loaded (view contract version %d)", Path(fly.policy).resolve(), policy.view.version
+            )
         # The depth backend runs on the device resolved once above, beside the policy.
         extra = {"threads": fly.threads} if fly.depth == "student" else {}
         depth = fly.depth_options.build(fly.depth, device, **extra)
+        # A view the depth cannot make (version 2 on relative depth) is refused here, on the ground.
+        check_view_source(getattr(actor, "view", DEFAULT_CONTRACT), depth.kind, f"--depth {fly.depth}")
     except ContractMismatchError as e:
         # The step is the one difference a flag can make right: say which value the policy needs.
         trained = load_policy(fly.policy, None).contract.get("grid", {}).get("step_m")
         hint = f" (fly it with --step-m {trained})" if trained not in (None, grid.step_m) else ""
         log.error("%s%s", e, hint)
         return 2
-    except (FileNotFoundError, DepthModelError, PolicyFileError) as e:
+    except (FileNotFoundError, DepthModelError, PolicyFileError, ViewContractError) as e:
         log.error("%s", e)
         return 2
     if getattr(depth, "diagnosis_only", False):

@@ -31,6 +31,7 @@ from shared.camera import STREAM_JPEG_QUALITY
 from shared.grid import ActionGrid
 from shared.msf import FlightAccount
 from shared.sim_env import extras, pose_xy
+from shared.view import DEFAULT_CONTRACT, ViewContract
 
 log = logging.getLogger(__name__)
 
@@ -183,17 +184,20 @@ def sim_truth_view(env: Any, obs: np.ndarray) -> np.ndarray:
 
 
 def backend_view(
-    backend: Any, frame_size: tuple[int, int], jpeg_quality: int | None = STREAM_JPEG_QUALITY
+    backend: Any,
+    frame_size: tuple[int, int],
+    jpeg_quality: int | None = STREAM_JPEG_QUALITY,
+    contract: ViewContract = DEFAULT_CONTRACT,
 ) -> ViewFn:
     """A view function that renders RGB at the current pose and makes the pilot's view of it.
 
     The frame goes through the camera JPEG at ``jpeg_quality`` (the simulator's stream: 85) and
-    the pilot's own frame -> view function (:class:`gcs.train.estimated.PilotView`); None skips
-    the JPEG.
+    the pilot's own frame -> view function (:class:`gcs.train.estimated.PilotView`) in the view
+    contract ``contract`` (the env's); None skips the JPEG.
     """
     from gcs.train.estimated import PilotView
 
-    pv = PilotView(backend, frame_size, jpeg_quality)
+    pv = PilotView(backend, frame_size, jpeg_quality, contract)
 
     def view(env: Any, obs: np.ndarray) -> np.ndarray:
         return pv.render(env)
@@ -290,17 +294,21 @@ def evaluate(
     spec = resolve_step_m(spec)
     # Each learnt policy is checked against the contract of the env it flies in (below).
     actors = [make_actor(p, None, spec.seed, spec.device) for p in spec.policies]
-    if backend is None or spec.depth == "sim-truth":
-        view_fn: ViewFn = sim_truth_view
-    else:
-        view_fn = backend_view(backend, spec.frame_size, spec.jpeg_quality)
+    truth = backend is None or spec.depth == "sim-truth"
     records: list[RunRecord] = []
     maps: dict[str, Any] = {}
     limit = spec.steps_limit()
     for arena, density in spec.arenas:
         env = gym.make(spec.env_id, **env_kwargs_for(spec, arena, density))
         try:
-            contract = contract_from_settings(env_policy_settings(env))
+            settings = env_policy_settings(env)
+            contract = contract_from_settings(settings)
+            # The estimated view follows the env's view contract, which each policy is checked against.
+            view_fn: ViewFn = (
+                sim_truth_view
+                if truth
+                else backend_view(backend, spec.frame_size, spec.jpeg_quality, settings.view)
+            )
             for p, (_label, actor) in zip(spec.policies, actors, strict=True):
                 trained = getattr(actor, "contract", None)
                 if trained is not None:

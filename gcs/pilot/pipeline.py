@@ -32,7 +32,7 @@ from shared.camera import decode_jpeg
 from shared.keys import ATTACHMENT_LIMIT, payload_limit
 from shared.messages import CameraHeader, DropCounter, MessageError, decode
 from shared.transport import safe_callback
-from shared.view import depth_to_view, view_to_uint8
+from shared.view import DEFAULT_CONTRACT, ViewContract, check_view_source, depth_to_view, view_to_uint8
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +161,11 @@ class Pipeline:
     def __init__(self, depth: Depth, actor: Actor, drops: DropCounter | None = None) -> None:
         self.depth = depth
         self.actor = actor
+        #: The view the actor was trained on (a learnt policy's contract; the heuristic: version 1).
+        self.view: ViewContract = getattr(actor, "view", DEFAULT_CONTRACT)
+        # A view this depth cannot make (version 2 on relative depth) is refused before take-off,
+        # not dropped frame by frame in the air.
+        check_view_source(self.view, depth.kind, f"depth backend {getattr(depth, 'name', '?')!r}")
         self.drops = drops or DropCounter("pilot frames", log)
         self.processed = 0
         #: Set to sample actions (seeded) instead of taking the most likely one.
@@ -205,7 +210,7 @@ class Pipeline:
         if frame.refused is not None:
             self.drops.drop(*frame.refused)
             return None
-        made = frame_view(frame.payload, frame.attachment, self.depth, self.drops, self._failed)
+        made = frame_view(frame.payload, frame.attachment, self.depth, self.drops, self._failed, self.view)
         if made is None:
             return None
         view, header, (t_dec, t_depth, t_view) = made
@@ -241,6 +246,7 @@ def frame_view(
     depth: Depth,
     drops: DropCounter,
     failure_kind: Callable[[str, Exception], str] = _failure_kind,
+    view: ViewContract = DEFAULT_CONTRACT,
 ) -> tuple[np.ndarray, CameraHeader | None, tuple[int, int, int]] | None:
     """A camera sample -> the policy's (128, 128) uint8 view: the pilot's one path from frame to view.
 
@@ -270,11 +276,11 @@ def frame_view(
         return None
     t_depth = time.monotonic_ns()
     try:
-        view = view_to_uint8(depth_to_view(raw, depth.kind, depth.span_min))
+        made = view_to_uint8(depth_to_view(raw, depth.kind, depth.span_min, contract=view))
     except ValueError as e:
         drops.drop("view_error", str(e))
         return None
-    return view, header, (t_dec, t_depth, time.monotonic_ns())
+    return made, header, (t_dec, t_depth, time.monotonic_ns())
 
 
 def encode_view_png(view_u8: np.ndarray) -> bytes:
@@ -285,6 +291,6 @@ def encode_view_png(view_u8: np.ndarray) -> bytes:
     return bytes(buf.tobytes())
 
 
-def view_of_rgb(rgb: np.ndarray, depth: Depth) -> np.ndarray:
+def view_of_rgb(rgb: np.ndarray, depth: Depth, view: ViewContract = DEFAULT_CONTRACT) -> np.ndarray:
     """An RGB frame already in memory -> the policy view (no camera codec; raises on failure)."""
-    return view_to_uint8(depth_to_view(depth.estimate(rgb), depth.kind, depth.span_min))
+    return view_to_uint8(depth_to_view(depth.estimate(rgb), depth.kind, depth.span_min, contract=view))

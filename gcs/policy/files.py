@@ -63,7 +63,7 @@ import torch
 from gcs.policy.net import N_ACTIONS, DPPONet
 from shared.grid import ActionGrid, RcCalibration
 from shared.policy_settings import ObsKind, PolicySettings
-from shared.view import VIEW_SIZE, ViewContract
+from shared.view import VIEW_SIZE, ViewContract, ViewContractError
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +162,21 @@ def make_contract(
     return out
 
 
+def read_contract(contract: Mapping[str, Any], where: str = "policy") -> dict[str, Any]:
+    """A recorded contract as this build reads it: its view through ``ViewContract.from_dict``.
+
+    A file written before the view contract had versions carries none and reads as version 1
+    (the view it was trained on); a view version this build does not know is a
+    :class:`PolicyFileError` naming the versions it reads.
+    """
+    out = dict(contract)
+    try:
+        out["view"] = ViewContract.from_dict(out.get("view") or {}).to_dict()
+    except ViewContractError as e:
+        raise PolicyFileError(f"{where}: {e}") from None
+    return out
+
+
 def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in d.items():
@@ -209,6 +224,11 @@ class Policy:
     @property
     def name(self) -> str:
         return Path(self.path).name if self.path else "dppo"
+
+    @property
+    def view(self) -> ViewContract:
+        """The view contract it was trained on (the pilot must make that view to fly it)."""
+        return ViewContract.from_dict(self.contract.get("view") or {})
 
     @property
     def device(self) -> torch.device:
@@ -428,6 +448,7 @@ def load_policy(
         sd, contract, meta = blob["state_dict"], blob.get("contract"), dict(blob.get("meta") or {})
         if not isinstance(contract, dict):
             raise PolicyFileError(f"{where}: the policy file carries no contract")
+    contract = read_contract(contract, where)
     if expected_contract is not None:
         diffs = contract_diff(expected_contract, contract)
         if diffs:

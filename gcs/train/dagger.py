@@ -218,7 +218,7 @@ def _collect(cfg: DaggerConfig, student_state: bytes, n_steps: int, beta: float,
     import torch
 
     from gcs.depth import make_backend
-    from gcs.policy.files import load_policy
+    from gcs.policy.files import env_policy_settings, load_policy
     from gcs.policy.net import DPPONet
     from gcs.train.estimated import EstimatedDepthEnv, PilotView
 
@@ -232,13 +232,14 @@ def _collect(cfg: DaggerConfig, student_state: bytes, n_steps: int, beta: float,
     if cfg.depth == "student":
         opts["threads"] = 1
     depth = make_backend(cfg.depth, cfg.depth_model, **opts)
+    base = gym.make(
+        cfg.env_id,
+        **{**cfg.env_kwargs, "obs": "depth", "mode": "step", "max_steps": cfg.max_episode_steps},
+        seed=seed,
+    )
+    # The student sees the pilot's view in the contract the teacher's env view follows.
     env = EstimatedDepthEnv(
-        gym.make(
-            cfg.env_id,
-            **{**cfg.env_kwargs, "obs": "depth", "mode": "step", "max_steps": cfg.max_episode_steps},
-            seed=seed,
-        ),
-        PilotView(depth, cfg.frame_size, cfg.jpeg_quality),
+        base, PilotView(depth, cfg.frame_size, cfg.jpeg_quality, env_policy_settings(base).view)
     )
     rng = np.random.default_rng(seed)
     views = np.empty((n_steps, 128, 128), np.uint8)

@@ -28,6 +28,7 @@ from gcs.pilot.pipeline import Depth, frame_view, view_of_rgb
 from shared.camera import STREAM_JPEG_QUALITY, encode_jpeg
 from shared.messages import DropCounter
 from shared.sim_env import extras
+from shared.view import DEFAULT_CONTRACT, ViewContract, check_view_source
 
 log = logging.getLogger(__name__)
 
@@ -52,18 +53,21 @@ class PilotView:
         depth: Depth,
         frame_size: tuple[int, int] = PILOT_FRAME_SIZE,
         jpeg_quality: int | None = STREAM_JPEG_QUALITY,
+        view: ViewContract = DEFAULT_CONTRACT,
     ) -> None:
         if jpeg_quality is not None and not 1 <= jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be 1..100 or None, got {jpeg_quality}")
+        check_view_source(view, depth.kind, f"depth backend {getattr(depth, 'name', '?')!r}")
         self.depth = depth
+        self.view = view
         self.frame_size = (int(frame_size[0]), int(frame_size[1]))
         self.jpeg_quality = jpeg_quality
         self.drops = DropCounter("estimated views", log)
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         if self.jpeg_quality is None:
-            return view_of_rgb(rgb, self.depth)
-        made = frame_view(encode_jpeg(rgb, self.jpeg_quality), None, self.depth, self.drops)
+            return view_of_rgb(rgb, self.depth, self.view)
+        made = frame_view(encode_jpeg(rgb, self.jpeg_quality), None, self.depth, self.drops, view=self.view)
         if made is None:
             raise EstimatorFailedError(
                 f"depth backend {getattr(self.depth, 'name', '?')} gave no view: {self.drops.counts}"
@@ -141,4 +145,8 @@ def make_estimated_env(env: gym.Env[np.ndarray, Any], spec: dict[str, Any]) -> E
     if s["depth"] == "student":
         opts["engine"] = s["engine"]
     depth = make_backend(s["depth"], s["model"], **opts)
-    return EstimatedDepthEnv(env, PilotView(depth, tuple(s["frame_size"]), s["jpeg_quality"]))
+    # The view the env's contract names (what a policy trained on the wrapped env is stamped with).
+    from gcs.policy.files import env_policy_settings
+
+    view = env_policy_settings(env).view
+    return EstimatedDepthEnv(env, PilotView(depth, tuple(s["frame_size"]), s["jpeg_quality"], view))
