@@ -9,7 +9,9 @@ student -> view). The error is ``e_t = pilot view - true view`` (0..1 scale, 128
 per arena: the error's RMS, and the correlation of ``e_t`` with ``e_{t+k}`` for k = 1, 2, 5, 10
 steps (pixel-wise, pooled over the flight), and that of its per-frame mean (a global bias). An
 error model drawn independently per frame (as ``sim.env.EstimatorError`` is) has correlation 0
-at every lag; the student's shows what a faithful one needs.
+at every lag; the student's shows what a faithful one needs. Last column: the temporal part of
+``sim.env.EstimatorError`` that reproduces the pixel correlations at lags 1 and 10
+(``corr(k) = temporal_frac * temporal_rho ** k``).
 """
 
 from __future__ import annotations
@@ -27,6 +29,14 @@ def corr(a: np.ndarray, b: np.ndarray) -> float:
     b = b - b.mean()
     den = float(np.sqrt((a * a).sum() * (b * b).sum()))
     return float((a * b).sum() / den) if den > 0 else float("nan")
+
+
+def temporal_fit(c1: float, c10: float) -> tuple[float, float]:
+    """(temporal_frac, temporal_rho) with ``frac * rho**1 = c1`` and ``frac * rho**10 = c10``."""
+    if not (c1 > 0 and c10 > 0):
+        return 0.0, 0.0
+    rho = min((c10 / c1) ** (1.0 / 9.0), 0.999)
+    return min(c1 / rho, 1.0), rho
 
 
 def main() -> None:
@@ -76,12 +86,16 @@ def main() -> None:
         rows.append(row)
     print(f"student view error against the true view, frame to frame (load average {load:.2f})")
     lag_cols = " | ".join(f"corr lag {k}" for k in LAGS)
-    print(f"| arena | frames | error RMS | {lag_cols} (pixels) | {lag_cols} (frame mean) |")
-    print("|---|---|---|" + "---|" * (2 * len(LAGS)))
+    print(
+        f"| arena | frames | error RMS | {lag_cols} (pixels) | {lag_cols} (frame mean) "
+        "| temporal_frac, temporal_rho |"
+    )
+    print("|---|---|---|" + "---|" * (2 * len(LAGS) + 1))
     for r in rows:
         px = " | ".join(f"{r[f'px{k}']:.2f}" for k in LAGS)
         mn = " | ".join(f"{r[f'mean{k}']:.2f}" for k in LAGS)
-        print(f"| {r['arena']} | {r['frames']} | {r['rms']:.3f} | {px} | {mn} |")
+        frac, rho = temporal_fit(r["px1"], r["px10"])
+        print(f"| {r['arena']} | {r['frames']} | {r['rms']:.3f} | {px} | {mn} | {frac:.2f}, {rho:.3f} |")
 
 
 if __name__ == "__main__":

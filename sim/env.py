@@ -29,6 +29,7 @@ import functools
 import json
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -92,6 +93,18 @@ class EstimatorError:
     noise_std: float = 0.0
     #: Distance (render pixels) where the noise's autocorrelation falls to 1/e; 0 = white noise.
     noise_corr_px: float = 0.0
+    #: Share of each draw's variance (log scale, shift, log gamma, the noise field) that persists
+    #: from frame to frame within an episode (:class:`SlowDraws`); 0 = every frame drawn afresh.
+    temporal_frac: float = 0.0
+    #: Frame-to-frame correlation of that persisting part: ``corr(lag k) = temporal_frac * rho**k``.
+    temporal_rho: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.temporal_frac <= 1.0 and 0.0 <= self.temporal_rho < 1.0):
+            raise ValueError(
+                f"estimator temporal_frac must be in [0, 1] and temporal_rho in [0, 1), got "
+                f"{self.temporal_frac}, {self.temporal_rho}"
+            )
 
     @property
     def active(self) -> bool:
@@ -124,14 +137,55 @@ def _noise_grid(h: int, w: int, corr_px: float) -> tuple[tuple[int, int], tuple[
     return (gh, gw), (uh, uw), (1.0 / np.sqrt(var)).astype(np.float32)
 
 
-def correlated_noise(rng: np.random.Generator, h: int, w: int, corr_px: float) -> np.ndarray:
+class SlowDraws:
+    """Unit-variance Gaussian draws of which a share ``frac`` of the variance persists in time.
+
+    ``x_t = sqrt(frac) * s_t + sqrt(1 - frac) * e_t`` with fresh ``e_t`` every frame and a slow
+    part ``s_t = rho * s_(t-1) + sqrt(1 - rho**2) * eta_t`` (``s_0 ~ N(0, 1)`` after each
+    :meth:`reset`, at the start of an episode), so ``corr(x_t, x_(t+k)) = frac * rho**k``. The
+    student's view error correlates 0.32 / 0.30 / 0.27 / 0.23 at lags 1 / 2 / 5 / 10 in the
+    hallway (docs/results.md): a third of it persists, decaying slowly, the rest is new each frame.
+    With ``frac = 0`` it is plain ``rng.standard_normal`` (the same random stream).
+    """
+
+    def __init__(self, frac: float = 0.0, rho: float = 0.0) -> None:
+        self.frac = float(frac)
+        self.rho = float(rho)
+        self._slow: dict[str, np.ndarray] = {}
+
+    def reset(self) -> None:
+        self._slow.clear()
+
+    def normal(self, rng: np.random.Generator, name: str, shape: tuple[int, ...] = ()) -> np.ndarray:
+        """Draws of ``shape`` (float32) for the quantity ``name`` (each has its own slow part)."""
+        fresh = rng.standard_normal(shape, dtype=np.float32)
+        if self.frac <= 0:
+            return fresh
+        prev = self._slow.get(name)
+        if prev is None or prev.shape != shape:
+            slow = rng.standard_normal(shape, dtype=np.float32)
+        else:
+            eta = rng.standard_normal(shape, dtype=np.float32)
+            slow = np.float32(self.rho) * prev + np.float32(math.sqrt(1.0 - self.rho**2)) * eta
+        self._slow[name] = slow
+        return np.float32(math.sqrt(self.frac)) * slow + np.float32(math.sqrt(1.0 - self.frac)) * fresh
+
+
+def correlated_noise(
+    rng: np.random.Generator,
+    h: int,
+    w: int,
+    corr_px: float,
+    draws: Callable[[tuple[int, ...]], np.ndarray] | None = None,
+) -> np.ndarray:
     """A unit-variance Gaussian field (h, w) float32 with autocorrelation 1/e at ``corr_px``.
 
     Cheap: white noise on a coarse grid, bilinear upsampling with cv2.resize, a fixed per-pixel
-    normalisation (some microseconds at 128x96, against a millisecond for the render).
+    normalisation (some microseconds at 128x96, against a millisecond for the render). ``draws``
+    makes the coarse grid's unit normals instead of ``rng`` (:class:`SlowDraws`: in time too).
     """
     (gh, gw), (uh, uw), norm = _noise_grid(int(h), int(w), float(corr_px))
-    z = rng.standard_normal((gh, gw), dtype=np.float32)
+    z = rng.standard_normal((gh, gw), dtype=np.float32) if draws is None else draws((gh, gw))
     if (gh, gw) == (h, w):
         return z
     up = cv2.resize(z, (uw, uh), interpolation=cv2.INTER_LINEAR)
@@ -259,6 +313,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         # The depth view's contract (shared.view): version 2 needs metric depth, and the estimator
         # error model imitates a relative estimator, so the two do not go together.
         self.view_contract: ViewContract = contract_for_version(int(view_version))
+        self._slow_draws = SlowDraws(self.rand.estimator.temporal_frac, self.rand.estimator.temporal_rho)
         if self.view_contract.needs_metric and self.rand.estimator.active:
             raise ValueError(
                 f"view_version {view_version} needs metric depth; the randomisation's estimator "
@@ -317,6 +372,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
                 ls = int(options.get("layout_seed", rng.integers(0, 2**31 - 1)))
                 self._rebuild(ls)
         self._resets += 1
+        self._slow_draws.reset()  # the estimator error's persisting part is new each episode
         if self.rand.appearance or self.rand.lighting:
             self.world.randomise_appearance(rng, colours=self.rand.appearance, lighting=self.rand.lighting)
         if "pose" in options:
@@ -473,9 +529,23 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         inv = to_inverse(d, "metric")
         if e.blur_px > 0:
             inv = cv2.GaussianBlur(inv, (0, 0), e.blur_px)
+        slow = self._slow_draws
+        if (slow.frac, slow.rho) != (e.temporal_frac, e.temporal_rho):
+            slow = self._slow_draws = SlowDraws(e.temporal_frac, e.temporal_rho)
+        if slow.frac > 0:
+
+            def unit(name: str) -> float:
+                return float(slow.normal(rng, name))
+
+        else:
+
+            def unit(name: str) -> float:
+                # rng.normal(0, 1) * std, as before temporal draws existed: the same stream.
+                return float(rng.normal(0.0, 1.0))
+
         if e.gamma_std > 0 or e.gamma_mean != 0:
             # exp(gamma_mean + N(0, std)): with gamma_mean 0 the same draw and value as before.
-            log_g = e.gamma_mean + (float(rng.normal(0.0, e.gamma_std)) if e.gamma_std > 0 else 0.0)
+            log_g = e.gamma_mean + (e.gamma_std * unit("gamma") if e.gamma_std > 0 else 0.0)
             inv = np.power(np.maximum(inv, 0.0), float(np.exp(log_g)))
         if e.noise_std > 0:
             # One pass for the median and the p2-p98 span the noise is measured in (the fit's
@@ -483,13 +553,14 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
             lo, med, hi = (float(x) for x in np.percentile(inv, [2.0, 50.0, 98.0]))
         else:
             med = float(np.median(inv))
-        scale = float(np.exp(rng.normal(0.0, e.scale_std))) if e.scale_std > 0 else 1.0
-        shift = float(rng.normal(0.0, e.shift_std)) * med if e.shift_std > 0 else 0.0
+        scale = float(np.exp(e.scale_std * unit("scale"))) if e.scale_std > 0 else 1.0
+        shift = e.shift_std * unit("shift") * med if e.shift_std > 0 else 0.0
         if e.noise_std > 0:
             # Drawn last, so settings without noise keep their exact random stream.
             h, w = inv.shape
             amp = np.float32(e.noise_std * (hi - lo))
-            inv = inv + amp * correlated_noise(rng, h, w, e.noise_corr_px)
+            field_draws = (lambda shape: slow.normal(rng, "noise", shape)) if slow.frac > 0 else None
+            inv = inv + amp * correlated_noise(rng, h, w, e.noise_corr_px, field_draws)
         # p = scale * (G(t) ** gamma + shift * median + noise): the fit in gcs/depth/error_model.py
         # reads shift as (b / a) / median for p ~ a * G(t) ** gamma + b.
         inv = np.maximum((inv + shift) * scale, 0.0).astype(np.float32)

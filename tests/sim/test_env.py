@@ -373,3 +373,50 @@ def test_estimator_noise_keeps_the_rollout_seeded_and_differs_from_none() -> Non
     finally:
         a.close()
         b.close()
+
+
+def test_slow_draws_persist_a_share_of_their_variance_and_restart_each_episode() -> None:
+    from sim.env import SlowDraws
+
+    # frac 0: plain standard normals, the same stream as before temporal draws existed.
+    a, b = np.random.default_rng(4), np.random.default_rng(4)
+    plain = SlowDraws()
+    for _ in range(3):
+        np.testing.assert_array_equal(plain.normal(a, "x", (5,)), b.standard_normal((5,), dtype=np.float32))
+    frac, rho = 0.33, 0.96
+    slow = SlowDraws(frac, rho)
+    rng = np.random.default_rng(0)
+    x = np.stack([slow.normal(rng, "noise", (400,)) for _ in range(600)])  # 600 frames of 400 pixels
+    assert float(x.std()) == pytest.approx(1.0, abs=0.05)
+
+    def lag(k: int) -> float:
+        return float((x[:-k] * x[k:]).mean())
+
+    assert lag(1) == pytest.approx(frac * rho, abs=0.05)
+    assert lag(10) == pytest.approx(frac * rho**10, abs=0.05)
+    # Each quantity has its own slow part; a reset (a new episode) draws it afresh.
+    before = slow.normal(rng, "noise", (400,))
+    slow.reset()
+    after = slow.normal(rng, "noise", (400,))
+    assert abs(float((before * after).mean())) < 0.15
+    with pytest.raises(ValueError, match="temporal_rho in"):
+        EstimatorError(temporal_frac=0.3, temporal_rho=1.0)
+
+
+def test_a_temporal_error_model_makes_the_view_error_persist_from_frame_to_frame(room_env: MavNavEnv) -> None:
+    depth = _ramp_depth()
+    plain = _view_with(room_env, EstimatorError(), depth, seed=0)
+    corr = {}
+    for frac in (0.0, 0.5):
+        e = EstimatorError(
+            noise_std=0.05, noise_corr_px=12.0, scale_std=0.1, temporal_frac=frac, temporal_rho=0.9
+        )
+        room_env.rand = Randomisation(estimator=e)
+        room_env.reset(seed=1)
+        errs = np.stack([room_env._depth_view(depth) - plain for _ in range(60)])
+        errs -= errs.mean(axis=0)
+        corr[frac] = float(
+            (errs[:-1] * errs[1:]).sum() / np.sqrt((errs[:-1] ** 2).sum() * (errs[1:] ** 2).sum())
+        )
+    assert abs(corr[0.0]) < 0.15  # drawn afresh every frame
+    assert corr[0.5] > 0.3  # about frac * rho = 0.45
