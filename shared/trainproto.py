@@ -11,8 +11,17 @@ Keys are ``shared.keys.TrainKeys(pool)``; ``n`` is the worker's number.
   "host", "client", "steps", "policy_settings"}`` (``policy_settings``: the env's
   ``shared.policy_settings.PolicySettings.to_dict()``, when it declares them; the trainer stamps
   its contract from it). A uniform bound travels as one number.
-- ``reset(n)``: query payload JSON ``{"v", "seed": int|null, "options": {...}, "client": str}``;
-  reply payload = the observation's raw bytes (C order), attachment JSON ``{"v", "info"}``.
+- ``reset(n)``: query payload JSON ``{"v", "seed": int|null, "options": {...}, "client": str,
+  "frames": {"width", "height", "jpeg_quality"} (optional)}``; reply payload = the observation's
+  raw bytes (C order), attachment JSON ``{"v", "info", "frames": bool}``.
+- **Frames** (``frames`` in a reset request, a worker whose info reply says ``"ships_frames":
+  true``): from that reset on, the worker ships the camera frame instead of its observation: the
+  RGB rendered at ``width`` x ``height`` at the same pose, as a JPEG of ``jpeg_quality`` (what
+  ``python -m sim`` would stream), each one prefixed with its length as 4 bytes big-endian
+  (:class:`FrameCodec`), and says ``"frames": true`` in each reply's attachment. The trainer side
+  turns each frame into the policy's view with its own depth estimator (``gcs.train.remote``), so
+  a worker needs no estimator, and a GPU trainer runs it on its GPU. A reset without ``frames``
+  goes back to observations.
 - ``step(n)``: query payload JSON ``{"v", "action": int, "client"}``; reply payload = the next
   observation's bytes, followed by the terminal observation's bytes when the episode ended (the
   worker auto-resets, as SB3's SubprocVecEnv does); attachment JSON ``{"v", "reward",
@@ -204,6 +213,67 @@ class ObsCodec:
         ]
 
 
+class FrameCodec:
+    """Camera frames (JPEG bytes) as they travel: each one prefixed with its length (4 bytes, big-endian).
+
+    Same interface as :class:`ObsCodec`, so two frames (a terminal and a new first one) concatenate
+    like two observations do.
+    """
+
+    #: No camera frame is bigger (a 4096x4096 JPEG at quality 100 is about 10 MB).
+    MAX_FRAME_BYTES = 16 * 2**20
+
+    def encode(self, frame: bytes) -> bytes:
+        if not 0 < len(frame) <= self.MAX_FRAME_BYTES:
+            raise ValueError(f"a frame of {len(frame)} bytes (1..{self.MAX_FRAME_BYTES})")
+        return len(frame).to_bytes(4, "big") + frame
+
+    def decode(self, payload: bytes, count: int = 1) -> list[bytes]:
+        """``count`` frames back to back; the payload must hold exactly that many."""
+        out: list[bytes] = []
+        at = 0
+        for i in range(count):
+            if len(payload) < at + 4:
+                raise ProtocolError(
+                    f"frame payload of {len(payload)} bytes ends before frame {i + 1} of {count}"
+                )
+            n = int.from_bytes(payload[at : at + 4], "big")
+            if not 0 < n <= self.MAX_FRAME_BYTES or len(payload) < at + 4 + n:
+                raise ProtocolError(
+                    f"frame {i + 1} of {count}: length {n} does not fit the {len(payload)}-byte payload"
+                )
+            out.append(bytes(payload[at + 4 : at + 4 + n]))
+            at += 4 + n
+        if at != len(payload):
+            raise ProtocolError(f"frame payload has {len(payload) - at} bytes after its {count} frame(s)")
+        return out
+
+
+@dataclass(frozen=True)
+class FrameRequest:
+    """What a trainer asks a worker to ship instead of observations: frames of this size and JPEG quality."""
+
+    width: int
+    height: int
+    jpeg_quality: int
+
+    def __post_init__(self) -> None:
+        if not (0 < self.width <= 4096 and 0 < self.height <= 4096):
+            raise ProtocolError(f"frames: size {self.width}x{self.height} outside 1..4096")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ProtocolError(f"frames: jpeg_quality {self.jpeg_quality} outside 1..100")
+
+    def to_json(self) -> dict[str, int]:
+        return {"width": self.width, "height": self.height, "jpeg_quality": self.jpeg_quality}
+
+    @classmethod
+    def from_json(cls, d: Any, what: str) -> FrameRequest:
+        if not isinstance(d, dict):
+            raise ProtocolError(f"{what}: 'frames' must be a JSON object, got {type(d).__name__}")
+        vals = [_int(d, k, f"{what} frames") for k in ("width", "height", "jpeg_quality")]
+        return cls(*(int(v) for v in vals if v is not None))
+
+
 # ------------------------------------------------------------------ requests (trainer -> worker)
 
 
@@ -212,6 +282,8 @@ class ResetRequest:
     seed: int | None
     options: dict[str, Any]
     client: str | None
+    #: Ship camera frames from this reset on (None: observations).
+    frames: FrameRequest | None = None
 
 
 @dataclass(frozen=True)
@@ -224,8 +296,13 @@ def encode_info_request() -> bytes:
     return _dumps({"v": PROTOCOL_V})
 
 
-def encode_reset_request(seed: int | None, options: dict[str, Any] | None, client: str) -> bytes:
-    return _dumps({"v": PROTOCOL_V, "seed": seed, "options": options or {}, "client": client})
+def encode_reset_request(
+    seed: int | None, options: dict[str, Any] | None, client: str, frames: FrameRequest | None = None
+) -> bytes:
+    body: dict[str, Any] = {"v": PROTOCOL_V, "seed": seed, "options": options or {}, "client": client}
+    if frames is not None:
+        body["frames"] = frames.to_json()
+    return _dumps(body)
 
 
 def encode_step_request(action: int, client: str) -> bytes:
@@ -248,8 +325,12 @@ def decode_reset_request(raw: bytes | None) -> ResetRequest:
     what = "reset request"
     d = _object(raw, what, empty_ok=True)
     _check_version(d, what, required=False)
+    frames = d.get("frames")
     return ResetRequest(
-        seed=_int(d, "seed", what, optional=True), options=_dict(d, "options", what), client=_client(d, what)
+        seed=_int(d, "seed", what, optional=True),
+        options=_dict(d, "options", what),
+        client=_client(d, what),
+        frames=None if frames is None else FrameRequest.from_json(frames, what),
     )
 
 
@@ -277,13 +358,13 @@ class InfoReply:
 
 @dataclass
 class StepReply:
-    obs: np.ndarray
+    obs: Any
     reward: float
     terminated: bool
     truncated: bool
     info: dict[str, Any]
     #: The episode's last observation when it ended (``obs`` is then the next episode's first).
-    terminal_obs: np.ndarray | None = None
+    terminal_obs: Any = None
     reset_info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -323,24 +404,38 @@ def decode_info_reply(raw: bytes | None) -> tuple[InfoReply, dict[str, Any]]:
     return reply, d
 
 
-def encode_reset_reply(codec: ObsCodec, obs: Any, info: dict[str, Any]) -> tuple[bytes, bytes]:
-    """(payload, attachment) of a reset reply."""
-    return codec.encode(obs), _dumps({"v": PROTOCOL_V, "info": jsonable(info)})
+Codec = ObsCodec | FrameCodec
 
 
-def decode_reset_reply(
-    codec: ObsCodec, payload: bytes, attachment: bytes | None
-) -> tuple[np.ndarray, dict[str, Any]]:
+def _check_frames(att: dict[str, Any], codec: Codec, what: str) -> None:
+    """The reply carries what the codec expects: frames for a FrameCodec, observations otherwise."""
+    ships = att.get("frames", False) is True
+    if ships != isinstance(codec, FrameCodec):
+        raise ProtocolError(
+            f"{what}: the worker shipped {'frames' if ships else 'observations'}, this side expects "
+            f"{'frames' if isinstance(codec, FrameCodec) else 'observations'} (a worker of an older "
+            "mavnav ships no frames)"
+        )
+
+
+def encode_reset_reply(codec: Codec, obs: Any, info: dict[str, Any]) -> tuple[bytes, bytes]:
+    """(payload, attachment) of a reset reply (``obs``: an array, or a JPEG for a FrameCodec)."""
+    att = {"v": PROTOCOL_V, "info": jsonable(info), "frames": isinstance(codec, FrameCodec)}
+    return codec.encode(obs), _dumps(att)
+
+
+def decode_reset_reply(codec: Codec, payload: bytes, attachment: bytes | None) -> tuple[Any, dict[str, Any]]:
     what = "reset reply"
     att = _object(attachment, f"{what} attachment")
     _check_version(att, what, required=True)
+    _check_frames(att, codec, what)
     info = dict(_dict(att, "info", what))
     (obs,) = codec.decode(payload, 1)
     return obs, info
 
 
 def encode_step_reply(
-    codec: ObsCodec,
+    codec: Codec,
     obs: Any,
     reward: float,
     terminated: bool,
@@ -356,6 +451,7 @@ def encode_step_reply(
         "terminated": bool(terminated),
         "truncated": bool(truncated),
         "info": jsonable(info),
+        "frames": isinstance(codec, FrameCodec),
     }
     payload = codec.encode(obs)
     if new_obs is not None:
@@ -364,10 +460,12 @@ def encode_step_reply(
     return payload, _dumps(att)
 
 
-def decode_step_reply(codec: ObsCodec, payload: bytes, attachment: bytes | None) -> StepReply:
+def decode_step_reply(codec: Codec, payload: bytes, attachment: bytes | None) -> StepReply:
+    """The reply; with a FrameCodec its ``obs`` and ``terminal_obs`` are JPEG bytes."""
     what = "step reply"
     att = _object(attachment, f"{what} attachment")
     _check_version(att, what, required=True)
+    _check_frames(att, codec, what)
     reward = att.get("reward")
     if isinstance(reward, bool) or not isinstance(reward, int | float):
         raise ProtocolError(f"{what}: 'reward' must be a number, got {reward!r}")

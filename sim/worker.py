@@ -2,9 +2,11 @@
 
 Serves ``reset``, ``step`` and ``info`` queryables on ``TrainKeys(pool)`` for worker number ``n``
 and holds the liveliness token ``TrainKeys(pool).alive(n)`` while it serves. Observations travel
-as raw uint8 bytes; the episode auto-resets like SB3's SubprocVecEnv (the terminal observation
-follows the new one in the same reply). The protocol (encoding, version) is
-``shared/trainproto.py``, shared with the trainer side (``gcs/train/remote.py``).
+as raw uint8 bytes, or, when the trainer's reset asks for frames, as the camera JPEG of the
+same pose (the trainer applies its depth estimator); the episode auto-resets like SB3's
+SubprocVecEnv (the terminal observation follows the new one in the same reply). The protocol
+(encoding, version) is ``shared/trainproto.py``, shared with the trainer side
+(``gcs/train/remote.py``).
 
 Queries are handed from Zenoh's callback threads to the main thread through a queue, so the env
 is only ever touched by one thread and Ctrl-C / SIGTERM stop the worker cleanly.
@@ -27,11 +29,12 @@ import gymnasium as gym
 import zenoh
 
 from shared import trainproto as tp
+from shared.camera import encode_jpeg
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 from shared.keys import TrainKeys
 from shared.lifecycle import stop_on_signals
 from shared.logs import setup_logging
-from shared.sim_env import ENV_ID
+from shared.sim_env import ENV_ID, extras
 from shared.transport import ZenohOptions, add_zenoh_args, open_session
 
 log = logging.getLogger(__name__)
@@ -131,6 +134,9 @@ class Worker:
         self.obs_space = obs_space
         self.n_actions = int(env.action_space.n)
         self.codec = tp.ObsCodec(tuple(obs_space.shape), obs_space.dtype)
+        self.frame_codec = tp.FrameCodec()
+        #: What the trainer's last reset asked for instead of observations (None: observations).
+        self.frames: tp.FrameRequest | None = None
         self.space_desc = tp.SpaceDesc.of(obs_space.shape, obs_space.dtype, obs_space.low, obs_space.high)
         self._qs = [
             session.declare_queryable(self.keys.reset(index), lambda q: self._q.put(("reset", q))),
@@ -168,6 +174,7 @@ class Worker:
                     host=socket.gethostname(),
                     client=self.client,
                     steps=self.steps,
+                    ships_frames=True,
                 )
                 query.reply(query.key_expr, desc)
             elif kind == "reset":
@@ -177,7 +184,8 @@ class Worker:
                     self.client = req.client
                 obs, info = self.env.reset(seed=req.seed, options=req.options or None)
                 self.needs_reset = False
-                payload, att = tp.encode_reset_reply(self.codec, obs, info)
+                self.frames = req.frames
+                payload, att = tp.encode_reset_reply(self._codec(), self._ship(obs), info)
                 query.reply(query.key_expr, payload, attachment=att)
             elif kind == "step":
                 step = tp.decode_step_request(self._raw(query))
@@ -185,11 +193,14 @@ class Worker:
                     raise RuntimeError("step before reset")
                 obs, reward, terminated, truncated, info = self.env.step(step.action)
                 self.steps += 1
+                # The frame of the terminal pose is rendered before the auto-reset moves the vehicle.
+                obs = self._ship(obs)
                 new_obs, reset_info = None, None
                 if terminated or truncated:
-                    new_obs, reset_info = self.env.reset()
+                    first, reset_info = self.env.reset()
+                    new_obs = self._ship(first)
                 payload, att = tp.encode_step_reply(
-                    self.codec,
+                    self._codec(),
                     obs,
                     float(reward),
                     bool(terminated),
@@ -202,6 +213,17 @@ class Worker:
         except Exception as e:
             log.warning("worker %d: %s query failed: %s", self.index, kind, e)
             query.reply_err(f"{type(e).__name__}: {e}".encode())
+
+    def _codec(self) -> tp.ObsCodec | tp.FrameCodec:
+        return self.codec if self.frames is None else self.frame_codec
+
+    def _ship(self, obs: Any) -> Any:
+        """The observation, or (frames asked for) the camera JPEG rendered at the env's pose now."""
+        f = self.frames
+        if f is None:
+            return obs
+        rgb, _ = extras(self.env).render_rgbd(f.width, f.height)
+        return encode_jpeg(rgb, f.jpeg_quality)
 
     def serve(self) -> None:
         # The 0.5 s poll is what a signal's stop_event.set() waits for at most.

@@ -32,7 +32,7 @@ class TrainConfig:
     #: Train on estimated depth: each worker turns the rendered frame into the pilot's view
     #: (camera JPEG -> depth backend -> view), e.g. ``{"depth": "student", "engine": "onnxruntime",
     #: "frame_size": [320, 240], "jpeg_quality": 85}`` (``gcs.train.estimated``); None = the
-    #: simulator's own depth. Local workers only.
+    #: simulator's own depth. Remote workers ship their camera frames and the trainer estimates.
     estimator: dict[str, Any] | None = None
     #: Environment steps to train for, counted over all workers.
     total_steps: int = 200_000
@@ -154,8 +154,6 @@ class TrainConfig:
         if self.estimator is not None:
             if self.obs != "depth":
                 raise ValueError("estimator needs obs 'depth' (it makes the depth view from the render)")
-            if self.remote_workers > 0:
-                raise ValueError("estimator runs in local workers only (remote ones ship sim depth)")
             from gcs.train.estimated import check_estimator_spec
 
             check_estimator_spec(self.estimator)

@@ -12,8 +12,9 @@ never imports ``sim``) so that its observation is that view, ``(1, 128, 128)`` u
 env's own. The env's own observation (the view of the simulator's metric depth) moves to
 ``info["truth_obs"]``: a privileged teacher acts on it (``gcs.train.dagger``).
 
-The wrapper lives on the gcs side because the estimator does: a remote ``sim worker`` only ships
-what the env renders, and the trainer side applies the estimator.
+The wrapper lives on the gcs side because the estimator does. Remote ``sim worker`` processes
+ship their camera frames as JPEGs instead (``shared.trainproto``'s frames) and the trainer side
+applies the estimator to each (:class:`FrameToView`, :func:`remote_estimator`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from gcs.pilot.pipeline import Depth, frame_view, view_of_rgb
 from shared.camera import STREAM_JPEG_QUALITY, encode_jpeg
 from shared.messages import DropCounter
 from shared.sim_env import extras
+from shared.trainproto import FrameRequest
 from shared.view import DEFAULT_CONTRACT, ViewContract, check_view_source
 
 log = logging.getLogger(__name__)
@@ -136,15 +138,59 @@ def check_estimator_spec(spec: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def make_estimated_env(env: gym.Env[np.ndarray, Any], spec: dict[str, Any]) -> EstimatedDepthEnv:
-    """Wrap ``env`` so it observes the pilot's view through the estimator ``spec`` describes."""
+class FrameToView:
+    """A camera JPEG shipped by a remote worker -> the pilot's view (uint8 (128, 128)), trainer side.
+
+    The worker encoded the frame as the simulator's camera stream does; this hands the bytes to
+    the pilot's own :func:`gcs.pilot.pipeline.frame_view`, as :class:`PilotView` does locally.
+    """
+
+    def __init__(self, depth: Depth, view: ViewContract = DEFAULT_CONTRACT) -> None:
+        self.depth = depth
+        self.drops = DropCounter("estimated frames", log)
+        self.view = DEFAULT_CONTRACT
+        self.use_view(view)
+
+    def use_view(self, view: ViewContract) -> None:
+        """Make views of contract ``view`` (the workers' env's); refused if the depth cannot."""
+        check_view_source(view, self.depth.kind, f"depth backend {getattr(self.depth, 'name', '?')!r}")
+        self.view = view
+
+    def __call__(self, jpeg: bytes) -> np.ndarray:
+        made = frame_view(jpeg, None, self.depth, self.drops, view=self.view)
+        if made is None:
+            raise EstimatorFailedError(
+                f"depth backend {getattr(self.depth, 'name', '?')} gave no view of a worker's frame: "
+                f"{self.drops.counts}"
+            )
+        return made[0]
+
+
+def _backend(s: dict[str, Any]) -> Depth:
     from gcs.depth import make_backend
 
-    s = check_estimator_spec(spec)
     opts: dict[str, Any] = {"threads": 1}
     if s["depth"] == "student":
         opts["engine"] = s["engine"]
-    depth = make_backend(s["depth"], s["model"], **opts)
+    return make_backend(s["depth"], s["model"], **opts)
+
+
+def remote_estimator(spec: dict[str, Any]) -> tuple[FrameRequest, FrameToView]:
+    """What remote workers are asked to ship, and the trainer-side frame -> view of ``spec``."""
+    s = check_estimator_spec(spec)
+    if s["jpeg_quality"] is None:
+        raise ValueError(
+            "remote workers ship JPEG frames: the estimator's jpeg_quality must be 1..100 "
+            "(null, no JPEG, exists for local workers only)"
+        )
+    w, h = s["frame_size"]
+    return FrameRequest(int(w), int(h), int(s["jpeg_quality"])), FrameToView(_backend(s))
+
+
+def make_estimated_env(env: gym.Env[np.ndarray, Any], spec: dict[str, Any]) -> EstimatedDepthEnv:
+    """Wrap ``env`` so it observes the pilot's view through the estimator ``spec`` describes."""
+    s = check_estimator_spec(spec)
+    depth = _backend(s)
     # The view the env's contract names (what a policy trained on the wrapped env is stamped with).
     from gcs.policy.files import env_policy_settings
 

@@ -3,6 +3,11 @@
 The wire protocol (requests, replies, version) lives in ``shared/trainproto.py``, which the
 worker side (``sim/worker.py``) uses too; a malformed reply raises :class:`WorkerError` at once.
 
+With ``frames`` (the trainer's ``estimator``), the workers ship camera JPEGs instead of views
+and :class:`ZenohVecEnv` turns each into the policy's view with ``to_view`` (the pilot's frame ->
+view path with the trainer's depth estimator): the workers need no estimator, and the trainer's
+device (a GPU) runs it.
+
 A worker that stops answering (killed, hung, network gone) is noticed by the query timeout or
 by its liveliness token going away, whichever comes first; its env is replaced by a spare worker
 of the pool (the episode in flight ends as truncated) or, with no spare, :class:`WorkerLostError` is
@@ -31,6 +36,8 @@ from shared.transport import Presence
 log = logging.getLogger(__name__)
 
 PROTOCOL_V = tp.PROTOCOL_V
+#: The depth view's shape (channels, height, width): what estimated frames become.
+VIEW_SHAPE = (1, 128, 128)
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
 _T = TypeVar("_T")
 
@@ -85,7 +92,13 @@ class ZenohVecEnv(VecEnv):
         discover_timeout_s: float = 60.0,
         client_id: str | None = None,
         settle_s: float = 0.5,
+        frames: tp.FrameRequest | None = None,
+        to_view: Callable[[bytes], np.ndarray] | None = None,
     ) -> None:
+        if (frames is None) != (to_view is None):
+            raise ValueError("frames and to_view go together: frames are shipped to be made into views")
+        self.frames = frames
+        self._to_view = to_view
         self.session = session
         self.keys = TrainKeys(pool)
         self.pool = pool
@@ -119,9 +132,25 @@ class ZenohVecEnv(VecEnv):
             raise
         self.remote_info = desc
         obs_space = space_from_info(info.observation_space)
+        if frames is not None:
+            problem = (
+                "ships no camera frames (a worker of an older mavnav): update it"
+                if desc.get("ships_frames") is not True
+                else None
+                if obs_space.shape == VIEW_SHAPE and obs_space.dtype == np.uint8
+                else f"observes {obs_space.shape} {obs_space.dtype}, not the (1, 128, 128) uint8 depth view"
+            )
+            if problem is not None:
+                self.presence.close()
+                raise WorkerError(
+                    f"remote worker {self.workers[0]} of pool {pool!r} {problem}; "
+                    "training with an estimator needs its frames"
+                )
         act_space = gym.spaces.Discrete(info.n_actions)
         super().__init__(n, obs_space, act_space)
-        self._codec = tp.ObsCodec(tuple(obs_space.shape), obs_space.dtype)
+        self._codec: tp.ObsCodec | tp.FrameCodec = (
+            tp.ObsCodec(tuple(obs_space.shape), obs_space.dtype) if frames is None else tp.FrameCodec()
+        )
         self._pending: list[Any] = [None] * n
         self._last_obs: list[np.ndarray | None] = [None] * n
         self._actions: np.ndarray | None = None
@@ -170,12 +199,22 @@ class ZenohVecEnv(VecEnv):
         except tp.ProtocolError as e:
             raise WorkerError(f"{what}: malformed reply: {e}") from e
 
+    def _obs(self, shipped: Any) -> np.ndarray:
+        """What a worker shipped as the observation SB3 gets: the view itself, or a frame's view."""
+        if self._to_view is None:
+            return np.asarray(shipped)
+        return self._to_view(shipped)[None]
+
+    def _reset_body(self, seed: int | None, options: dict[str, Any] | None) -> bytes:
+        return tp.encode_reset_request(seed, options, self.client_id, self.frames)
+
     def _reset_one(
         self, i: int, seed: int | None, options: dict[str, Any] | None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         key = self.keys.reset(self.workers[i])
-        payload, att = self._query(key, tp.encode_reset_request(seed, options, self.client_id), "reset")
-        obs, info = self._decode(tp.decode_reset_reply, f"reset {key}", self._codec, payload, att)
+        payload, att = self._query(key, self._reset_body(seed, options), "reset")
+        shipped, info = self._decode(tp.decode_reset_reply, f"reset {key}", self._codec, payload, att)
+        obs = self._obs(shipped)
         self._last_obs[i] = obs
         return obs, info
 
@@ -215,14 +254,16 @@ class ZenohVecEnv(VecEnv):
             self._base_seed = self._seeds[0]
         handles = []
         for i, w in enumerate(self.workers):
-            body = tp.encode_reset_request(self._seeds[i], self._options[i], self.client_id)
-            handles.append(self._get(self.keys.reset(w), body))
+            handles.append(self._get(self.keys.reset(w), self._reset_body(self._seeds[i], self._options[i])))
         obs = []
         for i, h in enumerate(handles):
             what = f"reset {self.keys.reset(self.workers[i])}"
             try:
                 payload, att = _first_reply(h, what)
-                o, self.reset_infos[i] = self._decode(tp.decode_reset_reply, what, self._codec, payload, att)
+                shipped, self.reset_infos[i] = self._decode(
+                    tp.decode_reset_reply, what, self._codec, payload, att
+                )
+                o = self._obs(shipped)
                 self._last_obs[i] = o
             except _NoReplyError as e:
                 o, self.reset_infos[i] = self._replace(i, str(e))
@@ -265,13 +306,14 @@ class ZenohVecEnv(VecEnv):
             r = self._decode(tp.decode_step_reply, what, self._codec, payload, att)
             info = r.info
             if r.terminal_obs is not None:
-                info["terminal_observation"] = r.terminal_obs
+                info["terminal_observation"] = self._obs(r.terminal_obs)
                 info["TimeLimit.truncated"] = r.truncated and not r.terminated
                 self.reset_infos[i] = r.reset_info
-            self._last_obs[i] = r.obs
+            o = self._obs(r.obs)
+            self._last_obs[i] = o
             rewards[i] = r.reward
             dones[i] = r.terminated or r.truncated
-            obs.append(r.obs)
+            obs.append(o)
             infos.append(info)
         return np.stack(obs), rewards, dones, infos
 

@@ -122,6 +122,12 @@ def make_vec_env(
     if cfg.remote_workers > 0:
         from shared.transport import open_session
 
+        frames, to_view = None, None
+        if cfg.estimator is not None:
+            # The workers ship camera frames; the estimator runs here, on the trainer's side.
+            from gcs.train.estimated import remote_estimator
+
+            frames, to_view = remote_estimator(cfg.estimator)
         session = open_session(zenoh_opts or ZenohOptions())
         try:
             venv = ZenohVecEnv(
@@ -130,7 +136,11 @@ def make_vec_env(
                 cfg.remote_workers,
                 timeout_s=cfg.worker_timeout_s,
                 discover_timeout_s=cfg.discover_timeout_s,
+                frames=frames,
+                to_view=to_view,
             )
+            if to_view is not None:
+                to_view.use_view(remote_settings(venv, cfg).view)
         except Exception:
             session.close()
             raise

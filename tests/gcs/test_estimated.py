@@ -238,8 +238,12 @@ def test_train_config_refuses_an_estimator_it_cannot_run() -> None:
 
     with pytest.raises(ValueError, match="obs 'depth'"):
         TrainConfig.from_dict({"obs": "rgb", "estimator": {}})
-    with pytest.raises(ValueError, match="local workers only"):
-        TrainConfig.from_dict({"remote_workers": 2, "estimator": {}})
+    # Remote workers ship camera JPEGs and the trainer estimates: a JPEG is needed then.
+    assert TrainConfig.from_dict({"remote_workers": 2, "estimator": {}}).estimator == {}
+    from gcs.train.estimated import remote_estimator
+
+    with pytest.raises(ValueError, match=r"jpeg_quality must be 1\.\.100"):
+        remote_estimator({"jpeg_quality": None})
     assert TrainConfig.from_dict({"estimator": {"depth": "student"}}).estimator == {"depth": "student"}
 
 
