@@ -26,11 +26,13 @@ it reads.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
 import cv2
 import numpy as np
+
+from shared.dataclass_cli import checked_fields
 
 VIEW_SIZE = 128
 DepthKind = Literal["metric", "inverse"]
@@ -94,14 +96,12 @@ class ViewContract:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ViewContract:
         """A recorded contract; one without ``version`` was written before versioning: version 1."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ViewContractError(f"unknown view contract fields {unknown}; known: {sorted(known)}")
         try:
-            return cls(**data)
-        except TypeError as e:
-            raise ViewContractError(f"not a view contract ({e}): {dict(data)!r}") from None
+            return cls(**checked_fields(cls, dict(data), "view contract"))
+        except ViewContractError:
+            raise
+        except (TypeError, ValueError) as e:
+            raise ViewContractError(str(e)) from None
 
 
 DEFAULT_CONTRACT = ViewContract()

@@ -78,7 +78,9 @@ def test_recorded_contracts_read_by_version() -> None:
         ViewContract(version=2, normalisation="inverse-p2-p98-far-ref")
     with pytest.raises(ViewContractError, match="normalises 'inverse-p2-p98-far-ref'"):
         ViewContract(version=2, far_ref_m=5.0)
-    with pytest.raises(ViewContractError, match=r"unknown view contract fields \['gamma'\]"):
+    with pytest.raises(ViewContractError, match=r"unknown view contract keys \['gamma'\]"):
         ViewContract.from_dict({**before, "gamma": 1.0})
+    with pytest.raises(ViewContractError, match="version"):
+        ViewContract.from_dict({**before, "version": "two"})
     with pytest.raises(ViewContractError, match="version 7"):
         contract_for_version(7)
