@@ -230,12 +230,14 @@ def test_console_watch_take_control_teleop_close_release_land_emergency(flight: 
         click(d, "release")
         assert wait_until(lambda: w.event("operator_released", t) is not None, 5)
         assert wait_until(lambda: w.event("pilot_resume", t, "pilot") is not None, 10)
-        # Land: flying false within 5 s.
+        # Land: flying false within 10 s.
         click(d, "take")
         assert wait_until(lambda: page_stats(d)["inControl"], 5)
         t = time.monotonic()
         click(d, "land")
-        assert wait_until(lambda: not w.state().flying, 5), w.state()
+        # A descent at 50 cm/s from the hover takes 2-3 s; on a loaded machine the simulator's
+        # clock runs late (seen: 4 cm above the floor after 5 s, three jobs on 2 cores).
+        assert wait_until(lambda: not w.state().flying, 10), w.state()
         log.info("Land pressed -> flying false after %.2f s", time.monotonic() - t)
         # Take off again, then Emergency (two presses): motors off, it falls.
         click(d, "takeoff")

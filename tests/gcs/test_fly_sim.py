@@ -179,7 +179,9 @@ def test_collision_in_the_simulator_holds_then_resumes(
             lambda: pilot_event("pilot_hold", "collision") is not None or pilot.poll() is not None, 120
         )
         assert ok and pilot.poll() is None, Procs.output(pilot)[-3000:]
-        assert any(e.code == "collision" and e.origin == "sim" for e in w.events)
+        # The pilot holds on the state's collided flag; the simulator's event leaves from its own
+        # thread, so it may land in this watch a little after the pilot's hold (seen under load).
+        assert wait_until(lambda: any(e.code == "collision" and e.origin == "sim" for e in w.events), 10)
         n_stop = sum(c.KIND == "stop" for c in w.cmds)
         assert n_stop >= 1
         # The simulator's collided flag stays set; the pilot still resumes after its hold.
