@@ -145,7 +145,7 @@ class SlowDraws:
     :meth:`reset`, at the start of an episode), so ``corr(x_t, x_(t+k)) = frac * rho**k``. The
     student's view error correlates 0.32 / 0.30 / 0.27 / 0.23 at lags 1 / 2 / 5 / 10 in the
     hallway (docs/results.md): a third of it persists, decaying slowly, the rest is new each frame.
-    With ``frac = 0`` it is plain ``rng.standard_normal`` (the same random stream).
+    With ``frac = 0`` it is plain ``rng.standard_normal``.
     """
 
     def __init__(self, frac: float = 0.0, rho: float = 0.0) -> None:
@@ -532,16 +532,11 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         slow = self._slow_draws
         if (slow.frac, slow.rho) != (e.temporal_frac, e.temporal_rho):
             slow = self._slow_draws = SlowDraws(e.temporal_frac, e.temporal_rho)
-        if slow.frac > 0:
 
-            def unit(name: str) -> float:
-                return float(slow.normal(rng, name))
-
-        else:
-
-            def unit(name: str) -> float:
-                # rng.normal(0, 1) * std, as before temporal draws existed: the same stream.
-                return float(rng.normal(0.0, 1.0))
+        def unit(name: str) -> float:
+            # Without a temporal part, rng.normal(0, 1) as before temporal draws existed (float64:
+            # the same stream, where SlowDraws' float32 draws would not be).
+            return float(slow.normal(rng, name)) if slow.frac > 0 else float(rng.normal(0.0, 1.0))
 
         if e.gamma_std > 0 or e.gamma_mean != 0:
             # exp(gamma_mean + N(0, std)): with gamma_mean 0 the same draw and value as before.

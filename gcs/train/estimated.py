@@ -43,6 +43,38 @@ class EstimatorFailedError(RuntimeError):
     """The depth backend could not turn a rendered frame into a view (the pilot would drop it)."""
 
 
+class FrameToView:
+    """A camera JPEG shipped by a remote worker -> the pilot's view (uint8 (128, 128)), trainer side.
+
+    The worker encoded the frame as the simulator's camera stream does; this hands the bytes to
+    the pilot's own :func:`gcs.pilot.pipeline.frame_view`, as :class:`PilotView` does locally.
+    """
+
+    def __init__(
+        self, depth: Depth, view: ViewContract = DEFAULT_CONTRACT, what: str = "a worker's frame"
+    ) -> None:
+        self.depth = depth
+        #: What the frames are, for the failure message ("a worker's frame", "a rendered frame").
+        self.what = what
+        self.drops = DropCounter("estimated frames", log)
+        self.view = DEFAULT_CONTRACT
+        self.use_view(view)
+
+    def use_view(self, view: ViewContract) -> None:
+        """Make views of contract ``view`` (the workers' env's); refused if the depth cannot."""
+        check_view_source(view, self.depth.kind, f"depth backend {getattr(self.depth, 'name', '?')!r}")
+        self.view = view
+
+    def __call__(self, jpeg: bytes) -> np.ndarray:
+        made = frame_view(jpeg, None, self.depth, self.drops, view=self.view)
+        if made is None:
+            raise EstimatorFailedError(
+                f"depth backend {getattr(self.depth, 'name', '?')} gave no view of {self.what}: "
+                f"{self.drops.counts}"
+            )
+        return made[0]
+
+
 class PilotView:
     """One rendered RGB frame -> the pilot's view (uint8 (128, 128)), through the camera JPEG.
 
@@ -59,22 +91,17 @@ class PilotView:
     ) -> None:
         if jpeg_quality is not None and not 1 <= jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be 1..100 or None, got {jpeg_quality}")
-        check_view_source(view, depth.kind, f"depth backend {getattr(depth, 'name', '?')!r}")
+        # The JPEG path is the remote workers' one: the same bytes a worker would ship.
+        self.jpeg_view = FrameToView(depth, view, "a rendered frame")
         self.depth = depth
         self.view = view
         self.frame_size = (int(frame_size[0]), int(frame_size[1]))
         self.jpeg_quality = jpeg_quality
-        self.drops = DropCounter("estimated views", log)
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         if self.jpeg_quality is None:
             return view_of_rgb(rgb, self.depth, self.view)
-        made = frame_view(encode_jpeg(rgb, self.jpeg_quality), None, self.depth, self.drops, view=self.view)
-        if made is None:
-            raise EstimatorFailedError(
-                f"depth backend {getattr(self.depth, 'name', '?')} gave no view: {self.drops.counts}"
-            )
-        return made[0]
+        return self.jpeg_view(encode_jpeg(rgb, self.jpeg_quality))
 
     def render(self, env: gym.Env[Any, Any]) -> np.ndarray:
         """The pilot's view at the env's current pose (renders RGB at :attr:`frame_size`)."""
@@ -136,34 +163,6 @@ def check_estimator_spec(spec: dict[str, Any]) -> dict[str, Any]:
     if q is not None and not (isinstance(q, int) and 1 <= q <= 100):
         raise ValueError(f"estimator jpeg_quality must be 1..100 or null, got {q!r}")
     return out
-
-
-class FrameToView:
-    """A camera JPEG shipped by a remote worker -> the pilot's view (uint8 (128, 128)), trainer side.
-
-    The worker encoded the frame as the simulator's camera stream does; this hands the bytes to
-    the pilot's own :func:`gcs.pilot.pipeline.frame_view`, as :class:`PilotView` does locally.
-    """
-
-    def __init__(self, depth: Depth, view: ViewContract = DEFAULT_CONTRACT) -> None:
-        self.depth = depth
-        self.drops = DropCounter("estimated frames", log)
-        self.view = DEFAULT_CONTRACT
-        self.use_view(view)
-
-    def use_view(self, view: ViewContract) -> None:
-        """Make views of contract ``view`` (the workers' env's); refused if the depth cannot."""
-        check_view_source(view, self.depth.kind, f"depth backend {getattr(self.depth, 'name', '?')!r}")
-        self.view = view
-
-    def __call__(self, jpeg: bytes) -> np.ndarray:
-        made = frame_view(jpeg, None, self.depth, self.drops, view=self.view)
-        if made is None:
-            raise EstimatorFailedError(
-                f"depth backend {getattr(self.depth, 'name', '?')} gave no view of a worker's frame: "
-                f"{self.drops.counts}"
-            )
-        return made[0]
 
 
 def _backend(s: dict[str, Any]) -> Depth:
