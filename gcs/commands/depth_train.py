@@ -1,10 +1,11 @@
 """``python -m gcs depth-train``: train the embedded student on simulator RGB / metric-depth pairs.
 
 Collects frames from the ``meta`` arenas (random layouts, tints and lights), trains the student
-with the scale-and-shift-invariant loss, evaluates it on the held-out arenas (hallway, testbed,
-warehouse, and unseen meta layouts) against a constant-prior baseline, fits the simulator's
-estimator-error model from the student's errors, and writes the weights, the error model, a JSON
-report and the model card.
+with the scale-and-shift-invariant loss (``--loss metric``: plus a log-depth term that teaches
+the scale, for a student whose output is inverse depth in 1/m), evaluates it on the held-out
+arenas (hallway, testbed, warehouse, and unseen meta layouts) against a constant-prior
+baseline, fits the simulator's estimator-error model from the student's errors, and writes the
+weights, the error model, a JSON report and the model card.
 """
 
 from __future__ import annotations
@@ -28,6 +29,22 @@ log = logging.getLogger(__name__)
 #: Where the files it writes go by default: beside the shipped student, which they replace.
 STUDENT_DIR = shipped_student().parent
 HELD_OUT = ("hallway", "testbed", "warehouse")
+#: The files written, by flag: (relative student's, metric student's) names in STUDENT_DIR. A
+#: metric run writes beside the shipped student, never over it.
+OUTPUTS = {
+    "--out": ("student.safetensors", "metric.safetensors"),
+    "--card": ("MODEL_CARD.md", "METRIC_MODEL_CARD.md"),
+    "--error-model": ("error_model.json", "metric_error_model.json"),
+    "--report": ("train_report.json", "metric_train_report.json"),
+}
+
+
+def _default_outputs(args: argparse.Namespace) -> None:
+    """Fill the output paths left unset, by ``--loss`` (:data:`OUTPUTS`)."""
+    for flag, names in OUTPUTS.items():
+        dest = flag[2:].replace("-", "_")
+        if getattr(args, dest) is None:
+            setattr(args, dest, STUDENT_DIR / names[args.loss == "metric"])
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,6 +66,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1,
         help="torch threads (default: 1: on a shared 2-core box 2 threads ran 8x slower)",
     )
+    parser.add_argument(
+        "--loss",
+        choices=("ssi", "metric"),
+        default="ssi",
+        help="ssi: relative depth (scale and shift free); metric: inverse depth in 1/m, which version 2 "
+        "of the view contract needs (default: ssi)",
+    )
+    parser.add_argument(
+        "--metric-weight",
+        type=float,
+        default=1.0,
+        help="--loss metric: weight of the log-depth (scale) term (default: 1.0)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed for data, init and batches (default: 0)")
     parser.add_argument(
         "--layout-every", type=int, default=2, help="new meta layout every N episodes (default: 2)"
@@ -56,21 +86,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--render", default="320x240", help="simulator render size WxH (default: 320x240, the stream's)"
     )
-    parser.add_argument(
-        "--out", type=Path, default=STUDENT_DIR / "student.safetensors", help="weights to write"
-    )
-    parser.add_argument(
-        "--card", type=Path, default=STUDENT_DIR / "MODEL_CARD.md", help="model card to write"
-    )
-    parser.add_argument(
-        "--error-model",
-        type=Path,
-        default=STUDENT_DIR / "error_model.json",
-        help="estimator-error model to write",
-    )
-    parser.add_argument(
-        "--report", type=Path, default=STUDENT_DIR / "train_report.json", help="JSON report to write"
-    )
+    for flag, what in (
+        ("--out", "weights"),
+        ("--card", "model card"),
+        ("--error-model", "estimator-error model"),
+        ("--report", "JSON report"),
+    ):
+        rel, met = OUTPUTS[flag]
+        parser.add_argument(
+            flag,
+            type=Path,
+            default=None,
+            help=f"{what} to write (default: {STUDENT_DIR / rel}; --loss metric: {STUDENT_DIR / met})",
+        )
     parser.add_argument("--cache", type=Path, help="directory to keep/reuse collected frames (.npz)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_device_arg(parser)
@@ -110,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
     from gcs.device import DeviceError, device_from_args
     from shared.view import METRIC_SPAN_MIN
 
+    _default_outputs(args)
     torch.set_num_threads(args.threads)
     try:
         device = device_from_args(args, "student training")
@@ -141,8 +170,15 @@ def run(args: argparse.Namespace) -> int:
 
     # --- training
     tc = TrainConfig(
-        steps=args.steps, batch=args.batch, lr=args.lr, time_budget_s=args.train_budget_s, seed=args.seed
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        time_budget_s=args.train_budget_s,
+        seed=args.seed,
+        loss=args.loss,
+        metric_weight=args.metric_weight,
     )
+    metric = args.loss == "metric"
     net, history = train_student(
         train.rgb, train.inv, train.mask, tc, StudentNet(), progress=not args.no_progress, device=device
     )
@@ -157,19 +193,28 @@ def run(args: argparse.Namespace) -> int:
         s = evaluate(preds, fs.depth)
         b = evaluate(np.repeat(prior[None], len(fs), axis=0), fs.depth)
         results[name] = {"student": vars(s), "prior": vars(b)}
+        if metric:
+            # Scored as it is too: the scale is what a metric student is for.
+            results[name]["student_unaligned"] = vars(evaluate(preds, fs.depth, align=False))
         log.info(
-            "%-22s student AbsRel %.3f d1 %.3f | prior AbsRel %.3f d1 %.3f",
+            "%-22s student AbsRel %.3f d1 %.3f | prior AbsRel %.3f d1 %.3f%s",
             name,
             s.abs_rel,
             s.delta1,
             b.abs_rel,
             b.delta1,
+            f" | unaligned AbsRel {results[name]['student_unaligned']['abs_rel']:.3f}" if metric else "",
         )
         if name in HELD_OUT:
             held_preds.append(preds)
             held_depth.append(fs.depth)
     sub = slice(0, min(len(train), 600))
-    span_min = span_min_for(predict(net, train.rgb[sub], device=device), train.depth[sub], METRIC_SPAN_MIN)
+    # A metric student's output is in 1/m already: the view's metric span applies as it is.
+    span_min = (
+        METRIC_SPAN_MIN
+        if metric
+        else span_min_for(predict(net, train.rgb[sub], device=device), train.depth[sub], METRIC_SPAN_MIN)
+    )
     em = fit_error_model(np.concatenate(held_preds), np.concatenate(held_depth), seed=args.seed)
     t_eval = time.monotonic()
 
@@ -182,7 +227,9 @@ def run(args: argparse.Namespace) -> int:
         "final_loss": float(np.mean([h["loss"] for h in history[-50:]])),
         "eval": results,
     }
-    meta = StudentMeta(config=net.config, span_min=span_min, provenance=provenance)
+    meta = StudentMeta(
+        config=net.config, span_min=span_min, provenance=provenance, output="metric" if metric else "inverse"
+    )
     save_student(args.out, net, meta)
     args.error_model.parent.mkdir(parents=True, exist_ok=True)
     em.save(args.error_model, source=f"student {args.out.name}, held-out {', '.join(HELD_OUT)}")
@@ -208,6 +255,8 @@ def run(args: argparse.Namespace) -> int:
         "file_kb": args.out.stat().st_size / 1024,
         "input_hw": list(net.config.input_hw),
         "span_min": span_min,
+        "output": meta.output,
+        "out": str(args.out),
         "latency_ms": {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99))},
         "data": {
             "train_frames": len(train),

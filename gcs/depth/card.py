@@ -23,11 +23,58 @@ def machine() -> str:
 
 def write_card(path: Path, r: dict[str, Any]) -> None:
     """Markdown model card from a training report (see ``gcs.commands.depth_train``)."""
+    metric = r.get("output", "inverse") == "metric"
     rows = "\n".join(
         f"| {name} | {s['student']['abs_rel']:.3f} | {s['student']['delta1']:.3f} | "
         f"{s['prior']['abs_rel']:.3f} | {s['prior']['delta1']:.3f} | {s['student']['frames']} |"
         for name, s in r["eval"].items()
     )
+    out_name = Path(r.get("out", "models/student/student.safetensors")).name
+    em_name = "metric_error_model" if metric else "error_model"
+    if metric:
+        output = "inverse depth in 1/m (metric: near = large, positive), which the backend gives as metres"
+        view = (
+            f'`kind = "metric"`, `span_min = {r["span_min"]:.4g}` 1/m (the view\'s metric minimum span); '
+            "it can fly version 2 of the view contract (`shared.view`)"
+        )
+        loss = (
+            "the same terms as the relative student's (they teach the shape) + "
+            f"{r['train'].get('metric_weight', 1.0)} x the L1 of log inverse depth against the target "
+            "in 1/m (it teaches the scale)"
+        )
+        unaligned_rows = "\n".join(
+            f"| {name} | {s['student_unaligned']['abs_rel']:.3f} | {s['student_unaligned']['delta1']:.3f} | "
+            f"{s['student']['abs_rel']:.3f} | {s['student']['frames']} |"
+            for name, s in r["eval"].items()
+            if "student_unaligned" in s
+        )
+        unaligned = f"""
+Its scale, scored as it is (no alignment: the prediction in 1/m turned into depth, clamped to
+0.1-30 m), beside the aligned AbsRel above:
+
+| arena | AbsRel as it is | delta1 as it is | AbsRel aligned | frames |
+|---|---|---|---|---|
+{unaligned_rows}
+"""
+        scale_limit = (
+            "- Metric only in the simulator: the scale is learnt from one camera's intrinsics and height "
+            "and from the arenas' sizes; another camera, height or building shifts it."
+        )
+    else:
+        output = "relative inverse depth (near = large, positive, arbitrary scale and shift)"
+        view = (
+            f'`kind = "inverse"`, `span_min = {r["span_min"]:.4g}` (the metric minimum span of 0.05 1/m '
+            "carried into the output's units by the median alignment scale)"
+        )
+        loss = (
+            "scale-and-shift-invariant L1 in inverse depth (MiDaS normalisation: median and mean "
+            f"absolute deviation per frame) + {r['train']['grad_weight']} x multi-scale gradient matching"
+        )
+        unaligned = ""
+        scale_limit = (
+            "- Relative depth only: the scale and shift of each frame are unknown (the view contract\n"
+            "  normalises them away)."
+        )
     em = r.get("error_model", {})
     fit = em.get("fit", {})
     est = em.get("estimator", {})
@@ -39,7 +86,7 @@ def write_card(path: Path, r: dict[str, Any]) -> None:
     cached = ""
     if data.get("cached"):
         cached = f" (frames reused from --cache; {data['cached']})"
-    text = f"""# Student depth network (`models/student/student.safetensors`)
+    text = f"""# {"Metric student" if metric else "Student"} depth network (`models/student/{out_name}`)
 
 **It knows only the simulator.** It was trained on pybullet/TinyRenderer frames of the `meta`
 arenas and has never seen a real image: real flight wants Depth Anything (`--depth depth-anything`)
@@ -49,10 +96,8 @@ for simulator work, CI and as a CPU-fast starting point for distillation.
 ## What it is
 - A small CNN (encoder of 5 stride-2 stages, U-Net decoder), {r["params"]:,} parameters,
   {r["file_kb"]:.0f} KB. Input: the camera frame squashed to {r["input_hw"][1]}x{r["input_hw"][0]}
-  (area resize, ImageNet mean/std); output: relative inverse depth (near = large, positive,
-  arbitrary scale and shift) at {r["input_hw"][1] // 2}x{r["input_hw"][0] // 2}.
-- For the view contract: `kind = "inverse"`, `span_min = {r["span_min"]:.4g}` (the metric
-  minimum span of 0.05 1/m carried into the output's units by the median alignment scale).
+  (area resize, ImageNet mean/std); output: {output} at {r["input_hw"][1] // 2}x{r["input_hw"][0] // 2}.
+- For the view contract: {view}.
 - Latency (this machine, {r["threads"]} torch thread(s), 320x240 frame, preprocessing included):
   p50 {lat["p50"]:.2f} ms, p99 {lat["p99"]:.2f} ms (`python bench/depth.py` for the full table).
 
@@ -71,8 +116,7 @@ for simulator work, CI and as a CPU-fast starting point for distillation.
 
 ## Training
 - Command: `{r["command"]}`
-- Loss: scale-and-shift-invariant L1 in inverse depth (MiDaS normalisation: median and mean
-  absolute deviation per frame) + {r["train"]["grad_weight"]} x multi-scale gradient matching.
+- Loss: {loss}.
 - AdamW, peak lr {tr["lr"]}, batch {tr["batch"]}, seed {tr["seed"]}: linear warm-up, then cosine
   decay over whichever ran out first, {tr["steps"]} steps or the {tr["time_budget_s"]:.0f} s time budget
   ({r["train_steps"]} steps done).
@@ -89,8 +133,8 @@ targets (it knows the floor is near at the bottom and the middle is far), aligne
 | arena | student AbsRel | student delta1 | prior AbsRel | prior delta1 | frames |
 |---|---|---|---|---|---|
 {rows}
-
-## Estimator-error model for the simulator (`error_model.json`; details: `error_model_fit.json`)
+{unaligned}
+## Estimator-error model for the simulator (`{em_name}.json`; details: `{em_name}_fit.json`)
 Fitted from this student's errors on the held-out frames ({fit.get("frames", 0)} frames, at the env's render
 size): `{est}`. The env applies all of it: blur, scale, shift, gamma about its median
 (log gamma median {lg_med:+.3f}) and spatially correlated residual noise (noise_std {noise:.3f} of the
@@ -109,8 +153,7 @@ The distilled file carries its own provenance and span; it starts from these wei
 ## Limits
 - Simulator only (see the top). Textures, lights and geometry are TinyRenderer's and the
   arenas' boxes: no reflections, no real sensor noise, no motion blur, no people.
-- Relative depth only: the scale and shift of each frame are unknown (the view contract
-  normalises them away).
+{scale_limit}
 - Worst case seen: a close, nearly textureless wall filling the frame at an angle (the slope is
   guessed, not seen); the testbed's large open hall (depth to 20 m) is its weakest arena.
 """

@@ -26,6 +26,19 @@ class _DepthOnly(torch.nn.Module):
         return self.model(pixel_values=pixel_values).predicted_depth
 
 
+class _Metres(torch.nn.Module):
+    """A metric student's 1/m output as metres, so the file's ``kind`` is plainly ``metric``."""
+
+    def __init__(self, net: torch.nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        from gcs.depth.student import MIN_INVERSE
+
+        return 1.0 / self.net(image).clamp_min(MIN_INVERSE)
+
+
 def export_onnx(
     backend: str,
     model_path: str | Path | None,
@@ -46,17 +59,17 @@ def export_onnx(
         from gcs.depth.student import StudentBackend
 
         sb = StudentBackend(model_path)
-        net: torch.nn.Module = sb.net
+        net: torch.nn.Module = sb.net if sb.kind == "inverse" else _Metres(sb.net)
         h, w = sb.meta.config.input_hw
         meta = {
             "source": "student",
-            "kind": "inverse",
+            "kind": sb.kind,
             "span_min": sb.span_min,
             "mean": list(sb.meta.config.mean),
             "std": list(sb.meta.config.std),
             "interpolation": "area",
         }
-        input_name, output_name = "image", "inverse_depth"
+        input_name, output_name = "image", "inverse_depth" if sb.kind == "inverse" else "depth_m"
     elif backend == "depth-anything":
         from gcs.depth.anything import DepthAnythingBackend
         from gcs.depth.preprocess import multiple_size

@@ -1,5 +1,9 @@
 """The standard relative-depth protocol: scale-and-shift alignment in inverse depth, then AbsRel, delta.
 
+A metric prediction (inverse depth in 1/m, a metric student's output) is also scored *without*
+alignment (``align=False``): the same AbsRel and delta1 on the prediction as it is, so the error
+of its scale counts too.
+
 For a prediction ``p`` (relative inverse depth) and metric truth ``d`` (m): solve
 ``min_{s,t} sum (s p + t - 1/d)^2`` over valid pixels, turn the aligned inverse depth back into
 depth (clamped to the truth's range, as MiDaS and Depth Anything evaluations do), then
@@ -39,8 +43,11 @@ class FrameScore:
     shift: float
 
 
-def score_frame(pred_inv: np.ndarray, depth_m: np.ndarray) -> FrameScore:
-    """Score one prediction (any resolution; resized to the truth's) against metric truth."""
+def score_frame(pred_inv: np.ndarray, depth_m: np.ndarray, align: bool = True) -> FrameScore:
+    """Score one prediction (any resolution; resized to the truth's) against metric truth.
+
+    ``align=False`` scores a metric inverse depth (1/m) as it is (reported scale 1, shift 0).
+    """
     h, w = depth_m.shape
     if pred_inv.shape != (h, w):
         pred_inv = cv2.resize(pred_inv.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
@@ -49,7 +56,7 @@ def score_frame(pred_inv: np.ndarray, depth_m: np.ndarray) -> FrameScore:
         return FrameScore(float("nan"), float("nan"), float("nan"), float("nan"))
     inv_t = np.zeros_like(depth_m, dtype=np.float64)
     inv_t[valid] = 1.0 / depth_m[valid]
-    s, t = align_scale_shift(pred_inv, inv_t, valid)
+    s, t = align_scale_shift(pred_inv, inv_t, valid) if align else (1.0, 0.0)
     inv_hat = s * pred_inv[valid].astype(np.float64) + t
     inv_hat = np.clip(inv_hat, 1.0 / MAX_DEPTH_M, 1.0 / MIN_DEPTH_M)
     d_hat = 1.0 / inv_hat
@@ -69,9 +76,10 @@ class Score:
         return f"{self.abs_rel:.3f} | {self.delta1:.3f} | {self.frames}"
 
 
-def score_many(preds: list[np.ndarray], depths: list[np.ndarray]) -> Score:
-    """Mean of per-frame scores (frames with too few valid pixels are skipped)."""
-    scores = [score_frame(p, d) for p, d in zip(preds, depths, strict=True)]
+def score_many(preds: list[np.ndarray], depths: list[np.ndarray], align: bool = True) -> Score:
+    """Mean of per-frame scores (frames with too few valid pixels are skipped); ``align`` as in
+    :func:`score_frame`."""
+    scores = [score_frame(p, d, align) for p, d in zip(preds, depths, strict=True)]
     good = [s for s in scores if np.isfinite(s.abs_rel)]
     if not good:
         return Score(float("nan"), float("nan"), 0)

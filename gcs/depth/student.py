@@ -1,4 +1,9 @@
-"""The embedded student: a small CNN, RGB -> relative inverse depth, fast enough for a CPU pilot.
+"""The embedded student: a small CNN, RGB -> inverse depth, fast enough for a CPU pilot.
+
+A student file says what its output means (``StudentMeta.output``): ``"inverse"``, relative
+inverse depth (the shipped student; the scale and shift of each frame are unknown), or
+``"metric"``, inverse depth in 1/m (``gcs depth-train --loss metric``); the backend of a metric
+student gives metric depth (``kind == "metric"``), which version 2 of the view contract needs.
 
 An encoder of five stride-2 stages (down to 1/32) and a U-Net decoder with skip connections back
 to 1/2 resolution. Input 128x96 (the camera's 4:3, squashed like the view), output 64x48. Weights
@@ -119,6 +124,13 @@ class StudentMeta:
     span_min: float = 0.02
     #: Free-form provenance: data, command, wall time, accuracy.
     provenance: dict[str, Any] = field(default_factory=dict)
+    #: What the output is: relative inverse depth, or inverse depth in 1/m (module docstring).
+    #: Files written before it existed say nothing: relative.
+    output: DepthOutput = "inverse"
+
+    def __post_init__(self) -> None:
+        if self.output not in ("inverse", "metric"):
+            raise ValueError(f"student output must be 'inverse' or 'metric', got {self.output!r}")
 
     def to_json(self) -> str:
         return json.dumps(
@@ -126,6 +138,7 @@ class StudentMeta:
                 "format": FORMAT_VERSION,
                 "config": self.config.to_dict(),
                 "span_min": self.span_min,
+                "output": self.output,
                 "provenance": self.provenance,
             }
         )
@@ -135,7 +148,12 @@ class StudentMeta:
         d = json.loads(text)
         if int(d.get("format", 0)) != FORMAT_VERSION:
             raise ValueError(f"student file format {d.get('format')!r}, this build reads {FORMAT_VERSION}")
-        return cls(StudentConfig.from_dict(d["config"]), float(d["span_min"]), dict(d.get("provenance", {})))
+        return cls(
+            StudentConfig.from_dict(d["config"]),
+            float(d["span_min"]),
+            dict(d.get("provenance", {})),
+            d.get("output", "inverse"),
+        )
 
 
 def save_student(path: Path, net: StudentNet, meta: StudentMeta) -> None:
@@ -176,6 +194,9 @@ def load_student(path: str | Path | None = None) -> tuple[StudentNet, StudentMet
 class StudentBackend:
     """``student``: the shipped (or a given) student network, on the CPU or a CUDA ``device``.
 
+    ``kind`` is the file's: ``"inverse"`` (relative; ``estimate`` returns the raw output) or
+    ``"metric"`` (``estimate`` returns metres, the reciprocal of the network's 1/m).
+
     ``engine``: ``"torch"`` (eager, default) or ``"onnxruntime"`` (the same network exported in
     memory at load, about 1 s more to start; measured 1.2 ms against 5.9 ms a frame on this
     2-core machine under load, with a much shorter tail; on CUDA it uses onnxruntime's CUDA
@@ -202,6 +223,7 @@ class StudentBackend:
         if amp not in (None, "fp16", "bf16"):
             raise ValueError(f"student amp must be None, 'fp16' or 'bf16', got {amp!r}")
         net, self.meta = load_student(model_path)
+        self.kind = self.meta.output
         self.path = Path(model_path) if model_path is not None else DEFAULT_STUDENT
         if threads:
             torch.set_num_threads(int(threads))
@@ -233,7 +255,7 @@ class StudentBackend:
         x = to_tensor_array(rgb, self._hw[0], self._hw[1], self._mean, self._std, "area")
         if self._session is not None:
             (y,) = self._session.run(None, {"image": x})
-            return np.asarray(y[0, 0], dtype=np.float32)
+            return self._as_kind(np.asarray(y[0, 0], dtype=np.float32))
         amp = self.amp
         with (
             torch.inference_mode(),
@@ -241,7 +263,22 @@ class StudentBackend:
         ):
             out = self.net(torch.from_numpy(x).to(self.device, non_blocking=True))
         # .cpu() waits for the GPU: device errors surface here, inside the pilot's per-frame guard.
-        return out[0, 0].float().cpu().numpy()
+        return self._as_kind(out[0, 0].float().cpu().numpy())
+
+    def _as_kind(self, y: np.ndarray) -> np.ndarray:
+        """The network's output as ``kind`` says: as it is, or metres for a metric student."""
+        if self.kind == "metric":
+            return metres_from_inverse(y)
+        return y
+
+
+#: A metric student's inverse depth is floored here (1/m) before the reciprocal: at most 1 km.
+MIN_INVERSE = 1e-3
+
+
+def metres_from_inverse(inv: np.ndarray) -> np.ndarray:
+    """Metric depth (m) from inverse depth in 1/m, float32; 1 km at most."""
+    return np.reciprocal(np.maximum(np.asarray(inv, dtype=np.float32), np.float32(MIN_INVERSE)))
 
 
 def _onnx_session(

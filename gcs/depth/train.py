@@ -4,6 +4,12 @@ The loss is MiDaS's: each map (prediction and target, valid pixels only) is shif
 median and divided by its mean absolute deviation, then compared with L1; plus a multi-scale
 gradient-matching term on the same normalised maps, which keeps edges sharp. Normalising each
 side by its own statistics keeps the sign: the network must output near = large.
+
+``loss="metric"`` trains a *metric* student: the same terms (they teach the shape) plus
+``metric_weight`` x the L1 of log inverse depth against the target in 1/m, which teaches the
+scale. In the simulator the scale is learnable from one frame: one camera (intrinsics, height
+above the floor) and arenas built of doors, rooms and shelves of known sizes. The output is then
+inverse depth in 1/m, which version 2 of the view contract needs (``shared.view``).
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -43,6 +49,10 @@ class TrainConfig:
     seed: int = 0
     #: Start from these weights (distillation starts from the shipped student).
     init: str | None = None
+    #: ``ssi``: relative depth (scale and shift free); ``metric``: inverse depth in 1/m (module docstring).
+    loss: Literal["ssi", "metric"] = "ssi"
+    #: ``metric`` loss: weight of the log-inverse-depth L1 (the scale term).
+    metric_weight: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -80,6 +90,30 @@ def ssi_loss(
             mm = (F.avg_pool2d(mm[:, None], 2)[:, 0] > 0.99).float()
     loss = l1 + grad_weight * g
     return loss, {"ssi_l1": float(l1.detach()), "grad": float(g.detach())}
+
+
+#: Inverse depth below this (1/m; beyond 1 km) is clamped before the log: softplus can get there.
+_LOG_FLOOR = 1e-3
+
+
+def metric_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    grad_weight: float = 0.5,
+    metric_weight: float = 1.0,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """:func:`ssi_loss` (the shape) + ``metric_weight`` x masked mean |log pred - log target| (the scale).
+
+    ``pred`` and ``target`` are inverse depth in 1/m. The log makes an error of scale cost the
+    same near and far (a 20 % error at 0.5 m and at 10 m), as the view's ``far_ref_m`` test needs.
+    """
+    shape, parts = ssi_loss(pred, target, mask, grad_weight)
+    mf = mask.float()
+    lp = pred.clamp_min(_LOG_FLOOR).log()
+    lt = target.clamp_min(_LOG_FLOOR).log()
+    log_l1 = ((lp - lt).abs() * mf).sum() / mf.sum().clamp_min(1.0)
+    return shape + metric_weight * log_l1, {**parts, "log_l1": float(log_l1.detach())}
 
 
 def _to_input(rgb: torch.Tensor, cfg: StudentConfig) -> torch.Tensor:
@@ -142,6 +176,8 @@ def train_student(
     network is back on the CPU, in eval mode.
     """
     device = torch.device(device)
+    if tc.loss not in ("ssi", "metric"):
+        raise ValueError(f"student loss must be 'ssi' or 'metric', got {tc.loss!r}")
     from tqdm import tqdm
 
     # --- seeding
@@ -190,7 +226,10 @@ def train_student(
                 pred = F.interpolate(pred[:, None], size=y.shape[-2:], mode="bilinear", align_corners=False)[
                     :, 0
                 ]
-            loss, parts = ssi_loss(pred, y, m, tc.grad_weight)
+            if tc.loss == "metric":
+                loss, parts = metric_loss(pred, y, m, tc.grad_weight, tc.metric_weight)
+            else:
+                loss, parts = ssi_loss(pred, y, m, tc.grad_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -242,9 +281,10 @@ def constant_prior(target: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return (prior - prior.min() + 1e-3).astype(np.float32)
 
 
-def evaluate(preds: np.ndarray, depth: np.ndarray) -> Score:
-    """AbsRel and delta1 after per-frame scale-and-shift alignment in inverse depth."""
-    return score_many(list(preds), [d.astype(np.float32) for d in depth])
+def evaluate(preds: np.ndarray, depth: np.ndarray, align: bool = True) -> Score:
+    """AbsRel and delta1 after per-frame scale-and-shift alignment in inverse depth; with
+    ``align=False``, of metric inverse depth (1/m) as it is."""
+    return score_many(list(preds), [d.astype(np.float32) for d in depth], align)
 
 
 def span_min_for(preds: np.ndarray, depth: np.ndarray, metric_span_min: float) -> float:

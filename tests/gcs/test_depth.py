@@ -85,6 +85,48 @@ def test_student_file_round_trip(random_student: Path) -> None:
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
 
 
+@pytest.fixture(scope="module")
+def metric_student(random_student: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same weights, the file saying its output is inverse depth in 1/m."""
+    net, _ = load_student(random_student)
+    path = tmp_path_factory.mktemp("metric") / "metric.safetensors"
+    save_student(path, net, StudentMeta(net.config, span_min=0.05, provenance={}, output="metric"))
+    return path
+
+
+def test_metric_student_gives_metres_and_flies_view_version_2(
+    random_student: Path, metric_student: Path
+) -> None:
+    from shared.view import FAR_REF_CONTRACT, ViewContractError, check_view_source
+
+    rel, met = make_backend("student", random_student), make_backend("student", metric_student)
+    assert rel.kind == "inverse" and met.kind == "metric"
+    raw = check_view(met)
+    # The same network: metres are the reciprocal of its 1/m output.
+    np.testing.assert_allclose(raw, 1.0 / rel.estimate(FRAME), rtol=1e-5)
+    ort = make_backend("student", metric_student, engine="onnxruntime", threads=1)
+    assert ort.kind == "metric"
+    np.testing.assert_allclose(ort.estimate(FRAME), raw, rtol=1e-3)
+    check_view_source(FAR_REF_CONTRACT, met.kind)
+    with pytest.raises(ViewContractError, match="needs metric depth"):
+        check_view_source(FAR_REF_CONTRACT, rel.kind)
+    v2 = depth_to_view(raw, met.kind, met.span_min, contract=FAR_REF_CONTRACT)
+    assert v2.shape == (VIEW_SIZE, VIEW_SIZE)
+
+
+def test_student_output_is_read_and_checked() -> None:
+    import json as _json
+
+    meta = StudentMeta(output="metric")
+    assert StudentMeta.from_json(meta.to_json()).output == "metric"
+    # Files written before the field: relative.
+    old = _json.loads(meta.to_json())
+    del old["output"]
+    assert StudentMeta.from_json(_json.dumps(old)).output == "inverse"
+    with pytest.raises(ValueError, match="output must be"):
+        StudentMeta(output="disparity")  # type: ignore[arg-type]
+
+
 def test_student_onnxruntime_engine(random_student: Path) -> None:
     ref = make_backend("student", random_student).estimate(FRAME)
     ort_backend = make_backend("student", random_student, engine="onnxruntime", threads=1)
@@ -365,6 +407,17 @@ def test_onnx_export_of_the_student(random_student: Path, tmp_path: Path) -> Non
     raw = check_view(b)
     ref = make_backend("student", random_student).estimate(FRAME)
     np.testing.assert_allclose(raw, ref, rtol=1e-3, atol=1e-4)
+
+
+def test_onnx_export_of_a_metric_student(metric_student: Path, tmp_path: Path) -> None:
+    from gcs.depth.export import export_onnx
+
+    out = tmp_path / "metric.onnx"
+    assert export_onnx("student", metric_student, out)["kind"] == "metric"
+    b = make_backend("onnx", out)
+    assert b.kind == "metric"
+    ref = make_backend("student", metric_student).estimate(FRAME)
+    np.testing.assert_allclose(check_view(b), ref, rtol=1e-3)
 
 
 def test_onnx_depth_anything_cli(tiny_da: Path, tmp_path: Path) -> None:

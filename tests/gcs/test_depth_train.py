@@ -12,7 +12,7 @@ import torch
 
 from gcs.depth.error_model import fit_error_model
 from gcs.depth.metrics import align_scale_shift, score_frame
-from gcs.depth.train import constant_prior, ssi_loss
+from gcs.depth.train import constant_prior, metric_loss, ssi_loss
 
 RNG = np.random.default_rng(0)
 
@@ -48,6 +48,33 @@ def test_ssi_loss_is_scale_shift_invariant_but_not_sign_blind() -> None:
     same, _ = ssi_loss(5 * t + 2, t, m)
     flipped, _ = ssi_loss(-t, t, m)
     assert float(same) < 1e-5 and float(flipped) > 1.0
+
+
+def test_metric_loss_sees_the_scale() -> None:
+    t = torch.rand(3, 24, 32) + 0.1
+    m = torch.ones_like(t, dtype=torch.bool)
+    exact, parts = metric_loss(t, t, m)
+    assert float(exact) < 1e-5 and parts["log_l1"] < 1e-6
+    # Twice as near everywhere: the shape terms see nothing, the scale term log 2.
+    double, parts = metric_loss(2 * t, t, m)
+    assert parts["ssi_l1"] < 1e-5 and parts["log_l1"] == pytest.approx(np.log(2.0), rel=1e-4)
+    assert float(double) == pytest.approx(np.log(2.0), rel=1e-3)
+    # Masked pixels cost nothing.
+    m2 = m.clone()
+    m2[:, :, :16] = False
+    wrong = t.clone()
+    wrong[:, :, :16] *= 10
+    assert metric_loss(wrong, t, m2)[1]["log_l1"] < 1e-6
+
+
+def test_unaligned_scores_count_the_scale() -> None:
+    # Not _room(): its draws from the module's generator would move the later tests' scenes.
+    depth = np.linspace(0.5, 6.0, 96 * 128, dtype=np.float32).reshape(96, 128)
+    assert score_frame(1.0 / depth, depth, align=False).abs_rel == pytest.approx(0.0, abs=1e-6)
+    # Everything read 1.5 times nearer: aligned, perfect; as it is, AbsRel 1/3, no pixel within 1.25.
+    near = score_frame(1.5 / depth, depth, align=False)
+    assert near.abs_rel == pytest.approx(1 / 3, abs=1e-3) and near.delta1 == 0.0
+    assert score_frame(1.5 / depth, depth).abs_rel == pytest.approx(0.0, abs=1e-6)
 
 
 def test_constant_prior_is_a_map() -> None:
@@ -119,3 +146,31 @@ def test_depth_train_command_end_to_end(tmp_path: Path) -> None:
     from gcs.depth import make_backend
 
     assert make_backend("student", files["out"]).estimate(np.zeros((240, 320, 3), np.uint8)).shape == (48, 64)
+
+
+def test_depth_train_metric_student_and_its_default_paths(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--loss metric writes a metric student, scored as it is too; its default files never
+    overwrite the shipped student's."""
+    from gcs.__main__ import main
+    from gcs.commands import depth_train
+    from gcs.depth import make_backend
+
+    monkeypatch.setattr(depth_train, "STUDENT_DIR", tmp_path)
+    argv = ["depth-train", "--loss", "metric", "--frames", "32", "--eval-frames", "8", "--steps", "4"]
+    argv += ["--batch", "8", "--render", "160x120", "--no-progress"]
+    assert main(argv) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "METRIC_MODEL_CARD.md",
+        "metric.safetensors",
+        "metric_error_model.json",
+        "metric_error_model_fit.json",
+        "metric_train_report.json",
+    ]
+    report = json.loads((tmp_path / "metric_train_report.json").read_text())
+    assert report["output"] == "metric" and report["span_min"] == pytest.approx(0.05)
+    assert set(report["eval"]["hallway"]) == {"student", "prior", "student_unaligned"}
+    assert "as it is" in (tmp_path / "METRIC_MODEL_CARD.md").read_text()
+    b = make_backend("student", tmp_path / "metric.safetensors")
+    assert b.kind == "metric" and (b.estimate(np.zeros((240, 320, 3), np.uint8)) > 0).all()
