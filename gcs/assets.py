@@ -9,6 +9,7 @@ way the files are found through the import system, wherever the code was install
     shipped_policy()       # mavnav_models/policy/dppo.pt: the D-PPO policy gcs fly flies
     shipped_student()      # mavnav_models/student/student.safetensors: the student depth network
     shipped_error_model()  # mavnav_models/student/error_model.json: its estimator-error model
+    shipped_metric_student()  # mavnav_models/student/metric.safetensors: the metric student
 
 Only when no ``mavnav_models`` is importable at all (the code run from a checkout whose editable
 install predates the mapping, or with the checkout on ``PYTHONPATH``) are the files taken from
@@ -36,6 +37,12 @@ def shipped_policy() -> Path:
 def shipped_student() -> Path:
     """The shipped student depth network (``models/student/student.safetensors``)."""
     return _shipped("student", "student.safetensors")
+
+
+def shipped_metric_student() -> Path:
+    """The shipped metric student (``models/student/metric.safetensors``): inverse depth in 1/m,
+    for policies whose view needs metric depth (view contract version 2)."""
+    return _shipped("student", "metric.safetensors")
 
 
 def shipped_error_model() -> Path:

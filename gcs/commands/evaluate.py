@@ -138,7 +138,14 @@ def run(args: argparse.Namespace) -> int:
     from gcs.depth import DepthModelError
     from gcs.device import DeviceError, cuda_contexts_note
     from gcs.evaluation.report import RunProgress, write_outputs
-    from gcs.evaluation.runner import RunRecord, env_kwargs_for, evaluate, evaluate_parallel, resolve_step_m
+    from gcs.evaluation.runner import (
+        RunRecord,
+        env_kwargs_for,
+        evaluate,
+        evaluate_parallel,
+        needs_metric_depth,
+        resolve_policies,
+    )
     from gcs.train.envs import probe_env
 
     cfg = EvalConfig.from_args(args)
@@ -153,9 +160,10 @@ def run(args: argparse.Namespace) -> int:
         return _plot_curves(cfg, out)  # the return curves only
     spec = cfg.spec
     try:
-        # Before any work: the policies' step (or a refusal naming theirs), then one env per
-        # arena, so a misspelt arena or env kwarg is one line (with the valid names), not a traceback.
-        spec = resolve_step_m(spec)
+        # Before any work: the policies' step and view version (or a refusal naming theirs), then
+        # one env per arena, so a misspelt arena or env kwarg is one line (with the valid names),
+        # not a traceback.
+        spec = resolve_policies(spec)
         for arena, density in spec.arenas:
             probe_env(spec.env_id, env_kwargs_for(spec, arena, density))
     except (ValueError, FileNotFoundError) as e:
@@ -172,7 +180,10 @@ def run(args: argparse.Namespace) -> int:
     factory = None
     if spec.depth != "sim-truth":
         # Workers rebuild the backend from the options (a loaded network does not cross processes).
-        factory = functools.partial(cfg.depth_options.build, spec.depth, spec.device)
+        # A version-2 view needs metric depth: the default student is then the metric one.
+        factory = functools.partial(
+            cfg.depth_options.build, spec.depth, spec.device, metric=needs_metric_depth(spec)
+        )
         try:
             backend = factory()  # here too, so a missing model file fails at start with its path
         except (DepthModelError, FileNotFoundError, ValueError) as e:

@@ -210,9 +210,11 @@ def run(args: argparse.Namespace) -> int:
             )
         # The depth backend runs on the device resolved once above, beside the policy.
         extra = {"threads": fly.threads} if fly.depth == "student" else {}
-        depth = fly.depth_options.build(fly.depth, device, **extra)
+        view = getattr(actor, "view", DEFAULT_CONTRACT)
+        # A version-2 policy on the default student: the shipped metric student.
+        depth = fly.depth_options.build(fly.depth, device, metric=view.needs_metric, **extra)
         # A view the depth cannot make (version 2 on relative depth) is refused here, on the ground.
-        check_view_source(getattr(actor, "view", DEFAULT_CONTRACT), depth.kind, f"--depth {fly.depth}")
+        check_view_source(view, depth.kind, f"--depth {fly.depth}")
     except ContractMismatchError as e:
         # The step is the one difference a flag can make right: say which value the policy needs.
         trained = load_policy(fly.policy, None).contract.get("grid", {}).get("step_m")

@@ -159,10 +159,25 @@ class DepthOptions:
                 "--depth depth-anything: a model directory)"
             )
 
-    def build(self, backend: str, device: Any = None, **extra: Any) -> DepthBackend:
+    def build(self, backend: str, device: Any = None, metric: bool = False, **extra: Any) -> DepthBackend:
         """:func:`make_backend` ``backend`` with these options, on ``device`` (a torch device or
-        its string; None: the CPU)."""
+        its string; None: the CPU).
+
+        ``metric``: the policy's view needs metric depth (view contract version 2). Then
+        ``student`` with no model named (no ``--depth-model``, no ``$MAVNAV_STUDENT_MODEL``) is
+        the shipped *metric* student, not the shipped relative one, which could not make the view.
+        """
         opts: dict[str, Any] = dict(extra)
+        model = self.model
+        if metric and backend == "student" and model is None and not os.environ.get(ENV_VARS["student"]):
+            import logging
+
+            from gcs.assets import shipped_metric_student
+
+            model = shipped_metric_student()
+            logging.getLogger(__name__).info(
+                "the policy's view needs metric depth: the shipped metric student %s", model
+            )
         if backend in ("depth-anything", "onnx") and self.size:
             opts["input_size"] = self.size
         if backend == "depth-anything":
@@ -173,7 +188,7 @@ class DepthOptions:
             from gcs.device import resolve_device
 
             opts["device"] = resolve_device(str(device))
-        return make_backend(backend, self.model, **opts)
+        return make_backend(backend, model, **opts)
 
 
 def add_depth_args(parser: argparse.ArgumentParser) -> None:

@@ -126,6 +126,42 @@ def resolve_step_m(spec: EvalSpec) -> EvalSpec:
     return replace(spec, step_m=found[0] if found else ActionGrid().step_m)
 
 
+def resolve_view_version(spec: EvalSpec) -> EvalSpec:
+    """``spec`` with the env's ``view_version`` set: as given, else the learnt policies' (all agree).
+
+    A version-2 policy flies in a version-2 env without being told twice (the contract check
+    would refuse it in a version-1 env); policies of different versions cannot share one
+    evaluation (one env makes one view) and are refused with their versions named.
+    """
+    from gcs.policy.files import load_policy
+
+    if "view_version" in spec.env_kwargs:
+        return spec
+    versions = {
+        p: load_policy(p, expected_contract=None).view.version for p in spec.policies if not is_baseline(p)
+    }
+    found = sorted(set(versions.values()))
+    if len(found) > 1:
+        named = ", ".join(f"{p}: version {v}" for p, v in versions.items())
+        raise ValueError(f"the policies see different view contract versions ({named}): evaluate them apart")
+    if not found or found[0] == 1:
+        return spec  # the env's default view is version 1
+    return replace(spec, env_kwargs={**spec.env_kwargs, "view_version": found[0]})
+
+
+def resolve_policies(spec: EvalSpec) -> EvalSpec:
+    """``spec`` with what the policies decide resolved: the step (:func:`resolve_step_m`) and the
+    view version (:func:`resolve_view_version`)."""
+    return resolve_view_version(resolve_step_m(spec))
+
+
+def needs_metric_depth(spec: EvalSpec) -> bool:
+    """Whether ``spec``'s env makes a view that needs metric depth (version 2)."""
+    from shared.view import contract_for_version
+
+    return contract_for_version(int(spec.env_kwargs.get("view_version", 1))).needs_metric
+
+
 def env_kwargs_for(spec: EvalSpec, arena: str, density: str) -> dict[str, Any]:
     """What ``gymnasium.make(spec.env_id, ...)`` gets for one arena (``spec.step_m`` resolved)."""
     kwargs: dict[str, Any] = {
@@ -291,7 +327,7 @@ def evaluate(
     """
     from gcs.policy.files import contract_from_settings, env_policy_settings
 
-    spec = resolve_step_m(spec)
+    spec = resolve_policies(spec)
     # Each learnt policy is checked against the contract of the env it flies in (below).
     actors = [make_actor(p, None, spec.seed, spec.device) for p in spec.policies]
     truth = backend is None or spec.depth == "sim-truth"
@@ -376,7 +412,7 @@ def evaluate_parallel(
     backend, since a loaded network does not cross a process boundary. ``progress`` gets one line
     per finished cell, with the elapsed time and an estimate of the rest.
     """
-    spec = resolve_step_m(spec)  # here, once: a cell of baselines alone must fly the same step
+    spec = resolve_policies(spec)  # here, once: a cell of baselines alone must fly the same step
     cells = [replace(spec, arenas=[a], policies=[p]) for a in spec.arenas for p in spec.policies]
     if jobs <= 1 or len(cells) == 1:
         backend = backend_factory() if backend_factory is not None else None

@@ -69,9 +69,12 @@ def test_a_version_2_policy_is_refused_on_relative_depth_before_flight(tmp_path:
     assert pipe.decide(Frame(encode_jpeg(rgb, 85), None, 0, 1)) is not None
 
 
-def test_fly_refuses_a_version_2_policy_on_the_student_in_one_line(tmp_path: Path) -> None:
+def test_fly_refuses_a_version_2_policy_on_the_relative_student_in_one_line(tmp_path: Path) -> None:
+    relative = REPO / "models" / "student" / "student.safetensors"
+    argv = ["fly", "--policy", str(_v2_policy(tmp_path)), "--depth", "student"]
+    argv += ["--depth-model", str(relative)]
     r = subprocess.run(
-        [sys.executable, "-m", "gcs", "fly", "--policy", str(_v2_policy(tmp_path)), "--depth", "student"],
+        [sys.executable, "-m", "gcs", *argv],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -80,6 +83,34 @@ def test_fly_refuses_a_version_2_policy_on_the_student_in_one_line(tmp_path: Pat
     assert r.returncode == 2, r.stderr[-2000:]
     assert "view contract version 2" in r.stderr and "--depth student gives inverse depth" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_the_default_student_of_a_version_2_view_is_the_metric_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    from gcs.assets import shipped_metric_student
+    from gcs.depth import DepthOptions
+
+    monkeypatch.delenv("MAVNAV_STUDENT_MODEL", raising=False)
+    metric = DepthOptions().build("student", metric=True)
+    assert metric.kind == "metric" and metric.path == shipped_metric_student()  # type: ignore[attr-defined]
+    assert DepthOptions().build("student").kind == "inverse"
+    # A student named by the user is theirs, even for a version-2 view (then refused, if relative).
+    named = REPO / "models" / "student" / "student.safetensors"
+    assert DepthOptions(model=named).build("student", metric=True).kind == "inverse"
+
+
+def test_eval_flies_a_version_2_policy_in_a_version_2_env(tmp_path: Path) -> None:
+    from gcs.evaluation.runner import EvalSpec, needs_metric_depth, resolve_policies
+
+    v2 = str(_v2_policy(tmp_path))
+    spec = resolve_policies(EvalSpec(policies=[v2, "heuristic"]))
+    assert spec.env_kwargs["view_version"] == 2 and needs_metric_depth(spec)
+    # Asked for explicitly: as asked (the contract check then speaks); v1 alone: the default env.
+    assert resolve_policies(EvalSpec(policies=[v2], env_kwargs={"view_version": 1})).env_kwargs == {
+        "view_version": 1
+    }
+    assert "view_version" not in resolve_policies(EvalSpec(policies=[str(SHIPPED)])).env_kwargs
+    with pytest.raises(ValueError, match="different view contract versions"):
+        resolve_policies(EvalSpec(policies=[v2, str(SHIPPED)]))
 
 
 def test_the_env_names_its_view_version_and_refuses_what_cannot_go_together(student: Any) -> None:
