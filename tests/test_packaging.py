@@ -43,6 +43,9 @@ SHIPPED = {
     "mavnav_models/student/student.safetensors",
     "mavnav_models/student/error_model.json",
     "mavnav_models/student/MODEL_CARD.md",
+    # The metric student: what a version-2 policy flies on by default.
+    "mavnav_models/student/metric.safetensors",
+    "mavnav_models/student/METRIC_MODEL_CARD.md",
     # The operator console's page: shipped so it works offline and from an installed wheel.
     "gcs/console/static/index.html",
     "gcs/console/static/console.js",

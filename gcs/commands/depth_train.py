@@ -256,7 +256,7 @@ def run(args: argparse.Namespace) -> int:
         "input_hw": list(net.config.input_hw),
         "span_min": span_min,
         "output": meta.output,
-        "out": str(args.out),
+        "out": args.out.name,
         "latency_ms": {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99))},
         "data": {
             "train_frames": len(train),

@@ -24,6 +24,19 @@ def machine() -> str:
 def write_card(path: Path, r: dict[str, Any]) -> None:
     """Markdown model card from a training report (see ``gcs.commands.depth_train``)."""
     metric = r.get("output", "inverse") == "metric"
+    tr0 = r["train"]
+    schedule = (
+        f"whichever ran out first, {tr0['steps']} steps or the {tr0['time_budget_s']:.0f} s time budget"
+        if tr0["time_budget_s"]
+        else f"{tr0['steps']} steps, no time budget"
+    )
+    distil_note = (
+        "\nDistillation's loss is scale-free, so a student distilled from this one is relative again "
+        "(its file says so);\na metric student for real frames wants a metric teacher (Depth Anything "
+        "V2's metric indoor models), not built yet."
+        if metric
+        else ""
+    )
     rows = "\n".join(
         f"| {name} | {s['student']['abs_rel']:.3f} | {s['student']['delta1']:.3f} | "
         f"{s['prior']['abs_rel']:.3f} | {s['prior']['delta1']:.3f} | {s['student']['frames']} |"
@@ -118,8 +131,7 @@ for simulator work, CI and as a CPU-fast starting point for distillation.
 - Command: `{r["command"]}`
 - Loss: {loss}.
 - AdamW, peak lr {tr["lr"]}, batch {tr["batch"]}, seed {tr["seed"]}: linear warm-up, then cosine
-  decay over whichever ran out first, {tr["steps"]} steps or the {tr["time_budget_s"]:.0f} s time budget
-  ({r["train_steps"]} steps done).
+  decay over {schedule} ({r["train_steps"]} steps done).
 - Wall time: {wall["total"] / 60:.1f} min in all (data {wall["data"] / 60:.1f} min{cached},
   training {wall["train"] / 60:.1f} min, evaluation {wall["eval"] / 60:.1f} min) on {r["machine"]},
   {r["threads"]} torch thread(s), shared with other work at the time.
@@ -148,7 +160,7 @@ python -m gcs depth-distill --teacher depth-anything --depth-model /path/to/Dept
     --depth-size 252 flight1.mcap --out models/student/distilled.safetensors
 python -m gcs fly --depth student --depth-model models/student/distilled.safetensors ...
 ```
-The distilled file carries its own provenance and span; it starts from these weights.
+The distilled file carries its own provenance and span; it starts from these weights.{distil_note}
 
 ## Limits
 - Simulator only (see the top). Textures, lights and geometry are TinyRenderer's and the
