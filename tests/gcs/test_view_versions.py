@@ -127,6 +127,25 @@ def test_the_env_names_its_view_version_and_refuses_what_cannot_go_together(stud
         gym.make("sim:MavNav-v0", arena="hallway", view_version=3)
 
 
+def test_the_metric_student_trains_and_flies_version_2_views_alike(tmp_path: Path) -> None:
+    """Training's wrapped env, the evaluation's view and the pilot's make one version-2 view of a frame."""
+    from gcs.assets import shipped_metric_student
+
+    metric = make_backend("student", shipped_metric_student(), threads=1)
+    env = gym.make("sim:MavNav-v0", arena="hallway", seed=0, view_version=2)
+    try:
+        wrapped = make_estimated_env(env, {"depth": "student", "model": str(shipped_metric_student())})
+        obs, _ = wrapped.reset(seed=0)
+        rgb, _ = env.unwrapped.render_rgbd(320, 240)  # type: ignore[attr-defined]
+    finally:
+        env.close()
+    np.testing.assert_array_equal(obs[0], PilotView(metric, view=FAR_REF_CONTRACT)(rgb))
+    pipe = Pipeline(metric, load_policy(_v2_policy(tmp_path), make_contract(view=FAR_REF_CONTRACT)))
+    decided = pipe.decide(Frame(encode_jpeg(rgb, 85), None, 0, 1))
+    assert decided is not None
+    np.testing.assert_array_equal(obs[0], decided.view_u8)
+
+
 def test_training_on_a_version_2_env_stamps_version_2(tmp_path: Path) -> None:
     cfg = TrainConfig(
         env_kwargs={"arena": "hallway", "mode": "step", "max_steps": 30, "view_version": 2},
