@@ -1,0 +1,136 @@
+"""How well the metric student makes version-2 views, against the simulator's depth, frame by frame.
+
+    .venv/bin/python -m analysis.metric_views --steps 300
+
+Flies the shipped policy on simulator depth (30 % random moves, so near-wall frames are in the
+sample, as ``analysis.view_versions`` does) through held-out arenas. At every frame it renders the
+pilot's 320x240 camera frame, passes it through the camera JPEG (q85) and makes the view four
+ways: from the simulator's depth (version 1 and 2), from the relative student (version 1, what
+flies today) and from the metric student (versions 1 and 2), each through the pilot's own
+frame -> view function. Printed per arena:
+
+- how often the frame's every point is nearer than ``far_ref_m`` (version 2's "all near" case:
+  the view's 2nd percentile of inverse depth above ``1 / far_ref_m``) by the truth and by the
+  metric student, and how often the student finds the truth's cases (recall) and is right when
+  it says so (precision);
+- the mean absolute difference of each estimated view from the truth's view of the same version
+  (0..1 units), and how often the policy's most likely move on it equals its move on the truth's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+
+ARENAS = ("hallway", "testbed:medium", "testbed:high", "warehouse")
+
+
+def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, float]:
+    import gymnasium as gym
+
+    from gcs.assets import shipped_metric_student, shipped_student
+    from gcs.depth import make_backend
+    from gcs.policy.files import load_policy
+    from gcs.train.estimated import PilotView
+    from shared.camera import STREAM_JPEG_QUALITY, decode_jpeg, encode_jpeg
+    from shared.view import (
+        DEFAULT_CONTRACT,
+        FAR_REF_CONTRACT,
+        METRIC_SPAN_MIN,
+        depth_to_view,
+        to_inverse,
+        view_to_uint8,
+    )
+
+    pol = load_policy(policy_path)
+    rel = make_backend("student", shipped_student(), threads=1, engine="onnxruntime")
+    met = make_backend("student", shipped_metric_student(), threads=1, engine="onnxruntime")
+    # No JPEG inside PilotView: the frame is JPEG'd once here, so every view sees the same pixels.
+    views = {
+        "rel v1": PilotView(rel, jpeg_quality=None),
+        "metric v1": PilotView(met, jpeg_quality=None),
+        "metric v2": PilotView(met, jpeg_quality=None, view=FAR_REF_CONTRACT),
+    }
+    truth_of = {"rel v1": "v1", "metric v1": "v1", "metric v2": "v2"}
+    far_inv = 1.0 / FAR_REF_CONTRACT.far_ref_m
+    name, _, density = arena.partition(":")
+    env = gym.make("sim:MavNav-v0", arena=name, density=density or "medium", seed=seed, max_steps=400)
+    rng = np.random.default_rng(seed)
+    err = {k: 0.0 for k in views}
+    same_move = {k: 0 for k in views}
+    near_truth = near_metric = near_both = 0
+    try:
+        env.reset(seed=seed, options={"start_index": 0})
+        episode = 0
+        for _ in range(steps):
+            rgb, depth = env.unwrapped.render_rgbd(320, 240)  # type: ignore[attr-defined]
+            rgb = decode_jpeg(encode_jpeg(rgb, STREAM_JPEG_QUALITY))
+            truth = {
+                v: view_to_uint8(depth_to_view(depth, "metric", METRIC_SPAN_MIN, contract=c))
+                for v, c in (("v1", DEFAULT_CONTRACT), ("v2", FAR_REF_CONTRACT))
+            }
+            moves = {v: pol.act(t)[0] for v, t in truth.items()}
+            for k, pv in views.items():
+                made = pv(rgb)
+                ref = truth[truth_of[k]]
+                err[k] += float(np.mean(np.abs(made.astype(np.float32) - ref.astype(np.float32)))) / 255.0
+                same_move[k] += int(pol.act(made)[0] == moves[truth_of[k]])
+            t_near = float(np.percentile(to_inverse(depth, "metric"), 2.0)) > far_inv
+            m_near = float(np.percentile(to_inverse(met.estimate(rgb), "metric"), 2.0)) > far_inv
+            near_truth += int(t_near)
+            near_metric += int(m_near)
+            near_both += int(t_near and m_near)
+            action = int(rng.integers(0, 49)) if rng.random() < 0.3 else moves["v1"]
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                episode += 1
+                env.reset(seed=seed + episode, options={"start_index": episode})
+    finally:
+        env.close()
+    out: dict[str, float] = {
+        "frames": steps,
+        "near_truth": near_truth / steps,
+        "near_metric": near_metric / steps,
+        "recall": near_both / near_truth if near_truth else float("nan"),
+        "precision": near_both / near_metric if near_metric else float("nan"),
+    }
+    for k in views:
+        out[f"err {k}"] = err[k] / steps
+        out[f"move {k}"] = same_move[k] / steps
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="models/policy/dppo.pt")
+    ap.add_argument("--arena", action="append", help=f"(repeatable; default: {', '.join(ARENAS)})")
+    ap.add_argument("--steps", type=int, default=300, help="frames per arena (default: 300)")
+    ap.add_argument("--seed", type=int, default=0, help="(default: 0)")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    print(f"# analysis.metric_views  policy {args.policy}  load {os.getloadavg()[0]:.2f}")
+    print(
+        "| arena | frames | all near: truth / metric student | recall / precision | "
+        "view error rel v1 / metric v1 / metric v2 | same move rel v1 / metric v1 / metric v2 |"
+    )
+    print("|---|---|---|---|---|---|")
+    for arena in args.arena or ARENAS:
+        r = compare(args.policy, arena, args.steps, args.seed)
+        print(
+            f"| {arena} | {r['frames']:.0f} | "
+            f"{100 * r['near_truth']:.1f} % / {100 * r['near_metric']:.1f} % | "
+            f"{100 * r['recall']:.0f} % / {100 * r['precision']:.0f} % | "
+            f"{r['err rel v1']:.3f} / {r['err metric v1']:.3f} / {r['err metric v2']:.3f} | "
+            f"{100 * r['move rel v1']:.0f} % / {100 * r['move metric v1']:.0f} % / "
+            f"{100 * r['move metric v2']:.0f} % |",
+            flush=True,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
