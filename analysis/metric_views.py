@@ -19,12 +19,9 @@ frame -> view function. Printed per arena:
 
 from __future__ import annotations
 
-import argparse
-import os
-
 import numpy as np
 
-ARENAS = ("hallway", "testbed:medium", "testbed:high", "warehouse")
+from analysis.frames import ARENAS, frames_parser, start_table
 
 
 def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, float]:
@@ -103,21 +100,19 @@ def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, fl
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", default="models/policy/dppo.pt")
-    ap.add_argument("--arena", action="append", help=f"(repeatable; default: {', '.join(ARENAS)})")
-    ap.add_argument("--steps", type=int, default=300, help="frames per arena (default: 300)")
-    ap.add_argument("--seed", type=int, default=0, help="(default: 0)")
-    args = ap.parse_args()
-    import torch
-
-    torch.set_num_threads(1)
-    print(f"# analysis.metric_views  policy {args.policy}  load {os.getloadavg()[0]:.2f}")
-    print(
-        "| arena | frames | all near: truth / metric student | recall / precision | "
-        "view error rel v1 / metric v1 / metric v2 | same move rel v1 / metric v1 / metric v2 |"
+    args = frames_parser(__doc__, steps=300).parse_args()
+    start_table(
+        "metric_views",
+        args.policy,
+        [
+            "arena",
+            "frames",
+            "all near: truth / metric student",
+            "recall / precision",
+            "view error rel v1 / metric v1 / metric v2",
+            "same move rel v1 / metric v1 / metric v2",
+        ],
     )
-    print("|---|---|---|---|---|---|")
     for arena in args.arena or ARENAS:
         r = compare(args.policy, arena, args.steps, args.seed)
         print(

@@ -16,13 +16,11 @@ version-2 views, to measure what version 2 does to a policy before any training 
 
 from __future__ import annotations
 
-import argparse
-import os
 from pathlib import Path
 
 import numpy as np
 
-ARENAS = ("hallway", "testbed:medium", "testbed:high", "warehouse")
+from analysis.frames import ARENAS, frames_parser, start_table
 
 
 def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, float]:
@@ -77,21 +75,20 @@ def restamp(policy_path: str, out: Path) -> Path:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", default="models/policy/dppo.pt")
-    ap.add_argument("--arena", action="append", help=f"(repeatable; default: {', '.join(ARENAS)})")
-    ap.add_argument("--steps", type=int, default=400, help="frames per arena")
-    ap.add_argument("--seed", type=int, default=0)
+    ap = frames_parser(__doc__, steps=400)
     ap.add_argument("--restamp", type=Path, help="also write the weights with a version-2 contract here")
     args = ap.parse_args()
-    import torch
-
-    torch.set_num_threads(1)
-    print(f"# analysis.view_versions  policy {args.policy}  load {os.getloadavg()[0]:.2f}")
-    print(
-        "| arena | frames | v2 view differs | most likely move differs | every point nearer than far_ref_m |"
+    start_table(
+        "view_versions",
+        args.policy,
+        [
+            "arena",
+            "frames",
+            "v2 view differs",
+            "most likely move differs",
+            "every point nearer than far_ref_m",
+        ],
     )
-    print("|---|---|---|---|---|")
     for arena in args.arena or ARENAS:
         r = compare(args.policy, arena, args.steps, args.seed)
         print(
