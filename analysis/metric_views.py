@@ -21,12 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from analysis.frames import ARENAS, frames_parser, start_table
+from analysis.frames import Walk, frames_parser, pct, print_table
 
 
 def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, float]:
-    import gymnasium as gym
-
     from gcs.assets import shipped_metric_student, shipped_student
     from gcs.depth import make_backend
     from gcs.policy.files import load_policy
@@ -52,15 +50,12 @@ def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, fl
     }
     truth_of = {"rel v1": "v1", "metric v1": "v1", "metric v2": "v2"}
     far_inv = 1.0 / FAR_REF_CONTRACT.far_ref_m
-    name, _, density = arena.partition(":")
-    env = gym.make("sim:MavNav-v0", arena=name, density=density or "medium", seed=seed, max_steps=400)
-    rng = np.random.default_rng(seed)
+    walk = Walk(arena, seed)
+    env = walk.env
     err = {k: 0.0 for k in views}
     same_move = {k: 0 for k in views}
     near_truth = near_metric = near_both = 0
     try:
-        env.reset(seed=seed, options={"start_index": 0})
-        episode = 0
         for _ in range(steps):
             rgb, depth = env.unwrapped.render_rgbd(320, 240)  # type: ignore[attr-defined]
             rgb = decode_jpeg(encode_jpeg(rgb, STREAM_JPEG_QUALITY))
@@ -79,13 +74,9 @@ def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, fl
             near_truth += int(t_near)
             near_metric += int(m_near)
             near_both += int(t_near and m_near)
-            action = int(rng.integers(0, 49)) if rng.random() < 0.3 else moves["v1"]
-            _, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                episode += 1
-                env.reset(seed=seed + episode, options={"start_index": episode})
+            walk.step(moves["v1"])
     finally:
-        env.close()
+        walk.close()
     out: dict[str, float] = {
         "frames": steps,
         "near_truth": near_truth / steps,
@@ -101,29 +92,23 @@ def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, fl
 
 def main() -> int:
     args = frames_parser(__doc__, steps=300).parse_args()
-    start_table(
+    print_table(
         "metric_views",
-        args.policy,
+        args,
         [
-            "arena",
-            "frames",
             "all near: truth / metric student",
             "recall / precision",
             "view error rel v1 / metric v1 / metric v2",
             "same move rel v1 / metric v1 / metric v2",
         ],
+        compare,
+        lambda r: [
+            f"{pct(r['near_truth'], 1)} / {pct(r['near_metric'], 1)}",
+            f"{pct(r['recall'])} / {pct(r['precision'])}",
+            " / ".join(f"{r['err ' + k]:.3f}" for k in ("rel v1", "metric v1", "metric v2")),
+            " / ".join(pct(r["move " + k]) for k in ("rel v1", "metric v1", "metric v2")),
+        ],
     )
-    for arena in args.arena or ARENAS:
-        r = compare(args.policy, arena, args.steps, args.seed)
-        print(
-            f"| {arena} | {r['frames']:.0f} | "
-            f"{100 * r['near_truth']:.1f} % / {100 * r['near_metric']:.1f} % | "
-            f"{100 * r['recall']:.0f} % / {100 * r['precision']:.0f} % | "
-            f"{r['err rel v1']:.3f} / {r['err metric v1']:.3f} / {r['err metric v2']:.3f} | "
-            f"{100 * r['move rel v1']:.0f} % / {100 * r['move metric v1']:.0f} % / "
-            f"{100 * r['move metric v2']:.0f} % |",
-            flush=True,
-        )
     return 0
 
 

@@ -20,23 +20,18 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.frames import ARENAS, frames_parser, start_table
+from analysis.frames import Walk, frames_parser, pct, print_table
 
 
 def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, float]:
-    import gymnasium as gym
-
     from gcs.policy.files import load_policy
     from shared.view import DEFAULT_CONTRACT, FAR_REF_CONTRACT, METRIC_SPAN_MIN, depth_to_view, view_to_uint8
 
     pol = load_policy(policy_path)
-    name, _, density = arena.partition(":")
-    env = gym.make("sim:MavNav-v0", arena=name, density=density or "medium", seed=seed, max_steps=400)
-    rng = np.random.default_rng(seed)
+    walk = Walk(arena, seed)
+    env = walk.env
     differ = move_differ = all_near = 0
     try:
-        env.reset(seed=seed, options={"start_index": 0})
-        episode = 0
         for _ in range(steps):
             w, h = env.unwrapped.render_size  # type: ignore[attr-defined]
             _, depth = env.unwrapped.render_rgbd(w, h)  # type: ignore[attr-defined]
@@ -48,13 +43,9 @@ def compare(policy_path: str, arena: str, steps: int, seed: int) -> dict[str, fl
             a1, _ = pol.act(v1)
             a2, _ = pol.act(v2)
             move_differ += int(a1 != a2)
-            action = int(rng.integers(0, 49)) if rng.random() < 0.3 else a1
-            _, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                episode += 1
-                env.reset(seed=seed + episode, options={"start_index": episode})
+            walk.step(a1)
     finally:
-        env.close()
+        walk.close()
     return {
         "frames": steps,
         "view_differs": differ / steps,
@@ -78,24 +69,13 @@ def main() -> int:
     ap = frames_parser(__doc__, steps=400)
     ap.add_argument("--restamp", type=Path, help="also write the weights with a version-2 contract here")
     args = ap.parse_args()
-    start_table(
+    print_table(
         "view_versions",
-        args.policy,
-        [
-            "arena",
-            "frames",
-            "v2 view differs",
-            "most likely move differs",
-            "every point nearer than far_ref_m",
-        ],
+        args,
+        ["v2 view differs", "most likely move differs", "every point nearer than far_ref_m"],
+        compare,
+        lambda r: [pct(r["view_differs"], 1), pct(r["move_differs"], 1), pct(r["all_near"], 1)],
     )
-    for arena in args.arena or ARENAS:
-        r = compare(args.policy, arena, args.steps, args.seed)
-        print(
-            f"| {arena} | {r['frames']:.0f} | {100 * r['view_differs']:.1f} % | "
-            f"{100 * r['move_differs']:.1f} % | {100 * r['all_near']:.1f} % |",
-            flush=True,
-        )
     if args.restamp:
         print(f"version-2 copy of the weights: {restamp(args.policy, args.restamp)}")
     return 0
