@@ -1,6 +1,7 @@
 """Are the student depth network's errors steady from frame to frame? (before modelling them in training)
 
     .venv/bin/python -m analysis.estimator_errors [--steps 300] [--arena hallway --arena warehouse]
+        [--depth-model models/student/metric.safetensors --view-version 2]
 
 Flies the shipped policy on the simulator's true depth (so the path is a real flight, 0.4 m a
 step) through held-out arenas and, at every step, makes both views of the same frame: the
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 
 import numpy as np
 
@@ -46,23 +48,44 @@ def main() -> None:
     )
     ap.add_argument("--steps", type=int, default=300, help="steps per arena (default 300)")
     ap.add_argument("--policy", default="models/policy/dppo.pt", help="policy that flies (on true depth)")
+    ap.add_argument(
+        "--depth-model",
+        type=Path,
+        help="student file (default: the shipped relative student; version 2 needs a metric one)",
+    )
+    ap.add_argument(
+        "--view-version", type=int, default=1, choices=(1, 2), help="view contract of both views (default 1)"
+    )
     args = ap.parse_args()
 
     import gymnasium as gym
     import torch
 
+    from gcs.assets import shipped_student
     from gcs.depth import make_backend
     from gcs.policy.files import load_policy
     from gcs.train.estimated import PilotView
+    from shared.view import contract_for_version
 
     torch.set_num_threads(1)
     pol = load_policy(args.policy)
-    pv = PilotView(make_backend("student", engine="onnxruntime", threads=1))
+    contract = contract_for_version(args.view_version)
+    backend = make_backend("student", args.depth_model or shipped_student(), engine="onnxruntime", threads=1)
+    if contract.needs_metric and backend.kind != "metric":
+        ap.error(f"view version {args.view_version} needs metric depth; {backend.name} gives {backend.kind}")
+    pv = PilotView(backend, view=contract)
     load = os.getloadavg()[0]
     rows = []
     for spec in args.arena or ["hallway", "warehouse"]:
         arena, _, density = spec.partition(":")
-        env = gym.make("sim:MavNav-v0", arena=arena, density=density or "medium", seed=0, obs="depth")
+        env = gym.make(
+            "sim:MavNav-v0",
+            arena=arena,
+            density=density or "medium",
+            seed=0,
+            obs="depth",
+            view_version=args.view_version,
+        )
         segments: list[list[np.ndarray]] = [[]]
         start = 0
         obs, _ = env.reset(seed=0, options={"start_index": start})
@@ -84,7 +107,10 @@ def main() -> None:
             row[f"px{k}"] = corr(a, b)
             row[f"mean{k}"] = corr(a.mean(axis=(1, 2)), b.mean(axis=(1, 2)))
         rows.append(row)
-    print(f"student view error against the true view, frame to frame (load average {load:.2f})")
+    print(
+        f"student view error against the true view, frame to frame (view version {args.view_version}, "
+        f"{args.depth_model or 'shipped relative student'}, load average {load:.2f})"
+    )
     lag_cols = " | ".join(f"corr lag {k}" for k in LAGS)
     print(
         f"| arena | frames | error RMS | {lag_cols} (pixels) | {lag_cols} (frame mean) "
