@@ -150,6 +150,17 @@ def to_inverse(depth: np.ndarray, kind: DepthKind) -> np.ndarray:
     return inv
 
 
+#: Metric inverse depth (1/m) is floored here before its reciprocal: a metric estimator's output
+#: of 0 (or below) reads as 1 km, far (the metric student's backend, its ONNX export, the sim's
+#: metric estimator-error model).
+MIN_INVERSE = 1e-3
+
+
+def metres_from_inverse(inv: np.ndarray) -> np.ndarray:
+    """Metric depth (m) from inverse depth in 1/m, float32; 1 km at most."""
+    return np.reciprocal(np.maximum(np.asarray(inv, dtype=np.float32), np.float32(MIN_INVERSE)))
+
+
 def depth_to_view(
     depth: np.ndarray,
     kind: DepthKind,

@@ -49,6 +49,7 @@ from shared.view import (
     ViewContract,
     contract_for_version,
     depth_to_view,
+    metres_from_inverse,
     resize_to_view,
     to_inverse,
     view_to_uint8,
@@ -76,6 +77,13 @@ class EstimatorError:
     depth raised to a random power) and the residual noise are what normalisation cannot undo:
     ``noise_std`` is therefore in units of the view's 0..1 range. The depth work fits these numbers
     from the student's real errors (``gcs/depth/error_model.py``) and saves them as JSON.
+
+    ``output`` says what the imitated estimator gives. ``"inverse"`` (relative depth): ``p`` is
+    made into the view as relative inverse depth, so it fits only view version 1. ``"metric"``
+    (a metric student): ``p`` is inverse depth in 1/m, its scale means something, and the view is
+    made from ``1 / p`` metres in the env's own view contract (any version); ``scale_mean`` and
+    ``shift_mean`` then carry the estimator's systematic bias (``log scale ~ N(scale_mean,
+    scale_std)``, ``shift ~ N(shift_mean, shift_std)``).
     """
 
     #: Gaussian blur sigma (pixels of the render).
@@ -98,6 +106,12 @@ class EstimatorError:
     temporal_frac: float = 0.0
     #: Frame-to-frame correlation of that persisting part: ``corr(lag k) = temporal_frac * rho**k``.
     temporal_rho: float = 0.0
+    #: What the imitated estimator outputs: ``"inverse"`` (relative) or ``"metric"`` (1/m).
+    output: str = "inverse"
+    #: Mean of the log scale (a metric estimator's scale bias; 0 = unbiased).
+    scale_mean: float = 0.0
+    #: Mean of the shift, in units of the frame's median (a metric estimator's offset).
+    shift_mean: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.temporal_frac <= 1.0 and 0.0 <= self.temporal_rho < 1.0):
@@ -105,12 +119,14 @@ class EstimatorError:
                 f"estimator temporal_frac must be in [0, 1] and temporal_rho in [0, 1), got "
                 f"{self.temporal_frac}, {self.temporal_rho}"
             )
+        if self.output not in ("inverse", "metric"):
+            raise ValueError(f"estimator output must be 'inverse' or 'metric', got {self.output!r}")
 
     @property
     def active(self) -> bool:
-        return self.gamma_mean != 0 or any(
-            v > 0 for v in (self.blur_px, self.scale_std, self.shift_std, self.gamma_std, self.noise_std)
-        )
+        means = (self.gamma_mean, self.scale_mean, self.shift_mean)
+        stds = (self.blur_px, self.scale_std, self.shift_std, self.gamma_std, self.noise_std)
+        return any(v != 0 for v in means) or any(v > 0 for v in stds)
 
 
 #: Autocorrelation of bilinearly interpolated white noise (cell ``L``) falls to 1/e at ``0.86 L``
@@ -311,13 +327,15 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         self.cap_m = cap_m
         self.rand = Randomisation.coerce(randomisation)
         # The depth view's contract (shared.view): version 2 needs metric depth, and the estimator
-        # error model imitates a relative estimator, so the two do not go together.
+        # error model must then imitate a metric one (output "metric").
         self.view_contract: ViewContract = contract_for_version(int(view_version))
-        self._slow_draws = SlowDraws(self.rand.estimator.temporal_frac, self.rand.estimator.temporal_rho)
-        if self.view_contract.needs_metric and self.rand.estimator.active:
+        est = self.rand.estimator
+        self._slow_draws = SlowDraws(est.temporal_frac, est.temporal_rho)
+        if self.view_contract.needs_metric and est.active and est.output != "metric":
             raise ValueError(
                 f"view_version {view_version} needs metric depth; the randomisation's estimator "
-                "error model imitates relative depth (use view_version 1 with it)"
+                "error model imitates relative depth (use view_version 1 with it, or a model with "
+                'output "metric", e.g. models/student/metric_error_model.json)'
             )
         self.layout_every = int(layout_every)
         self.rc_period_s = float(rc_period_s)
@@ -548,8 +566,11 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
             lo, med, hi = (float(x) for x in np.percentile(inv, [2.0, 50.0, 98.0]))
         else:
             med = float(np.median(inv))
-        scale = float(np.exp(e.scale_std * unit("scale"))) if e.scale_std > 0 else 1.0
-        shift = e.shift_std * unit("shift") * med if e.shift_std > 0 else 0.0
+        # With scale_mean and shift_mean 0 (every relative model) the same draws and values as
+        # before the means existed (exp(0) is 1.0 exactly).
+        log_scale = e.scale_mean + (e.scale_std * unit("scale") if e.scale_std > 0 else 0.0)
+        scale = float(np.exp(log_scale))
+        shift = (e.shift_mean + (e.shift_std * unit("shift") if e.shift_std > 0 else 0.0)) * med
         if e.noise_std > 0:
             # Drawn last, so settings without noise keep their exact random stream.
             h, w = inv.shape
@@ -559,6 +580,10 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         # p = scale * (G(t) ** gamma + shift * median + noise): the fit in gcs/depth/error_model.py
         # reads shift as (b / a) / median for p ~ a * G(t) ** gamma + b.
         inv = np.maximum((inv + shift) * scale, 0.0).astype(np.float32)
+        if e.output == "metric":
+            # The estimate in 1/m, made into metres and the view as a metric student's is.
+            est = metres_from_inverse(inv)
+            return depth_to_view(est, kind="metric", span_min=METRIC_SPAN_MIN, contract=self.view_contract)
         return depth_to_view(inv, kind="inverse", span_min=METRIC_SPAN_MIN * scale)
 
     def _info(self, step_m: float, collided: bool, centre: tuple[float, float] | None) -> dict[str, Any]:

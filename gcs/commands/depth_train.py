@@ -5,7 +5,8 @@ with the scale-and-shift-invariant loss (``--loss metric``: plus a log-depth ter
 the scale, for a student whose output is inverse depth in 1/m), evaluates it on the held-out
 arenas (hallway, testbed, warehouse, and unseen meta layouts) against a constant-prior
 baseline, fits the simulator's estimator-error model from the student's errors, and writes the
-weights, the error model, a JSON report and the model card.
+weights, the error model, a JSON report and the model card. ``--errors-only`` trains nothing: it
+fits and writes the error model of the student already at ``--out``, on the same held-out frames.
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    import torch
+
+    from gcs.depth.base import DepthOutput
     from gcs.depth.data import FrameSet
 
 from gcs.assets import shipped_student
@@ -99,6 +103,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             default=None,
             help=f"{what} to write (default: {STUDENT_DIR / rel}; --loss metric: {STUDENT_DIR / met})",
         )
+    parser.add_argument(
+        "--errors-only",
+        action="store_true",
+        help="no training: fit the estimator-error model (--error-model) of the student already at "
+        "--out on the held-out frames, and update its --report and --card where they exist",
+    )
     parser.add_argument("--cache", type=Path, help="directory to keep/reuse collected frames (.npz)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_device_arg(parser)
@@ -125,6 +135,69 @@ def _collect(
     return fs, False
 
 
+def meta_output(metric: bool) -> DepthOutput:
+    """The student file's (and its error model's) ``output``: what a metric or relative loss makes."""
+    return "metric" if metric else "inverse"
+
+
+def _held_out(args: argparse.Namespace) -> tuple[dict[str, FrameSet], bool]:
+    """The held-out frames (and whether every set came from --cache): the arenas of HELD_OUT and
+    unseen meta layouts, each with its fixed seed, so every run scores the same frames."""
+    evals: dict[str, FrameSet] = {}
+    cached = True
+    for k, arena in enumerate((*HELD_OUT, "meta")):
+        # Unseen meta layouts: another seed range than training's.
+        kw: dict[str, object] = {"seed": 10_000 + k} if arena == "meta" else {"seed": k}
+        fs, hit = _collect(arena, args.eval_frames, 10_000 + k, args, kw)
+        cached = cached and hit
+        evals["meta (unseen layouts)" if arena == "meta" else arena] = fs
+    return evals, cached
+
+
+def _fit_errors_only(args: argparse.Namespace, device: torch.device) -> int:
+    """--errors-only: the error model of the student at --out, fitted as a training run fits it."""
+    import json
+
+    import numpy as np
+
+    from gcs.depth.base import DepthModelError
+    from gcs.depth.card import write_card
+    from gcs.depth.error_model import fit_error_model
+    from gcs.depth.student import load_student
+    from gcs.depth.train import predict
+
+    try:
+        net, meta = load_student(args.out)
+    except DepthModelError as e:
+        log.error("%s", e)
+        return 2
+    if (meta.output == "metric") != (args.loss == "metric"):
+        log.error(
+            "%s is a %s student; --loss %s fits the other kind (use --loss %s)",
+            args.out,
+            "metric" if meta.output == "metric" else "relative",
+            args.loss,
+            "metric" if meta.output == "metric" else "ssi",
+        )
+        return 2
+    evals, _ = _held_out(args)
+    held = [evals[a] for a in HELD_OUT]
+    preds = np.concatenate([predict(net, fs.rgb, device=device) for fs in held])
+    depth = np.concatenate([fs.depth for fs in held])
+    em = fit_error_model(preds, depth, seed=args.seed, output=meta.output)
+    args.error_model.parent.mkdir(parents=True, exist_ok=True)
+    fit = em.save(args.error_model, source=f"student {args.out.name}, held-out {', '.join(HELD_OUT)}")
+    log.info("wrote %s and %s (the error model of %s)", args.error_model, fit, args.out)
+    if args.report.is_file():
+        # The student's report and card say which error model goes with it: both follow the refit.
+        report = json.loads(args.report.read_text())
+        report["error_model"] = em.to_json("student")
+        args.report.write_text(json.dumps(report, indent=2) + "\n")
+        write_card(args.card, report)
+        log.info("updated the error model in %s and %s", args.report, args.card)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import json
 
@@ -146,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", e)
         return 2
     t_start = time.monotonic()
+    if args.errors_only:
+        return _fit_errors_only(args, device)
     # --- data
     train_kw: dict[str, object] = {
         "randomisation": {"appearance": True, "lighting": True},
@@ -153,13 +228,8 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
     }
     train, cached = _collect("meta", args.frames, args.seed, args, train_kw)
-    evals: dict[str, FrameSet] = {}
-    for k, arena in enumerate((*HELD_OUT, "meta")):
-        # Unseen meta layouts: another seed range than training's.
-        kw: dict[str, object] = {"seed": 10_000 + k} if arena == "meta" else {"seed": k}
-        fs, hit = _collect(arena, args.eval_frames, 10_000 + k, args, kw)
-        cached = cached and hit
-        evals["meta (unseen layouts)" if arena == "meta" else arena] = fs
+    evals, held_cached = _held_out(args)
+    cached = cached and held_cached
     t_data = time.monotonic()
     log.info(
         "collected %d training and %d held-out frames in %.0f s",
@@ -215,7 +285,9 @@ def run(args: argparse.Namespace) -> int:
         if metric
         else span_min_for(predict(net, train.rgb[sub], device=device), train.depth[sub], METRIC_SPAN_MIN)
     )
-    em = fit_error_model(np.concatenate(held_preds), np.concatenate(held_depth), seed=args.seed)
+    em = fit_error_model(
+        np.concatenate(held_preds), np.concatenate(held_depth), seed=args.seed, output=meta_output(metric)
+    )
     t_eval = time.monotonic()
 
     # --- save
@@ -228,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
         "eval": results,
     }
     meta = StudentMeta(
-        config=net.config, span_min=span_min, provenance=provenance, output="metric" if metric else "inverse"
+        config=net.config, span_min=span_min, provenance=provenance, output=meta_output(metric)
     )
     save_student(args.out, net, meta)
     args.error_model.parent.mkdir(parents=True, exist_ok=True)

@@ -96,6 +96,17 @@ Its scale, scored as it is (no alignment: the prediction in 1/m turned into dept
     nan = float("nan")
     noise, corr = fit.get("noise_std", nan), fit.get("noise_corr_px", nan)
     shift_med, lg_med = fit.get("shift_median", nan), fit.get("log_gamma_median", nan)
+    if est.get("output") == "metric":
+        bias = (
+            f"Its bias is applied too (a metric student's scale and offset mean something): log scale "
+            f"median {fit.get('log_scale_median', nan):+.3f}, shift median {shift_med:+.3f}; the env "
+            "makes its views from the estimate in metres, so version 2 of the view trains on it "
+            '(`randomisation: {"base": "train", "estimator": "models/student/metric_error_model.json"}`).'
+        )
+    else:
+        bias = (
+            f"Measured, not applied: the median shift {shift_med:+.3f} (the env's shift draws are zero-mean)."
+        )
     cached = ""
     if data.get("cached"):
         cached = f" (frames reused from --cache; {data['cached']})"
@@ -150,8 +161,7 @@ targets (it knows the floor is near at the bottom and the middle is far), aligne
 Fitted from this student's errors on the held-out frames ({fit.get("frames", 0)} frames, at the env's render
 size): `{est}`. The env applies all of it: blur, scale, shift, gamma about its median
 (log gamma median {lg_med:+.3f}) and spatially correlated residual noise (noise_std {noise:.3f} of the
-view's range, correlation length {corr:.1f} px). Measured, not applied: the median shift
-{shift_med:+.3f} (the env's shift draws are zero-mean).
+view's range, correlation length {corr:.1f} px). {bias}
 
 ## For real flight: distil Depth Anything on your own frames
 ```

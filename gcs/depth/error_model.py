@@ -17,6 +17,11 @@ of the frame's p2-p98 span (the view's own normalisation), wins. Then, with robu
 only: the env's shift is zero-mean). The residual ``((p - b) / a - G(t) ** gamma) / span`` left
 after all that is ``noise_std`` (per pixel, per frame RMS, median over frames: in units of the
 view's 0..1 range) and ``noise_corr_px`` its 1/e correlation length.
+
+For a metric estimator (``output="metric"``: ``p`` is inverse depth in 1/m) the unit is not
+arbitrary and the offset means something: the model also carries ``scale_mean`` (the median of
+``log a``) and ``shift_mean`` (``shift_median``), and says ``output: "metric"``, so the env makes
+its views from ``1 / p`` metres and version 2 of the view can train on it.
 """
 
 from __future__ import annotations
@@ -52,9 +57,12 @@ class ErrorModel:
     frames: int
     render_hw: tuple[int, int]
     residual_by_blur: dict[str, float] = field(default_factory=dict)
+    #: The estimator's output: "inverse" (relative) or "metric" (1/m).
+    output: str = "inverse"
+    log_scale_median: float = 0.0
 
-    def estimator(self) -> dict[str, float]:
-        return {
+    def estimator(self) -> dict[str, float | str]:
+        body: dict[str, float | str] = {
             "blur_px": round(self.blur_px, 3),
             "scale_std": round(self.scale_std, 4),
             "shift_std": round(self.shift_std, 4),
@@ -63,6 +71,14 @@ class ErrorModel:
             "noise_std": round(self.noise_std, 4),
             "noise_corr_px": round(self.noise_corr_px, 1),
         }
+        if self.output == "metric":
+            # A metric estimator's bias is part of its error (a relative one's scale is arbitrary).
+            body.update(
+                output="metric",
+                scale_mean=round(self.log_scale_median, 4),
+                shift_mean=round(self.shift_median, 4),
+            )
+        return body
 
     def to_json(self, source: str) -> dict[str, Any]:
         """``estimator`` (the env's fields) plus the fit's details under ``fit`` (for reports)."""
@@ -101,8 +117,15 @@ def _corr_length(res: np.ndarray) -> float:
     return float(np.mean(lengths))
 
 
-def fit_error_model(preds: np.ndarray, depth: np.ndarray, max_frames: int = 300, seed: int = 0) -> ErrorModel:
-    """Fit from raw predictions (N, h, w) and metric truth (N, H, W) at the render size."""
+def fit_error_model(
+    preds: np.ndarray, depth: np.ndarray, max_frames: int = 300, seed: int = 0, output: str = "inverse"
+) -> ErrorModel:
+    """Fit from raw predictions (N, h, w) and metric truth (N, H, W) at the render size.
+
+    ``output``: what ``preds`` are, ``"inverse"`` (relative inverse depth) or ``"metric"`` (1/m).
+    """
+    if output not in ("inverse", "metric"):
+        raise ValueError(f"output must be 'inverse' or 'metric', got {output!r}")
     n = preds.shape[0]
     idx = np.random.default_rng(seed).permutation(n)[: min(n, max_frames)]
     h, w = depth.shape[1:]
@@ -175,4 +198,6 @@ def fit_error_model(preds: np.ndarray, depth: np.ndarray, max_frames: int = 300,
         frames=len(fits),
         render_hw=(int(h), int(w)),
         residual_by_blur={f"{s:g}": round(e, 5) for s, e in mean_err.items()},
+        output=output,
+        log_scale_median=float(np.median(log_a)),
     )

@@ -34,7 +34,7 @@ class _Metres(torch.nn.Module):
         self.net = net
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        from gcs.depth.student import MIN_INVERSE
+        from shared.view import MIN_INVERSE
 
         return 1.0 / self.net(image).clamp_min(MIN_INVERSE)
 

@@ -29,6 +29,7 @@ from torch.nn import functional as F
 from gcs.assets import shipped_student
 from gcs.depth.base import DepthModelError, DepthOutput, check_rgb
 from gcs.depth.preprocess import IMAGENET_MEAN, IMAGENET_STD, to_tensor_array
+from shared.view import metres_from_inverse
 
 log = logging.getLogger(__name__)
 
@@ -270,15 +271,6 @@ class StudentBackend:
         if self.kind == "metric":
             return metres_from_inverse(y)
         return y
-
-
-#: A metric student's inverse depth is floored here (1/m) before the reciprocal: at most 1 km.
-MIN_INVERSE = 1e-3
-
-
-def metres_from_inverse(inv: np.ndarray) -> np.ndarray:
-    """Metric depth (m) from inverse depth in 1/m, float32; 1 km at most."""
-    return np.reciprocal(np.maximum(np.asarray(inv, dtype=np.float32), np.float32(MIN_INVERSE)))
 
 
 def _onnx_session(

@@ -111,6 +111,28 @@ def test_error_model_recovers_known_distortion() -> None:
     }
 
 
+def test_a_metric_error_model_keeps_the_students_bias() -> None:
+    """A metric student's scale and offset mean something: the fit carries their medians."""
+    rng = np.random.default_rng(7)  # its own stream: the module RNG's draws are the other tests'
+    frames, preds = [], []
+    for _ in range(30):
+        depth = np.repeat(np.geomspace(8.0, 0.8, 96, dtype=np.float32)[:, None], 128, axis=1)
+        depth[30:60, 40:70] = float(rng.uniform(1.0, 3.0))
+        t = 1.0 / depth
+        a = 1.3 * float(np.exp(rng.normal(0.0, 0.05)))  # reads everything 1.3x nearer
+        frames.append(depth)
+        preds.append(cv2.resize((a * t + 0.1 * float(np.median(t)) * a).astype(np.float32), (64, 48)))
+    metric = fit_error_model(np.stack(preds), np.stack(frames), output="metric")
+    body = metric.estimator()
+    assert body["output"] == "metric"
+    assert body["scale_mean"] == pytest.approx(np.log(1.3), abs=0.06)
+    assert body["shift_mean"] == pytest.approx(0.1, abs=0.05)
+    relative = fit_error_model(np.stack(preds), np.stack(frames)).estimator()
+    assert "output" not in relative and "scale_mean" not in relative
+    with pytest.raises(ValueError, match="output must be"):
+        fit_error_model(np.stack(preds), np.stack(frames), output="relative")
+
+
 def test_depth_train_command_end_to_end(tmp_path: Path) -> None:
     """A tiny run of the real command: simulator through gymnasium, training, evaluation, files."""
     from gcs.__main__ import main
@@ -174,3 +196,21 @@ def test_depth_train_metric_student_and_its_default_paths(
     assert "as it is" in (tmp_path / "METRIC_MODEL_CARD.md").read_text()
     b = make_backend("student", tmp_path / "metric.safetensors")
     assert b.kind == "metric" and (b.estimate(np.zeros((240, 320, 3), np.uint8)) > 0).all()
+    em = json.loads((tmp_path / "metric_error_model.json").read_text())["estimator"]
+    assert em["output"] == "metric" and {"scale_mean", "shift_mean"} <= set(em)
+
+    # --errors-only: the error model of the student already there is fitted again (the report
+    # and card follow it); the weights stay as they are.
+    weights = (tmp_path / "metric.safetensors").read_bytes()
+    (tmp_path / "metric_error_model.json").unlink()
+    (tmp_path / "METRIC_MODEL_CARD.md").write_text("stale")
+    argv = ["depth-train", "--loss", "metric", "--errors-only", "--eval-frames", "8", "--render", "160x120"]
+    assert main([*argv, "--no-progress"]) == 0
+    again = json.loads((tmp_path / "metric_error_model.json").read_text())["estimator"]
+    assert again == em  # the same held-out frames, the same fit
+    assert (tmp_path / "metric.safetensors").read_bytes() == weights
+    assert "makes its views from the estimate in metres" in (tmp_path / "METRIC_MODEL_CARD.md").read_text()
+    refit = json.loads((tmp_path / "metric_train_report.json").read_text())["error_model"]["estimator"]
+    assert refit == again
+    # A relative fit of a metric student is refused by name.
+    assert main(["depth-train", "--errors-only", "--out", str(tmp_path / "metric.safetensors")]) == 2

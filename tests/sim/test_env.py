@@ -420,3 +420,64 @@ def test_a_temporal_error_model_makes_the_view_error_persist_from_frame_to_frame
         )
     assert abs(corr[0.0]) < 0.15  # drawn afresh every frame
     assert corr[0.5] > 0.3  # about frac * rho = 0.45
+
+
+#: The metric student's fitted estimator error (output "metric": views from the estimate in metres).
+METRIC_ERROR = str(Path(__file__).resolve().parents[2] / "models" / "student" / "metric_error_model.json")
+
+
+def test_a_metric_error_model_makes_views_from_metres_in_the_envs_own_contract() -> None:
+    from shared.view import FAR_REF_CONTRACT, metres_from_inverse
+
+    env = make(arena=room_spec(), max_steps=50, view_version=2)
+    try:
+        near = _ramp_depth() * 0.3  # 3.6 m at most: version 2's far reference counts here
+        biased = EstimatorError(output="metric", scale_mean=math.log(2.0))
+        assert biased.active
+        view = _view_with(env, biased, near, seed=0)
+        # Inverse depth doubled: every point at half its distance, the view made as from metres.
+        want = depth_to_view(
+            metres_from_inverse(2.0 * to_inverse(near, "metric")),
+            "metric",
+            METRIC_SPAN_MIN,
+            contract=FAR_REF_CONTRACT,
+        )
+        np.testing.assert_array_equal(view, want)
+        # The scale is seen: version 1 would normalise it away, version 2 shows the nearer frame.
+        truth = depth_to_view(near, "metric", METRIC_SPAN_MIN, contract=FAR_REF_CONTRACT)
+        assert float(np.mean(view)) > float(np.mean(truth)) + 0.01  # near is bright
+        # A shift's mean is in units of the frame's median inverse depth.
+        shifted = _view_with(env, EstimatorError(output="metric", shift_mean=0.5), near, seed=0)
+        inv = to_inverse(near, "metric")
+        want = depth_to_view(
+            metres_from_inverse(inv + 0.5 * float(np.median(inv))),
+            "metric",
+            METRIC_SPAN_MIN,
+            contract=FAR_REF_CONTRACT,
+        )
+        np.testing.assert_allclose(shifted, want, atol=1e-6)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="output must be 'inverse' or 'metric'"):
+        EstimatorError(output="relative")
+
+
+def test_version_2_trains_on_the_metric_students_error_model_and_refuses_a_relative_one() -> None:
+    est = Randomisation.coerce(METRIC_ERROR).estimator
+    assert est.output == "metric" and est.scale_std > 0 and est.active
+    env = make(
+        arena="hallway",
+        max_steps=20,
+        view_version=2,
+        randomisation={"base": "train", "estimator": METRIC_ERROR},
+    )
+    try:
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (1, 128, 128) and obs.dtype == np.uint8
+        for _ in range(5):
+            obs, *_ = env.step(STRAIGHT_ACTION)
+        assert env.policy_settings().view.version == 2
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match='output "metric"'):
+        make(arena="hallway", view_version=2, randomisation={"estimator": STUDENT_ERROR})
