@@ -18,7 +18,7 @@ from edge.relay import Edge, EdgeConfig
 from edge.tello import TelloConfig
 from shared.keys import SOURCES, Keyspace
 from shared.messages import Command, Event, Heartbeat, Sequencer, State, decode, encode
-from shared.transport import declare_alive, wait_until
+from shared.transport import declare_alive, wait_matching, wait_until
 from sim.tello import EmulatorConfig, OpenSpace, TelloEmulator, pattern_renderer
 from sim.vehicle import Vehicle
 from tests.conftest import free_port, reliable_publisher
@@ -67,10 +67,18 @@ class TestPilot:
         return cmd
 
     def put_raw(self, payload: bytes, source: str = "pilot") -> None:
-        self._pubs[source].put(payload)
+        self._put_matched(self._pubs[source], payload)
 
     def put_raw_heartbeat(self, payload: bytes) -> None:
-        self._hb.put(payload)
+        self._put_matched(self._hb, payload)
+
+    @staticmethod
+    def _put_matched(pub: zenoh.Publisher, payload: bytes) -> None:
+        # Puts made before the edge's subscriber reaches this session are lost while routes form
+        # (seen on a loaded machine: junk heartbeats sent at once after the rig's start never
+        # arrived); a raw put is a test's one shot, so it waits for its subscriber first.
+        assert wait_matching(pub, 5.0), "no subscriber matched the publisher within 5 s"
+        pub.put(payload)
 
     def alive(self, on: bool = True) -> None:
         if on and self._token is None:
