@@ -1,5 +1,5 @@
 """Router down 3 s, through a router (client mode, as in the secure profile): the programs
-reconnect fast, the edge only hovers, and the pilot resumes without a restart. Down 6.5 s: the edge
+reconnect fast, the edge only hovers, and the pilot resumes without a restart. Down 9 s: the edge
 lands by its rule (5 s), and the pilot says it waits for a take-off, in one log line and a typed
 hold (``not_flying``), instead of waiting silently."""
 
@@ -32,7 +32,11 @@ def test_router_outages_resume_the_flight_or_say_what_the_pilot_waits_for(tmp_pa
         # Longer than the edge's 5 s landing rule: the vehicle lands; the pilot says so and waits.
         assert rig.router is not None
         rig.router.kill()
-        time.sleep(6.5)
+        # Down long enough that the landing (rule at 5 s, the edge's tick, then the descent) is
+        # over before the link returns: at 6.5 s a loaded run saw the vehicle still descending
+        # when the link came back, and the pilot, seeing it flying, called the landing "not by
+        # this pilot" (docs/results.md, session 11).
+        time.sleep(9.0)
         rig.router.start()
         assert wait_until(lambda: LANDED in Procs.output(pilot), 15.0), Procs.output(pilot)[-3000:]
         assert not rig.watch.flying() and pilot.poll() is None
