@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Literal, Protocol, runtime_checkable
+from typing import Literal, Protocol, get_args, runtime_checkable
 
 import numpy as np
 
 DepthOutput = Literal["inverse", "metric"]
+#: Every ``DepthOutput``, for the checks of files and arguments that name one.
+DEPTH_OUTPUTS: tuple[str, ...] = get_args(DepthOutput)
 
 
 @runtime_checkable

@@ -34,6 +34,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from gcs.depth.base import DEPTH_OUTPUTS
 from gcs.depth.data import MAX_VALID_M, MIN_VALID_M
 
 BLUR_GRID = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
@@ -124,7 +125,7 @@ def fit_error_model(
 
     ``output``: what ``preds`` are, ``"inverse"`` (relative inverse depth) or ``"metric"`` (1/m).
     """
-    if output not in ("inverse", "metric"):
+    if output not in DEPTH_OUTPUTS:
         raise ValueError(f"output must be 'inverse' or 'metric', got {output!r}")
     n = preds.shape[0]
     idx = np.random.default_rng(seed).permutation(n)[: min(n, max_frames)]

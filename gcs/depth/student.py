@@ -27,7 +27,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from gcs.assets import shipped_student
-from gcs.depth.base import DepthModelError, DepthOutput, check_rgb
+from gcs.depth.base import DEPTH_OUTPUTS, DepthModelError, DepthOutput, check_rgb
 from gcs.depth.preprocess import IMAGENET_MEAN, IMAGENET_STD, to_tensor_array
 from shared.view import metres_from_inverse
 
@@ -130,7 +130,7 @@ class StudentMeta:
     output: DepthOutput = "inverse"
 
     def __post_init__(self) -> None:
-        if self.output not in ("inverse", "metric"):
+        if self.output not in DEPTH_OUTPUTS:
             raise ValueError(f"student output must be 'inverse' or 'metric', got {self.output!r}")
 
     def to_json(self) -> str:
