@@ -210,6 +210,8 @@ class Edge:
         self._rc_deadline: float | None = None
         self._rc_nonzero = False
         self._flying = False
+        #: Why this edge began the current landing by itself (State.landing_cause), until a take-off.
+        self._landing_cause: Cause | None = None
         self._sdk_ready = threading.Event()
         self._stop = threading.Event()
         self._refusals = RateLimit(self.config.max_reject_events_hz)
@@ -293,6 +295,7 @@ class Edge:
             # Leaving while flying: land rather than let the drone drift until its 15 s auto-land.
             # Queued, not published here: the event never delays the land, which waits for its
             # reply below (announcing after that would tell observers 5 s late).
+            self._landing_cause = "shutdown"
             self._event("land", "edge shutting down while flying -> land", "shutdown")
             try:
                 self.client.command("land", 5.0, urgent=True)
@@ -502,7 +505,11 @@ class Edge:
             # Sticks may not interrupt an SDK move on the drone; "stop" does ("works at any time").
             self._urgent.submit(StopCmd())
 
-    def land(self, reason: str) -> None:
+    def land(self, reason: str, cause: Cause | None = None) -> None:
+        """A landing this edge begins by itself (a failsafe): telemetry names ``cause`` until a take-off."""
+        with self._lock:
+            if cause is not None and self._landing_cause is None:
+                self._landing_cause = cause
         self._urgent.submit(LandCmd())
         log.warning("landing: %s", reason)
 
@@ -514,6 +521,7 @@ class Edge:
             if flying and not was:
                 self.rules.takeoff(now)
                 self._ground_since = None
+                self._landing_cause = None
             elif not flying and was:
                 self.rules.landed()
                 self._rc_deadline = None
@@ -634,6 +642,7 @@ class Edge:
         if self._flying:
             extra["flight_s"] = round(now - self.rules.takeoff_at, 2)
         st.extra = extra
+        st.landing_cause = self._landing_cause
         accel = None
         if all(k in extra for k in ("agx", "agy", "agz")):
             accel = (extra["agx"], extra["agy"], extra["agz"])
@@ -702,7 +711,8 @@ class Edge:
                 self._rc_deadline = None
             with contextlib.suppress(OSError):
                 self.client.rc(0, 0, 0, 0)
-            self.land("; ".join(n.text for n in verdict.events))
+            cause = next((n.cause for n in verdict.events if n.code == "land"), None)
+            self.land("; ".join(n.text for n in verdict.events), cause)
         for note in verdict.events:
             self._announce(note)
         if verdict.action is Action.HOVER and not verdict.has("hover"):

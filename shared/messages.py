@@ -126,6 +126,13 @@ class State(Message, kw_only=True):
     collided: bool | None = None
     #: Edge only: extra Tello fields (temperature, barometer, ...), free-form.
     extra: dict[str, float] | None = None
+    #: Edge and simulator: why the vehicle side began a landing that no command asked for (a
+    #: failsafe rule: ``pilot_lost``, ``operator_lost``, ``battery``, ``flight_time``,
+    #: ``shutdown``; the vehicle's own ``auto_land``), from the moment it begins until the next
+    #: take-off; ``None`` otherwise. Telemetry repeats it at 10 Hz, so a peer that was cut off
+    #: when the ``land`` event went out still learns, typed, that the descent it sees is a
+    #: failsafe's. (Optional with a default: older peers ignore it, older senders omit it.)
+    landing_cause: Cause | None = None
 
 
 class Event(Message, kw_only=True):

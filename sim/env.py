@@ -269,14 +269,30 @@ class Randomisation:
         if unknown:
             raise ValueError(f"unknown randomisation settings {sorted(unknown)}")
         out = replace(base, **d)
+        if isinstance(est, dict) and "base" in est:
+            # {"base": "<error_model.json>", "temporal_frac": ...}: a fitted model with a few
+            # settings changed, again without copying its numbers.
+            est = dict(est)
+            fitted = cls._estimator_file(est.pop("base"))
+            try:
+                est = replace(fitted, **est)
+            except TypeError as e:
+                raise ValueError(f"unknown estimator settings in {sorted(est)}: {e}") from None
         if isinstance(est, str):
-            # A randomisation file such as gcs depth-train's error_model.json: take its estimator.
-            if not Path(est).is_file():
-                raise ValueError(f"randomisation estimator file {est} not found")
-            est = cls.coerce(est).estimator
+            est = cls._estimator_file(est)
         if est is not None:
             out = replace(out, estimator=est if isinstance(est, EstimatorError) else EstimatorError(**est))
         return out
+
+    @classmethod
+    def _estimator_file(cls, path: str) -> EstimatorError:
+        """The estimator of a randomisation file such as gcs depth-train's error_model.json."""
+        if not Path(path).is_file():
+            raise ValueError(f"randomisation estimator file {path} not found")
+        est = cls.coerce(path).estimator
+        if not est.active:
+            raise ValueError(f"randomisation file {path} has no estimator (an error model is expected)")
+        return est
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -86,7 +86,6 @@ from shared.messages import (
     DropCounter,
     EmergencyCmd,
     Heartbeat,
-    LandCmd,
     MessageError,
     RcCmd,
     ReleaseCmd,
@@ -372,12 +371,14 @@ class SimNode:
             op.tick(now, True, verdict)
         # Act first, announce after: the vehicle stops whatever happens to the event.
         if verdict.action is not None:
-            hover = verdict.action is Action.HOVER
-            cmd = StopCmd() if hover else LandCmd()
-            why = self.vehicle.apply(cmd)
+            if verdict.action is Action.HOVER:
+                kind, why = "stop", self.vehicle.apply(StopCmd())
+            else:
+                cause = next((n.cause for n in verdict.events if n.code == "land"), None)
+                kind, why = "land", self.vehicle.failsafe_land(cause or "pilot_lost")
             if why is not None:
                 # E.g. a hover while still climbing out of a take-off (it ends hovering anyway).
-                log.warning("pilot-loss %s not applied: %s", cmd.KIND, why.text)
+                log.warning("pilot-loss %s not applied: %s", kind, why.text)
         for note in verdict.events:
             self.announce(note)
 

@@ -178,7 +178,18 @@ class Vehicle:
         self.collided = False
         self.collisions = 0
         self._land_cmd = None
+        #: Why the vehicle side began its current landing by itself (State.landing_cause).
+        self.landing_cause: Cause | None = None
         self.events.clear()
+
+    def failsafe_land(self, cause: Cause) -> Note | None:
+        """Land because a rule says so (not a command): telemetry names ``cause`` until a take-off.
+        Returns the refusal, as :meth:`apply` does (on the ground there is nothing to land)."""
+        commanded = self.phase == Phase.LANDING  # a land command's descent stays the command's
+        why = self.apply(LandCmd())
+        if why is None and not commanded:
+            self.landing_cause = cause
+        return why
 
     def _event(
         self, code: EventCode, text: str, cause: Cause | None = None, cmd: Command | None = None
@@ -258,6 +269,7 @@ class Vehicle:
             ground = self.ground_m()
             target = min(ground + c.takeoff_m, c.max_height_m)
             self.phase = Phase.TAKING_OFF
+            self.landing_cause = None
             self.collided = False
             self.task = _Task(
                 "takeoff",
@@ -394,11 +406,13 @@ class Vehicle:
                 self._interrupt("auto-land", "auto_land")
                 self._hover()
                 self.phase = Phase.LANDING
+                self.landing_cause = "auto_land"
                 self._event("land", f"auto-land: no command for {c.auto_land_s:.0f} s", "auto_land")
             elif self.battery_pct <= c.battery_land_pct:
                 self._interrupt("a low battery", "battery")
                 self._hover()
                 self.phase = Phase.LANDING
+                self.landing_cause = "battery"
                 self._event("land", f"battery {self.battery_pct:.0f} %: landing", "battery")
         if self.rc_until_s is not None and self.t >= self.rc_until_s:
             self.rc_until_s = None
@@ -594,4 +608,5 @@ class Vehicle:
             tof_cm=round(float(max(10.0, tof)), 1),
             pose_m=[round(float(v), 4) for v in self.pos],
             collided=bool(self.collided),
+            landing_cause=self.landing_cause,
         )

@@ -19,11 +19,15 @@ Hold conditions, all judged on this machine's monotonic clock:
 - ``operator``: an operator command was seen on ``cmd/operator``, or the vehicle said
   ``operator_latched``; until the operator's ``release``. The pilot sends nothing then (the
   operator is flying; the vehicle ignores the pilot anyway);
-- ``not_flying``: in the flight phase, the vehicle reports that it is on the ground. The text says
-  why and what the pilot waits for: ``vehicle landed while the link was down: waiting for take-off
-  (`gcs op takeoff` then `gcs op release`, or restart with --takeoff)`` after a link hold
-  (``no_frame``/``vehicle_gone``) during which it landed (the edge lands after 5 s without a
-  pilot), the same hint when it landed otherwise or never took off; also one warning log line.
+- ``not_flying``: in the flight phase, the vehicle reports that it is on the ground, or that it is
+  descending in a landing it began itself (``State.landing_cause``: a failsafe such as the edge's
+  ``pilot_lost``, a low battery; the pilot sends nothing into that descent). The text says why
+  and what the pilot waits for: ``vehicle landed while the link was down (its own rule:
+  pilot_lost): waiting for take-off (`gcs op takeoff` then `gcs op release`, or restart with
+  --takeoff)`` after a link hold (``no_frame``/``vehicle_gone``) during which the edge landed it
+  (after 5 s without a pilot), ``vehicle is landing ...`` when the link came back during the
+  descent, the same hint when it landed otherwise or never took off; the hold's event and the
+  flight summary carry the landing cause typed (``cause``); also one warning log line.
 
 After a link loss (a router down, a cable out) the holds clear when frames and the vehicle's
 liveliness are back: if the vehicle still flies, the pilot resumes on its own (``pilot_resume``),
@@ -83,7 +87,7 @@ import zenoh
 from gcs.pilot.pipeline import Actor, Decided, Depth, FrameSlot, Pipeline, encode_view_png
 from gcs.pilot.summary import PLOT_NAME, percentiles, plot_path, write_summary
 from gcs.pilot.vehicle import MoveTracker, VehicleWatch
-from shared.events import EventCode, HoldReason
+from shared.events import Cause, EventCode, HoldReason
 from shared.grid import ActionGrid, RcCalibration
 from shared.keys import Keyspace
 from shared.messages import (
@@ -163,6 +167,8 @@ class Hold:
     text: str
     since: float
     cleared: float | None = None
+    #: For ``not_flying`` after a landing the vehicle side began itself: its ``State.landing_cause``.
+    cause: Cause | None = None
 
 
 class Pilot:
@@ -220,6 +226,7 @@ class Pilot:
         #: Seen flying since the flight phase began, and a link hold while it was.
         self._seen_flying = False
         self._link_lost_flying = False
+        self._hold_causes: dict[HoldReason, Cause] = {}
         #: The last moment a link hold was seen (monotonic): a state that arrived before it is
         #: the vehicle as it was before the outage, and says nothing about it now.
         self._link_down_at = -math.inf
@@ -250,8 +257,10 @@ class Pilot:
         self.sender.send(encode(self.seq.stamp(cmd)), life_s=life, label=cmd.KIND)
         self.commands += 1
 
-    def _event(self, code: EventCode, text: str, hold: HoldReason | None = None) -> None:
-        ev = Event(code=code, text=text, origin="pilot", hold=hold)
+    def _event(
+        self, code: EventCode, text: str, hold: HoldReason | None = None, cause: Cause | None = None
+    ) -> None:
+        ev = Event(code=code, text=text, origin="pilot", hold=hold, cause=cause)
         self.sender.send(encode(self.seq.stamp(ev)), publisher=self._pub_event, label="event")
         log.info("event %s: %s", code, text)
 
@@ -284,6 +293,7 @@ class Pilot:
     def _current_holds(self, now: float) -> dict[HoldReason, str]:
         cfg = self.cfg
         out: dict[HoldReason, str] = {}
+        self._hold_causes.clear()
         latest = self.slot.latest()
         age = math.inf if latest is None else now - latest.arrival_ns / 1e9
         if age > cfg.frame_timeout_s:
@@ -314,9 +324,17 @@ class Pilot:
         # camera often returns first, and the last state before the outage still says flying.
         fresh = rec is not None and rec.arrival > self._link_down_at
         if self._in_flight and rec is not None and fresh and not out.keys() & LINK_HOLDS:
-            if rec.state.flying:
+            landing = rec.state.landing_cause
+            if rec.state.flying and landing is None:
                 self._seen_flying = True
                 self._link_lost_flying = False
+            elif landing is not None:
+                # Typed by the vehicle side, so a pilot that was cut off while the land event went
+                # out still names it, and holds through the descent instead of flying into it.
+                when = " while the link was down" if self._link_lost_flying else ""
+                what = "is landing" if rec.state.flying else "landed"
+                out["not_flying"] = f"vehicle {what}{when} (its own rule: {landing}): {TAKEOFF_HINT}"
+                self._hold_causes["not_flying"] = landing
             elif self._link_lost_flying:
                 out["not_flying"] = f"vehicle landed while the link was down: {TAKEOFF_HINT}"
             elif self._seen_flying:
@@ -331,15 +349,18 @@ class Pilot:
         current = self._current_holds(now)
         new = [r for r in current if r not in self._holds]
         # Stop first, announce second: the vehicle hears the stop as early as possible.
-        if self.watch.flying() and any(r != "operator" for r in current):
-            fresh = any(r != "operator" for r in new)
+        # Not for the operator (flying) nor a landing under way (not_flying while still airborne:
+        # the vehicle side is descending, and a stop must not get in its way).
+        quiet = ("operator", "not_flying")
+        if self.watch.flying() and any(r not in quiet for r in current):
+            fresh = any(r not in quiet for r in new)
             if fresh or now - self._last_keepalive > self.cfg.keepalive_s:
                 self._hover()
         for r in new:
-            h = Hold(r, current[r], now - self.t_start)
+            h = Hold(r, current[r], now - self.t_start, cause=self._hold_causes.get(r))
             self._holds[r] = h
             self.hold_log.append(h)
-            self._event("pilot_hold", f"{r}: {current[r]}", hold=r)
+            self._event("pilot_hold", f"{r}: {current[r]}", hold=r, cause=h.cause)
             if r == "not_flying":
                 log.warning("%s", current[r])
         cleared = [r for r in self._holds if r not in current]
@@ -705,6 +726,7 @@ class Pilot:
                     "text": h.text,
                     "at_s": round(h.since, 2),
                     "cleared_s": None if h.cleared is None else round(h.cleared, 2),
+                    "cause": h.cause,
                 }
                 for h in self.hold_log
             ],

@@ -1,7 +1,8 @@
 """Router down 3 s, through a router (client mode, as in the secure profile): the programs
-reconnect fast, the edge only hovers, and the pilot resumes without a restart. Down 9 s: the edge
-lands by its rule (5 s), and the pilot says it waits for a take-off, in one log line and a typed
-hold (``not_flying``), instead of waiting silently."""
+reconnect fast, the edge only hovers, and the pilot resumes without a restart. Down 7 s: the edge
+lands by its rule (5 s), and the pilot, whether the link returns during the descent or after it,
+names the edge's landing (``State.landing_cause`` ``pilot_lost``, typed in its ``not_flying``
+hold) and says it waits for a take-off, in one log line, instead of waiting silently or flying."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from shared.transport import wait_until
 
 log = logging.getLogger(__name__)
 
-LANDED = "vehicle landed while the link was down: waiting for take-off"
+WHILE_DOWN = "while the link was down (its own rule: pilot_lost): waiting for take-off"
 
 
 def test_router_outages_resume_the_flight_or_say_what_the_pilot_waits_for(tmp_path: Path) -> None:
@@ -32,18 +33,20 @@ def test_router_outages_resume_the_flight_or_say_what_the_pilot_waits_for(tmp_pa
         # Longer than the edge's 5 s landing rule: the vehicle lands; the pilot says so and waits.
         assert rig.router is not None
         rig.router.kill()
-        # Down long enough that the landing (rule at 5 s, the edge's tick, then the descent) is
-        # over before the link returns: at 6.5 s a loaded run saw the vehicle still descending
-        # when the link came back, and the pilot, seeing it flying, called the landing "not by
-        # this pilot" (docs/results.md, session 11).
-        time.sleep(9.0)
+        # The rule lands at 5 s and the descent takes about 2 s, so the link returns during it or
+        # just after: either way the pilot must name the edge's landing. (Before State carried
+        # landing_cause, a pilot back during the descent saw flying=True, then called the landing
+        # "not by this pilot": docs/results.md, sessions 11 and 12.)
+        time.sleep(7.0)
         rig.router.start()
-        assert wait_until(lambda: LANDED in Procs.output(pilot), 15.0), Procs.output(pilot)[-3000:]
-        assert not rig.watch.flying() and pilot.poll() is None
+        assert wait_until(lambda: WHILE_DOWN in Procs.output(pilot), 15.0), Procs.output(pilot)[-3000:]
+        assert wait_until(lambda: not rig.watch.flying(), 10.0) and pilot.poll() is None
         assert end_pilot(pilot) == 0, Procs.output(pilot)[-3000:]
         summary = json.loads((rig.out / "pilot" / "flight_summary.json").read_text())
         holds = [h for h in summary["holds"] if h["reason"] == "not_flying"]
-        assert holds and LANDED in holds[0]["text"], summary["holds"]
+        assert holds and holds[0]["cause"] == "pilot_lost", summary["holds"]
+        assert WHILE_DOWN in holds[0]["text"], summary["holds"]
+        log.info("the pilot's landing hold: %s", holds[0]["text"])
         assert "Traceback" not in Procs.output(pilot)
     finally:
         rig.close()

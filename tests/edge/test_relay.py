@@ -208,6 +208,12 @@ def test_malformed_flood_valid_ones_still_get_through(rig_factory: Any) -> None:
     assert 1 <= len(rejected) < 60
 
 
+def _landing(p: Any) -> tuple[bool, str | None] | None:
+    """(flying, landing_cause) of the edge's newest state."""
+    st = p.newest_state()
+    return None if st is None else (st.flying, st.landing_cause)
+
+
 def test_pilot_silence_hovers_then_lands(rig_factory: Any) -> None:
     rig: Rig = rig_factory(pilot_hover_s=0.5, pilot_land_s=1.5)
     p = rig.pilot
@@ -222,7 +228,10 @@ def test_pilot_silence_hovers_then_lands(rig_factory: Any) -> None:
     p.wait_event("hover", "no pilot heartbeat", 2.0, since_ns=t0, cause="pilot_lost")
     assert wait_until(lambda: _still(rig), 2.0)
     p.wait_event("land", "-> land", 3.0, since_ns=t0, cause="pilot_lost")
+    # Telemetry names the failsafe's landing (typed), while it descends and once it is down.
+    assert wait_until(lambda: _landing(p) == (True, "pilot_lost"), 2.0), p.newest_state()
     assert wait_until(lambda: not rig.vehicle.flying, 6.0)
+    assert wait_until(lambda: _landing(p) == (False, "pilot_lost"), 4.0), p.newest_state()
 
 
 def test_pilot_liveliness_loss_and_battery_land(rig_factory: Any) -> None:
@@ -240,6 +249,12 @@ def test_pilot_liveliness_loss_and_battery_land(rig_factory: Any) -> None:
     rig.vehicle.battery_pct = 15.0
     p.wait_event("land", "battery", 3.0, since_ns=t0, cause="battery")
     assert wait_until(lambda: not rig.vehicle.flying, 6.0)
+    assert wait_until(lambda: _landing(p) == (False, "battery"), 4.0), p.newest_state()
+    # A take-off ends it.
+    rig.vehicle.battery_pct = 100.0
+    assert wait_until(lambda: not rig.edge.preflight(), 5.0), rig.edge.preflight()
+    p.send(TakeoffCmd())
+    assert wait_until(lambda: _landing(p) == (True, None), 10.0), p.newest_state()
 
 
 def test_drone_link_cut_and_restored(rig_factory: Any) -> None:

@@ -297,6 +297,27 @@ def test_new_estimator_fields_default_to_off() -> None:
     assert EstimatorError(gamma_mean=0.2).active and EstimatorError(noise_std=0.01).active
 
 
+def test_a_config_changes_a_few_settings_of_a_fitted_error_model_by_name(tmp_path: Path) -> None:
+    fitted = Path("models/student/metric_error_model.json")
+    r = Randomisation.coerce(
+        {"base": "train", "estimator": {"base": str(fitted), "temporal_frac": 0.5, "temporal_rho": 0.9}}
+    )
+    plain = Randomisation.coerce({"base": "train", "estimator": str(fitted)})
+    assert plain.estimator is not None and r.estimator is not None
+    assert r.estimator == EstimatorError(
+        **{**plain.estimator.__dict__, "temporal_frac": 0.5, "temporal_rho": 0.9}
+    )
+    assert r.estimator.output == "metric" and r.estimator.scale_std == plain.estimator.scale_std
+    with pytest.raises(ValueError, match="unknown estimator settings"):
+        Randomisation.coerce({"estimator": {"base": str(fitted), "temporal_frak": 0.5}})
+    with pytest.raises(ValueError, match="not found"):
+        Randomisation.coerce({"estimator": {"base": str(tmp_path / "none.json"), "temporal_frac": 0.5}})
+    empty = tmp_path / "empty.json"
+    empty.write_text("{}")
+    with pytest.raises(ValueError, match="has no estimator"):
+        Randomisation.coerce({"estimator": str(empty)})
+
+
 def test_student_error_model_file_carries_gamma_mean_and_noise() -> None:
     est = Randomisation.coerce(STUDENT_ERROR).estimator
     assert est.gamma_mean == pytest.approx(0.2)

@@ -302,6 +302,8 @@ def test_sim_pilot_loss_hovers_at_1s_and_lands_at_5s(
     assert 4.8 <= land_s < 6.0, land_s
     assert wait_until(lambda: not seen.last_state().flying, 6.0), seen.last_state()
     assert seen.event_after(cut, "landed") is not None
+    # Telemetry keeps naming the rule that landed it (typed), for a pilot that missed the event.
+    assert seen.last_state().landing_cause == "pilot_lost", seen.last_state()
     assert sim.poll() is None, Procs.output(sim)
     for sub in seen.subs:
         sub.undeclare()

@@ -194,6 +194,7 @@ def test_auto_land_after_fifteen_silent_seconds(vehicle: Vehicle) -> None:
     assert vehicle.t - t_cmd == pytest.approx(15.0, abs=0.05)
     ev = events(vehicle)
     assert ev[0][0] == "land" and "15 s" in ev[0][1]
+    assert vehicle.state_msg().landing_cause == "auto_land"
     run_until(vehicle, lambda v: v.phase == Phase.LANDED)
 
 
@@ -209,6 +210,31 @@ def test_commands_keep_it_alive_and_battery_drains(vehicle: Vehicle) -> None:
     vehicle.battery_pct = vehicle.cfg.battery_land_pct + 0.001
     run_until(vehicle, lambda v: v.phase == Phase.LANDING, 2)
     assert any(code == "land" and "battery" in r for code, r in events(vehicle))
+
+
+def test_telemetry_names_a_landing_the_vehicle_began_itself_until_the_next_takeoff(vehicle: Vehicle) -> None:
+    airborne(vehicle)
+    assert vehicle.state_msg().landing_cause is None
+    # A rule's landing (the sim's pilot-loss failsafe): named while descending and once down.
+    assert vehicle.failsafe_land("pilot_lost") is None
+    assert vehicle.state_msg().flying and vehicle.state_msg().landing_cause == "pilot_lost"
+    run_until(vehicle, lambda v: v.phase == Phase.LANDED)
+    assert vehicle.state_msg().landing_cause == "pilot_lost"
+    # A take-off ends it; a commanded landing is the command's, also when a rule joins in.
+    airborne(vehicle)
+    assert vehicle.state_msg().landing_cause is None
+    assert vehicle.apply(LandCmd()) is None
+    assert vehicle.failsafe_land("pilot_lost") is None
+    run_until(vehicle, lambda v: v.phase == Phase.LANDED)
+    assert vehicle.state_msg().landing_cause is None
+    # On the ground there is nothing to land: refused, and nothing named.
+    assert text(vehicle.failsafe_land("battery")) == "error Not flying"
+    assert vehicle.state_msg().landing_cause is None
+    # The vehicle's own rules: a low battery.
+    airborne(vehicle)
+    vehicle.battery_pct = vehicle.cfg.battery_land_pct
+    run_until(vehicle, lambda v: v.phase == Phase.LANDING, 2)
+    assert vehicle.state_msg().landing_cause == "battery"
 
 
 def test_flying_into_a_wall_stops_short_and_reports(vehicle: Vehicle) -> None:
