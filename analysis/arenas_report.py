@@ -207,7 +207,9 @@ def markdown(
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m analysis.arenas_report", description=__doc__)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, prog="python -m analysis.arenas_report", description=__doc__
+    )
     ap.add_argument("--out", type=Path, default=Path("docs"), help="docs folder (default docs)")
     ap.add_argument("--runs", type=int, default=10, help="flights per policy and arena")
     ap.add_argument("--max-steps", type=int, default=2000, help="step cap per flight")

@@ -41,7 +41,9 @@ def mean(rows: list[dict[str, Any]], arena: str, density: str, policy: str, cap:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--cap-m", type=float, default=500.0)
     args = ap.parse_args()
     st, su, rc = runs("eval-sim-truth"), runs("eval-student"), runs("eval-rc")

@@ -139,7 +139,7 @@ def figure(crashes: list[Crash], grid: ActionGrid, title: str, path: Path) -> No
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default=str(REPO / "models" / "policy" / "dppo.pt"))
     ap.add_argument("--arena", default="hallway")
     ap.add_argument("--density", default="medium")

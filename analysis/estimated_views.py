@@ -22,7 +22,9 @@ import numpy as np
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--frames", type=int, default=150, help="frames compared (default 150)")
     ap.add_argument("--policy", default="models/policy/dppo.pt", help="policy whose moves are compared")
     ap.add_argument("--seed", type=int, default=3, help="env seed (default 3)")

@@ -42,7 +42,9 @@ def temporal_fit(c1: float, c10: float) -> tuple[float, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument(
         "--arena", action="append", help="arena[:density] (repeatable; default hallway, warehouse)"
     )

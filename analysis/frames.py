@@ -18,7 +18,9 @@ ARENAS = ("hallway", "testbed:medium", "testbed:high", "warehouse")
 
 def frames_parser(doc: str | None, steps: int) -> argparse.ArgumentParser:
     """``--policy``, ``--arena`` (repeatable), ``--steps`` (frames per arena) and ``--seed``."""
-    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--policy", default="models/policy/dppo.pt", help="(default: models/policy/dppo.pt)")
     ap.add_argument("--arena", action="append", help=f"(repeatable; default: {', '.join(ARENAS)})")
     ap.add_argument("--steps", type=int, default=steps, help=f"frames per arena (default: {steps})")

@@ -78,7 +78,9 @@ def measure(policy_path: str, views: np.ndarray) -> dict[str, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--policy", action="append", required=True, help="policy file (repeatable)")
     ap.add_argument("--views", type=int, default=1000, help="held-out views (default 1000)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the collection flights (default 0)")

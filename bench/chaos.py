@@ -850,7 +850,7 @@ def run_router(trials: int, logdir: Path) -> list[dict[str, Any]]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=10, help="trials per case (default: 10)")
     ap.add_argument(
         "--scenarios",

@@ -224,7 +224,7 @@ def console_figures(procs: Procs, seconds: float) -> dict[str, Any]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="each CPU window (default 20)")
     ap.add_argument("--commands", type=int, default=30, help="stop commands per path (default 30)")
     ap.add_argument("--no-sitl", action="store_true", help="skip the SITL (emulator + edge) path")

@@ -70,7 +70,9 @@ def cuda_rows(
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--iters", type=int, default=60, help="timed frames per student row")
     ap.add_argument("--da-iters", type=int, default=12, help="timed frames per depth-anything row")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to try")

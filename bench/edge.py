@@ -64,7 +64,9 @@ def cpu_seconds(pid: int) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--seconds", type=float, default=20.0, help="measurement window (s)")
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--jpeg-quality", type=int, default=85)

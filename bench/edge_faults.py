@@ -384,7 +384,9 @@ def bench_lossy(n: int, loss: float, jitter_ms: float) -> None:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--video", type=int, default=0, help="video stall trials")
     ap.add_argument("--takeover", type=int, default=0, help="kill -9 in flight + restart trials")
     ap.add_argument("--lossy", type=int, default=0, help="moves over the lossy command link")

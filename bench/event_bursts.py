@@ -72,7 +72,9 @@ def run(
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--rounds", type=int, default=200, help="bursts per publisher (default 200)")
     ap.add_argument("--burst", type=int, default=20, help="events per burst (default 20)")
     ap.add_argument("--hogs", type=int, default=6, help="busy-loop processes while it runs (default 6)")

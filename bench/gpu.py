@@ -349,7 +349,9 @@ def header() -> dict[str, Any]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--device", default="auto", help="the GPU to measure besides the CPU (default: auto)")
     ap.add_argument(
         "--threads", type=int, default=os.cpu_count() or 1, help="CPU torch threads (default: all)"

@@ -254,7 +254,7 @@ def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--publisher":
         publisher(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == "1")
         return 0
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per configuration")
     ap.add_argument("--iters", type=int, default=300, help="policy forward passes per variant")
     ap.add_argument("--depth", nargs="+", default=["student", "sim-truth"])

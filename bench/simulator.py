@@ -196,7 +196,9 @@ def pyflyt_rate(venv: Path, steps: int, boxes: int) -> tuple[float | None, str]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--arena", default="meta", help="arena for the env rate (default meta, the training one)")
     ap.add_argument("--steps", type=int, default=2000, help="env steps per measurement")
     ap.add_argument("--no-pyflyt", action="store_true", help="skip the PyFlyt comparison")

@@ -279,7 +279,9 @@ def git_commit() -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--steps", type=int, default=2048, help="env steps per measurement")
     ap.add_argument("--arena", default="meta")
     ap.add_argument("--seed", type=int, default=0)

@@ -121,7 +121,9 @@ def bench_zenoh(rounds: int) -> dict[int, np.ndarray]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--rounds", type=int, default=2000)
     ap.add_argument("--role", choices=["zenoh", "udp"], help=argparse.SUPPRESS)
     ap.add_argument("--arg", help=argparse.SUPPRESS)

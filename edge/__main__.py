@@ -50,7 +50,7 @@ FAILSAFE_SKIP = ("preflight_state_age_s", "preflight_video_age_s", "require_vide
 def build_parser() -> argparse.ArgumentParser:
     """The edge's flags: TelloConfig, EdgeConfig and FailsafeConfig are the CLI (their ``#:``
     comments the help, their defaults the defaults); the rest is not configuration of the relay."""
-    parser = argparse.ArgumentParser(prog="python -m edge", description=__doc__)
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m edge", description=__doc__)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="-vv: debug logging")
     parser.add_argument(
         "--insecure",

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 
 from shared.logs import setup_logging
+
+log = logging.getLogger("gcs")
 
 # Subcommand -> module in gcs.commands with ``add_arguments(parser)`` and ``run(args) -> int``.
 # Modules are imported lazily so ``--help`` and light tools never load torch.
@@ -35,11 +38,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m gcs", description=__doc__)
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m gcs", description=__doc__)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text, description=help_text, allow_abbrev=False)
         mod = importlib.import_module(f"gcs.commands.{module}")
         mod.add_arguments(p)
         p.set_defaults(_module=mod)
@@ -49,7 +52,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    return int(args._module.run(args) or 0)
+    try:
+        return int(args._module.run(args) or 0)
+    except KeyboardInterrupt:
+        # Commands that keep something on Ctrl-C (train, dagger, fly, demo) say what themselves;
+        # any other stops here in one line instead of a traceback.
+        log.warning("interrupted: gcs %s stopped before it finished", args.command)
+        return 130
 
 
 if __name__ == "__main__":

@@ -137,7 +137,9 @@ def rendered_template(text: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m shared.acl", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, prog="python -m shared.acl", description=__doc__.split("\n\n")[0]
+    )
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--write", action="store_true", help=f"rewrite {ROUTER_TEMPLATE.name} from the table")
     g.add_argument(

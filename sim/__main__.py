@@ -17,7 +17,9 @@ from shared.logs import setup_logging
 
 def _base(prog: str, doc: str | None) -> argparse.ArgumentParser:
     # "resolve": a sub-tool may define its own -v; the last definition wins, without an error.
-    parser = argparse.ArgumentParser(prog=prog, description=doc, conflict_handler="resolve")
+    parser = argparse.ArgumentParser(
+        allow_abbrev=False, prog=prog, description=doc, conflict_handler="resolve"
+    )
     parser.add_argument("-v", "--verbose", action="count", default=0)
     return parser
 

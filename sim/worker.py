@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m sim.worker``: the worker alone (``python -m sim worker`` is the usual door)."""
     from sim.config import parse_config
 
-    parser = argparse.ArgumentParser(prog="python -m sim.worker", description=__doc__)
+    parser = argparse.ArgumentParser(allow_abbrev=False, prog="python -m sim.worker", description=__doc__)
     parser.add_argument("-v", "--verbose", action="count", default=0)
     add_arguments(parser)
     cfg, args = parse_config(parser, argv, WorkerConfig.from_args)

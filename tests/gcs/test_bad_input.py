@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO
+from shared.transport import wait_until
+from tests.conftest import REPO, Procs
 from tests.gcs.test_train_env import ENV_ID
 
 #: A log line at error level (``shared.logs``: ``HH:MM:SS E name: message``).
@@ -81,3 +83,19 @@ def test_bad_input_is_refused_in_one_line_before_any_work(name: str, tmp_path: P
     others = [ln for ln in r.stderr.splitlines() if ln.strip() and not re.match(r"^\d\d:\d\d:\d\d I ", ln)]
     assert others == errors, r.stderr
     assert not out.exists()  # no run directory, no evaluation output
+
+
+def test_ctrl_c_stops_a_command_in_one_line(procs: Procs, tmp_path: Path) -> None:
+    # depth-train keeps nothing on Ctrl-C; it (and any command without its own handler) says so in
+    # one line and exits 130, not with a KeyboardInterrupt traceback.
+    p = procs.start(
+        "-m", "gcs", "depth-train", "--out", str(tmp_path / "student"), "--frames", "5000", name="depth-train"
+    )  # fmt: skip
+    assert wait_until(lambda: "frames meta" in Procs.output(p), 120), Procs.output(p)[-2000:]
+    p.send_signal(signal.SIGINT)
+    assert Procs.wait_exit(p, 30) == 130, Procs.output(p)[-2000:]
+    out = Procs.output(p)
+    assert "interrupted: gcs depth-train stopped before it finished" in out and "Traceback" not in out, out[
+        -2000:
+    ]
+    assert not (tmp_path / "student").exists()
