@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing as mp
+import signal
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -399,6 +400,22 @@ def _eval_cell(
     return records, maps, cuda_memory(spec.device)
 
 
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _stop_pool(ex: ProcessPoolExecutor) -> None:
+    """Stop a pool's workers now (Ctrl-C, an error in one cell): cancel what has not started and
+    terminate what runs; nothing of theirs is kept."""
+    procs = list(getattr(ex, "_processes", {}).values())  # the executor offers no public handle
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(5)
+
+
 def evaluate_parallel(
     spec: EvalSpec,
     jobs: int,
@@ -421,8 +438,13 @@ def evaluate_parallel(
 
     results: dict[int, tuple[list[RunRecord], dict[str, Any], dict[str, float]]] = {}
     t0 = time.monotonic()
-    # spawn: a forked pybullet or torch state is not safe to reuse in a child.
-    with ProcessPoolExecutor(min(jobs, len(cells)), mp_context=mp.get_context("spawn")) as ex:
+    # spawn: a forked pybullet or torch state is not safe to reuse in a child. The cells ignore
+    # SIGINT (a Ctrl-C reaches the whole process group): this process stops them, because a pool
+    # whose workers die of KeyboardInterrupt leaves its shutdown waiting forever.
+    ex = ProcessPoolExecutor(
+        min(jobs, len(cells)), mp_context=mp.get_context("spawn"), initializer=_ignore_sigint
+    )
+    try:
         futures = {ex.submit(_eval_cell, c, backend_factory): i for i, c in enumerate(cells)}
         for fut in as_completed(futures):
             i = futures[fut]
@@ -440,6 +462,10 @@ def evaluate_parallel(
                 mem = format_cuda_memory(f"cell {done}/{len(cells)} worker", results[i][2])
                 if mem:
                     progress(mem)
+    except BaseException:
+        _stop_pool(ex)
+        raise
+    ex.shutdown()
     records: list[RunRecord] = []
     maps: dict[str, Any] = {}
     for i in range(len(cells)):

@@ -99,3 +99,42 @@ def test_ctrl_c_stops_a_command_in_one_line(procs: Procs, tmp_path: Path) -> Non
         -2000:
     ]
     assert not (tmp_path / "student").exists()
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_ctrl_c_stops_a_parallel_eval_and_its_workers(procs: Procs, tmp_path: Path) -> None:
+    # The cells run in a spawned process pool: a Ctrl-C used to leave its shutdown waiting forever.
+    p = procs.start(
+        "-m", "gcs", "eval", "--jobs", "2", "--runs", "40", "--cap-m", "100", "--arena", "hallway",
+        "--depth", "sim-truth", "--no-plots", "--out", str(tmp_path / "eval"), name="eval",
+    )  # fmt: skip
+    workers: list[int] = []
+
+    def cmdline(pid: int) -> str:
+        try:
+            return Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
+        except OSError:  # gone meanwhile
+            return ""
+
+    def pool_up() -> bool:
+        workers[:] = [c for c in _children(p.pid) if "spawn_main" in cmdline(c)]
+        return len(workers) >= 2
+
+    assert wait_until(pool_up, 120), Procs.output(p)[-2000:]
+    p.send_signal(signal.SIGINT)
+    assert Procs.wait_exit(p, 30) == 130, Procs.output(p)[-2000:]
+    out = Procs.output(p)
+    assert "interrupted: gcs eval stopped before it finished" in out and "Traceback" not in out, out[-2000:]
+    assert wait_until(lambda: not any(Path(f"/proc/{w}").exists() for w in workers), 10), workers
