@@ -244,9 +244,27 @@ def test_console_watch_take_control_teleop_close_release_land_emergency(flight: 
         assert wait_until(lambda: w.state().flying and w.event("took_off", t) is not None, 10)
         click(d, "emergency")
         assert w.event("emergency", t) is None  # one press only arms it
+        t_em = time.monotonic()
         click(d, "emergency")
         assert wait_until(lambda: w.event("emergency", t) is not None, 3)
         assert wait_until(lambda: not w.state().flying, 5)
+        # A failsafe landing shows with its cause: airborne again, control back to the pilot, then
+        # the pilot is killed; the simulator's pilot-loss rule lands it (5 s) and says why.
+        assert wait_until(lambda: w.event("landed", t_em) is not None, 5)  # the fall is over
+        t = time.monotonic()
+        click(d, "takeoff")
+        assert wait_until(lambda: w.state().flying and w.event("took_off", t) is not None, 10), [
+            (e.code, e.cause, e.text) for a, e in w.events if a >= t
+        ]
+        t = time.monotonic()
+        click(d, "release")
+        assert wait_until(lambda: w.event("operator_released", t) is not None, 5)
+        flight["pilot"].kill()
+        flight["pilot"].wait(10)
+        assert wait_until(lambda: w.state().landing_cause == "pilot_lost", 10), w.state()
+        state = d.find_element("id", "state")
+        assert wait_until(lambda: "pilot_lost" in state.text, 5), state.text
+        assert "landing (pilot_lost)" in state.text or "no (landed: pilot_lost)" in state.text, state.text
         assert flight["console"].poll() is None, Procs.output(flight["console"])[-2000:]
         assert "Traceback" not in Procs.output(flight["console"])
     finally:
@@ -338,6 +356,7 @@ def test_killing_the_console_while_it_holds_control_hovers_then_lands(
         at = next(a for a, e in watch.events if e is land)
         assert 2.5 <= at - t < 5.0, at - t
         assert wait_until(lambda: not watch.state().flying, 8)
+        assert watch.state().landing_cause == "operator_lost", watch.state()
     finally:
         alive.close()
         watch.close()

@@ -131,12 +131,19 @@ function updateVehicles(list, current) {
   sel.value = current;
 }
 
+// The vehicle side's own landing (a failsafe, a low battery), typed in the state until the next
+// take-off: the operator sees why it is coming down even if the land event went by unseen.
+function flyingText(s) {
+  if (!s.landing_cause) return s.flying ? "yes" : "no";
+  return s.flying ? `landing (${s.landing_cause})` : `no (landed: ${s.landing_cause})`;
+}
+
 function updateState(t) {
   const s = t.state;
   const a = t.ages_s;
   const ext = (s && s.extra) || {};
   const rows = [
-    ["flying", s ? (s.flying ? "yes" : "no") : "-"],
+    ["flying", s ? flyingText(s) : "-"],
     ["battery", s ? `${fmt(s.battery_pct, 0)} %` : "-"],
     ["height", s ? `${fmt(s.height_cm, 0)} cm` : "-"],
     ["yaw", s ? `${fmt(s.yaw_deg, 0)} deg` : "-"],
