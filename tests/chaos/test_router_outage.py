@@ -1,5 +1,5 @@
 """Router down 3 s, through a router (client mode, as in the secure profile): the programs
-reconnect fast, the edge only hovers, and the pilot resumes without a restart. Down 7 s: the edge
+reconnect fast, the edge only hovers, and the pilot resumes without a restart. Down 7.5 s: the edge
 lands by its rule (5 s), and the pilot, whether the link returns during the descent or after it,
 names the edge's landing (``State.landing_cause`` ``pilot_lost``, typed in its ``not_flying``
 hold) and says it waits for a take-off, in one log line, instead of waiting silently or flying."""
@@ -34,10 +34,11 @@ def test_router_outages_resume_the_flight_or_say_what_the_pilot_waits_for(tmp_pa
         assert rig.router is not None
         rig.router.kill()
         # The rule lands at 5 s and the descent takes about 2 s, so the link returns during it or
-        # just after: either way the pilot must name the edge's landing. (Before State carried
+        # just after (2.5 s of margin for a late rule on a loaded machine): either way the pilot
+        # must name the edge's landing. (Before State carried
         # landing_cause, a pilot back during the descent saw flying=True, then called the landing
         # "not by this pilot": docs/results.md, sessions 11 and 12.)
-        time.sleep(7.0)
+        time.sleep(7.5)
         rig.router.start()
         assert wait_until(lambda: WHILE_DOWN in Procs.output(pilot), 15.0), Procs.output(pilot)[-3000:]
         assert wait_until(lambda: not rig.watch.flying(), 10.0) and pilot.poll() is None
