@@ -21,7 +21,7 @@ Hold conditions, all judged on this machine's monotonic clock:
   operator is flying; the vehicle ignores the pilot anyway);
 - ``not_flying``: in the flight phase, the vehicle reports that it is on the ground, or that it is
   descending in a landing it began itself (``State.landing_cause``: a failsafe such as the edge's
-  ``pilot_lost``, a low battery; the pilot sends nothing into that descent). The text says why
+  ``pilot_lost``, a low battery; the pilot sends no move, and this hold no stop, into that descent). The text says why
   and what the pilot waits for: ``vehicle landed while the link was down (its own rule:
   pilot_lost): waiting for take-off (`gcs op takeoff` then `gcs op release`, or restart with
   --takeoff)`` after a link hold (``no_frame``/``vehicle_gone``) during which the edge landed it
