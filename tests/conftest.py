@@ -118,6 +118,19 @@ class Procs:
                     p.wait(5)
 
 
+def children(pid: int) -> list[int]:
+    """The live child processes of ``pid`` (from /proc: their parent field)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
 @pytest.fixture
 def procs(tmp_path: Path) -> Iterator[Procs]:
     pr = Procs(tmp_path)

@@ -20,14 +20,15 @@ Hold conditions, all judged on this machine's monotonic clock:
   ``operator_latched``; until the operator's ``release``. The pilot sends nothing then (the
   operator is flying; the vehicle ignores the pilot anyway);
 - ``not_flying``: in the flight phase, the vehicle reports that it is on the ground, or that it is
-  descending in a landing it began itself (``State.landing_cause``: a failsafe such as the edge's
-  ``pilot_lost``, a low battery; the pilot sends no move, and this hold no stop, into that descent). The text says why
-  and what the pilot waits for: ``vehicle landed while the link was down (its own rule:
-  pilot_lost): waiting for take-off (`gcs op takeoff` then `gcs op release`, or restart with
-  --takeoff)`` after a link hold (``no_frame``/``vehicle_gone``) during which the edge landed it
-  (after 5 s without a pilot), ``vehicle is landing ...`` when the link came back during the
-  descent, the same hint when it landed otherwise or never took off; the hold's event and the
-  flight summary carry the landing cause typed (``cause``); also one warning log line.
+  descending in a landing it began itself (``State.landing_cause``: a failsafe such as the
+  edge's ``pilot_lost``, a low battery; the pilot sends no move, and this hold no stop, into
+  that descent). The text says why and what the pilot waits for: ``vehicle landed while the
+  link was down (its own rule: pilot_lost): waiting for take-off (`gcs op takeoff` then `gcs op
+  release`, or restart with --takeoff)`` after a link hold (``no_frame``/``vehicle_gone``)
+  during which the edge landed it (after 5 s without a pilot), ``vehicle is landing ...`` when
+  the link came back during the descent, the same hint when it landed otherwise or never took
+  off; the hold's event and the flight summary carry the landing cause typed (``cause``); also
+  one warning log line.
 
 After a link loss (a router down, a cable out) the holds clear when frames and the vehicle's
 liveliness are back: if the vehicle still flies, the pilot resumes on its own (``pilot_resume``),

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from shared.transport import wait_until
-from tests.conftest import REPO, Procs
+from tests.conftest import REPO, Procs, children
 from tests.gcs.test_train_env import ENV_ID
 
 #: A log line at error level (``shared.logs``: ``HH:MM:SS E name: message``).
@@ -101,18 +101,6 @@ def test_ctrl_c_stops_a_command_in_one_line(procs: Procs, tmp_path: Path) -> Non
     assert not (tmp_path / "student").exists()
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
 def test_ctrl_c_stops_a_parallel_eval_and_its_workers(procs: Procs, tmp_path: Path) -> None:
     # The cells run in a spawned process pool: a Ctrl-C used to leave its shutdown waiting forever.
@@ -129,7 +117,7 @@ def test_ctrl_c_stops_a_parallel_eval_and_its_workers(procs: Procs, tmp_path: Pa
             return ""
 
     def pool_up() -> bool:
-        workers[:] = [c for c in _children(p.pid) if "spawn_main" in cmdline(c)]
+        workers[:] = [c for c in children(p.pid) if "spawn_main" in cmdline(c)]
         return len(workers) >= 2
 
     assert wait_until(pool_up, 120), Procs.output(p)[-2000:]

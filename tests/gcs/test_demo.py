@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from gcs.commands.demo import Ending
-from tests.conftest import REPO
+from tests.conftest import REPO, children
 
 #: A progress line, as a person reads it (the demo prints them to stdout; here not a terminal).
 PROGRESS = re.compile(r"^t=\s*\d+s ")
@@ -64,19 +64,6 @@ class Demo:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         self.proc.wait(5)
-
-
-def children(pid: int) -> list[int]:
-    """The live child processes of ``pid`` (from /proc: their parent field)."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        if int(fields[1]) == pid and fields[0] != "Z":
-            out.append(int(stat.parent.name))
-    return out
 
 
 def running(pid: int) -> bool:
