@@ -99,12 +99,13 @@ eval-both-ways: setup
 	  --out docs/results/eval-both-ways/turned
 
 # rc mode (velocities held for one control period, with the vehicle's lags) on the student's depth,
-# against the free-space heuristic on the same depth: 10 runs, 100 m cap (for time: rc mode
-# integrates the vehicle model and renders every period).
+# against the free-space heuristic on the same depth: 20 runs (the issue's minimum), 100 m cap (for
+# time: rc mode integrates the vehicle model and renders every period; about 6.5 min with 2 jobs on
+# an idle 2-core machine).
 eval-rc: setup
-	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 100 --seed 0 $(STUDENT_ARENAS) \
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 100 --seed 0 $(STUDENT_ARENAS) \
 	  --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime --mode rc \
-	  --out docs/results/eval-rc
+	  --out docs/results/eval-rc-20
 
 # Software in the loop: sim --tello -> edge -> gcs fly, real processes in real time, 5 runs per
 # arena at a 50 m cap, beside the in-process student evaluation of the same start poses.
