@@ -9,6 +9,7 @@ from functools import partial
 from typing import Any
 
 import cv2
+import msgspec
 import numpy as np
 import pytest
 import zenoh
@@ -232,3 +233,19 @@ def test_each_type_has_its_own_version() -> None:
     with pytest.raises(MessageError) as e:
         decode(b'{"v": 1, "kind": "collision", "reason": "old event", "origin": "sim"}', Event)
     assert e.value.kind == "version" and "Event" in e.value.reason
+
+
+def test_landing_cause_is_typed_optional_and_readable_both_ways() -> None:
+    """State's landing_cause (session 12) is a Cause or absent: an older sender's state (without it)
+    decodes to None, a newer one round-trips, and a cause that is no Cause is refused by name."""
+    old = msgspec.json.encode(
+        {k: v for k, v in msgspec.structs.asdict(_state()).items() if k != "landing_cause"}
+    )
+    assert b"landing_cause" not in old and decode(old, State).landing_cause is None
+    st = _state()
+    st.landing_cause = "pilot_lost"
+    assert decode(encode(st), State).landing_cause == "pilot_lost"
+    bad = encode(st).replace(b'"pilot_lost"', b'"tired"')
+    with pytest.raises(MessageError) as e:
+        decode(bad, State)
+    assert "landing_cause" in e.value.reason
