@@ -133,8 +133,9 @@ def main() -> None:
             self.decisions += 1
             truth = clearances(seen["truth"], grid, args.window_deg)
             if args.guard_m > 0:
-                read = truth if args.guard_on == "sim-truth" or backend is None else None
-                if read is None:
+                if args.guard_on == "sim-truth":
+                    read = truth
+                else:  # a metric student's estimate of this very frame (checked at start)
                     assert backend is not None and backend.last is not None
                     read = clearances(backend.last, grid, args.window_deg)
                 if read[a] < args.guard_m:

@@ -711,8 +711,7 @@ class Edge:
                 self._rc_deadline = None
             with contextlib.suppress(OSError):
                 self.client.rc(0, 0, 0, 0)
-            cause = next((n.cause for n in verdict.events if n.code == "land"), None)
-            self.land("; ".join(n.text for n in verdict.events), cause)
+            self.land("; ".join(n.text for n in verdict.events), verdict.cause_of("land"))
         for note in verdict.events:
             self._announce(note)
         if verdict.action is Action.HOVER and not verdict.has("hover"):

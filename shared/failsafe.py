@@ -64,6 +64,10 @@ class Verdict:
     def has(self, code: EventCode) -> bool:
         return any(n.code == code for n in self.events)
 
+    def cause_of(self, code: EventCode) -> Cause | None:
+        """The cause of the first ``code`` event (a landing's: ``cause_of("land")``), if any."""
+        return next((n.cause for n in self.events if n.code == code), None)
+
     def escalate(self, action: Action) -> None:
         # Landing outranks hovering.
         if self.action is None or action is Action.LAND:

@@ -374,8 +374,7 @@ class SimNode:
             if verdict.action is Action.HOVER:
                 kind, why = "stop", self.vehicle.apply(StopCmd())
             else:
-                cause = next((n.cause for n in verdict.events if n.code == "land"), None)
-                kind, why = "land", self.vehicle.failsafe_land(cause or "pilot_lost")
+                kind, why = "land", self.vehicle.failsafe_land(verdict.cause_of("land") or "pilot_lost")
             if why is not None:
                 # E.g. a hover while still climbing out of a take-off (it ends hovering anyway).
                 log.warning("pilot-loss %s not applied: %s", kind, why.text)

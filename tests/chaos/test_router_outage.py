@@ -35,9 +35,9 @@ def test_router_outages_resume_the_flight_or_say_what_the_pilot_waits_for(tmp_pa
         rig.router.kill()
         # The rule lands at 5 s and the descent takes about 2 s, so the link returns during it or
         # just after (2.5 s of margin for a late rule on a loaded machine): either way the pilot
-        # must name the edge's landing. (Before State carried
-        # landing_cause, a pilot back during the descent saw flying=True, then called the landing
-        # "not by this pilot": docs/results.md, sessions 11 and 12.)
+        # must name the edge's landing. (Before State carried landing_cause, a pilot back during
+        # the descent saw flying=True, then called the landing "not by this pilot":
+        # docs/results.md, sessions 11 and 12.)
         time.sleep(7.5)
         rig.router.start()
         assert wait_until(lambda: WHILE_DOWN in Procs.output(pilot), 15.0), Procs.output(pilot)[-3000:]
