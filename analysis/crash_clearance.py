@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from typing import Any
 
@@ -79,7 +80,10 @@ def main() -> None:
     ap.add_argument(
         "--depth", choices=("sim-truth", "student"), default="sim-truth", help="(default: sim-truth)"
     )
-    ap.add_argument("--depth-model", help="student file (default: the shipped relative student)")
+    ap.add_argument(
+        "--depth-model",
+        help="student file (default: the shipped one the policy's view needs: relative for version 1)",
+    )
     ap.add_argument(
         "--window-deg", type=float, default=11.0, help="half width of a move's window (default: 11)"
     )
@@ -181,4 +185,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:
+        print("interrupted: nothing written", file=sys.stderr)
+        sys.exit(130)
