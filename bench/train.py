@@ -17,7 +17,7 @@ back to back on sim-truth and with the student depth network in the loop (the tr
 ``estimator``: the pilot's 320x240 JPEG path). T/E is how much of the simulators' speed training
 keeps. Collection and update alternate (SB3's ``learn``), so T/E is bounded by the update's share
 of the learner's time, printed beside it (collect / update seconds). T is measured twice on each
-depth: the update on 1 torch thread, and on every CPU (``update_threads=0``, the default).
+depth: SB3's batched collection and the trainer's pipelined one (``collect``, the default).
 
 Also measured in isolation: one PPO epoch over a 512-sample rollout (forward + backward +
 Adam) for bf16 / channels-last on and off, and the rollout buffer's observation memory.
@@ -168,23 +168,24 @@ def env_rate(steps: int, arena: str, seed: int, estimator: dict[str, Any] | None
 def te_rows(steps: int, arena: str, seed: int) -> list[dict[str, Any]]:
     """E and T side by side (sim-truth, then the student in the loop), each with the load after it.
 
-    T is measured twice on each depth, back to back: the update on 1 torch thread (the trainer
-    before ``update_threads``) and on every CPU (the shipped default), with the split of the
-    learner's time between collecting and updating.
+    T is measured twice on each depth, back to back: SB3's batched collection (every worker
+    steps, then one forward pass) and the trainer's pipelined collection (the default: one half
+    of the envs steps while the other half's next actions are computed), the update on every
+    CPU both times, with the split of the learner's time between collecting and updating.
     """
     rows = []
     for depth, est in (("sim-truth", None), ("student (pilot path)", STUDENT_ESTIMATOR)):
         e = env_rate(steps, arena, seed, est)
         load_e = load()
-        for threads in (1, 0):
-            opts: dict[str, Any] = {"update_threads": threads}
+        for collect in ("batched", "pipelined"):
+            opts: dict[str, Any] = {"collect": collect}
             if est:
                 opts["estimator"] = est
             t = run_train("2 local", opts, steps, arena, seed)
             rows.append(
                 {
                     "depth": depth,
-                    "update_threads": threads or os.cpu_count(),
+                    "collect": collect,
                     "E": e["eps"],
                     "T": t["sps"],
                     "ratio": t["sps"] / e["eps"],
@@ -197,7 +198,7 @@ def te_rows(steps: int, arena: str, seed: int) -> list[dict[str, Any]]:
             )
             r = rows[-1]
             print(
-                f"| {depth} | {r['update_threads']} | {r['E']:.1f} | {r['T']:.1f} | {r['ratio']:.2f} "
+                f"| {depth} | {collect} | {r['E']:.1f} | {r['T']:.1f} | {r['ratio']:.2f} "
                 f"| {r['collect_s']:.1f} / {r['update_s']:.1f} / {r['learn_s']:.1f} "
                 f"| {load_e} / {r['load_t']} |",
                 flush=True,
@@ -326,7 +327,7 @@ def main() -> int:
             f"\nT/E: env-only E (2 spawned workers, random actions) and end-to-end PPO T, arena {args.arena}:"
         )
         print(
-            "| depth | update threads | E env steps/s | T PPO steps/s | T/E "
+            "| depth | collection | E env steps/s | T PPO steps/s | T/E "
             "| collect / update / learn (s) | load avg (after E / after T) |"
         )
         print("|---|---|---|---|---|---|---|")

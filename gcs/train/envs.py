@@ -9,6 +9,8 @@ from contextlib import contextmanager
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from shared.policy_settings import PolicySettings
 
@@ -40,6 +42,36 @@ class EnvFactory:
         return make_estimated_env(env, self.estimator)
 
 
+class SplitSubprocVecEnv(SubprocVecEnv):
+    """SB3's SubprocVecEnv that can also step a subset of its envs, so a learner can pipeline.
+
+    ``step_async_envs(idx, actions)`` sends one step to the envs ``idx`` only and
+    ``step_wait_envs(idx)`` collects their results; while those envs step, the learner computes
+    the next actions of the others (``gcs.train.trainer.LearnerPPO``, ``collect="pipelined"``).
+    The workers and their messages are SB3's own: a worker still resets itself when its episode
+    ends and puts the last observation in ``info["terminal_observation"]``.
+    """
+
+    def step_async_envs(self, idx: np.ndarray, actions: np.ndarray) -> None:
+        for i, action in zip(idx, actions, strict=True):
+            self.remotes[int(i)].send(("step", action))
+        self.waiting = True
+
+    def step_wait_envs(
+        self, idx: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        """(observations, rewards, dones, infos) of the envs ``idx``, stacked in that order."""
+        results = [self.remotes[int(i)].recv() for i in idx]
+        self.waiting = False
+        obs, rews, dones, infos, reset_infos = zip(*results, strict=True)
+        # SB3's own step_wait and reset leave a tuple here.
+        kept = list(self.reset_infos)
+        for i, r in zip(idx, reset_infos, strict=True):
+            kept[int(i)] = r
+        self.reset_infos = kept
+        return np.stack(obs), np.stack(rews), np.stack(dones), list(infos)
+
+
 @contextmanager
 def _single_thread_children() -> Iterator[None]:
     """Spawned children read OMP/MKL thread counts from the environment at start."""
@@ -64,15 +96,15 @@ def make_local_vec_env(
     in_process: bool = False,
     estimator: dict[str, Any] | None = None,
 ) -> Any:
-    """``n`` local envs as an SB3 VecEnv: SubprocVecEnv (spawn) or, with ``in_process``, DummyVecEnv."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    """``n`` local envs as an SB3 VecEnv: SplitSubprocVecEnv (spawn) or, with ``in_process``, DummyVecEnv."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     fns: list[Callable[[], gym.Env[Any, Any]]] = [EnvFactory(env_id, kwargs, estimator) for _ in range(n)]
     if in_process:
         return DummyVecEnv(fns)
     with _single_thread_children():
         # spawn, never fork: each worker opens its own resources (pybullet, Zenoh) from scratch.
-        return SubprocVecEnv(fns, start_method="spawn")
+        return SplitSubprocVecEnv(fns, start_method="spawn")
 
 
 def probe_env(env_id: str, kwargs: dict[str, Any]) -> PolicySettings:

@@ -25,17 +25,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from torch.utils.tensorboard import SummaryWriter
 
 from gcs.policy.files import contract_from_settings, export_sb3, load_policy
 from gcs.train.checkpoint import latest_checkpoint, save_checkpoint
 from gcs.train.config import TrainConfig
-from gcs.train.envs import make_local_vec_env, probe_env
+from gcs.train.envs import SplitSubprocVecEnv, make_local_vec_env, probe_env
 from gcs.train.policy import FastCnnPolicy, Float32RolloutBuffer, apply_train_layers, policy_kwargs
 from gcs.train.remote import WorkerLostError, ZenohVecEnv
 from gcs.train.tblog import TrainCallback, hparams_markdown, make_logger
@@ -186,6 +189,9 @@ class LearnerPPO(PPO):
 
     #: Torch threads during the update (0 = every CPU); :func:`train` sets it from the config.
     update_threads: int = 0
+    #: Pipeline the rollout's forward passes with the workers' steps where the env allows it
+    #: (:meth:`_collect_pipelined`); :func:`train` sets it from the config's ``collect``.
+    pipeline: bool = False
 
     def _excluded_save_params(self) -> list[str]:
         # Timing belongs to this process's run, not to the checkpoint a resume continues.
@@ -196,12 +202,123 @@ class LearnerPPO(PPO):
         phase[name] += seconds
         self.logger.record(f"time/{name}_s", seconds)
 
-    def collect_rollouts(self, *args: Any, **kwargs: Any) -> bool:
+    def collect_rollouts(
+        self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int
+    ) -> bool:
         t0 = time.perf_counter()
         try:
-            return super().collect_rollouts(*args, **kwargs)
+            split = _split_env(env) if self.pipeline else None
+            if split is not None:
+                return self._collect_pipelined(env, split, callback, rollout_buffer, n_rollout_steps)
+            return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
         finally:
             self._phase("collect", time.perf_counter() - t0)
+
+    def _collect_pipelined(
+        self,
+        env: VecEnv,
+        split: SplitSubprocVecEnv,
+        callback: BaseCallback,
+        rollout_buffer: RolloutBuffer,
+        n_rollout_steps: int,
+    ) -> bool:
+        """SB3's ``collect_rollouts`` with the envs stepped in two halves, one step apart in time.
+
+        Batched, every worker waits while the learner runs the forward pass of all envs and
+        stores the step, and the learner waits while the workers step: on a 2-core machine a
+        core sits idle either way. Here the first half's next actions are computed and sent as
+        soon as its step is back, while the second half is still stepping, and the buffer and
+        callbacks run while both halves step. What is stored is what SB3 stores (each env's
+        observation, action, value and log-probability from the same policy, the same
+        bootstrapping of time limits), in the same order; only the action draws come in two
+        calls per step instead of one, so a seed gives other (equally valid) trajectories than
+        ``collect="batched"``.
+        """
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        n = env.num_envs
+        halves = (np.arange(n // 2), np.arange(n // 2, n))
+        actions = np.zeros(n, dtype=np.int64)
+        values = torch.zeros((n, 1), device=self.device)
+        log_probs = torch.zeros(n, device=self.device)
+        pending: set[int] = set()
+
+        def act(h: int, obs: np.ndarray) -> None:
+            idx = halves[h]
+            with torch.no_grad():
+                a, v, lp = self.policy(obs_as_tensor(obs[idx], self.device))
+            actions[idx] = a.cpu().numpy().reshape(-1)
+            values[idx] = v.reshape(-1, 1)
+            log_probs[idx] = lp.reshape(-1)
+            split.step_async_envs(idx, actions[idx])
+            pending.add(h)
+
+        def drain() -> None:
+            # An early stop leaves steps in flight: collect them so the pipes stay in step.
+            for h in sorted(pending):
+                split.step_wait_envs(halves[h])
+            pending.clear()
+
+        obs = np.asarray(self._last_obs)
+        for h in (0, 1):
+            act(h, obs)
+        n_steps = 0
+        new_obs = obs
+        dones = np.zeros(n, dtype=bool)
+        while n_steps < n_rollout_steps:
+            step_actions, step_values, step_log_probs = actions.copy(), values.clone(), log_probs.clone()
+            last = n_steps + 1 == n_rollout_steps
+            new_obs = np.empty_like(obs)
+            rewards = np.zeros(n, dtype=np.float32)
+            dones = np.zeros(n, dtype=bool)
+            infos: list[dict[str, Any]] = [{} for _ in range(n)]
+            for h in (0, 1):
+                idx = halves[h]
+                o, r, d, inf = split.step_wait_envs(idx)
+                pending.discard(h)
+                new_obs[idx], rewards[idx], dones[idx] = o, r, d
+                for j, info in zip(idx, inf, strict=True):
+                    infos[int(j)] = info
+                if not last:
+                    # The next step of this half starts now, while the other half still steps.
+                    act(h, new_obs)
+            new_obs, rewards, dones, infos = env.account(new_obs, rewards, dones, infos)  # type: ignore[attr-defined]
+            self.num_timesteps += n
+            callback.update_locals(locals())
+            if not callback.on_step():
+                drain()
+                return False
+            self._update_info_buffer(list(infos), dones)
+            n_steps += 1
+            for i, done in enumerate(dones):
+                if (
+                    done
+                    and infos[i].get("terminal_observation") is not None
+                    and infos[i].get("TimeLimit.truncated", False)
+                ):
+                    terminal_obs = self.policy.obs_to_tensor(infos[i]["terminal_observation"])[0]
+                    with torch.no_grad():
+                        terminal_value = self.policy.predict_values(terminal_obs)[0]
+                    rewards[i] += self.gamma * terminal_value
+            rollout_buffer.add(
+                obs,
+                step_actions.reshape(-1, 1),
+                rewards,
+                self._last_episode_starts,  # type: ignore[arg-type]
+                step_values,
+                step_log_probs,
+            )
+            obs = new_obs
+            self._last_obs = new_obs
+            self._last_episode_starts = dones
+        with torch.no_grad():
+            last_values = self.policy.predict_values(obs_as_tensor(new_obs, self.device))
+        rollout_buffer.compute_returns_and_advantage(last_values=last_values, dones=dones)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
 
     def train(self) -> None:
         on_cpu = self.device.type == "cpu"
@@ -219,6 +336,20 @@ class LearnerPPO(PPO):
 
     def get_parameters(self) -> dict[str, dict[str, Any]]:
         return {name: to_cpu(sd) for name, sd in super().get_parameters().items()}
+
+
+def _split_env(env: VecEnv) -> SplitSubprocVecEnv | None:
+    """The SplitSubprocVecEnv right under the trainer's monitor, when it can be stepped in halves."""
+    inner = getattr(env, "venv", None)
+    if (
+        isinstance(env, ScaledRewardMonitor)
+        and isinstance(inner, SplitSubprocVecEnv)
+        and env.num_envs >= 2
+        and isinstance(env.action_space, gym.spaces.Discrete)
+        and isinstance(env.observation_space, gym.spaces.Box)
+    ):
+        return inner
+    return None
 
 
 def load_checkpoint(path: Path, env: VecEnv, device: torch.device | str) -> PPO:
@@ -387,6 +518,7 @@ def train(
         apply_train_layers(model.policy, cfg.train_layers)
         if isinstance(model, LearnerPPO):
             model.update_threads = cfg.update_threads
+            model.pipeline = cfg.collect == "pipelined"
         steps0 = int(model.num_timesteps)
 
         writer = SummaryWriter(log_dir=str(out / "tb"), purge_step=steps0 + 1 if steps0 > 0 else None)

@@ -74,7 +74,20 @@ class ScaledRewardMonitor(VecEnvWrapper):
         return self.venv.reset()
 
     def step_wait(self) -> VecEnvStepReturn:
-        obs, rewards, dones, infos = self.venv.step_wait()
+        return self.account(*self.venv.step_wait())
+
+    def account(
+        self,
+        obs: VecEnvObs,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]] | tuple[Any, ...],
+    ) -> VecEnvStepReturn:
+        """One step of every env, however it was collected: episode records, scaled rewards.
+
+        ``step_wait`` calls it; a learner that steps the envs in parts (the pipelined
+        collection) calls it once per step with the parts put back together.
+        """
         raw = np.asarray(rewards, dtype=np.float64)
         self.raw_returns += raw
         self.lengths += 1
@@ -110,7 +123,7 @@ class ScaledRewardMonitor(VecEnvWrapper):
                 )
             self.raw_returns[i] = 0.0
             self.lengths[i] = 0
-        return obs, (raw * self.scale).astype(np.float32), dones, infos
+        return obs, (raw * self.scale).astype(np.float32), dones, list(infos)
 
     def drain(self) -> list[EpisodeRecord]:
         out, self.pending = self.pending, []

@@ -322,7 +322,7 @@ def test_train_help_states_each_config_fields_default() -> None:
     from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
     n = assert_help_states_defaults(add_arguments, TrainConfig)
-    assert n == len(dataclasses.fields(TrainConfig)) == 34
+    assert n == len(dataclasses.fields(TrainConfig)) == 35
     lines = help_lines(add_arguments)
     assert lines["--worker-timeout"] == lines["--worker-timeout-s"]  # the old spelling still works
     assert "{depth,rgb}" in lines["--obs"] and "(default: 200000)" in lines["--total-steps"]
