@@ -144,8 +144,28 @@ def die_with_parent() -> Callable[[], None] | None:
     parent = os.getpid()
 
     def preexec() -> None:
-        prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-        if os.getppid() != parent:  # the parent died before prctl: nobody will send it
-            os.kill(os.getpid(), signal.SIGTERM)
+        _arm_parent_death(prctl, parent)
 
     return preexec
+
+
+def end_with_parent(parent: int) -> None:
+    """Called in a worker process (a process pool's initializer, with the pool owner's pid):
+    SIGTERM it when ``parent`` dies, however it dies; nothing off Linux.
+
+    A pool's workers otherwise outlive an owner killed with SIGKILL until their current task ends
+    (an evaluation cell flies for minutes, burning the cores the next run needs). The same
+    kernel rule as :func:`die_with_parent`: the thread that started the worker must be the one
+    that lives as long as the owner (a pool created from the main thread).
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    _arm_parent_death(ctypes.CDLL(None, use_errno=True).prctl, parent)
+
+
+def _arm_parent_death(prctl: Callable[..., int], parent: int) -> None:
+    prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != parent:  # the parent died before prctl: nobody will send it
+        os.kill(os.getpid(), signal.SIGTERM)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing as mp
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -30,6 +31,7 @@ from gcs.evaluation.spec import BASELINES, EvalSpec
 from shared.baselines import RandomActor, StraightActor
 from shared.camera import STREAM_JPEG_QUALITY
 from shared.grid import ActionGrid
+from shared.lifecycle import end_with_parent
 from shared.msf import FlightAccount
 from shared.sim_env import extras, pose_xy
 from shared.view import DEFAULT_CONTRACT, ViewContract
@@ -400,8 +402,10 @@ def _eval_cell(
     return records, maps, cuda_memory(spec.device)
 
 
-def _ignore_sigint() -> None:
+def _init_cell_worker(owner: int) -> None:
+    # Ctrl-C reaches the whole process group: the owner stops the cells (see evaluate_parallel).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    end_with_parent(owner)  # and an owner killed outright takes its cells with it
 
 
 def _stop_pool(ex: ProcessPoolExecutor) -> None:
@@ -442,7 +446,10 @@ def evaluate_parallel(
     # SIGINT (a Ctrl-C reaches the whole process group): this process stops them, because a pool
     # whose workers die of KeyboardInterrupt leaves its shutdown waiting forever.
     ex = ProcessPoolExecutor(
-        min(jobs, len(cells)), mp_context=mp.get_context("spawn"), initializer=_ignore_sigint
+        min(jobs, len(cells)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_init_cell_worker,
+        initargs=(os.getpid(),),
     )
     try:
         futures = {ex.submit(_eval_cell, c, backend_factory): i for i, c in enumerate(cells)}

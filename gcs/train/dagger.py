@@ -32,6 +32,7 @@ import json
 import logging
 import math
 import multiprocessing as mp
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,7 @@ import numpy as np
 
 from gcs.assets import shipped_policy
 from shared.camera import STREAM_JPEG_QUALITY, jpeg_quality_problem
+from shared.lifecycle import end_with_parent
 from shared.sim_env import ENV_ID
 
 log = logging.getLogger(__name__)
@@ -199,9 +201,10 @@ class Batch:
 _progress: Any = None
 
 
-def _init_worker(counter: Any) -> None:
+def _init_worker(counter: Any, owner: int) -> None:
     global _progress
     _progress = counter
+    end_with_parent(owner)  # a collection outlives an owner killed outright otherwise
 
 
 def _state_bytes(state: dict[str, Any]) -> bytes:
@@ -455,7 +458,7 @@ def run_dagger(cfg: DaggerConfig, out: Path) -> Path:
         state = _state_bytes(net.state_dict())
         seeds = [cfg.seed + 100_000 * k + w for w in range(cfg.workers)]
         counter = ctx.Value("q", 0)
-        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(counter,)) as pool:
+        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(counter, os.getpid())) as pool:
             pending = pool.starmap_async(_collect, [(cfg, state, per_worker, beta, s) for s in seeds])
             while not pending.ready():
                 pending.wait(30.0)

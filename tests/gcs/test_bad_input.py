@@ -101,9 +101,16 @@ def test_ctrl_c_stops_a_command_in_one_line(procs: Procs, tmp_path: Path) -> Non
     assert not (tmp_path / "student").exists()
 
 
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
-def test_ctrl_c_stops_a_parallel_eval_and_its_workers(procs: Procs, tmp_path: Path) -> None:
-    # The cells run in a spawned process pool: a Ctrl-C used to leave its shutdown waiting forever.
+def _alive(pid: int) -> bool:
+    """Running (a zombie nobody has reaped yet counts as gone: PID 1 in a container may never)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _parallel_eval(procs: Procs, tmp_path: Path) -> tuple[subprocess.Popen[bytes], list[int]]:
+    """``gcs eval --jobs 2`` started, once both of its pool's workers fly; (process, worker pids)."""
     p = procs.start(
         "-m", "gcs", "eval", "--jobs", "2", "--runs", "40", "--cap-m", "100", "--arena", "hallway",
         "--depth", "sim-truth", "--no-plots", "--out", str(tmp_path / "eval"), name="eval",
@@ -121,8 +128,25 @@ def test_ctrl_c_stops_a_parallel_eval_and_its_workers(procs: Procs, tmp_path: Pa
         return len(workers) >= 2
 
     assert wait_until(pool_up, 120), Procs.output(p)[-2000:]
+    return p, workers
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_ctrl_c_stops_a_parallel_eval_and_its_workers(procs: Procs, tmp_path: Path) -> None:
+    # The cells run in a spawned process pool: a Ctrl-C used to leave its shutdown waiting forever.
+    p, workers = _parallel_eval(procs, tmp_path)
     p.send_signal(signal.SIGINT)
     assert Procs.wait_exit(p, 30) == 130, Procs.output(p)[-2000:]
     out = Procs.output(p)
     assert "interrupted: gcs eval stopped before it finished" in out and "Traceback" not in out, out[-2000:]
-    assert wait_until(lambda: not any(Path(f"/proc/{w}").exists() for w in workers), 10), workers
+    assert wait_until(lambda: not any(_alive(w) for w in workers), 10), workers
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_parallel_evals_workers_end_when_it_is_killed_outright(procs: Procs, tmp_path: Path) -> None:
+    # SIGKILL runs no handler: the kernel's parent-death signal must end the cells, which used to
+    # fly on until their cell (minutes of hallway runs) was done.
+    p, workers = _parallel_eval(procs, tmp_path)
+    p.kill()
+    assert Procs.wait_exit(p, 10) == -signal.SIGKILL
+    assert wait_until(lambda: not any(_alive(w) for w in workers), 10), [w for w in workers if _alive(w)]
