@@ -17,7 +17,7 @@ back to back on sim-truth and with the student depth network in the loop (the tr
 ``estimator``: the pilot's 320x240 JPEG path). T/E is how much of the simulators' speed training
 keeps. Collection and update alternate (SB3's ``learn``), so T/E is bounded by the update's share
 of the learner's time, printed beside it (collect / update seconds). T is measured twice on each
-depth: SB3's batched collection and the trainer's pipelined one (``collect``, the default).
+depth: SB3's batched collection (the default) and the trainer's pipelined one (``collect``).
 
 Also measured in isolation: one PPO epoch over a 512-sample rollout (forward + backward +
 Adam) for bf16 / channels-last on and off, and the rollout buffer's observation memory.
@@ -168,10 +168,10 @@ def env_rate(steps: int, arena: str, seed: int, estimator: dict[str, Any] | None
 def te_rows(steps: int, arena: str, seed: int) -> list[dict[str, Any]]:
     """E and T side by side (sim-truth, then the student in the loop), each with the load after it.
 
-    T is measured twice on each depth, back to back: SB3's batched collection (every worker
-    steps, then one forward pass) and the trainer's pipelined collection (the default: one half
-    of the envs steps while the other half's next actions are computed), the update on every
-    CPU both times, with the split of the learner's time between collecting and updating.
+    T is measured twice on each depth, back to back: SB3's batched collection (the default: every
+    worker steps, then one forward pass) and the trainer's pipelined collection (one half of the
+    envs steps while the other half's next actions are computed), the update on every CPU both
+    times, with the split of the learner's time between collecting and updating.
     """
     rows = []
     for depth, est in (("sim-truth", None), ("student (pilot path)", STUDENT_ESTIMATOR)):

@@ -87,12 +87,13 @@ class TrainConfig:
     #: while the learner updates, so the update can use the cores they leave idle (on 2 cores one
     #: epoch over 512 samples takes 1.9 s on 2 threads against 3.2 s on 1).
     update_threads: int = 0
-    #: How a rollout is collected from local workers: ``pipelined`` steps the envs in two halves
-    #: and computes one half's next actions while the other half steps (the learner's forward
-    #: passes and bookkeeping no longer leave a core idle); ``batched`` is SB3's collection (every
-    #: env steps, then one forward pass for all), the only one before this option: one seed gives
-    #: other trajectories in the two. Remote workers and a single env always collect batched.
-    collect: Literal["pipelined", "batched"] = "pipelined"
+    #: How a rollout is collected from local workers: ``batched`` is SB3's (every env steps, then
+    #: one forward pass for all); ``pipelined`` steps the envs in two halves and computes one
+    #: half's next actions while the other half steps. Measured on 2 cores (docs/results.md,
+    #: session 13) pipelined collects 3.5 % faster, within twice its standard error, and one seed
+    #: gives other trajectories in the two: batched stays the default, so earlier runs
+    #: reproduce. Remote workers and a single env always collect batched.
+    collect: Literal["batched", "pipelined"] = "batched"
     #: Write a checkpoint every this many env steps (at the next rollout boundary).
     checkpoint_every: int = 20_000
     #: How many numbered checkpoints (``step_<N>.zip``) to keep, newest first; 0 keeps every one
@@ -145,8 +146,8 @@ class TrainConfig:
             raise ValueError(f"obs must be 'depth' or 'rgb', got {self.obs!r}")
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
-        if self.collect not in ("pipelined", "batched"):
-            raise ValueError(f"collect must be 'pipelined' or 'batched', got {self.collect!r}")
+        if self.collect not in ("batched", "pipelined"):
+            raise ValueError(f"collect must be 'batched' or 'pipelined', got {self.collect!r}")
         if self.n_envs < 1:
             raise ValueError("need at least one worker (--workers N or --remote-workers N)")
         if self.total_steps < 1 or self.n_steps < 1 or self.batch_size < 2 or self.n_epochs < 1:

@@ -130,14 +130,15 @@ def test_a_single_env_and_in_process_envs_collect_batched() -> None:
     dummy.close()
 
 
-def test_collect_is_checked_and_batched_reproduces(tmp_path: Path) -> None:
+def test_collect_is_checked_and_both_modes_reproduce(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="collect must be"):
         TrainConfig(collect="overlapped").validate()  # type: ignore[arg-type]
-    assert TrainConfig().collect == "pipelined"
+    assert TrainConfig().collect == "batched"  # so that earlier runs reproduce
     cfg: dict[str, Any] = dict(
         env_id=ENV_ID, env_kwargs={"max_steps": 40}, workers=2, n_steps=32, batch_size=64,
         n_epochs=1, total_steps=128, checkpoint_every=10**6, target_kl=None, collect="batched",
     )  # fmt: skip
-    a = train(TrainConfig(**cfg), tmp_path / "a", progress=False)
-    b = train(TrainConfig(**cfg), tmp_path / "b", progress=False)
-    assert (a.out / "episodes.csv").read_text() == (b.out / "episodes.csv").read_text()
+    for mode in ("batched", "pipelined"):
+        a = train(TrainConfig(**{**cfg, "collect": mode}), tmp_path / f"{mode}-a", progress=False)
+        b = train(TrainConfig(**{**cfg, "collect": mode}), tmp_path / f"{mode}-b", progress=False)
+        assert (a.out / "episodes.csv").read_text() == (b.out / "episodes.csv").read_text(), mode
