@@ -206,6 +206,55 @@ def te_rows(steps: int, arena: str, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
+def collect_ab(reps: int, arena: str, seed: int) -> dict[str, Any]:
+    """Collection alone, batched against pipelined, on one learner and the same 2 spawned workers.
+
+    Rollouts of 512 steps (256 per env) alternate between the two modes, the order flipping each
+    repetition, with no update between them (the policy stays its random init): the paired
+    difference of their rates is the pipelining's effect, free of the update's noise.
+    """
+    import numpy as np
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from gcs.train.config import TrainConfig
+    from gcs.train.envs import make_local_vec_env
+    from gcs.train.trainer import LearnerPPO, build_model
+    from gcs.train.wrappers import ScaledRewardMonitor
+
+    class _Nop(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(env_kwargs={"arena": arena, "mode": "step"}, workers=2, n_steps=256, seed=seed)
+    monitor = ScaledRewardMonitor(make_local_vec_env(cfg.env_id, cfg.env_make_kwargs(), 2), cfg.reward_scale)
+    try:
+        model = build_model(cfg, monitor)
+        assert isinstance(model, LearnerPPO)
+        _, cb = model._setup_learn(10**9, _Nop())
+        cb.on_training_start(locals(), globals())
+        rates: dict[str, list[float]] = {"batched": [], "pipelined": []}
+        for rep in range(reps):
+            for mode in ("batched", "pipelined") if rep % 2 == 0 else ("pipelined", "batched"):
+                model.pipeline = mode == "pipelined"
+                t0 = time.perf_counter()
+                model.collect_rollouts(model.env, cb, model.rollout_buffer, 256)  # type: ignore[arg-type]
+                rates[mode].append(512 / (time.perf_counter() - t0))
+    finally:
+        monitor.close()
+    d = np.array(rates["pipelined"]) - np.array(rates["batched"])
+    return {
+        "reps": reps,
+        **{f"{m}_mean": float(np.mean(v)) for m, v in rates.items()},
+        **{f"{m}_sd": float(np.std(v, ddof=1)) for m, v in rates.items()},
+        "diff_mean": float(d.mean()),
+        "diff_se": float(d.std(ddof=1) / np.sqrt(len(d))),
+        "rates": rates,
+        "load": load(),
+    }
+
+
 def micro_update(samples: int = 512, reps: int = 3, device: str = "cpu") -> list[dict[str, Any]]:
     """One PPO epoch (minibatches of 256) over ``samples`` uint8 views: forward, backward, Adam step."""
     import gymnasium as gym
@@ -288,6 +337,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="only ours vs SB3 defaults, 2 local workers")
     ap.add_argument("--te", action="store_true", help="only T/E: env-only rate E against PPO's rate T")
+    ap.add_argument(
+        "--collect-ab",
+        type=int,
+        metavar="REPS",
+        help="only collection, batched against pipelined: REPS paired rollouts of 512 steps",
+    )
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--device", default="auto", help="the GPU for the CUDA rows (default: auto)")
     args = ap.parse_args()
@@ -315,6 +370,22 @@ def main() -> int:
         else "# no CUDA device: CUDA rows skipped"
     )
     results: dict[str, Any] = {"commit": git_commit(), "load_start": load(), "steps": args.steps, "runs": []}
+    if args.collect_ab:
+        ab = collect_ab(args.collect_ab, args.arena, args.seed)
+        print(
+            f"\nCollection alone, 2 spawned workers, arena {args.arena}, "
+            f"{ab['reps']} paired rollouts of 512 steps:"
+        )
+        print("| collection | env steps/s (mean +- sd) |\n|---|---|")
+        for m in ("batched", "pipelined"):
+            print(f"| {m} | {ab[m + '_mean']:.1f} +- {ab[m + '_sd']:.1f} |")
+        print(
+            f"pipelined - batched: {ab['diff_mean']:+.1f} +- {ab['diff_se']:.1f} steps/s (paired, +- SE); "
+            f"load avg {ab['load']}"
+        )
+        if args.json:
+            args.json.write_text(json.dumps({**results, "collect_ab": ab}, indent=1))
+        return 0
 
     mem = buffer_memory()
     print(

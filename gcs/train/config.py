@@ -89,10 +89,11 @@ class TrainConfig:
     update_threads: int = 0
     #: How a rollout is collected from local workers: ``batched`` is SB3's (every env steps, then
     #: one forward pass for all); ``pipelined`` steps the envs in two halves and computes one
-    #: half's next actions while the other half steps. Measured on 2 cores (docs/results.md,
-    #: session 13) pipelined collects 3.5 % faster, within twice its standard error, and one seed
-    #: gives other trajectories in the two: batched stays the default, so earlier runs
-    #: reproduce. Remote workers and a single env always collect batched.
+    #: half's next actions while the other half steps. On 2 cores the difference is within noise
+    #: (``bench/train.py --collect-ab``, docs/results.md, session 13) and one seed gives other
+    #: trajectories in the two: batched stays the default, so earlier runs reproduce; measure
+    #: pipelined where the learner's share is larger. Remote workers and a single env always
+    #: collect batched.
     collect: Literal["batched", "pipelined"] = "batched"
     #: Write a checkpoint every this many env steps (at the next rollout boundary).
     checkpoint_every: int = 20_000

@@ -232,8 +232,8 @@ class LearnerPPO(PPO):
         observation, action, value and log-probability from the same policy, the same
         bootstrapping of time limits), in the same order; only the action draws come in two
         calls per step instead of one, so a seed gives other (equally valid) trajectories than
-        ``collect="batched"``. Measured on 2 cores it collects 3.5 % faster (docs/results.md,
-        session 13): the workers it wakes take the learner's core from it, so little is hidden.
+        ``collect="batched"``. On 2 cores it is no faster within noise (docs/results.md, session
+        13): each worker the learner wakes takes the learner's core, so little is hidden.
         """
         assert self._last_obs is not None, "No previous observation was provided"
         self.policy.set_training_mode(False)
