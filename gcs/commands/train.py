@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
         args.out = f"runs/{env}__{cfg.exp_name}__{cfg.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
         log.info("run directory: %s", args.out)
     # SB3's learn() polls no stop flag: SIGTERM (docker stop, a scheduler) and SIGINT raise
-    # KeyboardInterrupt in it, and the run saves its checkpoint on the way out.
+    # KeyboardInterrupt in it; the workers are stopped and the last periodic checkpoint stands.
     interrupt_on_signals()
     try:
         res = train(
@@ -138,11 +138,14 @@ def run(args: argparse.Namespace) -> int:
         log.error("%s", e)
         return 3
     except KeyboardInterrupt as e:
-        log.error(
-            "interrupted (%s): the last checkpoint is in %s/checkpoints (continue with --resume)",
-            e or "SIGINT",
-            args.out,
-        )
+        from gcs.train.checkpoint import latest_checkpoint
+
+        last = latest_checkpoint(Path(args.out))
+        why = e or "SIGINT"
+        if last is None:
+            log.error("interrupted (%s) before the first checkpoint: nothing to resume in %s", why, args.out)
+        else:
+            log.error("interrupted (%s): the last checkpoint is %s (continue with --resume)", why, last)
         return 130
     log.info(
         "done: %d steps, %d episodes, %.0f s, %.1f steps/s; checkpoint %s; policy %s",

@@ -204,7 +204,24 @@ def test_sigterm_ends_a_run_like_ctrl_c(tmp_path: Path, procs: Procs) -> None:
     p = _start_until_first_checkpoint(procs, _cli_args(out, 100_000), out)
     p.terminate()
     assert Procs.wait_exit(p, 30) == 130, Procs.output(p)
-    assert "interrupted (SIGTERM)" in Procs.output(p) and "--resume" in Procs.output(p)
+    out_text = Procs.output(p)
+    assert "interrupted (SIGTERM): the last checkpoint is " in out_text and "--resume" in out_text, out_text
+
+
+def test_an_interrupt_before_the_first_checkpoint_says_there_is_nothing_to_resume(
+    tmp_path: Path, procs: Procs
+) -> None:
+    out = tmp_path / "run"
+    args = _cli_args(out, 100_000)
+    args[args.index("--checkpoint-every") + 1] = "1000000"
+    p = procs.start(*args, name="train")
+    # Logged once the workers are up and the model is built: the run is in learn() from here.
+    started = wait_until(lambda: "train layers" in Procs.output(p) or p.poll() is not None, 120.0)
+    assert started, Procs.output(p)
+    p.terminate()
+    assert Procs.wait_exit(p, 30) == 130, Procs.output(p)
+    assert "before the first checkpoint: nothing to resume" in Procs.output(p), Procs.output(p)
+    assert not (out / "checkpoints" / "latest.zip").exists()
 
 
 def test_policy_export_writes_a_checkpoint_as_the_flying_file(short_run: TrainResult, tmp_path: Path) -> None:
