@@ -50,19 +50,31 @@ class SplitSubprocVecEnv(SubprocVecEnv):
     the next actions of the others (``gcs.train.trainer.LearnerPPO``, ``collect="pipelined"``).
     The workers and their messages are SB3's own: a worker still resets itself when its episode
     ends and puts the last observation in ``info["terminal_observation"]``.
+
+    The env keeps which envs have a step in flight: ``reset`` and ``close`` first read their
+    replies (:meth:`drain`), where SB3's ``close`` would wait for a reply from every env and
+    ``reset`` would read a step's reply as its own.
     """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._in_flight: set[int] = set()
 
     def step_async_envs(self, idx: np.ndarray, actions: np.ndarray) -> None:
         for i, action in zip(idx, actions, strict=True):
             self.remotes[int(i)].send(("step", action))
+            self._in_flight.add(int(i))
         self.waiting = True
 
     def step_wait_envs(
         self, idx: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """(observations, rewards, dones, infos) of the envs ``idx``, stacked in that order."""
-        results = [self.remotes[int(i)].recv() for i in idx]
-        self.waiting = False
+        results = []
+        for i in idx:
+            results.append(self.remotes[int(i)].recv())
+            self._in_flight.discard(int(i))
+        self.waiting = bool(self._in_flight)
         obs, rews, dones, infos, reset_infos = zip(*results, strict=True)
         # SB3's own step_wait and reset leave a tuple here.
         kept = list(self.reset_infos)
@@ -70,6 +82,22 @@ class SplitSubprocVecEnv(SubprocVecEnv):
             kept[int(i)] = r
         self.reset_infos = kept
         return np.stack(obs), np.stack(rews), np.stack(dones), list(infos)
+
+    def drain(self) -> None:
+        """Read and drop the replies of the steps still in flight (a rollout stopped early)."""
+        for i in sorted(self._in_flight):
+            self.remotes[i].recv()
+        self._in_flight.clear()
+        self.waiting = False
+
+    def reset(self) -> Any:
+        self.drain()
+        return super().reset()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.drain()
+        super().close()
 
 
 @contextmanager

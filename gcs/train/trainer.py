@@ -244,7 +244,6 @@ class LearnerPPO(PPO):
         actions = np.zeros(n, dtype=np.int64)
         values = torch.zeros((n, 1), device=self.device)
         log_probs = torch.zeros(n, device=self.device)
-        pending: set[int] = set()
 
         def act(h: int, obs: np.ndarray) -> None:
             idx = halves[h]
@@ -254,13 +253,6 @@ class LearnerPPO(PPO):
             values[idx] = v.reshape(-1, 1)
             log_probs[idx] = lp.reshape(-1)
             split.step_async_envs(idx, actions[idx])
-            pending.add(h)
-
-        def drain() -> None:
-            # An early stop leaves steps in flight: collect them so the pipes stay in step.
-            for h in sorted(pending):
-                split.step_wait_envs(halves[h])
-            pending.clear()
 
         obs = np.asarray(self._last_obs)
         for h in (0, 1):
@@ -278,7 +270,6 @@ class LearnerPPO(PPO):
             for h in (0, 1):
                 idx = halves[h]
                 o, r, d, inf = split.step_wait_envs(idx)
-                pending.discard(h)
                 new_obs[idx], rewards[idx], dones[idx] = o, r, d
                 for j, info in zip(idx, inf, strict=True):
                     infos[int(j)] = info
@@ -289,9 +280,9 @@ class LearnerPPO(PPO):
             self.num_timesteps += n
             callback.update_locals(locals())
             if not callback.on_step():
-                drain()
+                split.drain()  # an early stop leaves the next steps in flight
                 return False
-            self._update_info_buffer(list(infos), dones)
+            self._update_info_buffer(infos, dones)
             n_steps += 1
             for i, done in enumerate(dones):
                 if (

@@ -9,6 +9,7 @@ stored observation and action.
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -118,6 +119,20 @@ def test_an_early_stop_leaves_no_step_in_flight() -> None:
         monitor.close()
 
 
+def test_close_with_half_the_envs_stepping_reads_only_their_replies() -> None:
+    # SB3's close() waits for a reply from every env once any step is out: with one half in
+    # flight it would wait for ever on the other half (an error mid-rollout ends in close()).
+    venv = make_local_vec_env(ENV_ID, {"max_steps": MAX_STEPS}, 2)
+    assert isinstance(venv, SplitSubprocVecEnv)
+    venv.reset()
+    venv.step_async_envs(np.array([0]), np.array([24]))
+    closer = threading.Thread(target=venv.close, daemon=True)
+    closer.start()
+    closer.join(30.0)
+    assert not closer.is_alive() and venv.closed
+    assert not any(p.is_alive() for p in venv.processes)
+
+
 def test_a_single_env_and_in_process_envs_collect_batched() -> None:
     venv = make_local_vec_env(ENV_ID, {"max_steps": MAX_STEPS}, 1)
     try:
@@ -136,7 +151,7 @@ def test_collect_is_checked_and_both_modes_reproduce(tmp_path: Path) -> None:
     assert TrainConfig().collect == "batched"  # so that earlier runs reproduce
     cfg: dict[str, Any] = dict(
         env_id=ENV_ID, env_kwargs={"max_steps": 40}, workers=2, n_steps=32, batch_size=64,
-        n_epochs=1, total_steps=128, checkpoint_every=10**6, target_kl=None, collect="batched",
+        n_epochs=1, total_steps=128, checkpoint_every=10**6, target_kl=None,
     )  # fmt: skip
     for mode in ("batched", "pipelined"):
         a = train(TrainConfig(**{**cfg, "collect": mode}), tmp_path / f"{mode}-a", progress=False)
