@@ -219,7 +219,7 @@ def collect_ab(reps: int, arena: str, seed: int) -> dict[str, Any]:
 
     from gcs.train.config import TrainConfig
     from gcs.train.envs import make_local_vec_env
-    from gcs.train.trainer import LearnerPPO, build_model
+    from gcs.train.trainer import LearnerPPO, _stop_local_workers, build_model
     from gcs.train.wrappers import ScaledRewardMonitor
 
     class _Nop(BaseCallback):
@@ -241,6 +241,9 @@ def collect_ab(reps: int, arena: str, seed: int) -> dict[str, Any]:
                 t0 = time.perf_counter()
                 model.collect_rollouts(model.env, cb, model.rollout_buffer, 256)  # type: ignore[arg-type]
                 rates[mode].append(512 / (time.perf_counter() - t0))
+    except KeyboardInterrupt:
+        _stop_local_workers(monitor.venv)  # the Ctrl-C reached the workers too: nothing to read
+        raise
     finally:
         monitor.close()
     d = np.array(rates["pipelined"]) - np.array(rates["batched"])
@@ -450,4 +453,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        print("interrupted: bench/train.py stopped before it finished", file=sys.stderr)
+        sys.exit(130)
