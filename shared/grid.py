@@ -129,6 +129,38 @@ class ActionGrid:
         cmds.append(GoCmd(x=m.forward_cm, y=0, z=int(z), speed=self.go_speed))
         return cmds
 
+    @staticmethod
+    def turn_commands(yaw_deg: int) -> list[Command]:
+        """A turn in place (no forward step; the pilot's reflex): one ``cw``/``ccw``, none for 0."""
+        yaw = int(yaw_deg)
+        if yaw > 0:
+            return [MoveCmd(op="cw", deg=yaw)]
+        if yaw < 0:
+            return [MoveCmd(op="ccw", deg=-yaw)]
+        return []
+
+    @staticmethod
+    def turn_rc(
+        yaw_deg: float, period_s: float, calib: RcCalibration | None = None, ttl_ms: int | None = None
+    ) -> RcCmd:
+        """An ``rc`` with only yaw, held for ``period_s``, that turns ``yaw_deg`` in place.
+
+        Raises ValueError, as :meth:`rc_command` does, for a turn the sticks cannot make in the period.
+        """
+        calib = calib or RcCalibration()
+        if period_s <= 0:
+            raise ValueError("period_s must be > 0")
+        yaw = yaw_deg / period_s / calib.deg_s_per_unit
+        if abs(yaw) > 100:
+            raise ValueError(
+                f"rc yaw would need {yaw:.0f} (> 100) to turn {yaw_deg} degrees in {period_s} s: "
+                "turn less per period or recalibrate"
+            )
+        ttl = ttl_ms if ttl_ms is not None else max(1, round(period_s * 1000 * 1.5))
+        if ttl > RC_TTL_MAX_MS:
+            raise ValueError(f"rc ttl {ttl} ms is over the wire's {RC_TTL_MAX_MS} ms limit")
+        return RcCmd(lr=0, fb=0, ud=0, yaw=round(yaw), ttl_ms=ttl)
+
     def rc_command(
         self, action: int, period_s: float, calib: RcCalibration | None = None, ttl_ms: int | None = None
     ) -> RcCmd:

@@ -178,6 +178,16 @@ class Decision(Message, kw_only=True):
     mode: Literal["step", "rc"] = "step"
     frame_seq: Seq = 0
     policy: str = ""
+    #: The pilot's reflex (``gcs fly --reflex``): ``off`` (none), ``pass`` (the policy's move is
+    #: flown), ``veto`` (its move was blocked: ``action`` is the one flown instead), ``turn`` (every
+    #: move blocked: a turn in place of ``turn_deg``, positive = clockwise; ``action`` is not
+    #: flown) or ``forced`` (turned a full circle: the clearest move is flown).
+    reflex: Literal["off", "pass", "veto", "turn", "forced"] = "off"
+    #: The policy's own move, before the reflex (None without one).
+    policy_action: Annotated[int, Meta(ge=0, le=255)] | None = None
+    turn_deg: Annotated[int, Meta(ge=-360, le=360)] = 0
+    #: The reflex's clearance (m) of the move flown (of the best move for a turn).
+    clearance_m: Annotated[float, Meta(ge=0)] | None = None
 
 
 class Heartbeat(Message, kw_only=True):

@@ -6,8 +6,9 @@ it relies on beyond Gymnasium's API is declared here and nowhere else:
 - the id :data:`ENV_ID` (``sim`` registers ``MavNav-v0`` when imported: the ``sim:`` prefix makes
   Gymnasium import it);
 - the extras of ``env.unwrapped`` (:class:`MavNavExtras`): ``policy_settings()`` (what actions
-  and views mean, ``shared.policy_settings``), ``render_rgbd(w, h)``, ``start_pose(i)`` and
-  ``arena_map()``, reached through :func:`extras`, which says which one is missing;
+  and views mean, ``shared.policy_settings``), ``render_rgbd(w, h)``, ``start_pose(i)``,
+  ``arena_map()``, ``turn(yaw_deg)`` (a turn in place) and ``depth_m()``, reached through
+  :func:`extras`, which says which one is missing;
 - the ``info`` keys of each step (:class:`StepInfo`), read through :func:`pose_xy`.
 
 ``tests/sim/test_env_contract.py`` checks that ``sim.env.MavNavEnv`` provides all of it.
@@ -68,13 +69,21 @@ class MavNavExtras(Protocol):
         """Top-down occupancy of the flight band and its extent, for plots."""
         ...
 
+    def turn(self, yaw_deg: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Turn in place (positive = clockwise) and observe, as ``step`` returns: the pilot's reflex."""
+        ...
+
+    def depth_m(self) -> np.ndarray:
+        """The metric depth float32 (H, W, m) of the last observation's frame."""
+        ...
+
 
 def extras(env: Any) -> MavNavExtras:
     """``env.unwrapped`` as :class:`MavNavExtras`, or a TypeError naming what it lacks."""
     inner = getattr(env, "unwrapped", env)
     missing = [
         m
-        for m in ("policy_settings", "render_rgbd", "start_pose", "arena_map")
+        for m in ("policy_settings", "render_rgbd", "start_pose", "arena_map", "turn", "depth_m")
         if not callable(getattr(inner, m, None))
     ]
     if missing:

@@ -40,6 +40,7 @@ import numpy as np
 from gymnasium import spaces
 
 from shared.grid import ActionGrid, GridMove, RcCalibration
+from shared.messages import RcCmd
 from shared.msf import FlightAccount
 from shared.policy_settings import PolicySettings
 from shared.reward import DEFAULT_FREE_M, reward_metric
@@ -384,6 +385,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
         self._steps = 0
         self._pending: deque[int] = deque()
         self._pitch_offset = 0.0
+        self._last_depth = np.zeros((self.render_size[1], self.render_size[0]), np.float32)
         self.account = FlightAccount(cap_m=cap_m)
 
     # ------------------------------------------------------------ gymnasium API
@@ -427,6 +429,7 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
             else 0.0
         )
         obs, depth = self._observe()
+        self._last_depth = depth
         _, free = reward_metric(depth, False, self.free_m)
         return obs, self._info(0.0, False, free.centre)
 
@@ -450,20 +453,48 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
             climb = min(max(climb, self.vcfg.min_height_m - z), self.vcfg.max_height_m - z)
             _, hit = v.teleport_step(yaw, fwd, climb)
         else:
-            before = v.collisions
-            v.apply(self._rc_cmds[a])
-            n = max(1, round(self.rc_period_s / self.rc_substep_s))
-            for _ in range(n):
-                v.step(self.rc_period_s / n)
-                if v.collisions != before:
-                    break
-            v.pop_events()
-            hit = v.collisions != before
+            hit = self._hold_rc(self._rc_cmds[a])
+        return self._after_move(hit)
+
+    def turn(self, yaw_deg: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Turn in place by ``yaw_deg`` (positive = clockwise) and observe: the pilot's reflex move.
+
+        Not one of the 49 actions (no policy is trained on it): step mode turns exactly, as a Tello
+        ``cw``/``ccw``; rc mode holds a yaw-only ``rc`` for one control period, with the dynamics
+        (the vehicle may drift). It takes one step of the episode's time limit, and returns what
+        :meth:`step` returns.
+        """
+        v = self.vehicle
+        if self.mode == "step":
+            _, hit = v.teleport_step(float(yaw_deg), 0.0, 0.0)
+        else:
+            rc = self.grid.turn_rc(
+                float(yaw_deg), self.rc_period_s, self.vcfg.rc, ttl_ms=round(self.rc_period_s * 1000 * 1.5)
+            )
+            hit = self._hold_rc(rc)
+        return self._after_move(hit)
+
+    def _hold_rc(self, cmd: RcCmd) -> bool:
+        """Hold an rc command for one control period; whether the vehicle collided in it."""
+        v = self.vehicle
+        before = v.collisions
+        v.apply(cmd)
+        n = max(1, round(self.rc_period_s / self.rc_substep_s))
+        for _ in range(n):
+            v.step(self.rc_period_s / n)
+            if v.collisions != before:
+                break
+        v.pop_events()
+        return bool(v.collisions != before)
+
+    def _after_move(self, hit: bool) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        v = self.vehicle
         self._steps += 1
         step_m = self.account.add(float(v.pos[0]), float(v.pos[1]), float(v.pos[2]))
         if hit:
             self.account.collide()
         obs, depth = self._observe()
+        self._last_depth = depth
         reward, free = reward_metric(depth, hit, self.free_m)
         terminated = bool(hit)
         truncated = (not terminated) and (self._steps >= self.max_steps or self.account.capped)
@@ -498,6 +529,10 @@ class MavNavEnv(gym.Env[np.ndarray, np.int64]):
             tuple(v.pos), v.yaw_deg, int(width), int(height), pitch_deg=self._pitch_offset
         )
         return np.ascontiguousarray(rgb), depth.copy()
+
+    def depth_m(self) -> np.ndarray:
+        """The clean metric depth (H, W, m) of the last observation's frame (a copy; no new render)."""
+        return self._last_depth.copy()
 
     def arena_map(self, cell_m: float = 0.1) -> ArenaMap:
         """Top-down occupancy of the flight band and its extent (m) for plots."""

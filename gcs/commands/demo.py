@@ -103,6 +103,9 @@ class DemoConfig:
     depth: DepthName = "student"
     #: Command mode.
     mode: Literal["step", "rc"] = "step"
+    #: The pilot's reflex (python -m gcs fly --reflex): no move into what the metric depth shows,
+    #: a turn in place when every move is blocked; the depth is then the metric student.
+    reflex: bool = False
     #: Output folder.
     out: Path | None = field(
         default=None,
@@ -347,6 +350,12 @@ class Display:
             self._open = False
 
 
+def _reflex_counts(counts: dict[str, int] | None) -> str:
+    if not counts:
+        return "off"
+    return " / ".join(str(counts.get(k, 0)) for k in ("pass", "veto", "turn", "forced"))
+
+
 def show_summary(s: dict[str, Any], out: IO[str]) -> None:
     """The pilot's flight summary (``flight_summary.json``) as a table for people."""
     lat = s.get("latency_ms", {}).get("total", {})
@@ -363,6 +372,7 @@ def show_summary(s: dict[str, Any], out: IO[str]) -> None:
         ("net progress to 1st collision (max reach)", m(s.get("progress_m"))),
         ("collisions", str(s["collisions"])),
         ("decisions / commands", f"{s['decisions']} / {s['commands']}"),
+        ("reflex pass / veto / turn / forced", _reflex_counts(s.get("reflex"))),
         (
             "frames received / used / bad / skipped (older or mid-move)",
             " / ".join(str(fr.get(k)) for k in ("received", "processed", "dropped_bad", "skipped_stale")),
@@ -513,6 +523,8 @@ def run(ns: argparse.Namespace) -> int:
         py, "-m", "gcs", "fly", "--takeoff", "--duration", str(args.duration), "--out", str(out),
         "--policy", args.policy, "--depth", args.depth, "--mode", args.mode, *zflags,
     ]  # fmt: skip
+    if args.reflex:
+        pilot_cmd.append("--reflex")
     display = Display(sys.stdout)
     # This process is the router both programs connect to (as zenohd would be): nothing else to run.
     session = open_session(ZenohOptions(mode="router", listen=[endpoint], multicast=False))

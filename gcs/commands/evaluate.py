@@ -101,6 +101,8 @@ class EvalConfig:
             raise ValueError(f"--jobs {self.jobs}: need at least one process")
         if spec.step_m is not None and not spec.step_m > 0:
             raise ValueError(f"--step-m {spec.step_m}: the step must be > 0 m")
+        if not spec.reflex_guard_m > 0:
+            raise ValueError(f"--reflex-guard-m {spec.reflex_guard_m}: the guard must be > 0 m")
         if self.out is None:
             raise ValueError("--out DIR is required: where the results go")
         self.depth_options.check(spec.depth)
@@ -146,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
         needs_metric_depth,
         resolve_policies,
     )
+    from gcs.pilot.reflex import needs_metric
     from gcs.train.envs import probe_env
 
     cfg = EvalConfig.from_args(args)
@@ -181,11 +184,14 @@ def run(args: argparse.Namespace) -> int:
     if spec.depth != "sim-truth":
         # Workers rebuild the backend from the options (a loaded network does not cross processes).
         # A version-2 view needs metric depth: the default student is then the metric one.
+        # So does the reflex, which reads metres.
         factory = functools.partial(
-            cfg.depth_options.build, spec.depth, spec.device, metric=needs_metric_depth(spec)
+            cfg.depth_options.build, spec.depth, spec.device, metric=needs_metric_depth(spec) or spec.reflex
         )
         try:
             backend = factory()  # here too, so a missing model file fails at start with its path
+            if spec.reflex:
+                needs_metric(backend, f"--depth {spec.depth}")
         except (DepthModelError, FileNotFoundError, ValueError) as e:
             log.error("%s", e)
             return 2
@@ -227,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
         "frame_size": list(spec.frame_size),
         "jpeg_quality": spec.jpeg_quality,
         "start_yaw_offset_deg": spec.start_yaw_offset_deg,
+        "reflex": {"guard_m": spec.reflex_guard_m} if spec.reflex else None,
         "arenas": [f"{a}:{d}" for a, d in spec.arenas],
         "policies": spec.policies,
         "wall_s": round(time.monotonic() - t0, 1),

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 from gcs.assets import shipped_policy
 from gcs.depth import DepthName, DepthOptions, add_depth_args
 from gcs.device import DeviceOptions, add_device_arg
+from gcs.pilot.reflex import ReflexConfig
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, flag_of
 from shared.grid import ActionGrid
 from shared.lifecycle import on_stop_signals
@@ -84,6 +85,13 @@ class FlyConfig:
     bf16: bool = False
     #: Dummy frames through depth and policy before take-off (GPU warm-up).
     warmup_frames: int = 3
+    #: The reflex between policy and vehicle (gcs/pilot/reflex.py): a move into what the metric
+    #: depth shows nearer than --reflex-guard-m is replaced by the policy's most likely clear one,
+    #: and with every move blocked the vehicle turns in place (cw/ccw) until one is clear. Reads
+    #: metres: the default student becomes the metric one.
+    reflex: bool = False
+    #: The reflex's guard: a move with less clearance than this (m) is blocked.
+    reflex_guard_m: float = field(default=ReflexConfig().guard_m, metadata={"metavar": "M"})
     #: Depth backend (sim-truth needs `python -m sim --publish-depth` and is for diagnosis only).
     depth: DepthName = "student"
     #: The depth backend's options (``--depth-model`` ...).
@@ -151,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
     from gcs.pilot.heuristic import HeuristicPolicy
     from gcs.pilot.loop import Pilot
     from gcs.pilot.pipeline import Actor
+    from gcs.pilot.reflex import Reflex, needs_metric
     from gcs.policy.files import (
         ContractMismatchError,
         PolicyFileError,
@@ -211,17 +220,22 @@ def run(args: argparse.Namespace) -> int:
         # The depth backend runs on the device resolved once above, beside the policy.
         extra = {"threads": fly.threads} if fly.depth == "student" else {}
         view = getattr(actor, "view", DEFAULT_CONTRACT)
-        # A version-2 policy on the default student: the shipped metric student.
-        depth = fly.depth_options.build(fly.depth, device, metric=view.needs_metric, **extra)
+        # A version-2 policy on the default student: the shipped metric student; so does the reflex.
+        depth = fly.depth_options.build(fly.depth, device, metric=view.needs_metric or fly.reflex, **extra)
         # A view the depth cannot make (version 2 on relative depth) is refused here, on the ground.
         check_view_source(view, depth.kind, f"--depth {fly.depth}")
+        reflex = None
+        if fly.reflex:
+            needs_metric(depth, f"--depth {fly.depth}")
+            reflex = Reflex(ReflexConfig(guard_m=fly.reflex_guard_m), grid)
+            log.info("reflex on: guard %.2f m, turns of %d degrees", fly.reflex_guard_m, reflex.cfg.turn_deg)
     except ContractMismatchError as e:
         # The step is the one difference a flag can make right: say which value the policy needs.
         trained = load_policy(fly.policy, None).contract.get("grid", {}).get("step_m")
         hint = f" (fly it with --step-m {trained})" if trained not in (None, grid.step_m) else ""
         log.error("%s%s", e, hint)
         return 2
-    except (FileNotFoundError, DepthModelError, PolicyFileError, ViewContractError) as e:
+    except (FileNotFoundError, DepthModelError, PolicyFileError, ViewContractError, ValueError) as e:
         log.error("%s", e)
         return 2
     if getattr(depth, "diagnosis_only", False):
@@ -248,7 +262,7 @@ def run(args: argparse.Namespace) -> int:
             attach = getattr(depth, "attach", None)
             if callable(attach):
                 attach(session, keys.truth_depth())
-            pilot = Pilot(session, keys, depth, actor, cfg, grid, stop)
+            pilot = Pilot(session, keys, depth, actor, cfg, grid, stop, reflex)
             if fly.sample is not None:
                 import numpy as np
 

@@ -62,9 +62,19 @@ def summary_rows(records: Sequence[RunRecord]) -> list[dict[str, Any]]:
                 **s,
                 "capped": sum(r.capped for r in recs),
                 "mean_steps": float(np.mean([r.steps for r in recs])),
+                # What the reflex did over these runs (``gcs eval --reflex``); absent without one.
+                **({"reflex": _reflex_totals(recs)} if any(r.reflex for r in recs) else {}),
             }
         )
     return rows
+
+
+def _reflex_totals(recs: Sequence[RunRecord]) -> dict[str, int]:
+    totals: dict[str, int] = defaultdict(int)
+    for r in recs:
+        for k, v in r.reflex.items():
+            totals[k] += v
+    return dict(totals)
 
 
 def markdown_table(rows: Sequence[dict[str, Any]], cap_m: float | None = None) -> str:
@@ -86,6 +96,17 @@ def markdown_table(rows: Sequence[dict[str, Any]], cap_m: float | None = None) -
         "MSF = horizontal path length until the first collision (or the cap), mean over the runs; "
         "SE = its standard error (sample std / sqrt(runs)).\n"
     )
+    for r in rows:
+        if "reflex" in r:
+            t = r["reflex"]
+            n = max(sum(t.values()), 1)
+            note += (
+                f"Reflex on ({r['arena']}, {r['policy']}): of {sum(t.values())} decisions, "
+                + ", ".join(
+                    f"{k} {t.get(k, 0)} ({t.get(k, 0) / n:.1%})" for k in ("pass", "veto", "turn", "forced")
+                )
+                + " (a turn in place flies no distance).\n"
+            )
     return head + "\n".join(lines) + "\n" + note
 
 

@@ -13,6 +13,7 @@ frame -> depth -> view function (:class:`gcs.train.estimated.PilotView`), exactl
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import multiprocessing as mp
@@ -28,6 +29,7 @@ import gymnasium as gym
 import numpy as np
 
 from gcs.evaluation.spec import BASELINES, EvalSpec
+from gcs.pilot.reflex import KeepLast, Reflex, ReflexConfig, needs_metric
 from shared.baselines import RandomActor, StraightActor
 from shared.camera import STREAM_JPEG_QUALITY
 from shared.grid import ActionGrid
@@ -204,6 +206,8 @@ class RunRecord:
     wall_s: float
     path: list[tuple[float, float]] = field(default_factory=list)
     collision_xy: tuple[float, float] | None = None
+    #: What the reflex did in this run (``pass``/``veto``/``turn``/``forced`` counts); empty without one.
+    reflex: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self, with_path: bool = True) -> dict[str, Any]:
         d = asdict(self)
@@ -256,11 +260,20 @@ def fly(
     label: dict[str, Any],
     observer: StepObserver | None = None,
     start_yaw_offset_deg: float = 0.0,
+    reflex: Reflex | None = None,
+    depth_of: Callable[[Any], np.ndarray] | None = None,
 ) -> RunRecord:
     """One run from start pose ``start_index`` until the first collision, the cap or ``max_steps``.
 
     ``start_yaw_offset_deg`` turns the start pose (180: the same place, the other way round a loop).
+    With a ``reflex``, each decision goes through it on ``depth_of(env)`` (the metric depth of the
+    frame the view was made from) as in ``gcs fly --reflex``: a vetoed move is replaced, and a turn
+    in place (``env.turn``) takes one step of ``max_steps`` and flies no distance.
     """
+    if reflex is not None:
+        if depth_of is None:
+            raise ValueError("a reflex needs depth_of: the metric depth of each decision's frame")
+        reflex.reset()
     t0 = time.monotonic()
     options: dict[str, Any] = {"start_index": start_index}
     if start_yaw_offset_deg:
@@ -275,9 +288,17 @@ def fly(
     while steps < max_steps and not acc.done:
         view = view_fn(env, obs)
         action, probs = actor.act(view)
-        if observer is not None:
-            observer(view, int(action), probs, info)
-        obs, _, terminated, truncated, info = env.step(action)
+        turn_deg = 0
+        if reflex is not None:
+            assert depth_of is not None  # checked above
+            r = reflex(int(action), probs, depth_of(env))
+            action, turn_deg = r.action, r.turn_deg
+        if turn_deg:
+            obs, _, terminated, truncated, info = extras(env).turn(turn_deg)
+        else:
+            if observer is not None:
+                observer(view, int(action), probs, info)
+            obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         x, y = pose_xy(info)
         acc.add(x, y)
@@ -302,7 +323,18 @@ def fly(
         wall_s=time.monotonic() - t0,
         path=[(round(p[0], 3), round(p[1], 3)) for p in acc.path],
         collision_xy=collision,
+        reflex=dict(reflex.counts) if reflex is not None else {},
     )
+
+
+def _env_depth(env: Any) -> np.ndarray:
+    return extras(env).depth_m()
+
+
+def _last_estimate(keep: KeepLast, env: Any) -> np.ndarray:
+    if keep.last is None:
+        raise RuntimeError("the depth backend kept no estimate of this frame")
+    return keep.last
 
 
 def eval_contract(spec: EvalSpec) -> dict[str, Any]:
@@ -343,11 +375,20 @@ def evaluate(
             settings = env_policy_settings(env)
             contract = contract_from_settings(settings)
             # The estimated view follows the env's view contract, which each policy is checked against.
-            view_fn: ViewFn = (
-                sim_truth_view
-                if truth
-                else backend_view(backend, spec.frame_size, spec.jpeg_quality, settings.view)
-            )
+            reflex: Reflex | None = None
+            depth_of: Callable[[Any], np.ndarray] | None = None
+            if truth:
+                view_fn: ViewFn = sim_truth_view
+                depth_of = _env_depth
+            else:
+                # The reflex reads the very estimate the view was made from.
+                keep = KeepLast(backend)
+                view_fn = backend_view(keep, spec.frame_size, spec.jpeg_quality, settings.view)
+                depth_of = functools.partial(_last_estimate, keep)
+            if spec.reflex:
+                if not truth:
+                    needs_metric(backend, f"depth backend {spec.depth!r}")
+                reflex = Reflex(ReflexConfig(guard_m=spec.reflex_guard_m), settings.grid)
             for p, (_label, actor) in zip(spec.policies, actors, strict=True):
                 trained = getattr(actor, "contract", None)
                 if trained is not None:
@@ -366,6 +407,8 @@ def evaluate(
                         start_yaw_offset_deg=spec.start_yaw_offset_deg,
                         cap_m=spec.cap_m,
                         max_steps=limit,
+                        reflex=reflex,
+                        depth_of=depth_of,
                         label={
                             "arena": arena,
                             "density": density,

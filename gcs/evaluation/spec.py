@@ -9,6 +9,7 @@ from typing import Any, Literal
 
 from gcs.assets import shipped_policy
 from gcs.depth import DepthName
+from gcs.pilot.reflex import ReflexConfig
 from shared.camera import STREAM_JPEG_QUALITY
 from shared.grid import ActionGrid
 from shared.sim_env import ENV_ID
@@ -68,6 +69,12 @@ class EvalSpec:
     start_yaw_offset_deg: float = field(
         default=0.0, metadata={"aliases": ("--start-yaw-offset",), "metavar": "DEG"}
     )
+    #: Fly the pilot's reflex (``gcs.pilot.reflex``: no move into what the metric depth shows, a
+    #: turn in place when every move is blocked), as ``gcs fly --reflex``; needs metric depth
+    #: (sim-truth, or a metric student: the default student becomes the metric one).
+    reflex: bool = False
+    #: The reflex's guard: a move with less clearance than this (m) is blocked.
+    reflex_guard_m: float = field(default=ReflexConfig().guard_m, metadata={"metavar": "M"})
     #: Where learnt policies run (a resolved ``gcs.device`` string: ``cpu``, ``cuda:0``).
     device: str = "cpu"
 

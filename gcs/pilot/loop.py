@@ -86,6 +86,7 @@ from typing import Any, Literal
 import zenoh
 
 from gcs.pilot.pipeline import Actor, Decided, Depth, FrameSlot, Pipeline, encode_view_png
+from gcs.pilot.reflex import Reflex
 from gcs.pilot.summary import PLOT_NAME, percentiles, plot_path, write_summary
 from gcs.pilot.vehicle import MoveTracker, VehicleWatch
 from shared.events import Cause, EventCode, HoldReason
@@ -184,6 +185,7 @@ class Pilot:
         config: PilotConfig | None = None,
         grid: ActionGrid | None = None,
         stop: threading.Event | None = None,
+        reflex: Reflex | None = None,
     ) -> None:
         self.cfg = config or PilotConfig()
         self.session = session
@@ -199,7 +201,7 @@ class Pilot:
         self.session_id = new_session_id()
         self.seq = Sequencer()
         self.frame_drops = DropCounter("pilot frames", log)
-        self.pipeline = Pipeline(depth, actor, self.frame_drops)
+        self.pipeline = Pipeline(depth, actor, self.frame_drops, reflex)
         self._pub_cmd = declare_control_publisher(session, keys.cmd("pilot"))
         self._pub_event = declare_control_publisher(session, keys.event("pilot"), express=False)
         # Zenoh's default QoS (DROP, data priority) as before; the encodings let recorders and
@@ -513,6 +515,7 @@ class Pilot:
     def _publish_decision(self, d: Decided) -> None:
         self.decisions += 1
         self._record(d)
+        r = d.reflex
         msg = Decision(
             action=d.action,
             probs=[round(float(p), 5) for p in d.probs],
@@ -520,6 +523,11 @@ class Pilot:
             mode=self.cfg.mode,
             frame_seq=d.frame_seq,
             policy=self.actor.name,
+            reflex=r.kind if r is not None else "off",
+            policy_action=d.policy_action if r is not None else None,
+            turn_deg=r.turn_deg if r is not None else 0,
+            # Capped: a window of "no return" reads 1e6 m (gcs.pilot.reflex).
+            clearance_m=round(min(r.clearance_m, 1000.0), 3) if r is not None else None,
         )
         self._pub_decision.put(encode(self.seq.stamp(msg)))
         att = encode(ViewHeader(width=d.view_u8.shape[1], height=d.view_u8.shape[0], frame_seq=d.frame_seq))
@@ -615,7 +623,9 @@ class Pilot:
                 break
             rec = self.watch.latest()
             height = rec.state.height_cm if rec is not None else None
-            cmds = self.grid.step_commands(d.action, height)
+            turn = d.reflex.turn_deg if d.reflex is not None else 0
+            # The reflex's turn in place is a lone cw/ccw: no forward step.
+            cmds = self.grid.turn_commands(turn) if turn else self.grid.step_commands(d.action, height)
             self._send(cmds[0])
             self._stamp_publish(d)
             self._publish_decision(d)
@@ -635,13 +645,17 @@ class Pilot:
             d = self._next_decision(wait_fresh=True)
             if d is None:
                 break
-            rc = self.grid.rc_command(d.action, period, self.cfg.rc_calibration)
+            turn = d.reflex.turn_deg if d.reflex is not None else 0
+            if turn:
+                rc = self.grid.turn_rc(turn, period, self.cfg.rc_calibration)
+            else:
+                rc = self.grid.rc_command(d.action, period, self.cfg.rc_calibration)
             self._send(rc)
             sent = time.monotonic()
             self._stamp_publish(d)
             self._publish_decision(d)
-            m = self.grid.decode(d.action)
-            self.estimate_m += m.forward_cm / 100.0
+            if not turn:
+                self.estimate_m += self.grid.decode(d.action).forward_cm / 100.0
             # Hold the command for one period, still watching for holds.
             while time.monotonic() - sent < period and not self._time_up():
                 self.tick()
@@ -721,6 +735,8 @@ class Pilot:
                 "skipped_stale": self.slot.overwritten,
             },
             "latency_ms": lat,
+            # What the reflex did (pass/veto/turn/forced counts); None: flown without one.
+            "reflex": None if self.pipeline.reflex is None else dict(self.pipeline.reflex.counts),
             "holds": [
                 {
                     "reason": h.reason,

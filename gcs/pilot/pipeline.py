@@ -28,6 +28,7 @@ import numpy as np
 import zenoh
 
 from gcs.device import is_device_error
+from gcs.pilot.reflex import KeepLast, Reflex, Reflexed, needs_metric
 from shared.camera import decode_jpeg
 from shared.keys import ATTACHMENT_LIMIT, payload_limit
 from shared.messages import CameraHeader, DropCounter, MessageError, decode
@@ -149,6 +150,11 @@ class Decided:
     frame_seq: int
     frame: Frame
     latency_ms: dict[str, float] = field(default_factory=dict)
+    #: What the reflex made of the policy's move (None: no reflex). ``action`` is then the move to
+    #: fly (the policy's, or the one a veto chose); a ``turn`` flies ``reflex.turn_deg`` in place.
+    reflex: Reflexed | None = None
+    #: The policy's own move, before the reflex.
+    policy_action: int = -1
 
 
 def _ms(t0: int, t1: int) -> float:
@@ -158,7 +164,16 @@ def _ms(t0: int, t1: int) -> float:
 class Pipeline:
     """decode -> depth -> view -> policy, dropping bad input (counted) instead of failing."""
 
-    def __init__(self, depth: Depth, actor: Actor, drops: DropCounter | None = None) -> None:
+    def __init__(
+        self, depth: Depth, actor: Actor, drops: DropCounter | None = None, reflex: Reflex | None = None
+    ) -> None:
+        #: The reflex between policy and vehicle (``gcs.pilot.reflex``); it reads the metric depth
+        #: each view is made from, so a depth backend without metres is refused here.
+        self.reflex = reflex
+        self._kept: KeepLast | None = None
+        if reflex is not None:
+            needs_metric(depth, f"depth backend {getattr(depth, 'name', '?')!r}")
+            depth = self._kept = KeepLast(depth)
         self.depth = depth
         self.actor = actor
         #: The view the actor was trained on (a learnt policy's contract; the heuristic: version 1).
@@ -222,6 +237,11 @@ class Pipeline:
             self.drops.drop(self._failed("policy", e), f"{type(e).__name__}: {e}")
             return None
         t_pol = time.monotonic_ns()
+        reflexed: Reflexed | None = None
+        policy_action = int(action)
+        if self.reflex is not None and self._kept is not None and self._kept.last is not None:
+            reflexed = self.reflex(policy_action, probs, self._kept.last)
+            action = reflexed.action
         self.processed += 1
         self.device_error = None
         lat = {
@@ -231,7 +251,9 @@ class Pipeline:
             "view": _ms(t_depth, t_view),
             "policy": _ms(t_view, t_pol),
         }
-        return Decided(action, probs, view, header.seq if header else 0, frame, lat)
+        if self.reflex is not None:
+            lat["reflex"] = _ms(t_pol, time.monotonic_ns())
+        return Decided(action, probs, view, header.seq if header else 0, frame, lat, reflexed, policy_action)
 
 
 def _failure_kind(stage: str, e: Exception) -> str:

@@ -284,7 +284,7 @@ def test_demo_help_states_each_config_fields_default() -> None:
     from gcs.commands.demo import DemoConfig, add_arguments
     from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
-    assert assert_help_states_defaults(add_arguments, DemoConfig) == 8
+    assert assert_help_states_defaults(add_arguments, DemoConfig) == 9
     lines = help_lines(add_arguments)
     assert "(default: the shipped D-PPO policy, models/policy/dppo.pt)" in lines["--policy"]
     assert "(default: 60.0)" in lines["--duration"] and "(default: student)" in lines["--depth"]

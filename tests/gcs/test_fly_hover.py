@@ -618,7 +618,7 @@ def test_fly_help_states_each_config_fields_default() -> None:
     from shared.grid import ActionGrid
     from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
-    assert assert_help_states_defaults(fly.add_arguments, fly.FlyConfig) == 14
+    assert assert_help_states_defaults(fly.add_arguments, fly.FlyConfig) == 16
     assert assert_help_states_defaults(fly.add_arguments, DepthOptions, prefix=PREFIX) == 4
     assert assert_help_states_defaults(fly.add_arguments, DeviceOptions) == 1
     lines = help_lines(fly.add_arguments)

@@ -142,6 +142,43 @@ def test_rc_mode_policy_file_flies_the_simulator(
         w.close()
 
 
+def test_the_reflex_turns_in_place_when_every_move_is_blocked(
+    hub: zenoh.Session, zenoh_endpoint: str, procs: Procs
+) -> None:
+    keys = Keyspace(vehicle="simreflex")
+    w = Watch(hub, keys)
+    try:
+        # A guard no hallway view can clear: every move is blocked, so the pilot turns in place.
+        pilot = _start(
+            procs, zenoh_endpoint, keys.vehicle, "--policy", "heuristic", "--reflex", "--reflex-guard-m", "500"
+        )
+        turns = lambda: [c for c in w.cmds if c.KIND == "move"]  # noqa: E731
+        ok = wait_until(lambda: len(turns()) >= 3 or pilot.poll() is not None, 90)
+        assert ok and pilot.poll() is None, Procs.output(pilot)[-3000:]
+        # Each turn is a lone cw (or ccw) of the reflex's 20 degrees, on the same side: no step.
+        assert {(c.op, c.deg) for c in turns()} in ({("cw", 20)}, {("ccw", 20)})
+        assert not [c for c in w.cmds if c.KIND == "go"]
+        d = [x for x in w.decisions if x.reflex != "off"]
+        assert len(d) >= 3 and all(x.reflex == "turn" and abs(x.turn_deg) == 20 for x in d[:3])
+        assert all(x.policy_action is not None and x.clearance_m is not None for x in d[:3])
+        # The vehicle turned where it was.
+        flying = [s for s in w.states if s.flying and s.pose_m is not None]
+        assert wait_until(lambda: abs(((w.states[-1].yaw_deg - flying[0].yaw_deg) + 180) % 360 - 180) > 30, 30)
+        p0, p1 = flying[0].pose_m, w.states[-1].pose_m
+        assert p0 is not None and p1 is not None and abs(p1[0] - p0[0]) + abs(p1[1] - p0[1]) < 0.3
+    finally:
+        w.close()
+
+
+def test_the_reflex_refuses_relative_depth_at_start(procs: Procs) -> None:
+    p = procs.start(
+        "-m", "gcs", "fly", "--reflex", "--depth", "student", "--depth-model",
+        "models/student/student.safetensors", "--no-multicast", name="pilot",
+    )  # fmt: skip
+    assert Procs.wait_exit(p, 60) == 2, Procs.output(p)
+    assert "the reflex reads metres: --depth student gives 'inverse' depth" in Procs.output(p)
+
+
 def test_mismatched_policy_is_refused_at_start(tmp_path: Path, procs: Procs) -> None:
     # Trained for rc, asked to fly step (the other direction is covered in test_policy.py).
     policy = save_policy(tmp_path / "p.pt", DPPONet(), make_contract(motion="rc", rc_period_s=0.5))

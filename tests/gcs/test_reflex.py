@@ -1,0 +1,211 @@
+"""The pilot's reflex (gcs.pilot.reflex): clearances, pass / veto / turn / forced, and its two users.
+
+The reflex reads a metric depth image; these tests make the image by hand (a wall at a known
+distance over a known part of the view), so each expected decision follows from the geometry.
+The evaluation's use (``gcs eval --reflex``) flies the real simulator env, whose ``turn`` is the
+move the pilot's ``cw``/``ccw`` makes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from gcs.depth.sim_truth import SimTruthBackend
+from gcs.evaluation.runner import evaluate, fly
+from gcs.evaluation.spec import EvalSpec
+from gcs.pilot.heuristic import HeuristicPolicy
+from gcs.pilot.pipeline import Frame, Pipeline
+from gcs.pilot.reflex import KeepLast, Reflex, ReflexConfig, needs_metric
+from shared.camera import encode_jpeg
+from shared.grid import ActionGrid
+from shared.messages import CameraHeader, MoveCmd, RcCmd, encode
+from shared.sim_env import extras
+
+H, W = 96, 128
+GRID = ActionGrid()
+
+
+def _uniform() -> np.ndarray:
+    return np.full(GRID.n_actions, 1.0 / GRID.n_actions)
+
+
+def _depth(left_m: float, right_m: float) -> np.ndarray:
+    """Left half of the view at ``left_m``, right half at ``right_m``."""
+    d = np.full((H, W), right_m, np.float32)
+    d[:, : W // 2] = left_m
+    return d
+
+
+def test_clearance_is_the_low_percentile_in_each_moves_direction() -> None:
+    r = Reflex()
+    c = r.clearances(_depth(0.5, 4.0)).reshape(7, 7)
+    # Far-left columns look only at the near half, far-right only at the far one; the straight
+    # column's window straddles both, and a 5th percentile reads the near side.
+    assert np.allclose(c[:, 0], 0.5) and np.allclose(c[:, 6], 4.0) and np.allclose(c[:, 3], 0.5)
+    # Unknown depth is near (never flown into); "no return" is far.
+    d = np.full((H, W), np.nan, np.float32)
+    assert r.clearances(d).max() == 0.0
+    assert r.clearances(np.full((H, W), np.inf, np.float32)).min() > 100
+    with pytest.raises(ValueError, match="H x W"):
+        r.clearances(np.zeros((1, H, W)))
+
+
+def test_a_clear_move_passes_a_blocked_one_is_vetoed_to_the_likeliest_clear_one() -> None:
+    r = Reflex(ReflexConfig(guard_m=0.8))
+    depth = _depth(0.5, 4.0)
+    right = 3 * 7 + 6  # straight row, far right: clear
+    assert r(right, _uniform(), depth).kind == "pass"
+    probs = np.zeros(GRID.n_actions)
+    probs[3 * 7 + 0] = 0.6  # the policy's favourite: far left, into the wall
+    probs[2 * 7 + 5] = 0.3  # its next best is clear
+    probs[3 * 7 + 6] = 0.1
+    out = r(3 * 7 + 0, probs, depth)
+    assert (out.kind, out.action, out.turn_deg) == ("veto", 2 * 7 + 5, 0)
+    assert out.clearance_m == pytest.approx(4.0)
+    assert r.counts == {"pass": 1, "veto": 1, "turn": 0, "forced": 0}
+
+
+def test_boxed_in_it_turns_toward_the_clearer_side_keeps_that_side_then_forces_the_clearest_move() -> None:
+    r = Reflex(ReflexConfig(guard_m=0.8, turn_deg=20, max_turns=3))
+    boxed_right_clearer = _depth(0.3, 0.6)
+    first = r(24, _uniform(), boxed_right_clearer)
+    assert (first.kind, first.turn_deg, first.action) == ("turn", 20, 24)  # clockwise: to the right
+    # Now the left reads clearer, but a turn in progress keeps its side (no dithering).
+    assert r(24, _uniform(), _depth(0.6, 0.3)).turn_deg == 20
+    assert r(24, _uniform(), _depth(0.6, 0.3)).turn_deg == 20
+    forced = r(24, _uniform(), boxed_right_clearer)  # max_turns reached: fly the clearest move
+    assert forced.kind == "forced" and forced.action % 7 in (5, 6) and forced.clearance_m == pytest.approx(0.6)
+    # A fresh escape picks its side again: the left this time.
+    assert r(24, _uniform(), _depth(0.6, 0.3)).turn_deg == -20
+    assert r(24, _uniform(), _depth(4.0, 4.0)).kind == "pass"  # clear again: the escape is over
+    assert r(24, _uniform(), _depth(0.6, 0.3)).turn_deg == -20
+    assert r.counts == {"pass": 1, "veto": 0, "turn": 5, "forced": 1}
+    r.reset()
+    assert r.counts == {"pass": 0, "veto": 0, "turn": 0, "forced": 0}
+
+
+def test_settings_are_checked() -> None:
+    for bad in ({"guard_m": 0}, {"turn_deg": 0}, {"max_turns": 0}, {"window_deg": 95}, {"percentile": 101}):
+        with pytest.raises(ValueError):
+            ReflexConfig(**bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown reflex setting"):
+        ReflexConfig.from_dict({"guard": 1.0})
+    assert ReflexConfig.from_dict({"guard_m": 1.0}).guard_m == 1.0
+
+
+class _Relative:
+    name, kind, span_min = "rel", "inverse", 0.05
+
+    def estimate(self, rgb: np.ndarray) -> np.ndarray:
+        return np.ones(rgb.shape[:2], np.float32)
+
+
+class _Failing(_Relative):
+    kind = "metric"
+
+    def estimate(self, rgb: np.ndarray) -> np.ndarray:
+        raise RuntimeError("no estimate")
+
+
+def test_relative_depth_is_refused_and_a_failed_estimate_keeps_nothing() -> None:
+    with pytest.raises(ValueError, match="reads metres"):
+        needs_metric(_Relative(), "--depth student")
+    with pytest.raises(ValueError, match="reads metres"):
+        Pipeline(_Relative(), HeuristicPolicy(), reflex=Reflex())
+    keep = KeepLast(_Failing())
+    keep.last = np.zeros((2, 2))
+    with pytest.raises(RuntimeError):
+        keep.estimate(np.zeros((2, 2, 3), np.uint8))
+    assert keep.last is None
+
+
+class _Metric:
+    """A metric backend whose estimate is the wall image (as the metric student's output would be)."""
+
+    name, kind, span_min = "metric-fake", "metric", 0.05
+
+    def __init__(self, depth: np.ndarray) -> None:
+        self.depth = depth
+
+    def estimate(self, rgb: np.ndarray) -> np.ndarray:
+        return self.depth.copy()
+
+
+def test_the_pilot_pipeline_applies_the_reflex_to_the_depth_its_view_came_from() -> None:
+    depth = _depth(0.3, 0.6)
+    jpeg = encode_jpeg(np.full((240, 320, 3), 90, np.uint8), 85)
+    att = encode(CameraHeader(seq=7, stamp_ns=1, width=320, height=240))
+    p = Pipeline(_Metric(depth), HeuristicPolicy(), reflex=Reflex())
+    d = p.decide(Frame(jpeg, att, 0, 1))
+    assert d is not None and d.reflex is not None
+    expected = Reflex()(d.policy_action, d.probs, depth)
+    assert d.reflex == expected and d.reflex.kind == "turn" and d.reflex.turn_deg == 20
+    assert d.action == d.policy_action  # a turn does not fly the policy's move
+    assert d.latency_ms["reflex"] >= 0
+    # Without a reflex: no reflex field, the policy's move is the move.
+    d2 = Pipeline(_Metric(depth), HeuristicPolicy()).decide(Frame(jpeg, att, 0, 2))
+    assert d2 is not None and d2.reflex is None and d2.action == d2.policy_action
+
+
+def test_turn_commands_are_a_lone_cw_or_ccw_and_a_yaw_only_rc() -> None:
+    assert ActionGrid.turn_commands(20) == [MoveCmd(op="cw", deg=20)]
+    assert ActionGrid.turn_commands(-20) == [MoveCmd(op="ccw", deg=20)]
+    assert ActionGrid.turn_commands(0) == []
+    rc = ActionGrid.turn_rc(-20, 0.5)
+    assert isinstance(rc, RcCmd) and (rc.lr, rc.fb, rc.ud, rc.yaw, rc.ttl_ms) == (0, 0, 0, -40, 750)
+    with pytest.raises(ValueError, match="> 100"):
+        ActionGrid.turn_rc(90, 0.5)
+
+
+@pytest.mark.parametrize("mode", ["step", "rc"])
+def test_the_env_turns_in_place_and_counts_a_step(mode: str) -> None:
+    env = gym.make("sim:MavNav-v0", arena="hallway", mode=mode, max_steps=50)
+    try:
+        _, info0 = env.reset(seed=0, options={"start_index": 0})
+        x0, y0, _, yaw0 = info0["pose"]
+        obs, _, term, trunc, info = extras(env).turn(20)
+        x, y, _, yaw = info["pose"]
+        turned = (yaw - yaw0 + 180) % 360 - 180
+        if mode == "step":
+            assert turned == pytest.approx(20, abs=1e-6) and (x, y) == pytest.approx((x0, y0))
+        else:  # the dynamics: about the asked turn, little drift
+            assert 10 < turned < 30 and math.hypot(x - x0, y - y0) < 0.1
+        assert info["steps"] == 1 and info["step_m"] < 0.1 and not term and not trunc
+        assert obs.shape == (1, 128, 128)
+        # depth_m is the frame the observation came from (no new render).
+        d = extras(env).depth_m()
+        assert d.shape == (96, 128) and d.dtype == np.float32 and d.min() > 0
+    finally:
+        env.close()
+
+
+def test_eval_with_the_reflex_counts_each_decision_and_flies_the_sim_truth_depth() -> None:
+    spec = EvalSpec(
+        arenas=[("hallway", "medium")], policies=["heuristic"], runs=2, cap_m=15.0, reflex=True
+    )
+    records, _ = evaluate(spec)
+    assert len(records) == 2
+    for rec in records:
+        assert set(rec.reflex) == {"pass", "veto", "turn", "forced"}
+        # One reflex decision per step: a move (pass, veto, forced) or a turn in place.
+        assert sum(rec.reflex.values()) == rec.steps
+    plain, _ = evaluate(EvalSpec(arenas=[("hallway", "medium")], policies=["heuristic"], runs=1, cap_m=15.0))
+    assert plain[0].reflex == {}
+
+
+def test_fly_refuses_a_reflex_without_its_depth() -> None:
+    env = gym.make("sim:MavNav-v0", arena="hallway")
+    try:
+        with pytest.raises(ValueError, match="depth_of"):
+            fly(env, HeuristicPolicy(), lambda e, o: o[0], seed=0, start_index=0, cap_m=5, max_steps=5,
+                label={}, reflex=Reflex())  # fmt: skip
+    finally:
+        env.close()
+
+
+def test_sim_truth_backend_is_metric() -> None:
+    needs_metric(SimTruthBackend(), "--depth sim-truth")  # the reflex may read it
