@@ -93,6 +93,14 @@ def main() -> None:
     ap.add_argument(
         "--guard-on", choices=("estimate", "sim-truth"), default="estimate", help="(default: estimate)"
     )
+    ap.add_argument(
+        "--escape-deg", type=float, default=0.0,
+        help="when no move is clear, turn in place by this much until one is (default: 0, off)",
+    )
+    ap.add_argument(
+        "--escape-when", choices=("none-clear", "chosen-blocked", "veto-then-none-clear"),
+        default="none-clear", help="(default: none-clear)",
+    )
     ap.add_argument("--cap-m", type=float, default=100.0, help="(default: 100)")
     ap.add_argument("--json", help="also write the per-run figures here")
     args = ap.parse_args()
@@ -122,26 +130,50 @@ def main() -> None:
         )
     seen: dict[str, Any] = {}
 
-    def view_fn(e: Any, obs: np.ndarray) -> np.ndarray:
+    def view_fn(e: Any, obs: np.ndarray | None) -> np.ndarray:
+        seen["env"] = e
+        if obs is None:
+            obs = e.unwrapped._observe()[0]
         rgb, depth = extras(e).render_rgbd(320, 240)
         seen["truth"] = np.asarray(depth, dtype=np.float32)
         return np.asarray(obs)[0] if backend is None else pilot(rgb)
 
     class Guarded:
         def __init__(self) -> None:
-            self.decisions = self.vetoes = 0
+            self.decisions = self.vetoes = self.turns = self.escapes = 0
             self.last: list[tuple[int, float, float]] = []
 
         def act(self, view: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
             a, probs = pol.act(view)
             self.decisions += 1
             truth = clearances(seen["truth"], grid, args.window_deg)
-            if args.guard_m > 0:
+            def reading() -> np.ndarray:
                 if args.guard_on == "sim-truth":
-                    read = truth
-                else:  # a metric student's estimate of this very frame (checked at start)
-                    assert backend is not None and backend.last is not None
-                    read = clearances(backend.last, grid, args.window_deg)
+                    return clearances(seen["truth"], grid, args.window_deg)
+                assert backend is not None and backend.last is not None
+                return clearances(backend.last, grid, args.window_deg)
+
+            if args.guard_m > 0 and args.escape_deg > 0:
+                read = reading()
+                if args.escape_when == "veto-then-none-clear" and read[a] < args.guard_m and read.max() >= args.guard_m:
+                    self.vetoes += 1
+                    ok = read >= args.guard_m
+                    a = int(np.argmax(np.where(ok, probs, -1.0)))
+                elif (read[a] if args.escape_when == "chosen-blocked" else read.max()) < args.guard_m:
+                    self.escapes += 1
+                    cols = read.reshape(7, 7).max(axis=0)
+                    sign = 1.0 if cols[4:].mean() > cols[:3].mean() else -1.0
+                    for _ in range(int(360 / args.escape_deg)):
+                        seen["env"].unwrapped.vehicle.teleport_step(sign * args.escape_deg, 0.0, 0.0)
+                        self.turns += 1
+                        view = view_fn(seen["env"], None)
+                        read = reading()
+                        if read.max() >= args.guard_m:
+                            break
+                    a, probs = pol.act(view)
+                    truth = clearances(seen["truth"], grid, args.window_deg)
+            elif args.guard_m > 0:
+                read = reading()
                 if read[a] < args.guard_m:
                     self.vetoes += 1
                     ok = read >= args.guard_m
@@ -176,7 +208,7 @@ def main() -> None:
         f"< {grid.step_m} m at the last decision | ... where some move had >= {grid.step_m + 0.3:.1f} m |\n"
         f"|---|---|---|---|---|\n"
         f"| {msf.mean():.1f} ± {msf.std(ddof=1) / math.sqrt(len(msf)):.1f} m | {len(crashes)}/{len(rows)} "
-        f"| {actor.vetoes / max(actor.decisions, 1):.1%} | {in_front}/{len(crashes)} "
+        f"| {actor.vetoes / max(actor.decisions, 1):.1%} (escapes {actor.escapes}, turns {actor.turns}) | {in_front}/{len(crashes)} "
         f"| {escapable}/{len(crashes)} |"
     )
     if args.json:

@@ -145,7 +145,10 @@ def flight(hub: zenoh.Session, zenoh_endpoint: str, procs: Procs) -> Iterator[di
     alive = Presence(hub, keys.alive_any())
     try:
         assert alive.wait_for(lambda a: keys.alive("sim") in a, 60), Procs.output(sim)
-        pilot = procs.start("-m", "gcs", "fly", "--takeoff", "--depth", "sim-truth", *z, name="pilot")
+        # With the reflex on (the simulator's depth is metric): the page shows what it did.
+        pilot = procs.start(
+            "-m", "gcs", "fly", "--takeoff", "--depth", "sim-truth", "--reflex", *z, name="pilot"
+        )  # fmt: skip
         console, url = start_console(procs, zenoh_endpoint, keys.vehicle)
         assert wait_until(lambda: bool(watch.states) and watch.state().flying, 90), Procs.output(pilot)[
             -3000:
@@ -172,6 +175,8 @@ def test_console_watch_take_control_teleop_close_release_land_emergency(flight: 
         assert page_stats(d)["views"] >= 1
         cells = d.find_elements("css selector", "#grid div")
         assert len(cells) == 49 and len(d.find_elements("css selector", "#grid div.chosen")) == 1
+        info = d.find_element("id", "decision-info").get_attribute("textContent")
+        assert re.search(r"reflex: (pass, [\d.]+ m clear|veto of the policy's \d+|boxed in, turning)", info), info
         assert not d.find_element("id", "stale").is_displayed()
         assert wait_until(lambda: page_stats(d)["mapBoxes"] > 4, 5)  # the hallway's walls (sim/map)
         lat = page_stats(d)["latencies"]

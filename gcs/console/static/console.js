@@ -180,7 +180,19 @@ function updateGrid(d) {
     cell.title = `action ${i}: p=${p[i].toFixed(3)}`;
   }
   if (d.seq !== stats.lastDecisionSeq) { stats.decisions += 1; stats.lastDecisionSeq = d.seq; }
-  $("decision-info").textContent = `action ${d.action} p=${p[d.action].toFixed(2)} (${d.policy || d.mode})`;
+  $("decision-info").textContent =
+    `action ${d.action} p=${p[d.action].toFixed(2)} (${d.policy || d.mode})${reflexText(d)}`;
+}
+
+// What the pilot's reflex made of the decision (gcs fly --reflex); nothing when it is off.
+function reflexText(d) {
+  if (!d.reflex || d.reflex === "off") return "";
+  if (d.reflex === "turn") {
+    return ` · reflex: boxed in, turning ${d.turn_deg > 0 ? "right" : "left"} ${Math.abs(d.turn_deg)}° in place`;
+  }
+  if (d.reflex === "veto") return ` · reflex: veto of the policy's ${d.policy_action} (blocked)`;
+  const c = d.clearance_m === null || d.clearance_m === undefined ? "" : `, ${fmt(d.clearance_m, 1)} m clear`;
+  return ` · reflex: ${d.reflex}${c}`;
 }
 
 function addEvent(e) {
