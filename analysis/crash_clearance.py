@@ -31,28 +31,17 @@ from typing import Any
 
 import numpy as np
 
-from shared.camera import HFOV_DEG, VFOV_DEG
+from gcs.pilot.reflex import Reflex, ReflexConfig
 from shared.grid import ActionGrid
 
 CLEARANCE_PCT = 5.0
 
 
 def clearances(depth_m: np.ndarray, grid: ActionGrid, window_deg: float) -> np.ndarray:
-    """Per move: a low percentile of ``depth_m`` (metres, HxW, the camera's FOV) in its direction."""
-    h, w = depth_m.shape
-    fx = (w / 2) / math.tan(math.radians(HFOV_DEG / 2))
-    fy = (h / 2) / math.tan(math.radians(VFOV_DEG / 2))
-    out = np.zeros(grid.n_actions)
-    for a in range(grid.n_actions):
-        m = grid.decode(a)
-        psi, theta = (m.col - grid.centre) * grid.d_psi_deg, m.climb_deg
-        u0 = w / 2 + fx * math.tan(math.radians(psi - window_deg))
-        u1 = w / 2 + fx * math.tan(math.radians(psi + window_deg))
-        v0 = h / 2 - fy * math.tan(math.radians(theta + window_deg))
-        v1 = h / 2 - fy * math.tan(math.radians(theta - window_deg))
-        win = depth_m[max(0, int(v0)) : min(h, math.ceil(v1)), max(0, int(u0)) : min(w, math.ceil(u1))]
-        out[a] = float(np.percentile(win, CLEARANCE_PCT)) if win.size else 0.0
-    return out
+    """Per move: a low percentile of ``depth_m`` (metres, HxW, the camera's FOV) in its direction:
+    the pilot's reflex's own measure (``gcs.pilot.reflex``)."""
+    cfg = ReflexConfig(window_deg=window_deg, percentile=CLEARANCE_PCT)
+    return Reflex(cfg, grid).clearances(depth_m)
 
 
 class _Recording:
@@ -93,14 +82,6 @@ def main() -> None:
     ap.add_argument(
         "--guard-on", choices=("estimate", "sim-truth"), default="estimate", help="(default: estimate)"
     )
-    ap.add_argument(
-        "--escape-deg", type=float, default=0.0,
-        help="when no move is clear, turn in place by this much until one is (default: 0, off)",
-    )
-    ap.add_argument(
-        "--escape-when", choices=("none-clear", "chosen-blocked", "veto-then-none-clear"),
-        default="none-clear", help="(default: none-clear)",
-    )
     ap.add_argument("--cap-m", type=float, default=100.0, help="(default: 100)")
     ap.add_argument("--json", help="also write the per-run figures here")
     args = ap.parse_args()
@@ -130,50 +111,26 @@ def main() -> None:
         )
     seen: dict[str, Any] = {}
 
-    def view_fn(e: Any, obs: np.ndarray | None) -> np.ndarray:
-        seen["env"] = e
-        if obs is None:
-            obs = e.unwrapped._observe()[0]
+    def view_fn(e: Any, obs: np.ndarray) -> np.ndarray:
         rgb, depth = extras(e).render_rgbd(320, 240)
         seen["truth"] = np.asarray(depth, dtype=np.float32)
         return np.asarray(obs)[0] if backend is None else pilot(rgb)
 
     class Guarded:
         def __init__(self) -> None:
-            self.decisions = self.vetoes = self.turns = self.escapes = 0
+            self.decisions = self.vetoes = 0
             self.last: list[tuple[int, float, float]] = []
 
         def act(self, view: np.ndarray, rng: np.random.Generator | None = None) -> tuple[int, np.ndarray]:
             a, probs = pol.act(view)
             self.decisions += 1
             truth = clearances(seen["truth"], grid, args.window_deg)
-            def reading() -> np.ndarray:
+            if args.guard_m > 0:
                 if args.guard_on == "sim-truth":
-                    return clearances(seen["truth"], grid, args.window_deg)
-                assert backend is not None and backend.last is not None
-                return clearances(backend.last, grid, args.window_deg)
-
-            if args.guard_m > 0 and args.escape_deg > 0:
-                read = reading()
-                if args.escape_when == "veto-then-none-clear" and read[a] < args.guard_m and read.max() >= args.guard_m:
-                    self.vetoes += 1
-                    ok = read >= args.guard_m
-                    a = int(np.argmax(np.where(ok, probs, -1.0)))
-                elif (read[a] if args.escape_when == "chosen-blocked" else read.max()) < args.guard_m:
-                    self.escapes += 1
-                    cols = read.reshape(7, 7).max(axis=0)
-                    sign = 1.0 if cols[4:].mean() > cols[:3].mean() else -1.0
-                    for _ in range(int(360 / args.escape_deg)):
-                        seen["env"].unwrapped.vehicle.teleport_step(sign * args.escape_deg, 0.0, 0.0)
-                        self.turns += 1
-                        view = view_fn(seen["env"], None)
-                        read = reading()
-                        if read.max() >= args.guard_m:
-                            break
-                    a, probs = pol.act(view)
-                    truth = clearances(seen["truth"], grid, args.window_deg)
-            elif args.guard_m > 0:
-                read = reading()
+                    read = truth
+                else:  # a metric student's estimate of this very frame (checked at start)
+                    assert backend is not None and backend.last is not None
+                    read = clearances(backend.last, grid, args.window_deg)
                 if read[a] < args.guard_m:
                     self.vetoes += 1
                     ok = read >= args.guard_m
@@ -208,7 +165,7 @@ def main() -> None:
         f"< {grid.step_m} m at the last decision | ... where some move had >= {grid.step_m + 0.3:.1f} m |\n"
         f"|---|---|---|---|---|\n"
         f"| {msf.mean():.1f} ± {msf.std(ddof=1) / math.sqrt(len(msf)):.1f} m | {len(crashes)}/{len(rows)} "
-        f"| {actor.vetoes / max(actor.decisions, 1):.1%} (escapes {actor.escapes}, turns {actor.turns}) | {in_front}/{len(crashes)} "
+        f"| {actor.vetoes / max(actor.decisions, 1):.1%} | {in_front}/{len(crashes)} "
         f"| {escapable}/{len(crashes)} |"
     )
     if args.json:
