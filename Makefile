@@ -57,7 +57,7 @@ JOBS ?= 2
 ARENAS := --arena hallway --arena testbed:low --arena testbed:medium --arena testbed:high --arena warehouse
 EVAL := $(PY) -m gcs eval --jobs $(JOBS) --runs 10 --cap-m 5000 --seed 0 $(ARENAS)
 
-.PHONY: results select-checkpoint eval-sim-truth eval-student eval-both-ways eval-rc eval-sitl dagger main-job-starts table1 bench-all
+.PHONY: results select-checkpoint eval-sim-truth eval-student eval-both-ways eval-rc eval-reflex eval-sitl dagger main-job-starts table1 bench-all
 
 # Model selection on validation arenas, never on the held-out ones: fresh procedural `meta`
 # layouts (seeds 1000+, training draws its own), 40 runs, 1000 m cap, simulator depth. Pass the
@@ -106,6 +106,19 @@ eval-rc: setup
 	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 100 --seed 0 $(STUDENT_ARENAS) \
 	  --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime --mode rc \
 	  --out docs/results/eval-rc-20
+
+# The pilot with its reflex (gcs fly --reflex: the metric student, guard REFLEX_GUARD_M), on the
+# held-out arenas as eval-student, eval-both-ways and eval-rc fly the pilot without it
+# (docs/results/reflex/SELECTION.md chose the guard on tuning layouts).
+REFLEX_GUARD_M ?= 1.0
+REFLEX := --reflex --reflex-guard-m $(REFLEX_GUARD_M) --depth student --depth-engine onnxruntime
+eval-reflex: setup
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 500 --seed 0 $(STUDENT_ARENAS) \
+	  --policy $(POLICY) $(REFLEX) --out docs/results/reflex/eval-student
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 50 --seed 0 --arena hallway \
+	  --policy $(POLICY) $(REFLEX) --start-yaw-offset 180 --out docs/results/reflex/eval-both-ways-turned
+	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 100 --seed 0 $(STUDENT_ARENAS) \
+	  --policy $(POLICY) --policy heuristic $(REFLEX) --mode rc --out docs/results/reflex/eval-rc
 
 # Software in the loop: sim --tello -> edge -> gcs fly, real processes in real time, 5 runs per
 # arena at a 50 m cap, beside the in-process student evaluation of the same start poses.

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 from gcs.assets import shipped_policy
+from gcs.pilot.reflex import ReflexConfig
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +65,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="how the student runs in the pilot (default onnxruntime)",
     )
     parser.add_argument(
+        "--reflex",
+        action="store_true",
+        help="the pilot flies with its reflex (gcs fly --reflex; the student is then the metric one)",
+    )
+    parser.add_argument(
+        "--reflex-guard-m",
+        type=float,
+        default=ReflexConfig().guard_m,
+        metavar="M",
+        help=f"the reflex's guard (default {ReflexConfig().guard_m})",
+    )
+    parser.add_argument(
         "--compare", action="store_true", help="also fly the same seeds and cap in process, side by side"
     )
     parser.add_argument("--no-plots", action="store_true", help="JSON and tables only")
@@ -82,7 +95,12 @@ def run(args: argparse.Namespace) -> int:
         log.error("policy file not found: %s (expected a .pt policy file, or heuristic)", args.policy)
         return 2
     arenas = [(n, d or args.density) for n, d in map(_arena, args.arena or ["hallway"])]
+    if not args.reflex_guard_m > 0:
+        log.error("--reflex-guard-m %s: the guard must be > 0 m", args.reflex_guard_m)
+        return 2
     fly_args = ["--depth-engine", args.depth_engine] if args.depth == "student" else []
+    if args.reflex:
+        fly_args += ["--reflex", "--reflex-guard-m", str(args.reflex_guard_m)]
     spec = SitlSpec(
         arenas=arenas,
         policy=args.policy,
@@ -110,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         "seed": spec.seed,
         "depth": spec.depth,
         "policy": spec.policy,
+        "reflex": {"guard_m": args.reflex_guard_m} if args.reflex else None,
         "arenas": [f"{a}:{d}" for a, d in arenas],
         "time_limit_s": spec.flight_limit_s(),
         "ended": ends,
@@ -126,7 +145,12 @@ def run(args: argparse.Namespace) -> int:
             from gcs.depth import make_backend
 
             opts = {"engine": args.depth_engine, "threads": 1} if args.depth == "student" else {}
-            backend = make_backend(args.depth, **opts)
+            model = None
+            if args.reflex and args.depth == "student":
+                from gcs.assets import shipped_metric_student
+
+                model = shipped_metric_student()  # what gcs fly --reflex picks: the reflex reads metres
+            backend = make_backend(args.depth, model, **opts)
         inproc, _ = evaluate(
             EvalSpec(
                 arenas=arenas,
@@ -135,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 cap_m=args.cap_m,
                 depth=args.depth,
+                reflex=args.reflex,
+                reflex_guard_m=args.reflex_guard_m,
             ),
             backend,
         )

@@ -163,7 +163,7 @@ class DepthOptions:
         """:func:`make_backend` ``backend`` with these options, on ``device`` (a torch device or
         its string; None: the CPU).
 
-        ``metric``: the policy's view needs metric depth (view contract version 2). Then
+        ``metric``: metric depth is needed (view contract version 2, or the pilot's reflex). Then
         ``student`` with no model named (no ``--depth-model``, no ``$MAVNAV_STUDENT_MODEL``) is
         the shipped *metric* student, not the shipped relative one, which could not make the view.
         """
@@ -176,7 +176,7 @@ class DepthOptions:
 
             model = shipped_metric_student()
             logging.getLogger(__name__).info(
-                "the policy's view needs metric depth: the shipped metric student %s", model
+                "metric depth needed (a version-2 view, or the reflex): the shipped metric student %s", model
             )
         if backend in ("depth-anything", "onnx") and self.size:
             opts["input_size"] = self.size

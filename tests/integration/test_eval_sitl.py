@@ -1,7 +1,8 @@
 """``gcs eval-sitl``: a short real run through ``sim --tello`` -> ``edge`` -> ``gcs fly``.
 
 Distance comes from the emulator's ``sim/truth`` key; the in-process comparison flies the same
-start pose. Real processes, real UDP, real H.264, the shipped student depth network and policy.
+start pose. Real processes, real UDP, real H.264, the shipped policy, flown with the pilot's reflex
+on the shipped metric student depth network.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def test_eval_sitl_flies_the_chain_and_measures_from_the_simulators_truth(tmp_pa
     out = tmp_path / "sitl"
     r = subprocess.run(
         [sys.executable, "-m", "gcs", "eval-sitl", "--runs", "1", "--cap-m", "1.5", "--compare",
-         "--no-plots", "--out", str(out)],
+         "--no-plots", "--reflex", "--out", str(out)],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -49,8 +50,13 @@ def test_eval_sitl_flies_the_chain_and_measures_from_the_simulators_truth(tmp_pa
     logs = out / "logs" / "hallway-medium-0"
     for name in ("emulator", "edge", "pilot"):
         assert (logs / f"{name}.log").stat().st_size > 0
-    assert "Traceback" not in (logs / "pilot.log").read_text()
+    pilot_log = (logs / "pilot.log").read_text()
+    assert "Traceback" not in pilot_log
+    # The pilot flew with its reflex, on the metric student, and so did the in-process comparison.
+    assert "reflex on: guard 0.80 m" in pilot_log and "metric" in pilot_log
+    assert data["meta"]["reflex"] == {"guard_m": 0.8}
     compare = (out / "compare.md").read_text()
     assert "| sitl-step |" in compare and "| step |" in compare
     inproc = json.loads((out / "compare.json").read_text())["in_process"]
     assert inproc[0]["start_index"] == 0 and inproc[0]["depth"] == "student"
+    assert sum(inproc[0]["reflex"].values()) == inproc[0]["steps"] >= 1
