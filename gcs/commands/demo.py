@@ -10,7 +10,8 @@ programs' own logs go to ``sim.log`` and ``pilot.log`` in ``--out``; nothing her
 but to show their last line when a program failed. At the end it prints the flight summary (the
 pilot's ``flight_summary.json``) and writes ``demo.json``: what this process saw on the keys.
 
-Depth is the shipped student network; the policy the shipped D-PPO policy. ``--seed`` and
+The policy is the shipped D-PPO policy, flown with the pilot's reflex on the shipped metric student
+depth network (``--no-reflex``: without the reflex, on the relative student). ``--seed`` and
 ``--start-index`` are the simulator's layout seed and fixed start pose: the default 0/0 is run 0
 of the held-out evaluation.
 
@@ -105,7 +106,7 @@ class DemoConfig:
     mode: Literal["step", "rc"] = "step"
     #: The pilot's reflex (python -m gcs fly --reflex): no move into what the metric depth shows,
     #: a turn in place when every move is blocked; the depth is then the metric student.
-    reflex: bool = False
+    reflex: bool = True
     #: Output folder.
     out: Path | None = field(
         default=None,
@@ -523,8 +524,7 @@ def run(ns: argparse.Namespace) -> int:
         py, "-m", "gcs", "fly", "--takeoff", "--duration", str(args.duration), "--out", str(out),
         "--policy", args.policy, "--depth", args.depth, "--mode", args.mode, *zflags,
     ]  # fmt: skip
-    if args.reflex:
-        pilot_cmd.append("--reflex")
+    pilot_cmd.append("--reflex" if args.reflex else "--no-reflex")
     display = Display(sys.stdout)
     # This process is the router both programs connect to (as zenohd would be): nothing else to run.
     session = open_session(ZenohOptions(mode="router", listen=[endpoint], multicast=False))

@@ -66,8 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--reflex",
-        action="store_true",
-        help="the pilot flies with its reflex (gcs fly --reflex; the student is then the metric one)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the pilot flies with its reflex, as gcs fly does by default (the student is then the "
+        "metric one); --no-reflex: without it (default: on)",
     )
     parser.add_argument(
         "--reflex-guard-m",
@@ -99,8 +101,7 @@ def run(args: argparse.Namespace) -> int:
         log.error("--reflex-guard-m %s: the guard must be > 0 m", args.reflex_guard_m)
         return 2
     fly_args = ["--depth-engine", args.depth_engine] if args.depth == "student" else []
-    if args.reflex:
-        fly_args += ["--reflex", "--reflex-guard-m", str(args.reflex_guard_m)]
+    fly_args += ["--reflex", "--reflex-guard-m", str(args.reflex_guard_m)] if args.reflex else ["--no-reflex"]
     spec = SitlSpec(
         arenas=arenas,
         policy=args.policy,

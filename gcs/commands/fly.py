@@ -2,7 +2,7 @@
 
 Examples::
 
-    python -m gcs fly --takeoff --duration 60 --out runs/fly1     # shipped policy, student depth
+    python -m gcs fly --takeoff --duration 60 --out runs/fly1     # shipped policy, metric student, reflex
     python -m gcs fly --policy heuristic --mode rc --takeoff
     python -m gcs fly --depth sim-truth --takeoff   # with `python -m sim --publish-depth`
 
@@ -88,8 +88,8 @@ class FlyConfig:
     #: The reflex between policy and vehicle (gcs/pilot/reflex.py): a move into what the metric
     #: depth shows nearer than --reflex-guard-m is replaced by the policy's most likely clear one,
     #: and with every move blocked the vehicle turns in place (cw/ccw) until one is clear. Reads
-    #: metres: the default student becomes the metric one.
-    reflex: bool = False
+    #: metres: the default student is then the metric one (--no-reflex: the relative one, as before).
+    reflex: bool = True
     #: The reflex's guard: a move with less clearance than this (m) is blocked.
     reflex_guard_m: float = field(default=ReflexConfig().guard_m, metadata={"metavar": "M"})
     #: Depth backend (sim-truth needs `python -m sim --publish-depth` and is for diagnosis only).

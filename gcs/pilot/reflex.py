@@ -37,8 +37,9 @@ ReflexKind = Literal["pass", "veto", "turn", "forced"]
 class ReflexConfig:
     """The reflex's settings (``gcs fly --reflex``, ``gcs eval --reflex``)."""
 
-    #: A move whose clearance is under this (m) is blocked.
-    guard_m: float = 0.8
+    #: A move whose clearance is under this (m) is blocked (1.0: chosen on tuning layouts, over 0.8,
+    #: by docs/results/reflex/SELECTION.md).
+    guard_m: float = 1.0
     #: One turn in place (whole degrees, as the Tello's ``cw``/``ccw`` take them).
     turn_deg: int = 20
     #: Turns in a row before the clearest move is flown anyway (18 x 20 = a full circle).
@@ -185,5 +186,6 @@ def needs_metric(depth: Any, what: str) -> None:
     if kind != "metric":
         raise ValueError(
             f"the reflex reads metres: {what} gives {kind!r} depth. Use a metric backend "
-            "(--depth student --depth-model models/student/metric.safetensors, or --depth sim-truth)"
+            "(--depth student --depth-model models/student/metric.safetensors, or --depth sim-truth), "
+            "or fly without the reflex (--no-reflex)"
         )

@@ -176,7 +176,8 @@ def test_console_watch_take_control_teleop_close_release_land_emergency(flight: 
         cells = d.find_elements("css selector", "#grid div")
         assert len(cells) == 49 and len(d.find_elements("css selector", "#grid div.chosen")) == 1
         info = d.find_element("id", "decision-info").get_attribute("textContent")
-        assert re.search(r"reflex: (pass, [\d.]+ m clear|veto of the policy's \d+|boxed in, turning)", info), info
+        shown = r"reflex: (pass, [\d.]+ m clear|veto of the policy's \d+|boxed in, turning)"
+        assert re.search(shown, info), info
         assert not d.find_element("id", "stale").is_displayed()
         assert wait_until(lambda: page_stats(d)["mapBoxes"] > 4, 5)  # the hallway's walls (sim/map)
         lat = page_stats(d)["latencies"]

@@ -150,20 +150,27 @@ def test_the_reflex_turns_in_place_when_every_move_is_blocked(
     try:
         # A guard no hallway view can clear: every move is blocked, so the pilot turns in place.
         pilot = _start(
-            procs, zenoh_endpoint, keys.vehicle, "--policy", "heuristic", "--reflex", "--reflex-guard-m", "500"
-        )
+            procs, zenoh_endpoint, keys.vehicle, "--policy", "heuristic", "--reflex", "--reflex-guard-m",
+            "500",
+        )  # fmt: skip
         turns = lambda: [c for c in w.cmds if c.KIND == "move"]  # noqa: E731
         ok = wait_until(lambda: len(turns()) >= 3 or pilot.poll() is not None, 90)
         assert ok and pilot.poll() is None, Procs.output(pilot)[-3000:]
         # Each turn is a lone cw (or ccw) of the reflex's 20 degrees, on the same side: no step.
         assert {(c.op, c.deg) for c in turns()} in ({("cw", 20)}, {("ccw", 20)})
         assert not [c for c in w.cmds if c.KIND == "go"]
+        # The pilot sends a move before it publishes the decision behind it: wait for that too.
+        assert wait_until(lambda: len([x for x in w.decisions if x.reflex != "off"]) >= 3, 10)
         d = [x for x in w.decisions if x.reflex != "off"]
-        assert len(d) >= 3 and all(x.reflex == "turn" and abs(x.turn_deg) == 20 for x in d[:3])
+        assert all(x.reflex == "turn" and abs(x.turn_deg) == 20 for x in d[:3])
         assert all(x.policy_action is not None and x.clearance_m is not None for x in d[:3])
         # The vehicle turned where it was.
         flying = [s for s in w.states if s.flying and s.pose_m is not None]
-        assert wait_until(lambda: abs(((w.states[-1].yaw_deg - flying[0].yaw_deg) + 180) % 360 - 180) > 30, 30)
+
+        def turned() -> float:
+            return abs(((w.states[-1].yaw_deg - flying[0].yaw_deg) + 180) % 360 - 180)
+
+        assert wait_until(lambda: turned() > 30, 30)
         p0, p1 = flying[0].pose_m, w.states[-1].pose_m
         assert p0 is not None and p1 is not None and abs(p1[0] - p0[0]) + abs(p1[1] - p0[1]) < 0.3
     finally:
@@ -204,7 +211,8 @@ def test_collision_in_the_simulator_holds_then_resumes(
     keys = Keyspace(vehicle="simhit")
     w = Watch(hub, keys)
     try:
-        pilot = _start(procs, zenoh_endpoint, keys.vehicle, "--policy", str(policy))
+        # Without the reflex, which would turn it away from the wall (the reflex's own test is above).
+        pilot = _start(procs, zenoh_endpoint, keys.vehicle, "--policy", str(policy), "--no-reflex")
 
         def pilot_event(code: str, prefix: str) -> Event | None:
             return next(

@@ -78,7 +78,8 @@ def test_boxed_in_it_turns_toward_the_clearer_side_keeps_that_side_then_forces_t
     assert r(24, _uniform(), _depth(0.6, 0.3)).turn_deg == 20
     assert r(24, _uniform(), _depth(0.6, 0.3)).turn_deg == 20
     forced = r(24, _uniform(), boxed_right_clearer)  # max_turns reached: fly the clearest move
-    assert forced.kind == "forced" and forced.action % 7 in (5, 6) and forced.clearance_m == pytest.approx(0.6)
+    assert forced.kind == "forced" and forced.action % 7 in (5, 6)
+    assert forced.clearance_m == pytest.approx(0.6)
     # A fresh escape picks its side again: the left this time.
     assert r(24, _uniform(), _depth(0.6, 0.3)).turn_deg == -20
     assert r(24, _uniform(), _depth(4.0, 4.0)).kind == "pass"  # clear again: the escape is over
@@ -184,9 +185,7 @@ def test_the_env_turns_in_place_and_counts_a_step(mode: str) -> None:
 
 
 def test_eval_with_the_reflex_counts_each_decision_and_flies_the_sim_truth_depth() -> None:
-    spec = EvalSpec(
-        arenas=[("hallway", "medium")], policies=["heuristic"], runs=2, cap_m=15.0, reflex=True
-    )
+    spec = EvalSpec(arenas=[("hallway", "medium")], policies=["heuristic"], runs=2, cap_m=15.0, reflex=True)
     records, _ = evaluate(spec)
     assert len(records) == 2
     for rec in records:

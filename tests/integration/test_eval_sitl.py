@@ -30,7 +30,7 @@ def test_eval_sitl_flies_the_chain_and_measures_from_the_simulators_truth(tmp_pa
     out = tmp_path / "sitl"
     r = subprocess.run(
         [sys.executable, "-m", "gcs", "eval-sitl", "--runs", "1", "--cap-m", "1.5", "--compare",
-         "--no-plots", "--reflex", "--out", str(out)],
+         "--no-plots", "--out", str(out)],  # the reflex: on by default
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -53,8 +53,8 @@ def test_eval_sitl_flies_the_chain_and_measures_from_the_simulators_truth(tmp_pa
     pilot_log = (logs / "pilot.log").read_text()
     assert "Traceback" not in pilot_log
     # The pilot flew with its reflex, on the metric student, and so did the in-process comparison.
-    assert "reflex on: guard 0.80 m" in pilot_log and "metric" in pilot_log
-    assert data["meta"]["reflex"] == {"guard_m": 0.8}
+    assert "reflex on: guard 1.00 m" in pilot_log and "metric" in pilot_log
+    assert data["meta"]["reflex"] == {"guard_m": 1.0}
     compare = (out / "compare.md").read_text()
     assert "| sitl-step |" in compare and "| step |" in compare
     inproc = json.loads((out / "compare.json").read_text())["in_process"]

@@ -35,5 +35,6 @@ def test_the_declared_env_has_the_extras_and_the_info_keys() -> None:
 
 
 def test_an_env_without_the_extras_is_named() -> None:
-    with pytest.raises(TypeError, match="lacks policy_settings, render_rgbd, start_pose, arena_map, turn, depth_m"):
+    named = "lacks policy_settings, render_rgbd, start_pose, arena_map, turn, depth_m"
+    with pytest.raises(TypeError, match=named):
         extras(object())
