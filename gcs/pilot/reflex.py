@@ -129,7 +129,7 @@ class Reflex:
         out = np.zeros(self.grid.n_actions)
         for a, (v0, v1, u0, u1) in enumerate(self._windows_for(*d.shape)):
             win = d[v0:v1, u0:u1]
-            out[a] = float(np.percentile(win, self.cfg.percentile)) if win.size else 0.0
+            out[a] = percentile_linear(win.ravel(), self.cfg.percentile) if win.size else 0.0
         return out
 
     def __call__(self, action: int, probs: np.ndarray, depth_m: np.ndarray) -> Reflexed:
@@ -158,6 +158,21 @@ class Reflex:
         self._turns = 0
         self.counts[r.kind] += 1
         return r
+
+
+def percentile_linear(x: np.ndarray, q: float) -> float:
+    """``np.percentile(x, q)`` (its default, linear interpolation) for a 1-D array, by a partial
+    sort of the two order statistics it needs: the same value to float32 rounding (this one
+    interpolates in float64), at a sixth of the cost on the reflex's 49 small windows per decision
+    (np.percentile's per-call overhead made them 5.5 ms on the metric student's 48x64 output)."""
+    n = x.size
+    pos = (n - 1) * q / 100.0
+    k = math.floor(pos)
+    if k >= n - 1:
+        return float(np.max(x))
+    part = np.partition(x, (k, k + 1))
+    lo, hi = float(part[k]), float(part[k + 1])
+    return lo + (hi - lo) * (pos - k)
 
 
 class KeepLast:

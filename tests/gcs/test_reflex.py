@@ -19,7 +19,7 @@ from gcs.evaluation.runner import evaluate, fly
 from gcs.evaluation.spec import EvalSpec
 from gcs.pilot.heuristic import HeuristicPolicy
 from gcs.pilot.pipeline import Frame, Pipeline
-from gcs.pilot.reflex import KeepLast, Reflex, ReflexConfig, needs_metric
+from gcs.pilot.reflex import KeepLast, Reflex, ReflexConfig, needs_metric, percentile_linear
 from shared.camera import encode_jpeg
 from shared.grid import ActionGrid
 from shared.messages import CameraHeader, MoveCmd, RcCmd, encode
@@ -52,6 +52,14 @@ def test_clearance_is_the_low_percentile_in_each_moves_direction() -> None:
     assert r.clearances(np.full((H, W), np.inf, np.float32)).min() > 100
     with pytest.raises(ValueError, match="H x W"):
         r.clearances(np.zeros((1, H, W)))
+
+
+def test_the_fast_percentile_is_numpys_linear_one() -> None:
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 20, 57, 400, 3072):
+        x = (rng.random(n) * 5).astype(np.float32)
+        for q in (0.0, 5.0, 50.0, 99.5, 100.0):
+            assert percentile_linear(x, q) == pytest.approx(float(np.percentile(x, q)), rel=1e-6, abs=1e-7)
 
 
 def test_a_clear_move_passes_a_blocked_one_is_vetoed_to_the_likeliest_clear_one() -> None:
