@@ -100,7 +100,7 @@ def test_boxed_in_it_turns_toward_the_clearer_side_keeps_that_side_then_forces_t
 def test_settings_are_checked() -> None:
     for bad in ({"guard_m": 0}, {"turn_deg": 0}, {"max_turns": 0}, {"window_deg": 95}, {"percentile": 101}):
         with pytest.raises(ValueError):
-            ReflexConfig(**bad)  # type: ignore[arg-type]
+            ReflexConfig(**bad)
     with pytest.raises(ValueError, match="unknown reflex setting"):
         ReflexConfig.from_dict({"guard": 1.0})
     assert ReflexConfig.from_dict({"guard_m": 1.0}).guard_m == 1.0
