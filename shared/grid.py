@@ -156,10 +156,7 @@ class ActionGrid:
                 f"rc yaw would need {yaw:.0f} (> 100) to turn {yaw_deg} degrees in {period_s} s: "
                 "turn less per period or recalibrate"
             )
-        ttl = ttl_ms if ttl_ms is not None else max(1, round(period_s * 1000 * 1.5))
-        if ttl > RC_TTL_MAX_MS:
-            raise ValueError(f"rc ttl {ttl} ms is over the wire's {RC_TTL_MAX_MS} ms limit")
-        return RcCmd(lr=0, fb=0, ud=0, yaw=round(yaw), ttl_ms=ttl)
+        return RcCmd(lr=0, fb=0, ud=0, yaw=round(yaw), ttl_ms=_rc_ttl(period_s, ttl_ms))
 
     def rc_command(
         self, action: int, period_s: float, calib: RcCalibration | None = None, ttl_ms: int | None = None
@@ -182,10 +179,15 @@ class ActionGrid:
                     f"rc {name} would need {val:.0f} (> 100) to cover one step in {period_s} s: "
                     "lengthen the control period or recalibrate"
                 )
-        ttl = ttl_ms if ttl_ms is not None else max(1, round(period_s * 1000 * 1.5))
-        if ttl > RC_TTL_MAX_MS:
-            raise ValueError(
-                f"rc ttl {ttl} ms (1.5 x the {period_s} s period) is over the wire's {RC_TTL_MAX_MS} ms "
-                f"limit: use a control period of at most {RC_TTL_MAX_MS / 1500:.3f} s"
-            )
-        return RcCmd(lr=0, fb=round(fb), ud=round(ud), yaw=round(yaw), ttl_ms=ttl)
+        return RcCmd(lr=0, fb=round(fb), ud=round(ud), yaw=round(yaw), ttl_ms=_rc_ttl(period_s, ttl_ms))
+
+
+def _rc_ttl(period_s: float, ttl_ms: int | None) -> int:
+    """An ``rc``'s ttl: as given, else 1.5 x its period; refused past the wire's ``RC_TTL_MAX_MS``."""
+    ttl = ttl_ms if ttl_ms is not None else max(1, round(period_s * 1000 * 1.5))
+    if ttl > RC_TTL_MAX_MS:
+        raise ValueError(
+            f"rc ttl {ttl} ms (1.5 x the {period_s} s period) is over the wire's {RC_TTL_MAX_MS} ms "
+            f"limit: use a control period of at most {RC_TTL_MAX_MS / 1500:.3f} s"
+        )
+    return ttl
