@@ -46,7 +46,8 @@ never taken for a replay of the previous run's):
 - ``decision``: :class:`shared.messages.Decision` per decision: ``action``, the 49 ``probs``,
   ``latency_ms`` with ``wait`` (frame arrival to processing start), ``decode``, ``depth``,
   ``view``, ``policy``, ``publish`` and ``total`` (frame arrival to command ``put``), ``mode``,
-  ``frame_seq`` (the camera header's ``seq``) and ``policy`` (its name);
+  ``frame_seq`` (the camera header's ``seq``), ``policy`` (its name) and, with the reflex
+  (:mod:`gcs.pilot.reflex`), ``reflex``, ``policy_action``, ``turn_deg`` and ``clearance_m``;
 - ``depth``: the 128x128 uint8 policy view as a grayscale PNG (encoding ``image/png``, 255 =
   nearest), attachment JSON ``{"v": 1, "width": 128, "height": 128, "frame_seq": n}``;
 - ``heartbeat`` at ``heartbeat_hz`` (10 Hz) from its own thread, withheld when the fly loop has
@@ -68,7 +69,8 @@ paid on the ground; a failure there ends the run before take-off (exit reason ``
 ``step`` mode: ``cw``/``ccw`` then ``go``, each waiting for completion (see
 :mod:`gcs.pilot.vehicle`); the next decision uses a frame that arrived after the last move
 finished. ``rc`` mode: every ``rc_period_s`` one ``rc`` with ``ttl_ms = 1.5 x period`` decided on
-the next frame to arrive, so a stalled pilot hovers the vehicle by the dead-man rule.
+the next frame to arrive, so a stalled pilot hovers the vehicle by the dead-man rule. The
+reflex's turn in place is a lone ``cw``/``ccw`` in step mode and a yaw-only ``rc`` in rc mode.
 """
 
 from __future__ import annotations
