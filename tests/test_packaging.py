@@ -65,7 +65,7 @@ from gcs.commands import fly
 print(json.dumps({
     "edge": edge.__file__, "gcs": gcs.__file__, "shared": shared.__file__, "sim": sim.__file__,
     "policy": str(fly.DEFAULT_POLICY), "student": str(assets.shipped_student()),
-    "error_model": str(assets.shipped_error_model()),
+    "metric_student": str(assets.shipped_metric_student()), "error_model": str(assets.shipped_error_model()),
 }))
 """
 #: Where gcs.assets looks, printed by a child (run with -S: no site-packages, no editable install).
@@ -168,7 +168,9 @@ def test_the_wheel_installs_and_flies_from_outside_the_checkout(tmp_path: Path, 
     where = json.loads(_run([sys.executable, "-c", PROBE], 120, cwd=elsewhere, env=env).stdout)
     outside = {k: v for k, v in where.items() if not Path(v).resolve().is_relative_to(site.resolve())}
     assert not outside, f"not from the installed copy in {site}: {outside}"
-    assert all(Path(where[k]).is_file() for k in ("policy", "student", "error_model")), where
+    assert all(Path(where[k]).is_file() for k in ("policy", "student", "metric_student", "error_model")), (
+        where
+    )
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     zflags = ["--no-multicast"]
@@ -190,7 +192,8 @@ def test_the_wheel_installs_and_flies_from_outside_the_checkout(tmp_path: Path, 
     log = Procs.output(pilot)
     assert rc == 0, log[-4000:]
     assert f"policy {Path(where['policy']).resolve()} loaded" in log, log[-4000:]
-    assert f"student depth {where['student']} loaded" in log, log[-4000:]
+    # gcs fly flies its reflex by default, which reads metres: the shipped metric student.
+    assert f"student depth {where['metric_student']} loaded" in log, log[-4000:]
     summary = json.loads((out / "flight_summary.json").read_text())
     assert summary["depth"] == "student" and summary["policy"] == "dppo.pt", summary
     assert summary["took_off"] and summary["landed"] and summary["decisions"] >= 1, summary
