@@ -174,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, fly.threads))
     try:
         fly.depth_options.check(fly.depth)
+        if not fly.reflex_guard_m > 0:
+            raise ValueError(f"--reflex-guard-m {fly.reflex_guard_m}: the guard must be > 0 m")
         try:
             grid = ActionGrid(step_m=fly.step_m)
         except ValueError as e:
