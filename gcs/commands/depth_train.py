@@ -121,14 +121,29 @@ def _collect(
     from tqdm import tqdm
 
     from gcs.depth.data import FrameSet, collect_sim
+    from shared.lifecycle import on_stop_signals
 
     w, h = (int(v) for v in args.render.lower().split("x"))
     cache = None if args.cache is None else args.cache / f"{arena}-{frames}-{seed}-{w}x{h}.npz"
     if cache is not None and cache.is_file():
         log.info("reusing %s", cache)
         return FrameSet.load(str(cache)), True
-    with tqdm(total=frames, desc=f"frames {arena}", unit="frame", disable=args.no_progress) as bar:
-        fs = collect_sim(arena, frames, seed, render_wh=(w, h), env_kwargs=env_kwargs, progress=bar.update)
+    # Ctrl-C while collecting: the handler only sets a flag, and the next frame raises from plain
+    # code. Relying on the default handler's KeyboardInterrupt, a fresh-clone CI run under load
+    # once lost the first Ctrl-C here (the collection went on for 30 s; the cause was not found).
+    asked: list[str] = []
+    restore = on_stop_signals(asked.append)
+
+    def tick(n: int) -> None:
+        bar.update(n)
+        if asked:
+            raise KeyboardInterrupt(asked[0])
+
+    try:
+        with tqdm(total=frames, desc=f"frames {arena}", unit="frame", disable=args.no_progress) as bar:
+            fs = collect_sim(arena, frames, seed, render_wh=(w, h), env_kwargs=env_kwargs, progress=tick)
+    finally:
+        restore()
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         fs.save(str(cache))
