@@ -44,11 +44,14 @@ OUTPUTS = {
 
 
 def _default_outputs(args: argparse.Namespace) -> None:
-    """Fill the output paths left unset, by ``--loss`` (:data:`OUTPUTS`)."""
+    """Fill the output paths left unset, by ``--loss`` (:data:`OUTPUTS`): in ``--out``'s folder
+    when it is given (a trial run written elsewhere must never replace the shipped student's card,
+    error model or report), else in STUDENT_DIR."""
+    folder = STUDENT_DIR if args.out is None else Path(args.out).parent
     for flag, names in OUTPUTS.items():
         dest = flag[2:].replace("-", "_")
         if getattr(args, dest) is None:
-            setattr(args, dest, STUDENT_DIR / names[args.loss == "metric"])
+            setattr(args, dest, folder / names[args.loss == "metric"])
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -101,7 +104,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             flag,
             type=Path,
             default=None,
-            help=f"{what} to write (default: {STUDENT_DIR / rel}; --loss metric: {STUDENT_DIR / met})",
+            help=f"{what} to write (default: {STUDENT_DIR / rel}; --loss metric: {STUDENT_DIR / met})"
+            + ("" if flag == "--out" else "; with --out, the same name in --out's folder"),
         )
     parser.add_argument(
         "--errors-only",

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from gcs.assets import shipped_policy
-from gcs.pilot.reflex import ReflexConfig
+from gcs.pilot.reflex import ReflexConfig, reflex_config
 
 log = logging.getLogger(__name__)
 
@@ -97,8 +97,10 @@ def run(args: argparse.Namespace) -> int:
         log.error("policy file not found: %s (expected a .pt policy file, or heuristic)", args.policy)
         return 2
     arenas = [(n, d or args.density) for n, d in map(_arena, args.arena or ["hallway"])]
-    if not args.reflex_guard_m > 0:
-        log.error("--reflex-guard-m %s: the guard must be > 0 m", args.reflex_guard_m)
+    try:
+        reflex_config(args.reflex_guard_m)
+    except ValueError as e:
+        log.error("%s", e)
         return 2
     fly_args = ["--depth-engine", args.depth_engine] if args.depth == "student" else []
     fly_args += ["--reflex", "--reflex-guard-m", str(args.reflex_guard_m)] if args.reflex else ["--no-reflex"]
@@ -143,15 +145,11 @@ def run(args: argparse.Namespace) -> int:
 
         backend = None
         if args.depth != "sim-truth":
-            from gcs.depth import make_backend
+            from gcs.depth import DepthOptions
 
-            opts = {"engine": args.depth_engine, "threads": 1} if args.depth == "student" else {}
-            model = None
-            if args.reflex and args.depth == "student":
-                from gcs.assets import shipped_metric_student
-
-                model = shipped_metric_student()  # what gcs fly --reflex picks: the reflex reads metres
-            backend = make_backend(args.depth, model, **opts)
+            # The choice gcs fly makes: with the reflex, which reads metres, the metric student.
+            extra = {"threads": 1} if args.depth == "student" else {}
+            backend = DepthOptions(engine=args.depth_engine).build(args.depth, metric=args.reflex, **extra)
         inproc, _ = evaluate(
             EvalSpec(
                 arenas=arenas,

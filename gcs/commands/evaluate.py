@@ -21,6 +21,7 @@ from gcs.assets import shipped_policy
 from gcs.depth import DepthOptions, add_depth_args
 from gcs.device import DeviceOptions, add_device_arg
 from gcs.evaluation.spec import EvalSpec, default_policies
+from gcs.pilot.reflex import reflex_config
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 
 log = logging.getLogger(__name__)
@@ -101,8 +102,7 @@ class EvalConfig:
             raise ValueError(f"--jobs {self.jobs}: need at least one process")
         if spec.step_m is not None and not spec.step_m > 0:
             raise ValueError(f"--step-m {spec.step_m}: the step must be > 0 m")
-        if not spec.reflex_guard_m > 0:
-            raise ValueError(f"--reflex-guard-m {spec.reflex_guard_m}: the guard must be > 0 m")
+        reflex_config(spec.reflex_guard_m)  # refused here, in the flag's words
         if self.out is None:
             raise ValueError("--out DIR is required: where the results go")
         self.depth_options.check(spec.depth)

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 from gcs.assets import shipped_policy
 from gcs.depth import DepthName, DepthOptions, add_depth_args
 from gcs.device import DeviceOptions, add_device_arg
-from gcs.pilot.reflex import ReflexConfig
+from gcs.pilot.reflex import ReflexConfig, reflex_config
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, flag_of
 from shared.grid import ActionGrid
 from shared.lifecycle import on_stop_signals
@@ -174,8 +174,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, fly.threads))
     try:
         fly.depth_options.check(fly.depth)
-        if not fly.reflex_guard_m > 0:
-            raise ValueError(f"--reflex-guard-m {fly.reflex_guard_m}: the guard must be > 0 m")
+        reflex_cfg = reflex_config(fly.reflex_guard_m)
         try:
             grid = ActionGrid(step_m=fly.step_m)
         except ValueError as e:
@@ -229,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
         reflex = None
         if fly.reflex:
             needs_metric(depth, f"--depth {fly.depth}")
-            reflex = Reflex(ReflexConfig(guard_m=fly.reflex_guard_m), grid)
+            reflex = Reflex(reflex_cfg, grid)
             log.info("reflex on: guard %.2f m, turns of %d degrees", fly.reflex_guard_m, reflex.cfg.turn_deg)
     except ContractMismatchError as e:
         # The step is the one difference a flag can make right: say which value the policy needs.

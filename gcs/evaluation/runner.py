@@ -377,18 +377,20 @@ def evaluate(
             # The estimated view follows the env's view contract, which each policy is checked against.
             reflex: Reflex | None = None
             depth_of: Callable[[Any], np.ndarray] | None = None
+            view_backend = backend
+            if spec.reflex:
+                reflex = Reflex(ReflexConfig(guard_m=spec.reflex_guard_m), settings.grid)
+                if truth:
+                    depth_of = _env_depth
+                else:
+                    # The reflex reads the very estimate the view was made from.
+                    needs_metric(backend, f"depth backend {spec.depth!r}")
+                    view_backend = keep = KeepLast(backend)
+                    depth_of = functools.partial(_last_estimate, keep)
             if truth:
                 view_fn: ViewFn = sim_truth_view
-                depth_of = _env_depth
             else:
-                # The reflex reads the very estimate the view was made from.
-                keep = KeepLast(backend)
-                view_fn = backend_view(keep, spec.frame_size, spec.jpeg_quality, settings.view)
-                depth_of = functools.partial(_last_estimate, keep)
-            if spec.reflex:
-                if not truth:
-                    needs_metric(backend, f"depth backend {spec.depth!r}")
-                reflex = Reflex(ReflexConfig(guard_m=spec.reflex_guard_m), settings.grid)
+                view_fn = backend_view(view_backend, spec.frame_size, spec.jpeg_quality, settings.view)
             for p, (_label, actor) in zip(spec.policies, actors, strict=True):
                 trained = getattr(actor, "contract", None)
                 if trained is not None:

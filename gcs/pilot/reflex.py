@@ -70,6 +70,15 @@ class ReflexConfig:
         return cls(**d)
 
 
+def reflex_config(guard_m: float, flag: str = "--reflex-guard-m") -> ReflexConfig:
+    """The reflex's settings from a command line's guard: a bad value is refused (ValueError) in
+    the words of the flag that gave it (``gcs fly``, ``gcs eval`` and ``gcs eval-sitl`` share it)."""
+    try:
+        return ReflexConfig(guard_m=guard_m)
+    except ValueError as e:
+        raise ValueError(f"{flag} {guard_m}: the reflex's {e}") from None
+
+
 @dataclass(frozen=True)
 class Reflexed:
     """What the reflex made of one decision."""

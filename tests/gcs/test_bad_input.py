@@ -59,14 +59,21 @@ CASES: dict[str, tuple[list[str], str]] = {
         ["fly", "--policy", "heuristic", "--depth-model", "/nope"],
         "/nope not found or incomplete; expected a student .safetensors file",
     ),
-    "fly-reflex-guard": (["fly", "--reflex-guard-m", "0"], "--reflex-guard-m 0.0: the guard must be > 0 m"),
+    "fly-reflex-guard": (
+        ["fly", "--reflex-guard-m", "0"],
+        "--reflex-guard-m 0.0: the reflex's guard_m must be > 0 m",
+    ),
     "fly-reflex-on-relative-depth": (
         ["fly", "--depth-model", "models/student/student.safetensors"],
         "the reflex reads metres: --depth student gives 'inverse' depth",
     ),
     "eval-reflex-guard": (
         ["eval", "--policy", "random", "--reflex", "--reflex-guard-m", "-1"],
-        "--reflex-guard-m -1.0: the guard must be > 0 m",
+        "--reflex-guard-m -1.0: the reflex's guard_m must be > 0 m",
+    ),
+    "eval-sitl-reflex-guard": (
+        ["eval-sitl", "--reflex-guard-m", "0"],
+        "--reflex-guard-m 0.0: the reflex's guard_m must be > 0 m",
     ),
 }
 

@@ -214,3 +214,24 @@ def test_depth_train_metric_student_and_its_default_paths(
     assert refit == again
     # A relative fit of a metric student is refused by name.
     assert main(["depth-train", "--errors-only", "--out", str(tmp_path / "metric.safetensors")]) == 2
+
+
+def test_depth_train_outputs_default_beside_out(tmp_path: Path) -> None:
+    """With --out elsewhere, the card, error model and report default beside it: a trial run must
+    never write over the shipped student's files (a session-14 probe did, through these defaults)."""
+    import argparse
+
+    from gcs.commands import depth_train
+
+    parser = argparse.ArgumentParser()
+    depth_train.add_arguments(parser)
+    for loss, names in (("ssi", 0), ("metric", 1)):
+        args = parser.parse_args(["--loss", loss, "--out", str(tmp_path / "trial.safetensors")])
+        depth_train._default_outputs(args)
+        for flag in ("--card", "--error-model", "--report"):
+            got = getattr(args, flag[2:].replace("-", "_"))
+            assert got == tmp_path / depth_train.OUTPUTS[flag][names]
+        args = parser.parse_args(["--loss", loss])
+        depth_train._default_outputs(args)
+        assert args.out == depth_train.STUDENT_DIR / depth_train.OUTPUTS["--out"][names]
+        assert args.card.parent == depth_train.STUDENT_DIR
