@@ -15,13 +15,14 @@ side in ``compare.md``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import time
 from pathlib import Path
 
 from gcs.assets import shipped_policy
-from gcs.pilot.reflex import ReflexConfig, reflex_config
+from gcs.pilot.reflex import ReflexConfig, add_reflex_args
 
 log = logging.getLogger(__name__)
 
@@ -72,17 +73,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "metric one); --no-reflex: without it (default: on)",
     )
     parser.add_argument(
-        "--reflex-guard-m",
-        type=float,
-        default=ReflexConfig().guard_m,
-        metavar="M",
-        help=f"the reflex's guard (default {ReflexConfig().guard_m})",
-    )
-    parser.add_argument(
         "--compare", action="store_true", help="also fly the same seeds and cap in process, side by side"
     )
     parser.add_argument("--no-plots", action="store_true", help="JSON and tables only")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    add_reflex_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,12 +93,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     arenas = [(n, d or args.density) for n, d in map(_arena, args.arena or ["hallway"])]
     try:
-        reflex_config(args.reflex_guard_m)
+        reflex_cfg = ReflexConfig.from_args(args)
     except ValueError as e:
         log.error("%s", e)
         return 2
     fly_args = ["--depth-engine", args.depth_engine] if args.depth == "student" else []
-    fly_args += ["--reflex", "--reflex-guard-m", str(args.reflex_guard_m)] if args.reflex else ["--no-reflex"]
+    fly_args += ["--reflex", *reflex_cfg.to_flags()] if args.reflex else ["--no-reflex"]
     spec = SitlSpec(
         arenas=arenas,
         policy=args.policy,
@@ -131,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         "seed": spec.seed,
         "depth": spec.depth,
         "policy": spec.policy,
-        "reflex": {"guard_m": args.reflex_guard_m} if args.reflex else None,
+        "reflex": dataclasses.asdict(reflex_cfg) if args.reflex else None,
         "arenas": [f"{a}:{d}" for a, d in arenas],
         "time_limit_s": spec.flight_limit_s(),
         "ended": ends,
@@ -159,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
                 cap_m=args.cap_m,
                 depth=args.depth,
                 reflex=args.reflex,
-                reflex_guard_m=args.reflex_guard_m,
+                reflex_options=reflex_cfg,
             ),
             backend,
         )

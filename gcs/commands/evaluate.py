@@ -11,6 +11,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import logging
 import time
@@ -21,7 +22,7 @@ from gcs.assets import shipped_policy
 from gcs.depth import DepthOptions, add_depth_args
 from gcs.device import DeviceOptions, add_device_arg
 from gcs.evaluation.spec import EvalSpec, default_policies
-from gcs.pilot.reflex import reflex_config
+from gcs.pilot.reflex import ReflexConfig, add_reflex_args
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 
 log = logging.getLogger(__name__)
@@ -81,7 +82,12 @@ class EvalConfig:
         # until run() resolves --device.
         spec = replace(dataclass_from_args(EvalSpec, args), device=EvalSpec().device)
         arenas = [_arena(a, cfg.density) for a in cfg.arena or ["hallway"]]
-        spec = replace(spec, arenas=arenas, policies=list(cfg.policy) or default_policies())
+        spec = replace(
+            spec,
+            arenas=arenas,
+            policies=list(cfg.policy) or default_policies(),
+            reflex_options=ReflexConfig.from_args(args),
+        )
         return replace(
             cfg,
             spec=spec,
@@ -102,7 +108,6 @@ class EvalConfig:
             raise ValueError(f"--jobs {self.jobs}: need at least one process")
         if spec.step_m is not None and not spec.step_m > 0:
             raise ValueError(f"--step-m {spec.step_m}: the step must be > 0 m")
-        reflex_config(spec.reflex_guard_m)  # refused here, in the flag's words
         if self.out is None:
             raise ValueError("--out DIR is required: where the results go")
         self.depth_options.check(spec.depth)
@@ -118,6 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataclass_args(parser, EvalSpec, skip=_SPEC_NOT_FLAGS)
     add_device_arg(parser)
     add_depth_args(parser)
+    add_reflex_args(parser)
 
 
 def _plot_curves(cfg: EvalConfig, out: Path) -> int:
@@ -151,8 +157,8 @@ def run(args: argparse.Namespace) -> int:
     from gcs.pilot.reflex import needs_metric
     from gcs.train.envs import probe_env
 
-    cfg = EvalConfig.from_args(args)
     try:
+        cfg = EvalConfig.from_args(args)
         cfg.check()
     except ValueError as e:
         log.error("%s", e)
@@ -233,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
         "frame_size": list(spec.frame_size),
         "jpeg_quality": spec.jpeg_quality,
         "start_yaw_offset_deg": spec.start_yaw_offset_deg,
-        "reflex": {"guard_m": spec.reflex_guard_m} if spec.reflex else None,
+        "reflex": dataclasses.asdict(spec.reflex_options) if spec.reflex else None,
         "arenas": [f"{a}:{d}" for a, d in spec.arenas],
         "policies": spec.policies,
         "wall_s": round(time.monotonic() - t0, 1),

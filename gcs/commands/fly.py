@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 from gcs.assets import shipped_policy
 from gcs.depth import DepthName, DepthOptions, add_depth_args
 from gcs.device import DeviceOptions, add_device_arg
-from gcs.pilot.reflex import ReflexConfig, reflex_config
+from gcs.pilot.reflex import ReflexConfig, add_reflex_args
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, flag_of
 from shared.grid import ActionGrid
 from shared.lifecycle import on_stop_signals
@@ -90,8 +90,8 @@ class FlyConfig:
     #: and with every move blocked the vehicle turns in place (cw/ccw) until one is clear. Reads
     #: metres: the default student is then the metric one (--no-reflex: the relative one, as before).
     reflex: bool = True
-    #: The reflex's guard: a move with less clearance than this (m) is blocked.
-    reflex_guard_m: float = field(default=ReflexConfig().guard_m, metadata={"metavar": "M"})
+    #: The reflex's settings (its own flags: ``--reflex-guard-m`` ..., ``gcs.pilot.reflex``).
+    reflex_options: ReflexConfig = field(default_factory=ReflexConfig)
     #: Depth backend (sim-truth needs `python -m sim --publish-depth` and is for diagnosis only).
     depth: DepthName = "student"
     #: The depth backend's options (``--depth-model`` ...).
@@ -125,6 +125,7 @@ class FlyConfig:
             dataclass_from_args(cls, args),
             depth_options=DepthOptions.from_args(args),
             device_options=DeviceOptions.from_args(args),
+            reflex_options=ReflexConfig.from_args(args),
         )
 
 
@@ -138,11 +139,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataclass_args(parser, FlyConfig)
     add_device_arg(parser)
     add_depth_args(parser)
+    add_reflex_args(parser)
     add_zenoh_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    fly = FlyConfig.from_args(args)
+    try:
+        fly = FlyConfig.from_args(args)
+    except ValueError as e:  # a bad reflex setting, named by its flag
+        log.error("%s", e)
+        return 2
     rc_only = rc_only_given(args)
     if fly.mode == "step" and rc_only:
         # A new user's `--rc-period 5` in step mode flew as if never given: refused, before any work.
@@ -174,7 +180,6 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, fly.threads))
     try:
         fly.depth_options.check(fly.depth)
-        reflex_cfg = reflex_config(fly.reflex_guard_m)
         try:
             grid = ActionGrid(step_m=fly.step_m)
         except ValueError as e:
@@ -228,8 +233,8 @@ def run(args: argparse.Namespace) -> int:
         reflex = None
         if fly.reflex:
             needs_metric(depth, f"--depth {fly.depth}")
-            reflex = Reflex(reflex_cfg, grid)
-            log.info("reflex on: guard %.2f m, turns of %d degrees", fly.reflex_guard_m, reflex.cfg.turn_deg)
+            reflex = Reflex(fly.reflex_options, grid)
+            log.info("reflex on: %s", reflex.cfg)
     except ContractMismatchError as e:
         # The step is the one difference a flag can make right: say which value the policy needs.
         trained = load_policy(fly.policy, None).contract.get("grid", {}).get("step_m")

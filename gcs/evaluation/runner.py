@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 
 from gcs.evaluation.spec import BASELINES, EvalSpec
-from gcs.pilot.reflex import KeepLast, Reflex, ReflexConfig, needs_metric
+from gcs.pilot.reflex import KeepLast, Reflex, needs_metric
 from shared.baselines import RandomActor, StraightActor
 from shared.camera import STREAM_JPEG_QUALITY
 from shared.grid import ActionGrid
@@ -379,7 +379,7 @@ def evaluate(
             depth_of: Callable[[Any], np.ndarray] | None = None
             view_backend = backend
             if spec.reflex:
-                reflex = Reflex(ReflexConfig(guard_m=spec.reflex_guard_m), settings.grid)
+                reflex = Reflex(spec.reflex_options, settings.grid)
                 if truth:
                     depth_of = _env_depth
                 else:

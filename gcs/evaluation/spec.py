@@ -73,8 +73,8 @@ class EvalSpec:
     #: turn in place when every move is blocked), as ``gcs fly --reflex``; needs metric depth
     #: (sim-truth, or a metric student: the default student becomes the metric one).
     reflex: bool = False
-    #: The reflex's guard: a move with less clearance than this (m) is blocked.
-    reflex_guard_m: float = field(default=ReflexConfig().guard_m, metadata={"metavar": "M"})
+    #: The reflex's settings (its own flags: ``--reflex-guard-m`` ..., ``gcs.pilot.reflex``).
+    reflex_options: ReflexConfig = field(default_factory=ReflexConfig)
     #: Where learnt policies run (a resolved ``gcs.device`` string: ``cpu``, ``cuda:0``).
     device: str = "cpu"
 

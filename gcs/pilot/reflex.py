@@ -21,26 +21,42 @@ mode (``shared.grid.ActionGrid.turn_commands`` / ``turn_rc``); the simulator env
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 
 from shared.camera import HFOV_DEG, VFOV_DEG
+from shared.dataclass_cli import add_dataclass_args, dataclass_from_args, flag_of
 from shared.grid import ActionGrid
 
 ReflexKind = Literal["pass", "veto", "turn", "forced"]
 
 
+#: The prefix of the reflex's flags and ``argparse`` attributes (field ``guard_m``: ``--reflex-guard-m``).
+PREFIX = "reflex_"
+
+
+class ReflexSettingError(ValueError):
+    """A bad :class:`ReflexConfig` setting; ``name`` is its field (a command line names its flag)."""
+
+    def __init__(self, name: str, value: Any, why: str) -> None:
+        super().__init__(f"{name} {value}: {why}")
+        self.name, self.value, self.why = name, value, why
+
+
 @dataclass(frozen=True)
 class ReflexConfig:
-    """The reflex's settings (``gcs fly --reflex``, ``gcs eval --reflex``)."""
+    """The reflex's settings: its flags (``--reflex-guard-m`` ..., :func:`add_reflex_args`) in
+    ``gcs fly``, ``gcs eval`` and ``gcs eval-sitl``."""
 
     #: A move whose clearance is under this (m) is blocked (1.0: chosen on tuning layouts, over 0.8,
     #: by docs/results/reflex/SELECTION.md).
-    guard_m: float = 1.0
-    #: One turn in place (whole degrees, as the Tello's ``cw``/``ccw`` take them).
+    guard_m: float = field(default=1.0, metadata={"metavar": "M"})
+    #: One turn in place (whole degrees, as the Tello's cw/ccw take them).
     turn_deg: int = 20
     #: Turns in a row before the clearest move is flown anyway (18 x 20 = a full circle).
     max_turns: int = 18
@@ -48,18 +64,31 @@ class ReflexConfig:
     window_deg: float = 11.0
     #: The percentile of the window's depth that is its clearance (5: a few near pixels count).
     percentile: float = 5.0
+    #: Also the body's swept corridor: what lies ahead within this distance (m) of a move's line
+    #: counts at its distance along the move, so a near obstacle beside the path, narrower than
+    #: the window there, blocks it (0: the window alone).
+    body_radius_m: float = field(default=0.0, metadata={"metavar": "M"})
+    #: After a turn in place, a move must clear this (m) to end the turns.
+    exit_guard_m: float | None = field(default=None, metadata={"metavar": "M", "help_default": "the guard"})
 
     def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> None:
+            raise ReflexSettingError(name, getattr(self, name), why)
+
         if not self.guard_m > 0:
-            raise ValueError(f"guard_m must be > 0 m, got {self.guard_m}")
+            bad("guard_m", "the guard must be > 0 m")
         if not 1 <= self.turn_deg <= 360:
-            raise ValueError(f"turn_deg must be 1..360 (a Tello cw/ccw), got {self.turn_deg}")
+            bad("turn_deg", "a turn must be 1..360 degrees (a Tello cw/ccw)")
         if self.max_turns < 1:
-            raise ValueError(f"max_turns must be >= 1, got {self.max_turns}")
+            bad("max_turns", "must be >= 1")
         if not 0 < self.window_deg < 90:
-            raise ValueError(f"window_deg must be in (0, 90), got {self.window_deg}")
+            bad("window_deg", "must be in (0, 90) degrees")
         if not 0 <= self.percentile <= 100:
-            raise ValueError(f"percentile must be 0..100, got {self.percentile}")
+            bad("percentile", "must be 0..100")
+        if not 0 <= self.body_radius_m < 5:
+            bad("body_radius_m", "must be 0 (off) or a radius under 5 m")
+        if self.exit_guard_m is not None and not self.exit_guard_m >= self.guard_m:
+            bad("exit_guard_m", f"must be at least the guard ({self.guard_m} m)")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ReflexConfig:
@@ -69,14 +98,27 @@ class ReflexConfig:
             raise ValueError(f"unknown reflex setting(s) {unknown}; known: {sorted(known)}")
         return cls(**d)
 
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ReflexConfig:
+        """The settings of :func:`add_reflex_args`' flags; a bad one is refused (ValueError)
+        naming its flag."""
+        try:
+            return dataclass_from_args(cls, args, prefix=PREFIX)
+        except ReflexSettingError as e:
+            raise ValueError(f"{flag_of(e.name, PREFIX)} {e.value}: {e.why}") from None
 
-def reflex_config(guard_m: float, flag: str = "--reflex-guard-m") -> ReflexConfig:
-    """The reflex's settings from a command line's guard: a bad value is refused (ValueError) in
-    the words of the flag that gave it (``gcs fly``, ``gcs eval`` and ``gcs eval-sitl`` share it)."""
-    try:
-        return ReflexConfig(guard_m=guard_m)
-    except ValueError as e:
-        raise ValueError(f"{flag} {guard_m}: the reflex's {e}") from None
+    def to_flags(self) -> list[str]:
+        """The flags that give these settings to another command (``gcs eval-sitl`` -> ``gcs fly``)."""
+        out: list[str] = []
+        for name, value in dataclasses.asdict(self).items():
+            if value is not None:
+                out += [flag_of(name, PREFIX), str(value)]
+        return out
+
+
+def add_reflex_args(parser: argparse.ArgumentParser) -> None:
+    """The :class:`ReflexConfig` flags, in a group ``reflex`` of ``parser``."""
+    add_dataclass_args(parser.add_argument_group("reflex"), ReflexConfig, prefix=PREFIX)
 
 
 @dataclass(frozen=True)
@@ -99,6 +141,7 @@ class Reflex:
         self.cfg = cfg or ReflexConfig()
         self.grid = grid or ActionGrid()
         self._windows: dict[tuple[int, int], list[tuple[int, int, int, int]]] = {}
+        self._rays: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._sign = 0
         self._turns = 0
         #: How often each kind happened since the last reset.
@@ -128,9 +171,39 @@ class Reflex:
             self._windows[key] = wins
         return self._windows[key]
 
+    def _corridor_for(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per move and pixel, for an h x w z-depth image: ``along`` and ``off``, a point's distance
+        along the move's line and from it per metre of z-depth (a pixel's ray (x/z, y/z, 1) against
+        the move's unit direction), and ``k``, each move's rank of nearest point that is its
+        clearance (``percentile`` of its window's pixel count, as the window's own measure)."""
+        key = (h, w)
+        if key not in self._rays:
+            g = self.grid
+            fx = (w / 2) / math.tan(math.radians(HFOV_DEG / 2))
+            fy = (h / 2) / math.tan(math.radians(VFOV_DEG / 2))
+            x = (np.arange(w) + 0.5 - w / 2) / fx  # right
+            y = (h / 2 - np.arange(h) - 0.5) / fy  # up
+            ray = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((h, w))), -1).reshape(-1, 3)
+            dirs = []
+            for a in range(g.n_actions):
+                m = g.decode(a)
+                psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
+                dirs.append(
+                    (math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi))
+                )
+            along = np.asarray(dirs) @ ray.T  # (moves, pixels)
+            off = np.sqrt(np.maximum((ray * ray).sum(1)[None, :] - along**2, 0.0))
+            sizes = np.array([(v1 - v0) * (u1 - u0) for v0, v1, u0, u1 in self._windows_for(h, w)])
+            k = np.maximum(1, np.floor(sizes * self.cfg.percentile / 100.0)).astype(int)
+            self._rays[key] = (along, off, k)
+        return self._rays[key]
+
     def clearances(self, depth_m: np.ndarray) -> np.ndarray:
-        """Per move (49), the ``percentile`` of ``depth_m`` (metres, H x W over the camera's FOV)
-        in its window. Unknown depth (NaN) counts as near, "no return" (+inf) as far."""
+        """Per move (49), the ``percentile`` of ``depth_m`` (metres, H x W z-depth over the camera's
+        FOV) in its window; with ``body_radius_m``, the nearer of that and the body's corridor: the
+        ``k``-th nearest distance along the move of the points ahead within ``body_radius_m`` of its
+        line (none: the corridor is clear as far as the image shows). Unknown depth (NaN) counts
+        as near, "no return" (+inf) as far."""
         d = np.asarray(depth_m, dtype=np.float32)
         if d.ndim != 2:
             raise ValueError(f"the reflex needs an H x W metric depth image, got shape {d.shape}")
@@ -139,12 +212,22 @@ class Reflex:
         for a, (v0, v1, u0, u1) in enumerate(self._windows_for(*d.shape)):
             win = d[v0:v1, u0:u1]
             out[a] = percentile_linear(win.ravel(), self.cfg.percentile) if win.size else 0.0
+        if self.cfg.body_radius_m > 0:
+            along, off, k = self._corridor_for(*d.shape)
+            z = d.ravel().astype(np.float64)[None, :]
+            inside = (along > 0) & (z * off < self.cfg.body_radius_m)
+            dist = np.where(inside, z * along, np.inf)
+            kmax = int(k.max())
+            nearest = np.sort(np.partition(dist, kmax - 1, axis=1)[:, :kmax], axis=1)
+            out = np.minimum(out, nearest[np.arange(len(k)), k - 1])
         return out
 
     def __call__(self, action: int, probs: np.ndarray, depth_m: np.ndarray) -> Reflexed:
         """What to fly for the policy's ``action`` (and its ``probs``) on this frame's metric depth."""
         c = self.clearances(depth_m)
-        ok = c >= self.cfg.guard_m
+        # Turning: near walls read far, so a turn may be asked to end on a clearer move.
+        turning = self._sign != 0 and self.cfg.exit_guard_m is not None
+        ok = c >= (self.cfg.exit_guard_m if turning else self.cfg.guard_m)
         if ok[action]:
             return self._done(Reflexed("pass", int(action), 0, float(c[action])))
         if ok.any():

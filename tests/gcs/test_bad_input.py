@@ -61,7 +61,7 @@ CASES: dict[str, tuple[list[str], str]] = {
     ),
     "fly-reflex-guard": (
         ["fly", "--reflex-guard-m", "0"],
-        "--reflex-guard-m 0.0: the reflex's guard_m must be > 0 m",
+        "--reflex-guard-m 0.0: the guard must be > 0 m",
     ),
     "fly-reflex-on-relative-depth": (
         ["fly", "--depth-model", "models/student/student.safetensors"],
@@ -69,11 +69,11 @@ CASES: dict[str, tuple[list[str], str]] = {
     ),
     "eval-reflex-guard": (
         ["eval", "--policy", "random", "--reflex", "--reflex-guard-m", "-1"],
-        "--reflex-guard-m -1.0: the reflex's guard_m must be > 0 m",
+        "--reflex-guard-m -1.0: the guard must be > 0 m",
     ),
     "eval-sitl-reflex-guard": (
         ["eval-sitl", "--reflex-guard-m", "0"],
-        "--reflex-guard-m 0.0: the reflex's guard_m must be > 0 m",
+        "--reflex-guard-m 0.0: the guard must be > 0 m",
     ),
 }
 

@@ -164,11 +164,14 @@ def test_eval_help_states_the_real_defaults() -> None:
     from gcs.depth import PREFIX, DepthOptions
     from gcs.device import DeviceOptions
     from gcs.evaluation.spec import EvalSpec
+    from gcs.pilot.reflex import PREFIX as REFLEX_PREFIX
+    from gcs.pilot.reflex import ReflexConfig
     from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
     assert assert_help_states_defaults(ev.add_arguments, ev.EvalConfig) == 8
     not_flags = ("arenas", "policies", "device")  # from --arena, --policy and --device
-    assert assert_help_states_defaults(ev.add_arguments, EvalSpec, skip=not_flags) == 14
+    assert assert_help_states_defaults(ev.add_arguments, EvalSpec, skip=not_flags) == 13
+    assert assert_help_states_defaults(ev.add_arguments, ReflexConfig, prefix=REFLEX_PREFIX) == 7
     assert assert_help_states_defaults(ev.add_arguments, DepthOptions, prefix=PREFIX) == 4
     assert assert_help_states_defaults(ev.add_arguments, DeviceOptions) == 1
     lines = help_lines(ev.add_arguments)

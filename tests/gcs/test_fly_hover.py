@@ -615,10 +615,13 @@ def test_fly_help_states_each_config_fields_default() -> None:
     from gcs.commands import fly
     from gcs.depth import PREFIX, DepthOptions
     from gcs.device import DeviceOptions
+    from gcs.pilot.reflex import PREFIX as REFLEX_PREFIX
+    from gcs.pilot.reflex import ReflexConfig
     from shared.grid import ActionGrid
     from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
-    assert assert_help_states_defaults(fly.add_arguments, fly.FlyConfig) == 16
+    assert assert_help_states_defaults(fly.add_arguments, fly.FlyConfig) == 15
+    assert assert_help_states_defaults(fly.add_arguments, ReflexConfig, prefix=REFLEX_PREFIX) == 7
     assert assert_help_states_defaults(fly.add_arguments, DepthOptions, prefix=PREFIX) == 4
     assert assert_help_states_defaults(fly.add_arguments, DeviceOptions) == 1
     lines = help_lines(fly.add_arguments)

@@ -9,6 +9,7 @@ move the pilot's ``cw``/``ccw`` makes.
 from __future__ import annotations
 
 import math
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -216,3 +217,71 @@ def test_fly_refuses_a_reflex_without_its_depth() -> None:
 
 def test_sim_truth_backend_is_metric() -> None:
     needs_metric(SimTruthBackend(), "--depth sim-truth")  # the reflex may read it
+
+
+def _pole(z_m: float, x_m: float, width_m: float = 0.1, far_m: float = 6.0) -> np.ndarray:
+    """A full-height pole ``width_m`` wide, its near face at z-depth ``z_m`` and its centre
+    ``x_m`` right of the camera's axis, before a far wall: what a pinhole camera sees."""
+    fx = (W / 2) / math.tan(math.radians(70.0 / 2))
+    x = (np.arange(W) + 0.5 - W / 2) / fx * z_m  # each column's lateral offset at the pole's depth
+    d = np.full((H, W), far_m, np.float32)
+    d[:, np.abs(x - x_m) <= width_m / 2] = z_m
+    return d
+
+
+def test_the_body_corridor_sees_a_near_pole_beside_the_path_that_the_window_misses() -> None:
+    """A pole 0.3 m ahead and 0.12 m right of the straight move: outside its +-11 degree window
+    (6 cm either side there), inside a 0.2 m body's swept corridor."""
+    straight = GRID.straight_action
+    depth = _pole(0.3, 0.12)
+    window = Reflex().clearances(depth)
+    body = Reflex(ReflexConfig(body_radius_m=0.2)).clearances(depth)
+    assert window[straight] == pytest.approx(6.0)
+    assert body[straight] < 0.35  # the pole's distance along the move (its face, 0.3 m of z-depth)
+    # The body never reads farther than the window alone: the corridor only adds near points.
+    assert (body <= window + 1e-9).all()
+    # Far from the path the corridor adds nothing: the same pole 1.5 m to the right, seen by the
+    # far-right moves' windows only.
+    far = _pole(3.0, 1.2)
+    assert Reflex(ReflexConfig(body_radius_m=0.2)).clearances(far)[straight] == pytest.approx(6.0)
+    # A few stray near pixels in a corridor do not block it (the same rank as the window's percentile).
+    stray = np.full((H, W), 6.0, np.float32)
+    stray[H // 2, W // 2] = 0.2
+    assert Reflex(ReflexConfig(body_radius_m=0.2)).clearances(stray)[straight] > 5.0
+
+
+def test_an_exit_guard_ends_a_turn_only_on_a_clearer_move() -> None:
+    boxed, half = _depth(0.5, 0.5), _depth(0.5, 1.2)
+    right = 3 * 7 + 6
+    plain = Reflex(ReflexConfig(guard_m=1.0))
+    strict = Reflex(ReflexConfig(guard_m=1.0, exit_guard_m=1.5))
+    for r in (plain, strict):
+        assert r(GRID.straight_action, _uniform(), boxed).kind == "turn"
+    # 1.2 m to the right: clears the guard, not the exit guard.
+    assert plain(right, _uniform(), half).kind == "pass"
+    assert strict(right, _uniform(), half).kind == "turn"
+    assert strict(right, _uniform(), _depth(0.5, 2.0)).kind == "pass"
+    # Out of a turn the guard is the plain one again.
+    assert strict(right, _uniform(), half).kind == "pass"
+
+
+def test_reflex_settings_are_flags_refused_by_name() -> None:
+    import argparse
+
+    from gcs.pilot.reflex import add_reflex_args
+
+    parser = argparse.ArgumentParser()
+    add_reflex_args(parser)
+    cfg = ReflexConfig.from_args(
+        parser.parse_args(["--reflex-body-radius-m", "0.2", "--reflex-exit-guard-m", "1.5"])
+    )
+    assert cfg == ReflexConfig(body_radius_m=0.2, exit_guard_m=1.5)
+    assert ReflexConfig.from_args(parser.parse_args([])) == ReflexConfig()
+    # to_flags gives another command the same settings back.
+    assert ReflexConfig.from_args(parser.parse_args(cfg.to_flags())) == cfg
+    for argv, msg in (
+        (["--reflex-exit-guard-m", "0.5"], "--reflex-exit-guard-m 0.5: must be at least the guard (1.0 m)"),
+        (["--reflex-turn-deg", "0"], "--reflex-turn-deg 0: a turn must be 1..360 degrees"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(msg)):
+            ReflexConfig.from_args(parser.parse_args(argv))
