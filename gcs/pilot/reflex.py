@@ -172,10 +172,11 @@ class Reflex:
         return self._windows[key]
 
     def _corridor_for(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per move and pixel, for an h x w z-depth image: ``along`` and ``off``, a point's distance
-        along the move's line and from it per metre of z-depth (a pixel's ray (x/z, y/z, 1) against
-        the move's unit direction), and ``k``, each move's rank of nearest point that is its
-        clearance (``percentile`` of its window's pixel count, as the window's own measure)."""
+        """Per move and pixel of an h x w z-depth image (float32): ``along``, a point's distance
+        along the move's line per metre of z-depth (the pixel's ray (x/z, y/z, 1) on the move's unit
+        direction), and ``reach``, the z-depth under which the point lies within ``body_radius_m``
+        of that line (ahead of the vehicle); and per move ``k``, the rank of the nearest point that
+        is its clearance (``percentile`` of its window's pixel count, as the window's own measure)."""
         key = (h, w)
         if key not in self._rays:
             g = self.grid
@@ -188,14 +189,14 @@ class Reflex:
             for a in range(g.n_actions):
                 m = g.decode(a)
                 psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
-                dirs.append(
-                    (math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi))
-                )
+                dirs.append((math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi)))
             along = np.asarray(dirs) @ ray.T  # (moves, pixels)
             off = np.sqrt(np.maximum((ray * ray).sum(1)[None, :] - along**2, 0.0))
+            with np.errstate(divide="ignore"):
+                reach = np.where(along > 0, self.cfg.body_radius_m / off, 0.0)
             sizes = np.array([(v1 - v0) * (u1 - u0) for v0, v1, u0, u1 in self._windows_for(h, w)])
             k = np.maximum(1, np.floor(sizes * self.cfg.percentile / 100.0)).astype(int)
-            self._rays[key] = (along, off, k)
+            self._rays[key] = (along.astype(np.float32), reach.astype(np.float32), k)
         return self._rays[key]
 
     def clearances(self, depth_m: np.ndarray) -> np.ndarray:
@@ -213,10 +214,10 @@ class Reflex:
             win = d[v0:v1, u0:u1]
             out[a] = percentile_linear(win.ravel(), self.cfg.percentile) if win.size else 0.0
         if self.cfg.body_radius_m > 0:
-            along, off, k = self._corridor_for(*d.shape)
-            z = d.ravel().astype(np.float64)[None, :]
-            inside = (along > 0) & (z * off < self.cfg.body_radius_m)
-            dist = np.where(inside, z * along, np.inf)
+            along, reach, k = self._corridor_for(*d.shape)
+            z = d.reshape(1, -1)
+            dist = np.full(along.shape, np.inf, np.float32)
+            np.multiply(z, along, out=dist, where=z < reach)
             kmax = int(k.max())
             nearest = np.sort(np.partition(dist, kmax - 1, axis=1)[:, :kmax], axis=1)
             out = np.minimum(out, nearest[np.arange(len(k)), k - 1])
