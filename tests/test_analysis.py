@@ -1,8 +1,15 @@
-"""The move clearance of ``analysis.crash_clearance`` (what its crash figures are made of)."""
+"""The move clearance of ``analysis.crash_clearance`` (what its crash figures are made of), and
+``analysis.reflex_crashes``."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from analysis.crash_clearance import clearances
 from shared.grid import ActionGrid
@@ -20,3 +27,20 @@ def test_a_move_reads_the_depth_in_its_own_direction() -> None:
     assert np.isclose(c[left], 0.3) and c[straight] == 6.0 and c[right] == 6.0
     # Mirrored scene, mirrored clearances.
     assert np.allclose(clearances(scene[:, ::-1].copy(), grid, 11.0), c[[grid.mirror(a) for a in range(49)]])
+
+
+@pytest.mark.timeout(180)
+def test_reflex_crashes_flies_the_product_reflex_and_classes_its_crashes(tmp_path: Path) -> None:
+    """A short real run (one layout, 3 m): the table's classes, and the reflex's flags refused by name."""
+    out = tmp_path / "crashes.json"
+    cmd = [sys.executable, "-m", "analysis.reflex_crashes", "--runs", "1", "--cap-m", "3", "--json", str(out)]
+    done = subprocess.run(
+        [*cmd, "--reflex-body-radius-m", "0.2"], capture_output=True, text=True, timeout=170
+    )
+    assert done.returncode == 0, done.stderr
+    assert "| in the window |" in done.stdout and "| out of view |" in done.stdout
+    data = json.loads(out.read_text())
+    assert len(data["msf_m"]) == 1 and 0 < data["msf_m"][0] <= 3.0 + 1e-6
+    assert data["args"]["reflex_body_radius_m"] == 0.2
+    bad = subprocess.run([*cmd, "--reflex-guard-m", "0"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--reflex-guard-m 0.0: the guard must be > 0 m" in bad.stderr

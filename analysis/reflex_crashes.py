@@ -1,0 +1,194 @@
+"""Where does the pilot with its reflex still crash, and could a per-frame rule have seen it?
+
+    .venv/bin/python -m analysis.reflex_crashes [--runs 40] [--seed 2000] [--reflex-guard-m 1.0 ...]
+        [--json docs/results/reflex2/crashes-shipped.json]
+
+Flies the shipped policy with the pilot's reflex (``gcs.pilot.reflex``, its ``--reflex-*`` flags)
+on the shipped metric student, through ``meta`` layouts with corridors (``--seed`` onwards: the
+tuning layouts, not the validation seeds 1040-1119 selection rules use), step mode, 100 m cap,
+exactly as ``gcs eval --reflex`` does (the same runner; the pilot path: 320x240 render -> camera
+JPEG q85 -> the student). At every decision it also reads the simulator's true depth of the same
+frame. Each crash is put in one class by the flown move's *true* clearance at the last decision:
+
+- ``in the window``: under the guard in the move's +-``window`` image window: the obstacle was in
+  front, and the estimate read it farther than it was (or every move was blocked: ``forced``);
+- ``beside the path``: clear in the window, but the body's swept corridor (every point within
+  ``--corridor-m`` of the move's line) meets something nearer than the guard: an obstacle in
+  view, near and to the side, narrower than the window there;
+- ``out of view``: clear in both: what the body hit had left the view (no per-frame rule sees it).
+
+It also prints how the estimate reads near obstacles: at decisions whose flown move's true window
+clearance is in each band, the median of the estimated clearance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import itertools
+import json
+import math
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+BANDS_M = (0.0, 0.25, 0.5, 1.0, 2.0, math.inf)
+CLASSES = ("in the window", "beside the path", "out of view")
+
+
+def main() -> None:
+    from gcs.pilot.reflex import ReflexConfig, add_reflex_args
+
+    ap = argparse.ArgumentParser(
+        allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--policy", default="models/policy/dppo.pt", help="(default: models/policy/dppo.pt)")
+    ap.add_argument(
+        "--depth-model",
+        default="models/student/metric.safetensors",
+        help="a metric student (default: models/student/metric.safetensors)",
+    )
+    ap.add_argument("--runs", type=int, default=40, help="layouts, one run each (default: 40)")
+    ap.add_argument("--seed", type=int, default=2000, help="first layout seed (default: 2000)")
+    ap.add_argument("--cap-m", type=float, default=100.0, help="(default: 100)")
+    ap.add_argument(
+        "--corridor-m",
+        type=float,
+        default=0.2,
+        help="radius of the true corridor that classes a crash 'beside the path' (default: 0.2)",
+    )
+    ap.add_argument("--json", help="also write the per-crash records here")
+    add_reflex_args(ap)
+    args = ap.parse_args()
+    try:
+        cfg = ReflexConfig.from_args(args)
+    except ValueError as e:
+        ap.error(str(e))
+
+    import gymnasium as gym
+    import torch
+
+    from gcs.depth import DepthOptions
+    from gcs.evaluation.runner import _last_estimate, backend_view, fly
+    from gcs.pilot.reflex import KeepLast, Reflex, Reflexed, needs_metric
+    from gcs.policy.files import load_policy
+    from shared.grid import ActionGrid
+    from shared.sim_env import extras
+
+    torch.set_num_threads(1)
+    grid = ActionGrid()  # the env's, which the shipped policy's contract holds
+    pol = load_policy(args.policy)
+    env = gym.make(
+        "sim:MavNav-v0",
+        arena="meta",
+        mode="step",
+        max_steps=1000,
+        meta={"corridor_p": 0.4},
+        view_version=pol.view.version,
+    )
+    backend = DepthOptions(model=args.depth_model, engine="onnxruntime").build("student", "cpu", metric=True)
+    needs_metric(backend, f"--depth-model {args.depth_model}")
+    keep = KeepLast(backend)
+    view_fn = backend_view(keep, (320, 240), 85, pol.view)
+    window = Reflex(ReflexConfig(window_deg=cfg.window_deg, percentile=cfg.percentile), grid)
+    corridor = Reflex(
+        ReflexConfig(window_deg=cfg.window_deg, percentile=cfg.percentile, body_radius_m=args.corridor_m),
+        grid,
+    )
+    decisions: list[dict[str, Any]] = []
+
+    class Watched(Reflex):
+        """The product reflex, and what the simulator's depth says of each of its decisions."""
+
+        def __call__(self, action: int, probs: np.ndarray, depth_m: np.ndarray) -> Reflexed:
+            r = super().__call__(action, probs, depth_m)
+            truth = extras(env).depth_m()
+            decisions.append(
+                {
+                    "kind": r.kind,
+                    "action": r.action,
+                    "estimate_m": round(r.clearance_m, 3),
+                    "true_window_m": round(float(window.clearances(truth)[r.action]), 3),
+                    "true_corridor_m": round(float(corridor.clearances(truth)[r.action]), 3),
+                }
+            )
+            return r
+
+    reflex = Watched(cfg, grid)
+    label = {"arena": "meta", "density": "medium", "policy": "dppo", "depth": "student", "mode": "step"}
+    crashes: list[dict[str, Any]] = []
+    flown: list[dict[str, Any]] = []
+    msf = []
+    t0 = time.monotonic()
+    for i in range(args.runs):
+        decisions.clear()
+        rec = fly(
+            env,
+            pol,
+            view_fn,
+            seed=args.seed + i,
+            start_index=i,
+            cap_m=args.cap_m,
+            max_steps=1000,
+            label={**label, "run": i},
+            reflex=reflex,
+            depth_of=functools.partial(_last_estimate, keep),
+        )
+        msf.append(rec.safe_flight_m)
+        flown += [d for d in decisions if d["kind"] != "turn"]
+        if rec.collided and decisions:
+            last = decisions[-1]
+            if last["true_window_m"] < cfg.guard_m:
+                why = CLASSES[0]
+            elif last["true_corridor_m"] < cfg.guard_m:
+                why = CLASSES[1]
+            else:
+                why = CLASSES[2]
+            after_turn = len(decisions) > 1 and decisions[-2]["kind"] == "turn"
+            crashes.append(
+                {
+                    "seed": args.seed + i,
+                    "msf_m": round(rec.safe_flight_m, 2),
+                    "class": why,
+                    "after_turn": after_turn,
+                    "last": decisions[-3:],
+                }
+            )
+        done = i + 1
+        eta = (time.monotonic() - t0) / done * (args.runs - done)
+        print(
+            f"run {done}/{args.runs} seed {args.seed + i}: {rec.safe_flight_m:.1f} m"
+            f"{' (collision)' if rec.collided else ''}; about {eta / 60:.1f} min to go",
+            file=sys.stderr,
+        )
+
+    m = np.asarray(msf)
+    print(
+        f"\n{args.policy}, reflex {cfg}, metric student {args.depth_model}, {args.runs} meta layouts from "
+        f"seed {args.seed}, {args.cap_m:g} m cap ({time.monotonic() - t0:.0f} s): MSF {m.mean():.1f} ± "
+        f"{m.std(ddof=1) / math.sqrt(len(m)) if len(m) > 1 else 0.0:.1f} m, {len(crashes)} crashes\n"
+    )
+    print("| crash class (the flown move's true clearance, last decision) | crashes | right after a turn |")
+    print("|---|---|---|")
+    for c in CLASSES:
+        these = [x for x in crashes if x["class"] == c]
+        print(f"| {c} | {len(these)} | {sum(x['after_turn'] for x in these)} |")
+    print("\n| flown move's true window clearance | decisions | median estimated clearance |")
+    print("|---|---|---|")
+    for lo, hi in itertools.pairwise(BANDS_M):
+        est = [d["estimate_m"] for d in flown if lo <= d["true_window_m"] < hi]
+        band = f"{lo:g}-{hi:g} m" if math.isfinite(hi) else f">= {lo:g} m"
+        print(f"| {band} | {len(est)} | {np.median(est):.2f} m |" if est else f"| {band} | 0 | - |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"args": vars(args), "msf_m": msf, "crashes": crashes}, f, indent=1)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except KeyboardInterrupt:
+        print("interrupted: nothing written", file=sys.stderr)
+        sys.exit(130)
