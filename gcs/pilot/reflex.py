@@ -189,7 +189,9 @@ class Reflex:
             for a in range(g.n_actions):
                 m = g.decode(a)
                 psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
-                dirs.append((math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi)))
+                dirs.append(
+                    (math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi))
+                )
             along = np.asarray(dirs) @ ray.T  # (moves, pixels)
             off = np.sqrt(np.maximum((ray * ray).sum(1)[None, :] - along**2, 0.0))
             with np.errstate(divide="ignore"):

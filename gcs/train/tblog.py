@@ -72,6 +72,13 @@ def make_logger(writer: SummaryWriter, folder: Path) -> Logger:
     return Logger(folder=str(folder), output_formats=[RenamedTensorBoard(writer)])
 
 
+def quiet_logger() -> Logger:
+    """A logger that writes nothing. Without one, each ``learn()`` of a model with ``verbose=0``
+    and no tensorboard folder makes SB3 configure its default, which creates an empty
+    ``/tmp/SB3-<time>`` folder (a hundred were left by tests and benchmarks)."""
+    return Logger(folder=None, output_formats=[])
+
+
 def hparams_markdown(params: dict[str, Any]) -> str:
     rows = "\n".join(f"|{k}|{v}|" for k, v in sorted(params.items()))
     return f"|param|value|\n|-|-|\n{rows}"

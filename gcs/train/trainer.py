@@ -41,7 +41,7 @@ from gcs.train.config import TrainConfig
 from gcs.train.envs import SplitSubprocVecEnv, make_local_vec_env, probe_env
 from gcs.train.policy import FastCnnPolicy, Float32RolloutBuffer, apply_train_layers, policy_kwargs
 from gcs.train.remote import WorkerLostError, ZenohVecEnv
-from gcs.train.tblog import TrainCallback, hparams_markdown, make_logger
+from gcs.train.tblog import TrainCallback, hparams_markdown, make_logger, quiet_logger
 from gcs.train.wrappers import ScaledRewardMonitor
 from shared.policy_settings import PolicySettings
 from shared.transport import ZenohOptions
@@ -349,7 +349,9 @@ def load_checkpoint(path: Path, env: VecEnv, device: torch.device | str) -> PPO:
     # Loading with the env rebuilds the rollout buffer for this many workers and drops the
     # stale last observation (the envs are reset at the start of learn()). SB3 passes ``device``
     # to torch.load as map_location.
-    return LearnerPPO.load(path, env=env, device=device, force_reset=True)
+    model = LearnerPPO.load(path, env=env, device=device, force_reset=True)
+    model.set_logger(quiet_logger())
+    return model
 
 
 def _lr(cfg: TrainConfig) -> Any:
@@ -367,7 +369,7 @@ def build_model(
     cfg: TrainConfig, venv: VecEnv, writer_dir: Path | None = None, device: torch.device | str = "cpu"
 ) -> PPO:
     buffer_cls: type[RolloutBuffer] = RolloutBuffer if cfg.uint8_buffer else Float32RolloutBuffer
-    return LearnerPPO(
+    model = LearnerPPO(
         FastCnnPolicy,
         venv,
         learning_rate=_lr(cfg),
@@ -387,6 +389,8 @@ def build_model(
         device=device,
         verbose=0,
     )
+    model.set_logger(quiet_logger())  # train() sets its TensorBoard one
+    return model
 
 
 def _stop_local_workers(venv: Any) -> None:

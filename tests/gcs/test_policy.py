@@ -57,8 +57,10 @@ class _DepthEnv(gym.Env[np.ndarray, np.int64]):
 def _ppo(**policy_kwargs: Any) -> Any:
     from stable_baselines3 import PPO
 
+    from gcs.train.tblog import quiet_logger
+
     kw = {**sb3_policy_kwargs(), **policy_kwargs}
-    return PPO(
+    model = PPO(
         "CnnPolicy",
         _DepthEnv(),
         policy_kwargs=kw,
@@ -68,6 +70,8 @@ def _ppo(**policy_kwargs: Any) -> Any:
         device="cpu",
         seed=0,
     )
+    model.set_logger(quiet_logger())
+    return model
 
 
 def test_shapes_and_parameter_count() -> None:
