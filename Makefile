@@ -107,18 +107,20 @@ eval-rc: setup
 	  --policy $(POLICY) --policy heuristic --depth student --depth-engine onnxruntime --mode rc \
 	  --out docs/results/eval-rc-20
 
-# The pilot with its reflex (gcs fly --reflex: the metric student, guard REFLEX_GUARD_M), on the
-# held-out arenas as eval-student, eval-both-ways and eval-rc fly the pilot without it
-# (docs/results/reflex/SELECTION.md chose the guard on tuning layouts).
-REFLEX_GUARD_M ?= 1.0
-REFLEX := --reflex --reflex-guard-m $(REFLEX_GUARD_M) --depth student --depth-engine onnxruntime
+# The pilot with its reflex (gcs fly --reflex: the metric student, the reflex's own settings; e.g.
+# REFLEX_FLAGS="--reflex-guard-m 1.0" flies session 14's), on the held-out arenas as eval-student,
+# eval-both-ways and eval-rc fly the pilot without it (docs/results/reflex2/SELECTION.md chose the
+# guard on tuning layouts). Results in REFLEX_OUT.
+REFLEX_FLAGS ?=
+REFLEX_OUT ?= docs/results/reflex2
+REFLEX := --reflex $(REFLEX_FLAGS) --depth student --depth-engine onnxruntime
 eval-reflex: setup
 	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 500 --seed 0 $(STUDENT_ARENAS) \
-	  --policy $(POLICY) $(REFLEX) --out docs/results/reflex/eval-student
+	  --policy $(POLICY) $(REFLEX) --out $(REFLEX_OUT)/eval-student
 	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 50 --seed 0 --arena hallway \
-	  --policy $(POLICY) $(REFLEX) --start-yaw-offset 180 --out docs/results/reflex/eval-both-ways-turned
+	  --policy $(POLICY) $(REFLEX) --start-yaw-offset 180 --out $(REFLEX_OUT)/eval-both-ways-turned
 	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 100 --seed 0 $(STUDENT_ARENAS) \
-	  --policy $(POLICY) --policy heuristic $(REFLEX) --mode rc --out docs/results/reflex/eval-rc
+	  --policy $(POLICY) --policy heuristic $(REFLEX) --mode rc --out $(REFLEX_OUT)/eval-rc
 
 # Software in the loop: sim --tello -> edge -> gcs fly, real processes in real time, 5 runs per
 # arena at a 50 m cap, beside the in-process student evaluation of the same start poses.

@@ -53,9 +53,9 @@ class ReflexConfig:
     """The reflex's settings: its flags (``--reflex-guard-m`` ..., :func:`add_reflex_args`) in
     ``gcs fly``, ``gcs eval`` and ``gcs eval-sitl``."""
 
-    #: A move whose clearance is under this (m) is blocked (1.0: chosen on tuning layouts, over 0.8,
-    #: by docs/results/reflex/SELECTION.md).
-    guard_m: float = field(default=1.0, metadata={"metavar": "M"})
+    #: A move whose clearance is under this (m) is blocked (1.25: chosen on tuning layouts over 1.0
+    #: and 1.5, and passed on validation, by docs/results/reflex2/SELECTION.md).
+    guard_m: float = field(default=1.25, metadata={"metavar": "M"})
     #: One turn in place (whole degrees, as the Tello's cw/ccw take them).
     turn_deg: int = 20
     #: Turns in a row before the clearest move is flown anyway (18 x 20 = a full circle).
