@@ -280,7 +280,10 @@ def test_reflex_settings_are_flags_refused_by_name() -> None:
     # to_flags gives another command the same settings back.
     assert ReflexConfig.from_args(parser.parse_args(cfg.to_flags())) == cfg
     for argv, msg in (
-        (["--reflex-exit-guard-m", "0.5"], "--reflex-exit-guard-m 0.5: must be at least the guard (1.0 m)"),
+        (
+            ["--reflex-exit-guard-m", "0.5"],
+            f"--reflex-exit-guard-m 0.5: must be at least the guard ({ReflexConfig().guard_m} m)",
+        ),
         (["--reflex-turn-deg", "0"], "--reflex-turn-deg 0: a turn must be 1..360 degrees"),
     ):
         with pytest.raises(ValueError, match=re.escape(msg)):
