@@ -7,6 +7,7 @@ on the shipped metric student depth network.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -53,8 +54,11 @@ def test_eval_sitl_flies_the_chain_and_measures_from_the_simulators_truth(tmp_pa
     pilot_log = (logs / "pilot.log").read_text()
     assert "Traceback" not in pilot_log
     # The pilot flew with its reflex, on the metric student, and so did the in-process comparison.
-    assert "reflex on: guard 1.00 m" in pilot_log and "metric" in pilot_log
-    assert data["meta"]["reflex"] == {"guard_m": 1.0}
+    from gcs.pilot.reflex import ReflexConfig
+
+    shipped = ReflexConfig()
+    assert f"reflex on: {shipped}" in pilot_log and "metric" in pilot_log
+    assert data["meta"]["reflex"] == dataclasses.asdict(shipped)
     compare = (out / "compare.md").read_text()
     assert "| sitl-step |" in compare and "| step |" in compare
     inproc = json.loads((out / "compare.json").read_text())["in_process"]
