@@ -262,13 +262,16 @@ def fly(
     start_yaw_offset_deg: float = 0.0,
     reflex: Reflex | None = None,
     depth_of: Callable[[Any], np.ndarray] | None = None,
+    step_mode: bool = True,
 ) -> RunRecord:
     """One run from start pose ``start_index`` until the first collision, the cap or ``max_steps``.
 
     ``start_yaw_offset_deg`` turns the start pose (180: the same place, the other way round a loop).
     With a ``reflex``, each decision goes through it on ``depth_of(env)`` (the metric depth of the
     frame the view was made from) as in ``gcs fly --reflex``: a vetoed move is replaced, and a turn
-    in place (``env.turn``) takes one step of ``max_steps`` and flies no distance.
+    in place (``env.turn``) takes one step of ``max_steps`` and flies no distance. In ``step_mode``
+    each decision is reported flown to the reflex (its memory's dead reckoning); rc mode's
+    velocities are not, as ``gcs fly`` does not report them.
     """
     if reflex is not None:
         if depth_of is None:
@@ -299,6 +302,8 @@ def fly(
             if observer is not None:
                 observer(view, int(action), probs, info)
             obs, _, terminated, truncated, info = env.step(action)
+        if reflex is not None and step_mode:
+            reflex.flown()
         steps += 1
         x, y = pose_xy(info)
         acc.add(x, y)
@@ -411,6 +416,7 @@ def evaluate(
                         max_steps=limit,
                         reflex=reflex,
                         depth_of=depth_of,
+                        step_mode=spec.mode == "step",
                         label={
                             "arena": arena,
                             "density": density,

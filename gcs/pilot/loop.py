@@ -361,6 +361,8 @@ class Pilot:
             fresh = any(r not in quiet for r in new)
             if fresh or now - self._last_keepalive > self.cfg.keepalive_s:
                 self._hover()
+        if new and self.pipeline.reflex is not None:
+            self.pipeline.reflex.forget()  # held (or taken over): it may move unseen by the reflex
         for r in new:
             h = Hold(r, current[r], now - self.t_start, cause=self._hold_causes.get(r))
             self._holds[r] = h
@@ -638,6 +640,9 @@ class Pilot:
                     break
                 if isinstance(cmd, GoCmd):
                     self.estimate_m += math.hypot(cmd.x, cmd.y) / 100.0
+            else:
+                if self.pipeline.reflex is not None:
+                    self.pipeline.reflex.flown()  # every command completed: its memory may count it
             # The next decision must see the world after this move: skip frames taken during it.
             self.slot.skip_all()
 

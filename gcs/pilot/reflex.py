@@ -14,6 +14,15 @@ move's direction (its yaw and climb, +- ``window_deg``). Then:
   so it never dithers; after ``max_turns`` turns (a full circle) it flies the clearest move
   (``forced``) rather than spin for ever.
 
+With ``memory_frames`` the reflex also remembers: it keeps the near points of the last few
+decision frames, moves them by the steps flown since (dead reckoning of the grid's moves and turns
+in place, reported by :meth:`Reflex.flown`), and a remembered point now *outside* the view that
+lies within ``memory_radius_m`` of a move's line blocks that move too: what the body would hit
+beside it was ahead of it, in view, a step or two before. Any decision not reported flown, and any
+:meth:`Reflex.forget` (a hold, an operator's take-over), clears the memory, so it only ever holds a
+chain of steps the reflex itself saw flown; rc mode never reports one, so there it reads each
+frame alone.
+
 A turn in place is a plain Tello ``cw``/``ccw`` in step mode, and an ``rc`` with only yaw in rc
 mode (``shared.grid.ActionGrid.turn_commands`` / ``turn_rc``); the simulator env does the same
 (``MavNavEnv.turn``), so ``gcs eval --reflex`` measures what ``gcs fly --reflex`` flies.
@@ -24,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -70,6 +80,11 @@ class ReflexConfig:
     body_radius_m: float = field(default=0.0, metadata={"metavar": "M"})
     #: After a turn in place, a move must clear this (m) to end the turns.
     exit_guard_m: float | None = field(default=None, metadata={"metavar": "M", "help_default": "the guard"})
+    #: Also remember the near points of this many earlier decision frames, moved by the steps flown
+    #: since (step mode): a remembered point beside the body, out of view now, blocks a move (0: off).
+    memory_frames: int = 0
+    #: A remembered point within this distance (m) of a move's line blocks it.
+    memory_radius_m: float = field(default=0.2, metadata={"metavar": "M"})
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
@@ -89,6 +104,10 @@ class ReflexConfig:
             bad("body_radius_m", "must be 0 (off) or a radius under 5 m")
         if self.exit_guard_m is not None and not self.exit_guard_m >= self.guard_m:
             bad("exit_guard_m", f"must be at least the guard ({self.guard_m} m)")
+        if not 0 <= self.memory_frames <= 16:
+            bad("memory_frames", "must be 0 (off) .. 16 frames")
+        if not 0 < self.memory_radius_m < 5:
+            bad("memory_radius_m", "must be a radius in (0, 5) m")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ReflexConfig:
@@ -146,11 +165,46 @@ class Reflex:
         self._turns = 0
         #: How often each kind happened since the last reset.
         self.counts: dict[str, int] = dict.fromkeys(("pass", "veto", "turn", "forced"), 0)
+        # The memory: earlier frames' near points (east, north, up in m, in the memory's own frame),
+        # the camera's pose there (east, north, up, yaw in radians clockwise from north), and the
+        # last decision's points and result until it is reported flown.
+        self._memory: deque[np.ndarray] = deque(maxlen=max(1, self.cfg.memory_frames))
+        self._pose = np.zeros(4)
+        self._pending: tuple[np.ndarray, Reflexed] | None = None
 
     def reset(self) -> None:
         self._sign = 0
         self._turns = 0
         self.counts = dict.fromkeys(self.counts, 0)
+        self.forget()
+
+    def forget(self) -> None:
+        """Drop the memory (the vehicle moved in a way the reflex did not see: a hold, a take-over)."""
+        self._memory.clear()
+        self._pose = np.zeros(4)
+        self._pending = None
+
+    def flown(self) -> None:
+        """The last decision was flown as returned (its move, or its turn in place): remember its
+        frame's near points and move the memory by it. Unreported, the next decision forgets."""
+        if self._pending is None:
+            return
+        points, r = self._pending
+        self._pending = None
+        self._memory.append(points)
+        if r.kind == "turn":
+            yaw_deg, forward_m, climb_m = float(r.turn_deg), 0.0, 0.0
+        else:
+            m = self.grid.decode(r.action)
+            yaw_deg, forward_m, climb_m = float(m.yaw_deg), m.forward_cm / 100.0, m.climb_cm / 100.0
+        yaw = self._pose[3] + math.radians(yaw_deg)
+        self._pose += (forward_m * math.sin(yaw), forward_m * math.cos(yaw), climb_m, 0.0)
+        self._pose[3] = yaw
+
+    @property
+    def remembered(self) -> int:
+        """Frames in the memory now."""
+        return len(self._memory)
 
     def _windows_for(self, h: int, w: int) -> list[tuple[int, int, int, int]]:
         """Per move, the pixel window (v0, v1, u0, u1) around its direction in an h x w image."""
@@ -179,27 +233,87 @@ class Reflex:
         is its clearance (``percentile`` of its window's pixel count, as the window's own measure)."""
         key = (h, w)
         if key not in self._rays:
-            g = self.grid
             fx = (w / 2) / math.tan(math.radians(HFOV_DEG / 2))
             fy = (h / 2) / math.tan(math.radians(VFOV_DEG / 2))
             x = (np.arange(w) + 0.5 - w / 2) / fx  # right
             y = (h / 2 - np.arange(h) - 0.5) / fy  # up
             ray = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((h, w))), -1).reshape(-1, 3)
-            dirs = []
-            for a in range(g.n_actions):
-                m = g.decode(a)
-                psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
-                dirs.append(
-                    (math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi))
-                )
-            along = np.asarray(dirs) @ ray.T  # (moves, pixels)
+            along = self._directions() @ ray.T  # (moves, pixels)
             off = np.sqrt(np.maximum((ray * ray).sum(1)[None, :] - along**2, 0.0))
             with np.errstate(divide="ignore"):
                 reach = np.where(along > 0, self.cfg.body_radius_m / off, 0.0)
-            sizes = np.array([(v1 - v0) * (u1 - u0) for v0, v1, u0, u1 in self._windows_for(h, w)])
-            k = np.maximum(1, np.floor(sizes * self.cfg.percentile / 100.0)).astype(int)
-            self._rays[key] = (along.astype(np.float32), reach.astype(np.float32), k)
+            self._rays[key] = (along.astype(np.float32), reach.astype(np.float32), self._ranks(h, w))
         return self._rays[key]
+
+    def _directions(self) -> np.ndarray:
+        """Per move, its unit direction in the camera frame (x right, y up, z ahead)."""
+        g = self.grid
+        dirs = []
+        for a in range(g.n_actions):
+            m = g.decode(a)
+            psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
+            dirs.append((math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi)))
+        return np.asarray(dirs)
+
+    def _ranks(self, h: int, w: int) -> np.ndarray:
+        """Per move, the rank of the nearest point that is a point set's clearance: the
+        ``percentile`` share of its window's pixel count, as the window's own measure."""
+        sizes = np.array([(v1 - v0) * (u1 - u0) for v0, v1, u0, u1 in self._windows_for(h, w)])
+        return np.maximum(1, np.floor(sizes * self.cfg.percentile / 100.0)).astype(int)
+
+    def _camera_points(self, depth: np.ndarray) -> np.ndarray:
+        """The near pixels of an H x W z-depth image as points (x right, y up, z ahead; m):
+        those a few steps could bring beside the body."""
+        h, w = depth.shape
+        fx = (w / 2) / math.tan(math.radians(HFOV_DEG / 2))
+        fy = (h / 2) / math.tan(math.radians(VFOV_DEG / 2))
+        near = self.cfg.guard_m + self.cfg.memory_frames * self.grid.step_m + self.cfg.memory_radius_m
+        v, u = np.nonzero((depth > 0) & (depth < near))
+        z = depth[v, u].astype(np.float64)
+        return np.stack(((u + 0.5 - w / 2) / fx * z, (h / 2 - v - 0.5) / fy * z, z), -1)
+
+    def _to_memory(self, p: np.ndarray) -> np.ndarray:
+        """Camera points at the current pose -> the memory's frame (east, north, up)."""
+        e, n, up, yaw = self._pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        return np.stack((e + x * c + z * s, n - x * s + z * c, up + y), -1)
+
+    def _to_camera(self, q: np.ndarray) -> np.ndarray:
+        """Memory-frame points -> the camera frame at the current pose."""
+        e, n, up, yaw = self._pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        de, dn = q[:, 0] - e, q[:, 1] - n
+        return np.stack((de * c - dn * s, q[:, 2] - up, de * s + dn * c), -1)
+
+    def remembered_points(self) -> np.ndarray:
+        """The memory's points in the camera frame at the current pose (x right, y up, z ahead;
+        m), in view or not: (N, 3)."""
+        if not self._memory:
+            return np.zeros((0, 3))
+        return self._to_camera(np.concatenate(list(self._memory)))
+
+    def remembered_clearances(self, shape: tuple[int, int]) -> np.ndarray:
+        """Per move (49), the clearance the memory gives it (+inf: none): the ``k``-th nearest
+        distance along the move of the remembered points now outside the view that lie within
+        ``memory_radius_m`` of its line (``shape``: the depth image's, for ``k``)."""
+        out = np.full(self.grid.n_actions, np.inf)
+        p = self.remembered_points()
+        tx, ty = math.tan(math.radians(HFOV_DEG / 2)), math.tan(math.radians(VFOV_DEG / 2))
+        # Inside the view the current frame measures it again, better: only what left the view.
+        gone = (p[:, 2] <= 0) | (np.abs(p[:, 0]) > p[:, 2] * tx) | (np.abs(p[:, 1]) > p[:, 2] * ty)
+        p = p[gone]
+        if not len(p):
+            return out
+        r = self.cfg.memory_radius_m
+        along = self._directions() @ p.T  # (moves, points)
+        off2 = (p * p).sum(1)[None, :] - along**2
+        # Ahead of the body only: flying away from a point beside or behind it never meets it.
+        dist = np.where((off2 < r * r) & (along > 0), along, np.inf)
+        k = np.minimum(self._ranks(*shape), dist.shape[1])
+        kmax = int(k.max())
+        nearest = np.sort(np.partition(dist, kmax - 1, axis=1)[:, :kmax], axis=1)
+        return np.asarray(nearest[np.arange(len(k)), k - 1])
 
     def clearances(self, depth_m: np.ndarray) -> np.ndarray:
         """Per move (49), the ``percentile`` of ``depth_m`` (metres, H x W z-depth over the camera's
@@ -226,8 +340,19 @@ class Reflex:
         return out
 
     def __call__(self, action: int, probs: np.ndarray, depth_m: np.ndarray) -> Reflexed:
-        """What to fly for the policy's ``action`` (and its ``probs``) on this frame's metric depth."""
-        c = self.clearances(depth_m)
+        """What to fly for the policy's ``action`` (and its ``probs``) on this frame's metric depth.
+        With a memory, report the result flown (:meth:`flown`) before the next call."""
+        if not self.cfg.memory_frames:
+            return self._decide(action, probs, self.clearances(depth_m))
+        if self._pending is not None:
+            self.forget()  # the last decision was not flown: where the vehicle is now is unknown
+        d = np.nan_to_num(np.asarray(depth_m, dtype=np.float32), nan=0.0, posinf=1e6, neginf=0.0)
+        c = np.minimum(self.clearances(d), self.remembered_clearances(d.shape))
+        r = self._decide(action, probs, c)
+        self._pending = (self._to_memory(self._camera_points(d)), r)
+        return r
+
+    def _decide(self, action: int, probs: np.ndarray, c: np.ndarray) -> Reflexed:
         # Turning: near walls read far, so a turn may be asked to end on a clearer move.
         turning = self._sign != 0 and self.cfg.exit_guard_m is not None
         ok = c >= (self.cfg.exit_guard_m if turning else self.cfg.guard_m)

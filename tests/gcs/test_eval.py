@@ -171,7 +171,7 @@ def test_eval_help_states_the_real_defaults() -> None:
     assert assert_help_states_defaults(ev.add_arguments, ev.EvalConfig) == 8
     not_flags = ("arenas", "policies", "device")  # from --arena, --policy and --device
     assert assert_help_states_defaults(ev.add_arguments, EvalSpec, skip=not_flags) == 13
-    assert assert_help_states_defaults(ev.add_arguments, ReflexConfig, prefix=REFLEX_PREFIX) == 7
+    assert assert_help_states_defaults(ev.add_arguments, ReflexConfig, prefix=REFLEX_PREFIX) == 9
     assert assert_help_states_defaults(ev.add_arguments, DepthOptions, prefix=PREFIX) == 4
     assert assert_help_states_defaults(ev.add_arguments, DeviceOptions) == 1
     lines = help_lines(ev.add_arguments)

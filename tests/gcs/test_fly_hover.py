@@ -621,7 +621,7 @@ def test_fly_help_states_each_config_fields_default() -> None:
     from tests.gcs.help_defaults import assert_help_states_defaults, help_lines
 
     assert assert_help_states_defaults(fly.add_arguments, fly.FlyConfig) == 15
-    assert assert_help_states_defaults(fly.add_arguments, ReflexConfig, prefix=REFLEX_PREFIX) == 7
+    assert assert_help_states_defaults(fly.add_arguments, ReflexConfig, prefix=REFLEX_PREFIX) == 9
     assert assert_help_states_defaults(fly.add_arguments, DepthOptions, prefix=PREFIX) == 4
     assert assert_help_states_defaults(fly.add_arguments, DeviceOptions) == 1
     lines = help_lines(fly.add_arguments)

@@ -279,12 +279,105 @@ def test_reflex_settings_are_flags_refused_by_name() -> None:
     assert ReflexConfig.from_args(parser.parse_args([])) == ReflexConfig()
     # to_flags gives another command the same settings back.
     assert ReflexConfig.from_args(parser.parse_args(cfg.to_flags())) == cfg
+    mem = ReflexConfig.from_args(parser.parse_args(["--reflex-memory-frames", "2"]))
+    assert mem == ReflexConfig(memory_frames=2)
+    assert ReflexConfig.from_args(parser.parse_args(mem.to_flags())) == mem
     for argv, msg in (
         (
             ["--reflex-exit-guard-m", "0.5"],
             f"--reflex-exit-guard-m 0.5: must be at least the guard ({ReflexConfig().guard_m} m)",
         ),
         (["--reflex-turn-deg", "0"], "--reflex-turn-deg 0: a turn must be 1..360 degrees"),
+        (["--reflex-memory-frames", "-1"], "--reflex-memory-frames -1: must be 0 (off) .. 16 frames"),
+        (["--reflex-memory-radius-m", "0"], "--reflex-memory-radius-m 0.0: must be a radius in (0, 5) m"),
     ):
         with pytest.raises(ValueError, match=re.escape(msg)):
             ReflexConfig.from_args(parser.parse_args(argv))
+
+
+def test_memory_blocks_a_move_into_what_left_the_view_beside_the_body() -> None:
+    """A thin pole 0.6 m ahead and 0.17 m to the left, outside the straight move's window: flown
+    straight, it is 0.2 m ahead, beside the body and out of view; only the memory still sees it."""
+    straight = GRID.straight_action
+    ahead_left, clear = _pole(0.6, -0.17, width_m=0.04), np.full((H, W), 6.0, np.float32)
+    for frames, expect in ((0, "pass"), (2, "veto")):
+        r = Reflex(ReflexConfig(memory_frames=frames))
+        assert r(straight, _uniform(), ahead_left).kind == "pass"
+        r.flown()
+        assert r.remembered == min(frames, 1)
+        # The new frame shows nothing near.
+        got = r(straight, _uniform(), clear)
+        assert got.kind == expect
+    # The veto turns right, away from it: only the two right-most columns pass it 0.2 m clear.
+    assert got.action % 7 >= 5
+    c = Reflex(ReflexConfig(memory_frames=2))
+    c(straight, _uniform(), ahead_left)
+    c.flown()
+    mem = c.remembered_clearances((H, W)).reshape(7, 7)
+    assert mem[3, 3] == pytest.approx(0.2, abs=0.01)  # the pole's distance along the move
+    assert np.isinf(mem[:, 5:]).all() and np.isfinite(mem[:, :5]).all()
+    # The window alone reads the new frame clear.
+    assert c.clearances(clear)[straight] == pytest.approx(6.0)
+
+
+def test_memory_forgets_what_it_did_not_see_flown() -> None:
+    r = Reflex(ReflexConfig(memory_frames=3))
+    d = _pole(0.5, -0.18)
+    r(GRID.straight_action, _uniform(), d)
+    r.flown()
+    r(GRID.straight_action, _uniform(), d)
+    r.flown()
+    assert r.remembered == 2
+    r(GRID.straight_action, _uniform(), d)  # decided, not reported flown (a refused move, a hold)
+    r(GRID.straight_action, _uniform(), d)
+    assert r.remembered == 0
+    r.flown()
+    r.flown()  # nothing pending: nothing more
+    assert r.remembered == 1
+    r.forget()
+    assert r.remembered == 0 and len(r.remembered_points()) == 0
+    r(GRID.straight_action, _uniform(), d)
+    r.flown()
+    r.reset()
+    assert r.remembered == 0
+
+
+@pytest.mark.parametrize("guard_m", [1.25, 50.0])
+def test_memory_dead_reckoning_matches_the_simulators_next_frames(guard_m: float) -> None:
+    """Moves (the shipped guard, which passes them here) and turns in place (a guard everything
+    trips) flown in the simulator, step mode, true depth: the remembered points that are in view
+    again land where the new frame measures the same walls (median error under 5 cm)."""
+    env = gym.make("sim:MavNav-v0", arena="hallway", mode="step", max_steps=50)
+    r = Reflex(ReflexConfig(guard_m=guard_m, memory_frames=2, max_turns=50), GRID)
+    fx = (W / 2) / math.tan(math.radians(70.0 / 2))
+    fy = (H / 2) / math.tan(math.radians(56.0 / 2))
+    kinds = set()
+    try:
+        # 18 m of hallway ahead (start 0 faces a corner 1.7 m away).
+        env.reset(seed=0, options={"pose": (2.05, 18.0, 1.0, 90.0)})
+        checked = 0
+        for action in (23, 24, 25, 17, 31, 22, 26):
+            probs = np.zeros(GRID.n_actions)
+            probs[action] = 1.0
+            got = r(action, probs, extras(env).depth_m())
+            kinds.add(got.kind)
+            if got.turn_deg:
+                _, _, term, _, _ = extras(env).turn(got.turn_deg)
+            else:
+                _, _, term, _, _ = env.step(got.action)
+            assert not term
+            r.flown()
+            p = r.remembered_points()
+            new = extras(env).depth_m()
+            ok = p[:, 2] > 0.3
+            u = np.floor(p[ok, 0] / p[ok, 2] * fx + W / 2).astype(int)
+            v = np.floor(H / 2 - p[ok, 1] / p[ok, 2] * fy).astype(int)
+            inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            z, measured = p[ok][inside, 2], new[v[inside], u[inside]]
+            if len(z) > 500:
+                checked += 1
+                assert np.median(np.abs(z - measured)) < 0.05, (action, got)
+        assert checked == 7
+        assert kinds == ({"pass"} if guard_m < 2 else {"turn"})
+    finally:
+        env.close()
