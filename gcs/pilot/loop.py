@@ -642,7 +642,9 @@ class Pilot:
                     self.estimate_m += math.hypot(cmd.x, cmd.y) / 100.0
             else:
                 if self.pipeline.reflex is not None:
-                    self.pipeline.reflex.flown()  # every command completed: its memory may count it
+                    # Every command completed: its memory may count the move, with the climb sent.
+                    go = [c for c in cmds if isinstance(c, GoCmd)]
+                    self.pipeline.reflex.flown(go[0].z / 100.0 if go else None)
             # The next decision must see the world after this move: skip frames taken during it.
             self.slot.skip_all()
 

@@ -184,9 +184,11 @@ class Reflex:
         self._pose = np.zeros(4)
         self._pending = None
 
-    def flown(self) -> None:
+    def flown(self, climb_m: float | None = None) -> None:
         """The last decision was flown as returned (its move, or its turn in place): remember its
-        frame's near points and move the memory by it. Unreported, the next decision forgets."""
+        frame's near points and move the memory by it; ``climb_m``: the climb the vehicle was told
+        when it differs from the grid's (clipped to the height envelope). Unreported, the next
+        decision forgets."""
         if self._pending is None:
             return
         points, r = self._pending
@@ -196,7 +198,8 @@ class Reflex:
             yaw_deg, forward_m, climb_m = float(r.turn_deg), 0.0, 0.0
         else:
             m = self.grid.decode(r.action)
-            yaw_deg, forward_m, climb_m = float(m.yaw_deg), m.forward_cm / 100.0, m.climb_cm / 100.0
+            yaw_deg, forward_m = float(m.yaw_deg), m.forward_cm / 100.0
+            climb_m = m.climb_cm / 100.0 if climb_m is None else climb_m
         yaw = self._pose[3] + math.radians(yaw_deg)
         self._pose += (forward_m * math.sin(yaw), forward_m * math.cos(yaw), climb_m, 0.0)
         self._pose[3] = yaw

@@ -320,6 +320,8 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Flight]:
     out = tmp / "out"
     pilot = procs.start(
         "-m", "gcs", "fly", "--policy", "heuristic", "--depth", "sim-truth", "--takeoff", "--out", str(out),
+        # The reflex's memory on: its bookkeeping runs through every hold these tests cause.
+        "--reflex-memory-frames", "2",
         "--vehicle", VEHICLE, *zenoh_flags(endpoint, listen=False),
         name="pilot",
     )  # fmt: skip
