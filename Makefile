@@ -112,7 +112,7 @@ eval-rc: setup
 # eval-both-ways and eval-rc fly the pilot without it (docs/results/reflex2/SELECTION.md chose the
 # guard on tuning layouts). Results in REFLEX_OUT.
 REFLEX_FLAGS ?=
-REFLEX_OUT ?= docs/results/reflex2
+REFLEX_OUT ?= docs/results/reflex3
 REFLEX := --reflex $(REFLEX_FLAGS) --depth student --depth-engine onnxruntime
 eval-reflex: setup
 	OMP_NUM_THREADS=1 $(PY) -m gcs eval --jobs $(JOBS) --runs 20 --cap-m 500 --seed 0 $(STUDENT_ARENAS) \

@@ -81,8 +81,10 @@ class ReflexConfig:
     #: After a turn in place, a move must clear this (m) to end the turns.
     exit_guard_m: float | None = field(default=None, metadata={"metavar": "M", "help_default": "the guard"})
     #: Also remember the near points of this many earlier decision frames, moved by the steps flown
-    #: since (step mode): a remembered point beside the body, out of view now, blocks a move (0: off).
-    memory_frames: int = 0
+    #: since (step mode): a remembered point beside the body, out of view now, blocks a move (0: off;
+    #: 4: chosen on tuning layouts over 2, and passed on validation, by
+    #: docs/results/reflex2/SELECTION-memory.md).
+    memory_frames: int = 4
     #: A remembered point within this distance (m) of a move's line blocks it.
     memory_radius_m: float = field(default=0.2, metadata={"metavar": "M"})
 
