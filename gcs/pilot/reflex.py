@@ -173,6 +173,9 @@ class Reflex:
         self._memory: deque[np.ndarray] = deque(maxlen=max(1, self.cfg.memory_frames))
         self._pose = np.zeros(4)
         self._pending: tuple[np.ndarray, Reflexed] | None = None
+        self._reach: float | None = None
+        self._dirs: np.ndarray | None = None
+        self._rank: dict[tuple[int, int], np.ndarray] = {}
 
     def reset(self) -> None:
         self._sign = 0
@@ -252,19 +255,25 @@ class Reflex:
 
     def _directions(self) -> np.ndarray:
         """Per move, its unit direction in the camera frame (x right, y up, z ahead)."""
-        g = self.grid
-        dirs = []
-        for a in range(g.n_actions):
-            m = g.decode(a)
-            psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
-            dirs.append((math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi)))
-        return np.asarray(dirs)
+        if self._dirs is None:
+            g = self.grid
+            dirs = []
+            for a in range(g.n_actions):
+                m = g.decode(a)
+                psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
+                dirs.append(
+                    (math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi))
+                )
+            self._dirs = np.asarray(dirs)
+        return self._dirs
 
     def _ranks(self, h: int, w: int) -> np.ndarray:
         """Per move, the rank of the nearest point that is a point set's clearance: the
         ``percentile`` share of its window's pixel count, as the window's own measure."""
-        sizes = np.array([(v1 - v0) * (u1 - u0) for v0, v1, u0, u1 in self._windows_for(h, w)])
-        return np.maximum(1, np.floor(sizes * self.cfg.percentile / 100.0)).astype(int)
+        if (h, w) not in self._rank:
+            sizes = np.array([(v1 - v0) * (u1 - u0) for v0, v1, u0, u1 in self._windows_for(h, w)])
+            self._rank[h, w] = np.maximum(1, np.floor(sizes * self.cfg.percentile / 100.0)).astype(int)
+        return self._rank[h, w]
 
     def _camera_points(self, depth: np.ndarray) -> np.ndarray:
         """The near pixels of an H x W z-depth image as points (x right, y up, z ahead; m):
@@ -291,6 +300,27 @@ class Reflex:
         de, dn = q[:, 0] - e, q[:, 1] - n
         return np.stack((de * c - dn * s, q[:, 2] - up, de * s + dn * c), -1)
 
+    def _memory_reach(self) -> float:
+        """How far (m) from the camera a point outside the view can still lie within
+        ``memory_radius_m`` of a move's line: every move points into the view, so a point outside
+        it is at least the smallest angle between a move's direction and the view's four sides
+        away from that direction, and its distance from the line is its range times that sine."""
+        if self._reach is None:
+            h, v = math.radians(HFOV_DEG / 2), math.radians(VFOV_DEG / 2)
+            sides = np.array(
+                [(math.cos(h), 0, -math.sin(h)), (math.cos(h), 0, math.sin(h)),
+                 (0, math.cos(v), -math.sin(v)), (0, math.cos(v), math.sin(v))]
+            )  # fmt: skip
+            margin = float(np.arcsin(np.abs(self._directions() @ sides.T)).min())
+            self._reach = self.cfg.memory_radius_m / math.sin(margin) if margin > 1e-3 else math.inf
+        return self._reach
+
+    def _memory_box(self) -> tuple[float, float]:
+        """The lateral and vertical bounds (m) of every move's corridor out to ``_memory_reach``:
+        the floor below and walls well to the side never need the 49 lines (most of the points)."""
+        d, r, reach = self._directions(), self.cfg.memory_radius_m, self._memory_reach()
+        return r + reach * float(np.abs(d[:, 0]).max()), r + reach * float(np.abs(d[:, 1]).max())
+
     def remembered_points(self) -> np.ndarray:
         """The memory's points in the camera frame at the current pose (x right, y up, z ahead;
         m), in view or not: (N, 3)."""
@@ -305,9 +335,11 @@ class Reflex:
         out = np.full(self.grid.n_actions, np.inf)
         p = self.remembered_points()
         tx, ty = math.tan(math.radians(HFOV_DEG / 2)), math.tan(math.radians(VFOV_DEG / 2))
-        # Inside the view the current frame measures it again, better: only what left the view.
+        # Inside the view the current frame measures it again, better: only what left the view;
+        # and of that only what is near enough to be within the radius of some move's line.
         gone = (p[:, 2] <= 0) | (np.abs(p[:, 0]) > p[:, 2] * tx) | (np.abs(p[:, 1]) > p[:, 2] * ty)
-        p = p[gone]
+        reach, (bx, by) = self._memory_reach(), self._memory_box()
+        p = p[gone & ((p * p).sum(1) < reach**2) & (np.abs(p[:, 0]) < bx) & (np.abs(p[:, 1]) < by)]
         if not len(p):
             return out
         r = self.cfg.memory_radius_m

@@ -381,3 +381,20 @@ def test_memory_dead_reckoning_matches_the_simulators_next_frames(guard_m: float
         assert kinds == ({"pass"} if guard_m < 2 else {"turn"})
     finally:
         env.close()
+
+
+def test_the_memorys_bounds_drop_only_points_no_move_can_meet() -> None:
+    """The reach and box that skip most remembered points change no clearance: the same flight
+    with them switched off gives the same numbers and the same decisions."""
+    rng = np.random.default_rng(3)
+    fast, full = Reflex(ReflexConfig(memory_frames=4)), Reflex(ReflexConfig(memory_frames=4))
+    full._memory_reach = lambda: math.inf  # type: ignore[method-assign]
+    full._memory_box = lambda: (math.inf, math.inf)  # type: ignore[method-assign]
+    for _ in range(60):
+        d = rng.uniform(0.3, 3.0, (48, 64)).astype(np.float32)
+        a, probs = int(rng.integers(GRID.n_actions)), rng.dirichlet(np.ones(GRID.n_actions))
+        assert fast(a, probs, d) == full(a, probs, d)
+        assert np.array_equal(fast.remembered_clearances(d.shape), full.remembered_clearances(d.shape))
+        fast.flown()
+        full.flown()
+    assert fast.remembered == 4
