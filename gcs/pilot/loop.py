@@ -633,6 +633,7 @@ class Pilot:
             self._send(cmds[0])
             self._stamp_publish(d)
             self._publish_decision(d)
+            climb_m: float | None = None
             for i, cmd in enumerate(cmds):
                 if i > 0:
                     self._send(cmd)
@@ -640,11 +641,11 @@ class Pilot:
                     break
                 if isinstance(cmd, GoCmd):
                     self.estimate_m += math.hypot(cmd.x, cmd.y) / 100.0
+                    climb_m = cmd.z / 100.0
             else:
                 if self.pipeline.reflex is not None:
                     # Every command completed: its memory may count the move, with the climb sent.
-                    go = [c for c in cmds if isinstance(c, GoCmd)]
-                    self.pipeline.reflex.flown(go[0].z / 100.0 if go else None)
+                    self.pipeline.reflex.flown(climb_m)
             # The next decision must see the world after this move: skip frames taken during it.
             self.slot.skip_all()
 

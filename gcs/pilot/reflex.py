@@ -173,9 +173,12 @@ class Reflex:
         self._memory: deque[np.ndarray] = deque(maxlen=max(1, self.cfg.memory_frames))
         self._pose = np.zeros(4)
         self._pending: tuple[np.ndarray, Reflexed] | None = None
-        self._reach: float | None = None
-        self._dirs: np.ndarray | None = None
+        self._pixel_rays: dict[tuple[int, int], np.ndarray] = {}
         self._rank: dict[tuple[int, int], np.ndarray] = {}
+        #: Per move, its unit direction in the camera frame (x right, y up, z ahead).
+        self._dirs = self._move_directions()
+        self._reach = self._memory_reach()
+        self._box = self._memory_box()
 
     def reset(self) -> None:
         self._sign = 0
@@ -241,31 +244,34 @@ class Reflex:
         is its clearance (``percentile`` of its window's pixel count, as the window's own measure)."""
         key = (h, w)
         if key not in self._rays:
-            fx = (w / 2) / math.tan(math.radians(HFOV_DEG / 2))
-            fy = (h / 2) / math.tan(math.radians(VFOV_DEG / 2))
-            x = (np.arange(w) + 0.5 - w / 2) / fx  # right
-            y = (h / 2 - np.arange(h) - 0.5) / fy  # up
-            ray = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((h, w))), -1).reshape(-1, 3)
-            along = self._directions() @ ray.T  # (moves, pixels)
+            ray = self._rays_for(h, w)
+            along = self._dirs @ ray.T  # (moves, pixels)
             off = np.sqrt(np.maximum((ray * ray).sum(1)[None, :] - along**2, 0.0))
             with np.errstate(divide="ignore"):
                 reach = np.where(along > 0, self.cfg.body_radius_m / off, 0.0)
             self._rays[key] = (along.astype(np.float32), reach.astype(np.float32), self._ranks(h, w))
         return self._rays[key]
 
-    def _directions(self) -> np.ndarray:
-        """Per move, its unit direction in the camera frame (x right, y up, z ahead)."""
-        if self._dirs is None:
-            g = self.grid
-            dirs = []
-            for a in range(g.n_actions):
-                m = g.decode(a)
-                psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
-                dirs.append(
-                    (math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi))
-                )
-            self._dirs = np.asarray(dirs)
-        return self._dirs
+    def _rays_for(self, h: int, w: int) -> np.ndarray:
+        """Per pixel of an h x w image (row-major), its ray (x/z right, y/z up, 1): times the
+        pixel's z-depth, the point it sees."""
+        if (h, w) not in self._pixel_rays:
+            fx = (w / 2) / math.tan(math.radians(HFOV_DEG / 2))
+            fy = (h / 2) / math.tan(math.radians(VFOV_DEG / 2))
+            x = (np.arange(w) + 0.5 - w / 2) / fx  # right
+            y = (h / 2 - np.arange(h) - 0.5) / fy  # up
+            rays = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((h, w))), -1).reshape(-1, 3)
+            self._pixel_rays[h, w] = rays
+        return self._pixel_rays[h, w]
+
+    def _move_directions(self) -> np.ndarray:
+        g = self.grid
+        dirs = []
+        for a in range(g.n_actions):
+            m = g.decode(a)
+            psi, theta = math.radians((m.col - g.centre) * g.d_psi_deg), math.radians(m.climb_deg)
+            dirs.append((math.cos(theta) * math.sin(psi), math.sin(theta), math.cos(theta) * math.cos(psi)))
+        return np.asarray(dirs)
 
     def _ranks(self, h: int, w: int) -> np.ndarray:
         """Per move, the rank of the nearest point that is a point set's clearance: the
@@ -278,13 +284,11 @@ class Reflex:
     def _camera_points(self, depth: np.ndarray) -> np.ndarray:
         """The near pixels of an H x W z-depth image as points (x right, y up, z ahead; m):
         those a few steps could bring beside the body."""
-        h, w = depth.shape
-        fx = (w / 2) / math.tan(math.radians(HFOV_DEG / 2))
-        fy = (h / 2) / math.tan(math.radians(VFOV_DEG / 2))
         near = self.cfg.guard_m + self.cfg.memory_frames * self.grid.step_m + self.cfg.memory_radius_m
-        v, u = np.nonzero((depth > 0) & (depth < near))
-        z = depth[v, u].astype(np.float64)
-        return np.stack(((u + 0.5 - w / 2) / fx * z, (h / 2 - v - 0.5) / fy * z, z), -1)
+        flat = depth.ravel()
+        # NaN and +-inf fail both tests: unknown or "no return" depth is never remembered.
+        i = np.flatnonzero((flat > 0) & (flat < near))
+        return self._rays_for(*depth.shape)[i] * flat[i].astype(np.float64)[:, None]
 
     def _to_memory(self, p: np.ndarray) -> np.ndarray:
         """Camera points at the current pose -> the memory's frame (east, north, up)."""
@@ -305,20 +309,18 @@ class Reflex:
         ``memory_radius_m`` of a move's line: every move points into the view, so a point outside
         it is at least the smallest angle between a move's direction and the view's four sides
         away from that direction, and its distance from the line is its range times that sine."""
-        if self._reach is None:
-            h, v = math.radians(HFOV_DEG / 2), math.radians(VFOV_DEG / 2)
-            sides = np.array(
-                [(math.cos(h), 0, -math.sin(h)), (math.cos(h), 0, math.sin(h)),
-                 (0, math.cos(v), -math.sin(v)), (0, math.cos(v), math.sin(v))]
-            )  # fmt: skip
-            margin = float(np.arcsin(np.abs(self._directions() @ sides.T)).min())
-            self._reach = self.cfg.memory_radius_m / math.sin(margin) if margin > 1e-3 else math.inf
-        return self._reach
+        h, v = math.radians(HFOV_DEG / 2), math.radians(VFOV_DEG / 2)
+        sides = np.array(
+            [(math.cos(h), 0, -math.sin(h)), (math.cos(h), 0, math.sin(h)),
+             (0, math.cos(v), -math.sin(v)), (0, math.cos(v), math.sin(v))]
+        )  # fmt: skip
+        margin = float(np.arcsin(np.abs(self._dirs @ sides.T)).min())
+        return self.cfg.memory_radius_m / math.sin(margin) if margin > 1e-3 else math.inf
 
     def _memory_box(self) -> tuple[float, float]:
         """The lateral and vertical bounds (m) of every move's corridor out to ``_memory_reach``:
         the floor below and walls well to the side never need the 49 lines (most of the points)."""
-        d, r, reach = self._directions(), self.cfg.memory_radius_m, self._memory_reach()
+        d, r, reach = self._dirs, self.cfg.memory_radius_m, self._reach
         return r + reach * float(np.abs(d[:, 0]).max()), r + reach * float(np.abs(d[:, 1]).max())
 
     def remembered_points(self) -> np.ndarray:
@@ -338,12 +340,12 @@ class Reflex:
         # Inside the view the current frame measures it again, better: only what left the view;
         # and of that only what is near enough to be within the radius of some move's line.
         gone = (p[:, 2] <= 0) | (np.abs(p[:, 0]) > p[:, 2] * tx) | (np.abs(p[:, 1]) > p[:, 2] * ty)
-        reach, (bx, by) = self._memory_reach(), self._memory_box()
+        reach, (bx, by) = self._reach, self._box
         p = p[gone & ((p * p).sum(1) < reach**2) & (np.abs(p[:, 0]) < bx) & (np.abs(p[:, 1]) < by)]
         if not len(p):
             return out
         r = self.cfg.memory_radius_m
-        along = self._directions() @ p.T  # (moves, points)
+        along = self._dirs @ p.T  # (moves, points)
         off2 = (p * p).sum(1)[None, :] - along**2
         # Ahead of the body only: flying away from a point beside or behind it never meets it.
         dist = np.where((off2 < r * r) & (along > 0), along, np.inf)
@@ -383,7 +385,7 @@ class Reflex:
             return self._decide(action, probs, self.clearances(depth_m))
         if self._pending is not None:
             self.forget()  # the last decision was not flown: where the vehicle is now is unknown
-        d = np.nan_to_num(np.asarray(depth_m, dtype=np.float32), nan=0.0, posinf=1e6, neginf=0.0)
+        d = np.asarray(depth_m, dtype=np.float32)
         c = np.minimum(self.clearances(d), self.remembered_clearances(d.shape))
         r = self._decide(action, probs, c)
         self._pending = (self._to_memory(self._camera_points(d)), r)

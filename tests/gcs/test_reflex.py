@@ -388,8 +388,7 @@ def test_the_memorys_bounds_drop_only_points_no_move_can_meet() -> None:
     with them switched off gives the same numbers and the same decisions."""
     rng = np.random.default_rng(3)
     fast, full = Reflex(ReflexConfig(memory_frames=4)), Reflex(ReflexConfig(memory_frames=4))
-    full._memory_reach = lambda: math.inf  # type: ignore[method-assign]
-    full._memory_box = lambda: (math.inf, math.inf)  # type: ignore[method-assign]
+    full._reach, full._box = math.inf, (math.inf, math.inf)  # the bounds off
     for _ in range(60):
         d = rng.uniform(0.3, 3.0, (48, 64)).astype(np.float32)
         a, probs = int(rng.integers(GRID.n_actions)), rng.dirichlet(np.ones(GRID.n_actions))
