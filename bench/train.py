@@ -323,12 +323,10 @@ def buffer_memory(n_steps: int = 256, n_envs: int = 2) -> dict[str, float]:
 
 
 def git_commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
-        ).stdout.strip()
-    except OSError:
-        return "?"
+    from gcs.provenance import git_commit as code
+
+    c = code()
+    return "?" if c["commit"] is None else c["commit"][:7] + ("+dirty" if c["dirty"] else "")
 
 
 def main() -> int:

@@ -17,7 +17,7 @@ import shlex
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import torch
@@ -25,7 +25,8 @@ if TYPE_CHECKING:
     from gcs.depth.base import DepthOutput
     from gcs.depth.data import FrameSet
 
-from gcs.assets import shipped_student
+from gcs.assets import shipped_metric_student, shipped_policy, shipped_student
+from gcs.depth.onpolicy import PILOT_SEED
 from gcs.device import add_device_arg
 
 log = logging.getLogger(__name__)
@@ -88,6 +89,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed for data, init and batches (default: 0)")
     parser.add_argument(
+        "--init",
+        type=Path,
+        help="start from this student file's weights (fine-tuning; the same output kind as --loss) "
+        "instead of a fresh network",
+    )
+    parser.add_argument(
+        "--pilot-frames",
+        type=int,
+        default=0,
+        help="--loss metric: also train on this many frames from the pilot's own flights (the shipped "
+        "policy and reflex on --init's estimates, or the shipped metric student's; gcs.depth.onpolicy) "
+        "(default: 0)",
+    )
+    parser.add_argument(
+        "--pilot-seed",
+        type=int,
+        default=PILOT_SEED,
+        help=f"first meta layout the pilot flies (default: {PILOT_SEED}: clear of the reflex's tuning "
+        "and validation layouts)",
+    )
+    parser.add_argument(
         "--layout-every", type=int, default=2, help="new meta layout every N episodes (default: 2)"
     )
     parser.add_argument(
@@ -146,6 +168,62 @@ def _collect(
     try:
         with tqdm(total=frames, desc=f"frames {arena}", unit="frame", disable=args.no_progress) as bar:
             fs = collect_sim(arena, frames, seed, render_wh=(w, h), env_kwargs=env_kwargs, progress=tick)
+    finally:
+        restore()
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        fs.save(str(cache))
+    return fs, False
+
+
+def _file_tag(path: Path) -> str:
+    """A short content hash: a cache of frames flown with one student or policy is never reused
+    with another."""
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:10]
+
+
+def _collect_pilot(args: argparse.Namespace, train_kw: dict[str, object]) -> tuple[FrameSet, bool]:
+    """--pilot-frames: frames from the pilot's own flights (gcs.depth.onpolicy), and whether they
+    came from the cache."""
+    from tqdm import tqdm
+
+    from gcs.depth.data import FrameSet
+    from gcs.depth.onpolicy import collect_pilot
+    from shared.lifecycle import on_stop_signals
+
+    student, policy = args.init or shipped_metric_student(), shipped_policy()
+    w, h = (int(v) for v in args.render.lower().split("x"))
+    name = f"pilot-{args.pilot_frames}-{args.pilot_seed}-{_file_tag(student)}-{_file_tag(policy)}-{w}x{h}.npz"
+    cache = None if args.cache is None else args.cache / name
+    if cache is not None and cache.is_file():
+        log.info("reusing %s", cache)
+        return FrameSet.load(str(cache)), True
+    log.info("pilot frames: %s flying on %s", policy, student)
+    asked: list[str] = []
+    restore = on_stop_signals(asked.append)  # as in _collect: Ctrl-C ends it at the next frame
+
+    def tick(n: int) -> None:
+        bar.update(n)
+        if asked:
+            raise KeyboardInterrupt(asked[0])
+
+    # The training frames' appearance and lights, in layouts with corridors (as the pilot is tuned).
+    env_kwargs = {"randomisation": train_kw["randomisation"], "meta": {"corridor_p": 0.4}}
+    try:
+        with tqdm(
+            total=args.pilot_frames, desc="frames pilot", unit="frame", disable=args.no_progress
+        ) as bar:
+            fs = collect_pilot(
+                args.pilot_frames,
+                args.pilot_seed,
+                policy=policy,
+                student=student,
+                env_kwargs=env_kwargs,
+                render_wh=(w, h),
+                progress=tick,
+            )
     finally:
         restore()
     if cache is not None:
@@ -224,7 +302,9 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from gcs.depth.card import machine, write_card
+    from gcs.depth.data import FrameSet
     from gcs.depth.error_model import fit_error_model
+    from gcs.depth.metrics import near_read_far
     from gcs.depth.student import StudentBackend, StudentMeta, StudentNet, save_student
     from gcs.depth.train import TrainConfig, constant_prior, evaluate, predict, span_min_for, train_student
     from gcs.device import DeviceError, device_from_args
@@ -240,6 +320,31 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     if args.errors_only:
         return _fit_errors_only(args, device)
+    metric = args.loss == "metric"
+    if args.pilot_frames < 0:
+        log.error("--pilot-frames must be >= 0, got %d", args.pilot_frames)
+        return 2
+    if args.pilot_frames and not metric:
+        log.error("--pilot-frames needs --loss metric: the pilot's reflex reads metric depth")
+        return 2
+    start: StudentNet | None = None
+    if args.init is not None:
+        from gcs.depth.base import DepthModelError
+        from gcs.depth.student import load_student
+
+        try:
+            start, init_meta = load_student(args.init)
+        except DepthModelError as e:
+            log.error("--init: %s", e)
+            return 2
+        if (init_meta.output == "metric") != metric:
+            log.error(
+                "--init %s is a %s student; --loss %s trains the other kind",
+                args.init,
+                init_meta.output,
+                args.loss,
+            )
+            return 2
     # --- data
     train_kw: dict[str, object] = {
         "randomisation": {"appearance": True, "lighting": True},
@@ -247,6 +352,11 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
     }
     train, cached = _collect("meta", args.frames, args.seed, args, train_kw)
+    n_random = len(train)
+    if args.pilot_frames:
+        pilot, pilot_cached = _collect_pilot(args, train_kw)
+        train = FrameSet.concat([train, pilot])
+        cached = cached and pilot_cached
     evals, held_cached = _held_out(args)
     cached = cached and held_cached
     t_data = time.monotonic()
@@ -267,15 +377,20 @@ def run(args: argparse.Namespace) -> int:
         loss=args.loss,
         metric_weight=args.metric_weight,
     )
-    metric = args.loss == "metric"
     net, history = train_student(
-        train.rgb, train.inv, train.mask, tc, StudentNet(), progress=not args.no_progress, device=device
+        train.rgb,
+        train.inv,
+        train.mask,
+        tc,
+        start or StudentNet(),
+        progress=not args.no_progress,
+        device=device,
     )
     t_train = time.monotonic()
 
     # --- evaluation against the constant prior
     prior = constant_prior(train.inv, train.mask)
-    results: dict[str, dict[str, dict[str, float]]] = {}
+    results: dict[str, dict[str, Any]] = {}
     held_preds, held_depth = [], []
     for name, fs in evals.items():
         preds = predict(net, fs.rgb, device=device)
@@ -283,8 +398,10 @@ def run(args: argparse.Namespace) -> int:
         b = evaluate(np.repeat(prior[None], len(fs), axis=0), fs.depth)
         results[name] = {"student": vars(s), "prior": vars(b)}
         if metric:
-            # Scored as it is too: the scale is what a metric student is for.
+            # Scored as it is too: the scale is what a metric student is for; and how often it
+            # reads what is near far, which the reflex cannot survive.
             results[name]["student_unaligned"] = vars(evaluate(preds, fs.depth, align=False))
+            results[name]["near_read_far"] = near_read_far(preds, fs.depth)
         log.info(
             "%-22s student AbsRel %.3f d1 %.3f | prior AbsRel %.3f d1 %.3f%s",
             name,
@@ -351,6 +468,10 @@ def run(args: argparse.Namespace) -> int:
         "latency_ms": {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99))},
         "data": {
             "train_frames": len(train),
+            "random_frames": n_random,
+            "pilot_frames": len(train) - n_random,
+            "pilot_seed": args.pilot_seed if args.pilot_frames else None,
+            "init": str(args.init) if args.init is not None else None,
             "eval_frames": args.eval_frames,
             "layout_every": args.layout_every,
             "render_wh": [int(v) for v in args.render.lower().split("x")],

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from gcs.assets import shipped_policy
 from gcs.pilot.reflex import ReflexConfig, add_reflex_args
+from gcs.provenance import git_commit
 
 log = logging.getLogger(__name__)
 
@@ -132,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
         "ended": ends,
         "wall_s": round(time.monotonic() - t0, 1),
         "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        # The code it ran: a run is replayed decision for decision only at the same commit.
+        "code": git_commit(),
     }
     write_outputs(records, maps, out, meta, plots=not args.no_plots)
     table = (out / "msf.md").read_text()

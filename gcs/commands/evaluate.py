@@ -23,6 +23,7 @@ from gcs.depth import DepthOptions, add_depth_args
 from gcs.device import DeviceOptions, add_device_arg
 from gcs.evaluation.spec import EvalSpec, default_policies
 from gcs.pilot.reflex import ReflexConfig, add_reflex_args
+from gcs.provenance import git_commit
 from shared.dataclass_cli import add_dataclass_args, dataclass_from_args
 
 log = logging.getLogger(__name__)
@@ -244,6 +245,8 @@ def run(args: argparse.Namespace) -> int:
         "policies": spec.policies,
         "wall_s": round(time.monotonic() - t0, 1),
         "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        # The code it ran: a run is replayed decision for decision only at the same commit.
+        "code": git_commit(),
     }
     written = write_outputs(records, maps, out, meta, plots=cfg.plots)
     log.info("wrote %s", ", ".join(str(p) for p in written.values()))

@@ -7,6 +7,30 @@ from pathlib import Path
 from typing import Any
 
 
+def _near_table(evals: dict[str, Any]) -> str:
+    """What the reflex needs of a metric student: how often it reads a near pixel far (reports
+    from before session 17 have no such figures: no table)."""
+    rows = [(name, s["near_read_far"]) for name, s in evals.items() if "near_read_far" in s]
+    if not rows:
+        return ""
+    bands = list(rows[0][1])
+    head = " | ".join(f"{b} read far | {b} est/true" for b in bands)
+    body = "\n".join(
+        f"| {name} | "
+        + " | ".join(f"{near[b]['read_far']:.1%} | {near[b]['median_ratio']:.2f}" for b in bands)
+        + " |"
+        for name, near in rows
+    )
+    return f"""
+Near pixels read far (estimate more than 1.5 times the truth; `gcs.depth.metrics.near_read_far`),
+by true depth, with the median ratio of estimate to truth:
+
+| arena | {head} |
+|---|{"---|" * (2 * len(bands))}
+{body}
+"""
+
+
 def machine() -> str:
     import os
 
@@ -68,7 +92,7 @@ Its scale, scored as it is (no alignment: the prediction in 1/m turned into dept
 | arena | AbsRel as it is | delta1 as it is | AbsRel aligned | frames |
 |---|---|---|---|---|
 {unaligned_rows}
-"""
+{_near_table(r["eval"])}"""
         scale_limit = (
             "- Metric only in the simulator: the scale is learnt from one camera's intrinsics and height "
             "and from the arenas' sizes; another camera, height or building shifts it."
@@ -92,6 +116,14 @@ Its scale, scored as it is (no alignment: the prediction in 1/m turned into dept
     fit = em.get("fit", {})
     est = em.get("estimator", {})
     lat, data, tr, wall = r["latency_ms"], r["data"], r["train"], r["wall_s"]
+    pilot = (
+        f"\n  And {data['pilot_frames']} frames from the pilot's own flights (`gcs.depth.onpolicy`: the"
+        f"\n  shipped policy and reflex flying meta layouts with corridors from seed {data['pilot_seed']},"
+        "\n  every decision's frame, the simulator's true depth as the target)."
+        if data.get("pilot_frames")
+        else ""
+    )
+    init = f"\n- Fine-tuned from `{data['init']}`." if data.get("init") else ""
     rw, rh = data["render_wh"]
     nan = float("nan")
     noise, corr = fit.get("noise_std", nan), fit.get("noise_corr_px", nan)
@@ -126,12 +158,12 @@ for simulator work, CI and as a CPU-fast starting point for distillation.
   p50 {lat["p50"]:.2f} ms, p99 {lat["p99"]:.2f} ms (`python bench/depth.py` for the full table).
 
 ## Data
-- Training: {r["data"]["train_frames"]} frames from the simulator's `meta` arenas (procedural rooms,
-  doors, clutter; a new layout every {r["data"]["layout_every"]} episodes; random tints, materials and
-  lights), reached through `gymnasium.make("sim:MavNav-v0", arena="meta", ...)` and
+- Training: {data.get("random_frames", data["train_frames"])} frames from the simulator's `meta` arenas
+  (procedural rooms, doors, clutter; a new layout every {r["data"]["layout_every"]} episodes; random
+  tints, materials and lights), reached through `gymnasium.make("sim:MavNav-v0", arena="meta", ...)` and
   `env.unwrapped.render_rgbd({rw}, {rh})`: random start poses, then
-  random grid actions (so near walls and collisions are represented). Each frame passes the
-  camera pipeline's JPEG round trip (quality 85) and is squashed to the network input.
+  random grid actions (so near walls and collisions are represented).{pilot} Each frame passes the
+  camera pipeline's JPEG round trip (quality 85) and is squashed to the network input.{init}
 - Targets: metric z-depth -> inverse depth (1/m), area-averaged to the output resolution;
   depth beyond 30 m is masked out.
 - Augmentation: horizontal flips; gain, contrast, colour, gamma, grey, noise, blur.

@@ -90,6 +90,15 @@ def camera_pipeline(
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
+def frame_sample(
+    rgb: np.ndarray, depth_m: np.ndarray, in_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One rendered frame as a training sample: (network input RGB, inverse-depth target at half
+    the input size, its mask, metric depth at the input size for evaluation)."""
+    inv, mask = inverse_target(depth_m, (in_hw[0] // 2, in_hw[1] // 2))
+    return camera_pipeline(rgb, in_hw), inv, mask, metric_at(depth_m, in_hw)
+
+
 def collect_sim(
     arena: str,
     frames: int,
@@ -122,9 +131,7 @@ def collect_sim(
             episode += 1
             for _ in range(steps_per_episode):
                 rgb, depth = extras(env).render_rgbd(render_wh[0], render_wh[1])
-                rgbs[n] = camera_pipeline(rgb, in_hw)
-                invs[n], masks[n] = inverse_target(depth, out_hw)
-                depths[n] = metric_at(depth, in_hw)
+                rgbs[n], invs[n], masks[n], depths[n] = frame_sample(rgb, depth, in_hw)
                 n += 1
                 if progress is not None:
                     progress(1)

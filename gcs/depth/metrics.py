@@ -86,3 +86,33 @@ def score_many(preds: list[np.ndarray], depths: list[np.ndarray], align: bool = 
     return Score(
         float(np.mean([s.abs_rel for s in good])), float(np.mean([s.delta1 for s in good])), len(good)
     )
+
+
+#: The near bands (m) :func:`near_read_far` reports: where the pilot's reflex acts (guard 1.25 m).
+NEAR_BANDS_M = ((0.1, 0.5), (0.5, 1.0), (1.0, 2.0))
+
+
+def near_read_far(
+    preds_inv: np.ndarray, depths_m: np.ndarray, factor: float = 1.5
+) -> dict[str, dict[str, float]]:
+    """How often a metric prediction (inverse depth in 1/m, as it is) reads a near pixel far: per
+    band of true depth (:data:`NEAR_BANDS_M`), the share of its pixels estimated more than
+    ``factor`` times too far, and the median ratio of estimate to truth. The AbsRel above weighs
+    every pixel alike; this is the error that lets the pilot fly into what it passes close by."""
+    n, h, w = depths_m.shape
+    est = np.empty((n, h, w), np.float32)
+    for i, p in enumerate(preds_inv):
+        p = p.astype(np.float32)
+        est[i] = cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR) if p.shape != (h, w) else p
+    est = (1.0 / np.maximum(est, 1.0 / MAX_DEPTH_M)).astype(np.float32)
+    d = depths_m.astype(np.float32)
+    out: dict[str, dict[str, float]] = {}
+    for lo, hi in NEAR_BANDS_M:
+        m = np.isfinite(d) & (d >= lo) & (d < hi)
+        ratio = est[m] / d[m]
+        out[f"{lo}-{hi} m"] = {
+            "pixels": int(m.sum()),
+            "read_far": float(np.mean(ratio > factor)) if m.any() else float("nan"),
+            "median_ratio": float(np.median(ratio)) if m.any() else float("nan"),
+        }
+    return out

@@ -19,7 +19,6 @@ import os
 import platform
 import random
 import socket
-import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from torch.utils.tensorboard import SummaryWriter
 
 from gcs.policy.files import contract_from_settings, export_sb3, load_policy
+from gcs.provenance import git_commit
 from gcs.train.checkpoint import latest_checkpoint, save_checkpoint
 from gcs.train.config import TrainConfig
 from gcs.train.envs import SplitSubprocVecEnv, make_local_vec_env, probe_env
@@ -47,8 +47,6 @@ from shared.policy_settings import PolicySettings
 from shared.transport import ZenohOptions
 
 log = logging.getLogger(__name__)
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 class TrainError(RuntimeError):
@@ -68,27 +66,6 @@ class TrainResult:
     #: checkpoints, callbacks).
     collect_s: float = 0.0
     update_s: float = 0.0
-
-
-def git_commit() -> dict[str, Any]:
-    """The commit this code runs from, and whether the tree had local changes (read-only git)."""
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10, check=True
-        ).stdout.strip()
-        dirty = bool(
-            subprocess.run(
-                ["git", "status", "--porcelain", "--untracked-files=no"],
-                cwd=REPO,
-                capture_output=True,
-                text=True,
-                timeout=10,
-                check=True,
-            ).stdout.strip()
-        )
-        return {"commit": sha, "dirty": dirty}
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
 
 
 class EnvConfigError(TrainError):

@@ -37,6 +37,7 @@ def test_eval_tiny_cap_writes_table_json_and_plots(tmp_path: Path) -> None:
     )  # fmt: skip
     assert rc == 0
     data = json.loads((out / "msf.json").read_text())
+    assert set(data["meta"]["code"]) == {"commit", "dirty"}  # which code flew it, to replay a run
     assert {r["policy"] for r in data["summary"]} == {"net", "random", "straight", "heuristic"}
     for row in data["summary"]:
         assert row["runs"] == 2 and 0.0 <= row["mean_m"] <= 3.0 + 1e-9 and row["max_m"] >= row["mean_m"]
@@ -61,12 +62,14 @@ def test_jobs_spread_cells_over_processes_with_the_same_records(tmp_path: Path) 
     common = ["--policy", str(pol), "--policy", "heuristic", "--arena", "hallway", "--arena", "testbed:low",
               "--runs", "2", "--cap-m", "4", "--seed", "3", "--no-plots"]  # fmt: skip
     for depth in ("sim-truth", "student"):
-        extra = ["--depth", depth] + (["--frame-size", "160x120"] if depth == "student" else [])
+        # On the student with the reflex and its memory (as the pilot flies): the same decisions too.
+        extra = ["--depth", depth] + (["--frame-size", "160x120", "--reflex"] if depth == "student" else [])
         assert main(["eval", *common, *extra, "--out", str(tmp_path / f"one-{depth}")]) == 0
         assert main(["eval", *common, *extra, "--jobs", "2", "--out", str(tmp_path / f"two-{depth}")]) == 0
         one = json.loads((tmp_path / f"one-{depth}" / "msf.json").read_text())["runs"]
         two = json.loads((tmp_path / f"two-{depth}" / "msf.json").read_text())["runs"]
         assert len(one) == 8
+        assert all(bool(r["reflex"]) == (depth == "student") for r in one)  # the reflex decided
         drop = ("wall_s",)
         assert [{k: v for k, v in r.items() if k not in drop} for r in two] == [
             {k: v for k, v in r.items() if k not in drop} for r in one
