@@ -338,11 +338,9 @@ def run(args: argparse.Namespace) -> int:
             log.error("--init: %s", e)
             return 2
         if (init_meta.output == "metric") != metric:
+            kind = "metric" if init_meta.output == "metric" else "relative"
             log.error(
-                "--init %s is a %s student; --loss %s trains the other kind",
-                args.init,
-                init_meta.output,
-                args.loss,
+                "--init %s is a %s student; --loss %s trains the other kind", args.init, kind, args.loss
             )
             return 2
     # --- data

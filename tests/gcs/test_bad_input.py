@@ -71,6 +71,18 @@ CASES: dict[str, tuple[list[str], str]] = {
         ["eval", "--policy", "random", "--reflex", "--reflex-guard-m", "-1"],
         "--reflex-guard-m -1.0: the guard must be > 0 m",
     ),
+    "depth-train-pilot-frames-relative": (
+        ["depth-train", "--pilot-frames", "10"],
+        "--pilot-frames needs --loss metric: the pilot's reflex reads metric depth",
+    ),
+    "depth-train-init-other-kind": (
+        ["depth-train", "--loss", "metric", "--init", "models/student/student.safetensors"],
+        "is a relative student; --loss metric trains the other kind",
+    ),
+    "depth-train-init-missing": (
+        ["depth-train", "--loss", "metric", "--init", "/nope"],
+        "--init: ",
+    ),
     "eval-sitl-reflex-guard": (
         ["eval-sitl", "--reflex-guard-m", "0"],
         "--reflex-guard-m 0.0: the guard must be > 0 m",

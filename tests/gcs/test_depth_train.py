@@ -192,7 +192,7 @@ def test_depth_train_metric_student_and_its_default_paths(
     ]
     report = json.loads((tmp_path / "metric_train_report.json").read_text())
     assert report["output"] == "metric" and report["span_min"] == pytest.approx(0.05)
-    assert set(report["eval"]["hallway"]) == {"student", "prior", "student_unaligned"}
+    assert set(report["eval"]["hallway"]) == {"student", "prior", "student_unaligned", "near_read_far"}
     assert "as it is" in (tmp_path / "METRIC_MODEL_CARD.md").read_text()
     b = make_backend("student", tmp_path / "metric.safetensors")
     assert b.kind == "metric" and (b.estimate(np.zeros((240, 320, 3), np.uint8)) > 0).all()
@@ -235,3 +235,92 @@ def test_depth_train_outputs_default_beside_out(tmp_path: Path) -> None:
         depth_train._default_outputs(args)
         assert args.out == depth_train.STUDENT_DIR / depth_train.OUTPUTS["--out"][names]
         assert args.card.parent == depth_train.STUDENT_DIR
+
+
+def test_near_read_far_counts_the_near_pixels_a_student_reads_far() -> None:
+    from gcs.depth.metrics import near_read_far
+
+    depth = np.full((2, 48, 64), 1.5, np.float32)
+    depth[:, :, :32] = 0.8  # the left half near
+    pred = 1.0 / depth
+    pred[:, :, :32] = 1.0 / (2.0 * 0.8)  # read twice as far there; the right half right
+    pred = pred[:, ::2, ::2]  # at half resolution, as a student's output is
+    got = near_read_far(pred, depth)
+    assert got["0.5-1.0 m"]["read_far"] == pytest.approx(1.0)
+    assert got["0.5-1.0 m"]["median_ratio"] == pytest.approx(2.0, rel=0.05)
+    assert got["1.0-2.0 m"]["read_far"] == 0.0 and got["1.0-2.0 m"]["median_ratio"] == pytest.approx(
+        1.0, rel=0.05
+    )
+    assert got["0.1-0.5 m"]["pixels"] == 0
+
+
+def test_pilot_frames_are_the_frames_the_pilot_decided_on() -> None:
+    """gcs.depth.onpolicy: the pilot's first decision is made at the start pose of layout
+    ``seed``; its frame (input, target, truth) is the one depth-train's collector makes there."""
+    import gymnasium as gym
+
+    from gcs.assets import shipped_metric_student, shipped_policy
+    from gcs.depth.data import frame_sample
+    from gcs.depth.onpolicy import collect_pilot
+    from gcs.policy.files import load_policy
+    from shared.sim_env import ENV_ID, extras
+
+    kw = {"meta": {"corridor_p": 0.4}}
+    fs = collect_pilot(
+        12,
+        5000,
+        policy=shipped_policy(),
+        student=shipped_metric_student(),
+        env_kwargs=kw,
+        render_wh=(160, 120),
+    )
+    assert (
+        fs.rgb.shape == (12, 96, 128, 3) and fs.inv.shape == (12, 48, 64) and fs.depth.shape == (12, 96, 128)
+    )
+    assert fs.mask.mean() > 0.5 and (fs.inv[fs.mask] > 0).all()
+    assert len({fs.rgb[i].tobytes() for i in range(12)}) > 6  # it flew: the frames change
+    version = load_policy(str(shipped_policy())).view.version
+    env = gym.make(ENV_ID, arena="meta", seed=5000, mode="step", view_version=version, **kw)
+    try:
+        env.reset(seed=5000, options={"start_index": 0})
+        rgb, depth = extras(env).render_rgbd(160, 120)
+    finally:
+        env.close()
+    first = frame_sample(rgb, depth, (96, 128))
+    assert np.array_equal(first[0], fs.rgb[0]) and np.array_equal(first[1], fs.inv[0])
+
+
+def test_depth_train_fine_tunes_on_the_pilots_frames(tmp_path: Path) -> None:
+    """--init starts from a student file, --pilot-frames adds the pilot's frames; the report and
+    card say so, and give how often near pixels are read far."""
+    from gcs.__main__ import main
+
+    out = tmp_path / "metric.safetensors"
+    argv = ["depth-train", "--loss", "metric", "--init", "models/student/metric.safetensors"]
+    argv += ["--frames", "16", "--pilot-frames", "8", "--eval-frames", "6", "--steps", "2", "--batch", "4"]
+    argv += ["--render", "160x120", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    report = json.loads((tmp_path / "metric_train_report.json").read_text())
+    data = report["data"]
+    assert (data["train_frames"], data["random_frames"], data["pilot_frames"]) == (24, 16, 8)
+    assert data["init"] == "models/student/metric.safetensors" and data["pilot_seed"] == 5000
+    near = report["eval"]["hallway"]["near_read_far"]
+    assert set(near) == {"0.1-0.5 m", "0.5-1.0 m", "1.0-2.0 m"}
+    card = (tmp_path / "METRIC_MODEL_CARD.md").read_text()
+    assert "frames from the pilot's own flights" in card and "Fine-tuned from" in card
+    assert "Near pixels read far" in card
+
+
+def test_depth_train_help_states_the_pilot_defaults_the_code_uses() -> None:
+    import argparse
+
+    from gcs.commands import depth_train
+    from gcs.depth.onpolicy import PILOT_SEED
+    from tests.gcs.help_defaults import help_lines
+
+    lines = help_lines(depth_train.add_arguments)
+    parser = argparse.ArgumentParser()
+    depth_train.add_arguments(parser)
+    args = parser.parse_args([])
+    assert (args.pilot_frames, args.pilot_seed, args.init) == (0, PILOT_SEED, None)
+    assert "(default: 0)" in lines["--pilot-frames"] and f"(default: {PILOT_SEED}:" in lines["--pilot-seed"]
