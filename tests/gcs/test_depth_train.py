@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -265,7 +266,7 @@ def test_pilot_frames_are_the_frames_the_pilot_decided_on() -> None:
     from gcs.policy.files import load_policy
     from shared.sim_env import ENV_ID, extras
 
-    kw = {"meta": {"corridor_p": 0.4}}
+    kw: dict[str, Any] = {"meta": {"corridor_p": 0.4}}
     fs = collect_pilot(
         12,
         5000,
