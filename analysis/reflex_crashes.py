@@ -17,6 +17,11 @@ frame. Each crash is put in one class by the flown move's *true* clearance at th
   view, near and to the side, narrower than the window there;
 - ``out of view``: clear in both: what the body hit had left the view (no per-frame rule sees it).
 
+For each crash it also says what the body hit (the nearest obstacle at the contact, its size)
+and where that was at each of the last three decisions: ahead, right and up of the body, its
+bearing, and, where it was in view, the estimate and the truth at its pixel. A memory of the
+estimate can only block what the estimate once read near.
+
 It also prints how the estimate reads near obstacles: at decisions whose flown move's true window
 clearance is in each band, the median of the estimated clearance.
 """
@@ -24,6 +29,7 @@ clearance is in each band, the median of the estimated clearance.
 from __future__ import annotations
 
 import argparse
+import collections
 import functools
 import itertools
 import json
@@ -98,6 +104,8 @@ def main() -> None:
         grid,
     )
     decisions: list[dict[str, Any]] = []
+    # The last decisions' pose and depth images (estimate, truth), for what a crash hit.
+    frames: collections.deque[tuple[np.ndarray, float, np.ndarray, np.ndarray]] = collections.deque(maxlen=3)
 
     class Watched(Reflex):
         """The product reflex, and what the simulator's depth says of each of its decisions."""
@@ -105,6 +113,8 @@ def main() -> None:
         def __call__(self, action: int, probs: np.ndarray, depth_m: np.ndarray) -> Reflexed:
             r = super().__call__(action, probs, depth_m)
             truth = extras(env).depth_m()
+            v = env.unwrapped.vehicle  # type: ignore[attr-defined]  # the simulator's own, for the analysis
+            frames.append((v.pos.copy(), float(v.yaw_deg), np.array(depth_m, np.float32), truth.copy()))
             decisions.append(
                 {
                     "kind": r.kind,
@@ -124,6 +134,7 @@ def main() -> None:
     t0 = time.monotonic()
     for i in range(args.runs):
         decisions.clear()
+        frames.clear()
         rec = fly(
             env,
             pol,
@@ -154,6 +165,7 @@ def main() -> None:
                     "class": why,
                     "after_turn": after_turn,
                     "last": decisions[-3:],
+                    "hit": what_it_hit(env, frames),
                 }
             )
         done = i + 1
@@ -181,9 +193,60 @@ def main() -> None:
         est = [d["estimate_m"] for d in flown if lo <= d["true_window_m"] < hi]
         band = f"{lo:g}-{hi:g} m" if math.isfinite(hi) else f">= {lo:g} m"
         print(f"| {band} | {len(est)} | {np.median(est):.2f} m |" if est else f"| {band} | 0 | - |")
+    print(
+        "\n| crash class | crashes | what it hit, in view at one of the last 3 decisions "
+        "| there, estimate / truth (median) |"
+    )
+    print("|---|---|---|---|")
+    for c in CLASSES:
+        these = [x for x in crashes if x["class"] == c]
+        seen = [x for x in these if x["hit"]["last_seen"] is not None]
+        ratio = [x["hit"]["last_seen"]["estimate_m"] / x["hit"]["last_seen"]["true_m"] for x in seen]
+        med = f"{np.median(ratio):.2f}" if ratio else "-"
+        print(f"| {c} | {len(these)} | {len(seen)} | {med} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"args": vars(args), "msf_m": msf, "crashes": crashes}, f, indent=1)
+
+
+def what_it_hit(env: Any, frames: Any) -> dict[str, Any]:
+    """The obstacle at the contact and where it lay at each of the last decisions (oldest first):
+    body frame (ahead, right, up; m), bearing off the heading, and where it was in the camera's
+    view, the estimate and the truth at its pixel; ``last_seen``: the latest of those in view."""
+    from shared.camera import HFOV_DEG, VFOV_DEG
+
+    u = env.unwrapped
+    point, size = u.world.nearest_obstacle(u.vehicle.pos)
+    cam_ahead = float(u.world.camera.offset_m[0])
+    tx, ty = math.tan(math.radians(HFOV_DEG / 2)), math.tan(math.radians(VFOV_DEG / 2))
+    rows: list[dict[str, Any]] = []
+    for pos, yaw_deg, est, truth in frames:
+        # Yaw is clockwise seen from above: heading (cos, -sin) in the world's x, y.
+        psi = math.radians(yaw_deg)
+        hx, hy = math.cos(psi), -math.sin(psi)
+        d = point - pos
+        ahead, right, up = d[0] * hx + d[1] * hy, d[0] * hy - d[1] * hx, float(d[2])
+        z = ahead - cam_ahead
+        row: dict[str, Any] = {
+            "ahead_m": round(float(ahead), 3),
+            "right_m": round(float(right), 3),
+            "up_m": round(up, 3),
+            "bearing_deg": round(math.degrees(math.atan2(right, ahead)), 1),
+            "in_view": bool(z > 0 and abs(right) < z * tx and abs(up) < z * ty),
+        }
+        if row["in_view"]:
+            for name, img in (("estimate_m", est), ("true_m", truth)):
+                h, w = img.shape
+                col = min(w - 1, int((0.5 + right / (z * tx) / 2) * w))
+                line = min(h - 1, int((0.5 - up / (z * ty) / 2) * h))
+                row[name] = round(float(img[line, col]), 3)
+        rows.append(row)
+    seen = [r for r in rows if r["in_view"]]
+    return {
+        "box_m": [round(float(x), 2) for x in size],
+        "last": rows,
+        "last_seen": seen[-1] if seen else None,
+    }
 
 
 if __name__ == "__main__":

@@ -371,6 +371,16 @@ class World:
             return None
         return float(max(0.0, tmin[hit].min()))
 
+    def nearest_obstacle(self, pos: np.ndarray | Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """The point of the nearest box but the floor to ``pos`` (on its surface, or ``pos`` itself
+        inside one) and that box's size (x, y, z), in metres: what a collision at ``pos`` hit."""
+        a = np.asarray(pos, dtype=np.float64)
+        near = np.clip(a, self._lo, self._hi)
+        dist = np.linalg.norm(near - a, axis=1)
+        dist[self._floorish] = np.inf
+        i = int(np.argmin(dist))
+        return near[i], self._hi[i] - self._lo[i]
+
     def inside(self, pos: tuple[float, float, float]) -> bool:
         a = np.asarray(pos)
         return bool(((a >= self._lo_g) & (a <= self._hi_g)).all(axis=1).any())

@@ -44,3 +44,36 @@ def test_reflex_crashes_flies_the_product_reflex_and_classes_its_crashes(tmp_pat
     assert data["args"]["reflex_body_radius_m"] == 0.2
     bad = subprocess.run([*cmd, "--reflex-guard-m", "0"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--reflex-guard-m 0.0: the guard must be > 0 m" in bad.stderr
+
+
+def test_what_a_crash_hit_and_where_it_was_seen() -> None:
+    """Straight at the hallway's corner until the crash: the wall hit lay dead ahead at each
+    decision, nearer each time, in view, and (here the estimate is the truth) read as it is."""
+    import gymnasium as gym
+
+    from analysis.reflex_crashes import what_it_hit
+    from shared.grid import STRAIGHT_ACTION
+    from shared.sim_env import extras
+
+    env = gym.make("sim:MavNav-v0", arena="hallway", mode="step", max_steps=50)
+    try:
+        env.reset(seed=0, options={"start_index": 0})  # facing a corner 1.7 m away
+        frames: list[tuple[np.ndarray, float, np.ndarray, np.ndarray]] = []
+        for _ in range(10):
+            v = env.unwrapped.vehicle  # type: ignore[attr-defined]
+            truth = extras(env).depth_m().copy()
+            frames = [*frames[-2:], (v.pos.copy(), float(v.yaw_deg), truth, truth)]
+            _, _, terminated, _, _ = env.step(STRAIGHT_ACTION)
+            if terminated:
+                break
+        assert terminated
+        hit = what_it_hit(env, frames)
+    finally:
+        env.close()
+    last = hit["last"]
+    assert len(last) == 3 and max(hit["box_m"]) > 1.0  # a wall
+    assert [r["ahead_m"] for r in last] == sorted((r["ahead_m"] for r in last), reverse=True)
+    assert all(abs(r["bearing_deg"]) < 35 and r["in_view"] for r in last)
+    seen = hit["last_seen"]
+    assert seen == last[-1] and seen["estimate_m"] == seen["true_m"]
+    assert abs(seen["true_m"] - (seen["ahead_m"] - 0.05)) < 0.15  # its z-depth from the camera

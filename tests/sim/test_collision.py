@@ -57,6 +57,19 @@ def test_climbing_into_the_ceiling_and_onto_a_box(room_world: World) -> None:
     assert hit
 
 
+def test_the_collision_names_what_it_hit(room_world: World) -> None:
+    """After a crash into the panel, the nearest obstacle is the panel (never the floor below)."""
+    v = Vehicle(room_world, VehicleConfig())
+    v.reset((PANEL_X - 0.3, 2.0, 1.0), 0.0, flying=True)
+    _, hit = v.teleport_step(0.0, 0.4, 0.0)
+    assert hit
+    point, size = room_world.nearest_obstacle(v.pos)
+    assert point == pytest.approx((PANEL_X, 2.0, 1.0), abs=1e-6)
+    assert size == pytest.approx((PANEL_T, 5.0, 3.0))
+    point, size = room_world.nearest_obstacle((1.5, 8.5, 0.6))  # just above the box
+    assert point == pytest.approx((1.5, 8.5, 0.5)) and size == pytest.approx((1.0, 1.0, 0.5))
+
+
 def test_sweep_agrees_with_dense_point_sampling() -> None:
     spec = build_arena("testbed", "high", seed=3)
     w = World(spec)
