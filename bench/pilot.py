@@ -11,6 +11,12 @@ dropped are the ones a newer frame replaced before the pilot got to them (never 
 Part 2: the policy network's forward pass alone, batch 1: fp32 vs bf16 autocast (logits in fp32),
 contiguous vs channels_last.
 
+Configurations (``--depth``): ``pilot`` is what ``gcs fly`` flies by default: the shipped policy
+on the shipped metric student, with the reflex (``gcs.pilot.reflex``, its shipped settings) and
+its memory, each decision reported flown as the step loop reports it. ``student`` is the
+relative student with an untrained policy of the same compute (the rows before session 17), and
+``sim-truth`` the simulator's depth sent beside the frame.
+
 Targets on the 2-core CPU: ``student`` + policy p50 <= 20 ms, p99 <= 50 ms. When the
 student's trained weights are not shipped, an untrained student of the same architecture is used
 (same compute) and the table says so.
@@ -127,18 +133,29 @@ def run_pipeline(
     import torch
     import zenoh
 
+    from gcs.assets import shipped_metric_student, shipped_policy
+    from gcs.depth import make_backend
     from gcs.pilot.pipeline import FrameSlot, Pipeline
-    from gcs.policy.files import Policy, make_contract
+    from gcs.pilot.reflex import Reflex, ReflexConfig
+    from gcs.policy.files import Policy, load_policy, make_contract
     from gcs.policy.net import DPPONet
     from shared.grid import ActionGrid
     from shared.messages import Sequencer, encode
     from shared.transport import ZenohOptions, open_session
 
     torch.set_num_threads(1)
-    depth, note = make_depth(depth_name, tmp, device)
-    net = DPPONet(channels_last=True).eval().to(device)
-    policy = Policy(net, make_contract(), path="dppo-untrained")
     grid = ActionGrid()
+    reflex: Reflex | None = None
+    policy: Any
+    if depth_name == "pilot":
+        # The pilot as it flies: shipped policy and metric student, the reflex with its memory.
+        depth = make_backend("student", shipped_metric_student(), threads=1, device=device)
+        policy, note = load_policy(str(shipped_policy()), device=device), ""
+        reflex = Reflex(ReflexConfig(), grid)
+    else:
+        depth, note = make_depth(depth_name, tmp, device)
+        net = DPPONet(channels_last=True).eval().to(device)
+        policy = Policy(net, make_contract(), path="dppo-untrained")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     lat: list[float] = []
     stages: dict[str, list[float]] = {}
@@ -146,7 +163,7 @@ def run_pipeline(
         if hasattr(depth, "attach"):
             depth.attach(s, KEYS.truth_depth())
         slot = FrameSlot(s, KEYS.camera())
-        pipe = Pipeline(depth, policy)
+        pipe = Pipeline(depth, policy, reflex=reflex)
         cmd = s.declare_publisher(KEYS.cmd("pilot"), encoding=zenoh.Encoding.APPLICATION_JSON)
         seq = Sequencer()
         pub = subprocess.Popen(
@@ -168,6 +185,8 @@ def run_pipeline(
             rc = grid.rc_command(d.action, 0.5)
             cmd.put(encode(seq.stamp(rc)))
             now = time.monotonic_ns()
+            if reflex is not None:
+                reflex.flown()  # as gcs fly's step loop reports each flown move: the memory acts
             warm += 1
             if warm == 10:
                 base_overwritten = slot.overwritten
@@ -199,6 +218,8 @@ def run_pipeline(
         "p99_ms": float(np.percentile(arr, 99)),
         "stages_p50_ms": {k: round(float(np.percentile(v, 50)), 2) for k, v in stages.items()},
         "note": note,
+        "reflex": dict(reflex.counts) if reflex is not None else None,
+        "remembered": reflex.remembered if reflex is not None else None,
     }
 
 
@@ -257,7 +278,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per configuration")
     ap.add_argument("--iters", type=int, default=300, help="policy forward passes per variant")
-    ap.add_argument("--depth", nargs="+", default=["student", "sim-truth"])
+    ap.add_argument(
+        "--depth",
+        nargs="+",
+        default=["pilot", "student", "sim-truth"],
+        choices=["pilot", "student", "sim-truth"],
+        help="configurations (module doc; default: pilot student sim-truth)",
+    )
     ap.add_argument("--fps", nargs="+", type=float, default=[15.0, 30.0])
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--device", default="auto", help="the GPU for the CUDA rows (default: auto)")
@@ -290,7 +317,10 @@ def main() -> int:
                         continue
                     r = run_pipeline(depth, fps, args.seconds, Path(td), device)
                     results["pipeline"].append(r)
-    print("\n## frame received -> command published (decode + depth + view + policy + put), 1 torch thread")
+    print(
+        "\n## frame received -> command published (decode + depth + view + policy [+ reflex] + put), "
+        "1 torch thread"
+    )
     cols = (
         "depth | device | fps in | decisions | frames | dropped (stale) | bad | p50 ms | p99 ms "
         "| stage p50 ms | note"
@@ -313,7 +343,7 @@ def main() -> int:
     load1 = os.getloadavg()
     results["load_after"] = load1
     print(f"\n# load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
-    print("# targets: student + policy p50 <= 20 ms, p99 <= 50 ms")
+    print("# targets: student + policy p50 <= 20 ms, p99 <= 50 ms (the pilot row: the same targets)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
