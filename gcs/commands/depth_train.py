@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     import torch
 
     from gcs.depth.base import DepthOutput
@@ -140,17 +142,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_device_arg(parser)
 
 
-def _collect(
-    arena: str, frames: int, seed: int, args: argparse.Namespace, env_kwargs: dict[str, object]
+def _cached_frames(
+    args: argparse.Namespace,
+    name: str,
+    desc: str,
+    total: int,
+    collect: Callable[[Callable[[int], None]], FrameSet],
 ) -> tuple[FrameSet, bool]:
-    """(frames, whether they came from the cache)."""
+    """Frames from ``--cache``'s file ``name`` when it is there, else ``collect(tick)`` with a
+    progress bar, saved there; and whether they came from the cache."""
     from tqdm import tqdm
 
-    from gcs.depth.data import FrameSet, collect_sim
+    from gcs.depth.data import FrameSet
     from shared.lifecycle import on_stop_signals
 
-    w, h = (int(v) for v in args.render.lower().split("x"))
-    cache = None if args.cache is None else args.cache / f"{arena}-{frames}-{seed}-{w}x{h}.npz"
+    cache = None if args.cache is None else args.cache / name
     if cache is not None and cache.is_file():
         log.info("reusing %s", cache)
         return FrameSet.load(str(cache)), True
@@ -166,14 +172,30 @@ def _collect(
             raise KeyboardInterrupt(asked[0])
 
     try:
-        with tqdm(total=frames, desc=f"frames {arena}", unit="frame", disable=args.no_progress) as bar:
-            fs = collect_sim(arena, frames, seed, render_wh=(w, h), env_kwargs=env_kwargs, progress=tick)
+        with tqdm(total=total, desc=desc, unit="frame", disable=args.no_progress) as bar:
+            fs = collect(tick)
     finally:
         restore()
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         fs.save(str(cache))
     return fs, False
+
+
+def _collect(
+    arena: str, frames: int, seed: int, args: argparse.Namespace, env_kwargs: dict[str, object]
+) -> tuple[FrameSet, bool]:
+    """(frames, whether they came from the cache)."""
+    from gcs.depth.data import collect_sim
+
+    w, h = (int(v) for v in args.render.lower().split("x"))
+    return _cached_frames(
+        args,
+        f"{arena}-{frames}-{seed}-{w}x{h}.npz",
+        f"frames {arena}",
+        frames,
+        lambda tick: collect_sim(arena, frames, seed, render_wh=(w, h), env_kwargs=env_kwargs, progress=tick),
+    )
 
 
 def _file_tag(path: Path) -> str:
@@ -187,49 +209,29 @@ def _file_tag(path: Path) -> str:
 def _collect_pilot(args: argparse.Namespace, train_kw: dict[str, object]) -> tuple[FrameSet, bool]:
     """--pilot-frames: frames from the pilot's own flights (gcs.depth.onpolicy), and whether they
     came from the cache."""
-    from tqdm import tqdm
-
-    from gcs.depth.data import FrameSet
     from gcs.depth.onpolicy import collect_pilot
-    from shared.lifecycle import on_stop_signals
 
     student, policy = args.init or shipped_metric_student(), shipped_policy()
     w, h = (int(v) for v in args.render.lower().split("x"))
     name = f"pilot-{args.pilot_frames}-{args.pilot_seed}-{_file_tag(student)}-{_file_tag(policy)}-{w}x{h}.npz"
-    cache = None if args.cache is None else args.cache / name
-    if cache is not None and cache.is_file():
-        log.info("reusing %s", cache)
-        return FrameSet.load(str(cache)), True
     log.info("pilot frames: %s flying on %s", policy, student)
-    asked: list[str] = []
-    restore = on_stop_signals(asked.append)  # as in _collect: Ctrl-C ends it at the next frame
-
-    def tick(n: int) -> None:
-        bar.update(n)
-        if asked:
-            raise KeyboardInterrupt(asked[0])
-
     # The training frames' appearance and lights, in layouts with corridors (as the pilot is tuned).
     env_kwargs = {"randomisation": train_kw["randomisation"], "meta": {"corridor_p": 0.4}}
-    try:
-        with tqdm(
-            total=args.pilot_frames, desc="frames pilot", unit="frame", disable=args.no_progress
-        ) as bar:
-            fs = collect_pilot(
-                args.pilot_frames,
-                args.pilot_seed,
-                policy=policy,
-                student=student,
-                env_kwargs=env_kwargs,
-                render_wh=(w, h),
-                progress=tick,
-            )
-    finally:
-        restore()
-    if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        fs.save(str(cache))
-    return fs, False
+    return _cached_frames(
+        args,
+        name,
+        "frames pilot",
+        args.pilot_frames,
+        lambda tick: collect_pilot(
+            args.pilot_frames,
+            args.pilot_seed,
+            policy=policy,
+            student=student,
+            env_kwargs=env_kwargs,
+            render_wh=(w, h),
+            progress=tick,
+        ),
+    )
 
 
 def meta_output(metric: bool) -> DepthOutput:
