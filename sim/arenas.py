@@ -429,6 +429,13 @@ class MetaConfig:
     #: left out with ``corridor_open_p``, else it is a doorway partition as in the hallway.
     side_door_m: tuple[float, float] = (1.0, 1.5)
     corridor_open_p: float = 0.6
+    #: Chance that a layout is a loop: corridors (``corridor_m`` wide) round one or two solid
+    #: blocks (``loop_block_m`` a side), as the hallway's corridors run round its two: the pilot
+    #: turns the same way corner after corner, which rooms and corridors that end never ask of it.
+    #: Walls across the corridors are doorway partitions or open, as in corridor layouts. 0 (the
+    #: default) draws no extra numbers, so layouts stay as before.
+    loop_p: float = 0.0
+    loop_block_m: tuple[float, float] = (6.0, 14.0)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MetaConfig:
@@ -439,8 +446,9 @@ class MetaConfig:
             raise ValueError(f"unknown meta arena keys {unknown}; known keys: {sorted(names)}")
         values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         cfg = cls(**values)
-        if not 0.0 <= cfg.corridor_p <= 1.0:
-            raise ValueError(f"corridor_p must be in [0, 1], got {cfg.corridor_p}")
+        for name in ("corridor_p", "loop_p"):
+            if not 0.0 <= getattr(cfg, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(cfg, name)}")
         return cfg
 
 
@@ -451,19 +459,43 @@ def _q(v: float) -> float:
     return round(v / QUANTUM_M) * QUANTUM_M
 
 
+#: Widths (m) a loop layout's solid blocks are laid in: a short list, so their meshes are few.
+STRIPS_M = (2.0, 1.0, 0.5, 0.25)
+
+
+def _strips(width: float) -> list[float]:
+    """``width`` (a multiple of QUANTUM_M) as a sum of :data:`STRIPS_M`, largest first."""
+    out: list[float] = []
+    rest = width
+    for w in STRIPS_M:
+        while rest >= w - 1e-9:
+            out.append(w)
+            rest -= w
+    return out
+
+
 def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
     rng = np.random.default_rng(seed)
 
     def pick(options: tuple[float, ...]) -> float:
         return float(options[int(rng.integers(len(options)))])
 
-    nx = int(rng.integers(cfg.rooms_x[0], cfg.rooms_x[1] + 1))
-    ny = int(rng.integers(cfg.rooms_y[0], cfg.rooms_y[1] + 1))
-    sizes_x = rng.uniform(*cfg.room_m, nx)
-    sizes_y = rng.uniform(*cfg.room_m, ny)
-    narrow_x = np.zeros(nx, bool)
-    narrow_y = np.zeros(ny, bool)
-    if cfg.corridor_p > 0:
+    loop = cfg.loop_p > 0 and bool(rng.random() < cfg.loop_p)
+    if loop:
+        # A ring of corridor cells round the interior cells, which are solid: columns and rows
+        # alternate corridor, block, corridor (five columns: two blocks, a cross corridor between).
+        nx, ny = int(rng.choice([3, 5])), 3
+        narrow_x, narrow_y = np.arange(nx) % 2 == 0, np.arange(ny) % 2 == 0
+        sizes_x = np.where(narrow_x, rng.uniform(*cfg.corridor_m, nx), rng.uniform(*cfg.loop_block_m, nx))
+        sizes_y = np.where(narrow_y, rng.uniform(*cfg.corridor_m, ny), rng.uniform(*cfg.loop_block_m, ny))
+    else:
+        nx = int(rng.integers(cfg.rooms_x[0], cfg.rooms_x[1] + 1))
+        ny = int(rng.integers(cfg.rooms_y[0], cfg.rooms_y[1] + 1))
+        sizes_x = rng.uniform(*cfg.room_m, nx)
+        sizes_y = rng.uniform(*cfg.room_m, ny)
+        narrow_x = np.zeros(nx, bool)
+        narrow_y = np.zeros(ny, bool)
+    if cfg.corridor_p > 0 and not loop:
         for sizes, narrow in ((sizes_x, narrow_x), (sizes_y, narrow_y)):
             narrow[:] = rng.random(len(sizes)) < cfg.corridor_p
             sizes[narrow] = rng.uniform(*cfg.corridor_m, int(narrow.sum()))
@@ -515,17 +547,42 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
     def where(span_narrow: bool, side_narrow: bool) -> str:
         return "across" if span_narrow else "side" if side_narrow else "room"
 
+    def block(i: int, j: int) -> bool:
+        """A loop layout's solid interior cell (its faces are the corridors' walls)."""
+        return loop and not (narrow_x[i] or narrow_y[j])
+
     for i in range(1, nx):
         for j in range(ny):
+            if block(i - 1, j) or block(i, j):
+                continue
             w = where(bool(narrow_y[j]), bool(narrow_x[i - 1] or narrow_x[i]))
             wall(float(xs[i]), float(xs[i]), float(ys[j]), float(ys[j + 1]), along_x=False, where=w)
     for j in range(1, ny):
         for i in range(nx):
+            if block(i, j - 1) or block(i, j):
+                continue
             w = where(bool(narrow_x[i]), bool(narrow_y[j - 1] or narrow_y[j]))
             wall(float(xs[i]), float(xs[i + 1]), float(ys[j]), float(ys[j]), along_x=True, where=w)
+    blocks = 0
+    for i in range(nx):
+        for j in range(ny):
+            if block(i, j):
+                # Solid, in strips of catalogue widths (the renderer's meshes stay few: World.build).
+                blocks += 1
+                mat, col = int(rng.integers(0, 8)), _colour(rng, 0.4, 0.95)
+                y_s = float(ys[j])
+                for width in _strips(float(ys[j + 1] - ys[j])):
+                    boxes.append(
+                        box_from_bounds(
+                            (float(xs[i]), y_s, 0.0), (float(xs[i + 1]), y_s + width, h), "wall", mat, col
+                        )
+                    )
+                    y_s += width
     # Clutter in each room, kept off doorways so every room stays reachable.
     for i in range(nx):
         for j in range(ny):
+            if block(i, j):
+                continue
             k = int(rng.integers(cfg.clutter_per_room[0], cfg.clutter_per_room[1] + 1))
             placed: list[tuple[float, float, float, float]] = []
             for _ in range(k * 4):
@@ -565,10 +622,12 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
                 placed.append(fp)
                 mat = int(rng.integers(0, 8))
                 boxes.append(Box((x, y, (z0 + z1) / 2), (hx, hy, (z1 - z0) / 2), kind, mat, _colour(rng)))
-    notes = {"rooms": nx * ny, "height_m": h, "doorways": len(doors)}
+    notes = {"rooms": nx * ny - blocks, "height_m": h, "doorways": len(doors)}
     widths = np.concatenate([np.diff(xs)[narrow_x], np.diff(ys)[narrow_y]])
-    if cfg.corridor_p > 0:
+    if cfg.corridor_p > 0 or loop:
         notes["corridors"] = len(widths)
+    if cfg.loop_p > 0:
+        notes["loop_blocks"] = blocks
     if len(widths):
         notes["corridor_min_m"], notes["corridor_max_m"] = float(widths.min()), float(widths.max())
     return ArenaSpec("meta", (0.0, lx, 0.0, wy), h, boxes, notes, (0.3, min(2.8, h - 0.3)), tiled=True)

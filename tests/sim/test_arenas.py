@@ -76,6 +76,38 @@ def test_meta_corridors_are_opt_in_narrow_and_connected() -> None:
         MetaConfig.from_dict({"corridor_p": 1.5})
 
 
+def test_meta_loops_are_opt_in_corridors_round_solid_blocks() -> None:
+    """``loop_p``: corridors round one or two solid blocks, one connected space, the start poses in
+    the corridors; off by default (the layouts every policy was trained on are unchanged)."""
+    from sim.arenas import StartSampler
+
+    assert (
+        build_arena("meta", seed=5).to_json()
+        == build_arena("meta", seed=5, meta=MetaConfig(loop_p=0.0)).to_json()
+    )
+    cfg = MetaConfig.from_dict({"loop_p": 1.0})
+    specs = [build_arena("meta", seed=s, meta=cfg) for s in range(10)]
+    assert {s.notes["loop_blocks"] for s in specs} == {1.0, 2.0}
+    for spec in specs:
+        comps = _components(spec, 0.2)
+        assert comps[0] > 0.95 * sum(comps), spec.notes
+        # Each block is solid: one large occupied region (6-14 m a side) that the corridors go round.
+        occ = arena_map(spec, 0.1).occupancy
+        _, _, stats, _ = cv2.connectedComponentsWithStats(occ.astype(np.uint8), connectivity=4)
+        big = [a * 0.01 for a in stats[1:, cv2.CC_STAT_AREA] if a * 0.01 > 30.0]
+        assert len(big) == spec.notes["loop_blocks"], (big, spec.notes)
+        sampler = StartSampler(spec)
+        m = sampler.map
+        for k in range(20):
+            p = sampler.fixed(k, seed=1)
+            i, j = int((p.y - m.extent[2]) / m.cell_m), int((p.x - m.extent[0]) / m.cell_m)
+            assert not m.occupancy[i, j]
+        # A corridor (2.5-3.5 m on the 0.25 m grid) all round: the outer ring is free at mid-height.
+        assert 2.25 <= spec.notes["corridor_min_m"] <= spec.notes["corridor_max_m"] <= 3.75
+    with pytest.raises(ValueError, match="loop_p"):
+        MetaConfig.from_dict({"loop_p": -0.1})
+
+
 def test_hallway_corridors_are_loop_wide() -> None:
     spec = build_arena("hallway")
     assert 2.5 <= spec.notes["corridor_width_m"] <= 3.0 and spec.height_m == 3.0

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.arenas import ArenaSpec, _shell, box_from_bounds, build_arena
+from sim.arenas import ArenaSpec, MetaConfig, _shell, box_from_bounds, build_arena
 from sim.camera import hfov_deg
 from sim.world import World
 
@@ -52,6 +52,14 @@ def test_layout_swaps_leave_no_ghosts_and_reuse_meshes() -> None:
         for seed in range(60, 90):
             w.build(build_arena("meta", seed=seed))
         assert n < 200 and w.mesh_count - n < 10
+        # Loop layouts' solid blocks come in catalogue strips: the catalogue stays bounded too.
+        loops = MetaConfig(loop_p=1.0, corridor_m=(2.5, 3.5))
+        for seed in range(90, 130):
+            w.build(build_arena("meta", seed=seed, meta=loops))
+        n = w.mesh_count
+        for seed in range(130, 150):
+            w.build(build_arena("meta", seed=seed, meta=loops))
+        assert n < 300 and w.mesh_count - n < 10
     finally:
         w.close()
         fresh.close()
