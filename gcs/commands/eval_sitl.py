@@ -113,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
+    code = git_commit()  # now: the tree may move on while a long evaluation runs
     runs = RunProgress(len(arenas) * args.runs)
 
     def progress(rec: RunRecord, why: str) -> None:
@@ -134,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": round(time.monotonic() - t0, 1),
         "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         # The code it ran: a run is replayed decision for decision only at the same commit.
-        "code": git_commit(),
+        "code": code,
     }
     write_outputs(records, maps, out, meta, plots=not args.no_plots)
     table = (out / "msf.md").read_text()

@@ -209,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
     if note:
         log.info("%s", note)
     t0 = time.monotonic()
+    code = git_commit()  # now: the tree may move on while a long evaluation runs
 
     runs = RunProgress(len(spec.arenas) * len(spec.policies) * spec.runs)
 
@@ -246,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
         "wall_s": round(time.monotonic() - t0, 1),
         "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         # The code it ran: a run is replayed decision for decision only at the same commit.
-        "code": git_commit(),
+        "code": code,
     }
     written = write_outputs(records, maps, out, meta, plots=cfg.plots)
     log.info("wrote %s", ", ".join(str(p) for p in written.values()))
