@@ -463,14 +463,19 @@ def _q(v: float) -> float:
 STRIPS_M = (2.0, 1.0, 0.5, 0.25)
 
 
-def _strips(width: float) -> list[float]:
-    """``width`` (a multiple of QUANTUM_M) as a sum of :data:`STRIPS_M`, largest first."""
-    out: list[float] = []
-    rest = width
-    for w in STRIPS_M:
-        while rest >= w - 1e-9:
-            out.append(w)
-            rest -= w
+def split_lengths(length: float, pieces: tuple[float, ...]) -> list[float] | None:
+    """``length`` as a sum of ``pieces`` (descending; largest first), or None if it is not a
+    multiple of the smallest (the tiled renderer's catalogue, and a loop block's strips)."""
+    q = pieces[-1]
+    n = round(length / q)
+    if n <= 0 or abs(n * q - length) > 1e-6:
+        return None
+    out = []
+    rest = length
+    for piece in pieces:
+        while rest >= piece - 1e-9:
+            out.append(piece)
+            rest -= piece
     return out
 
 
@@ -571,7 +576,9 @@ def build_meta(cfg: MetaConfig = MetaConfig(), seed: int = 0) -> ArenaSpec:
                 blocks += 1
                 mat, col = int(rng.integers(0, 8)), _colour(rng, 0.4, 0.95)
                 y_s = float(ys[j])
-                for width in _strips(float(ys[j + 1] - ys[j])):
+                strips = split_lengths(float(ys[j + 1] - ys[j]), STRIPS_M)
+                assert strips is not None  # cell sizes are on the QUANTUM_M grid
+                for width in strips:
                     boxes.append(
                         box_from_bounds(
                             (float(xs[i]), y_s, 0.0), (float(xs[i + 1]), y_s + width, h), "wall", mat, col

@@ -21,7 +21,7 @@ from types import ModuleType
 import numpy as np
 
 from sim import textures
-from sim.arenas import ArenaSpec, Box
+from sim.arenas import ArenaSpec, Box, split_lengths
 from sim.camera import CameraConfig, linearise_depth, projection_matrix, view_matrix
 
 log = logging.getLogger(__name__)
@@ -150,22 +150,6 @@ _NO_TURN = (0.0, 0.0, 0.0, 1.0)
 MeshKey = tuple[float, float, float, Faces]
 
 
-def _split(length: float) -> list[float] | None:
-    """``length`` as a sum of :data:`PIECES_M` (largest first), or None if it is not a multiple of
-    the smallest piece."""
-    q = PIECES_M[-1]
-    n = round(length / q)
-    if n <= 0 or abs(n * q - length) > 1e-6:
-        return None
-    out = []
-    rest = length
-    for piece in PIECES_M:
-        while rest >= piece - 1e-9:
-            out.append(piece)
-            rest -= piece
-    return out
-
-
 def render_pieces(
     b: Box, spec: ArenaSpec
 ) -> list[tuple[tuple[float, float, float], tuple[float, float, float]]]:
@@ -176,7 +160,7 @@ def render_pieces(
     if b.kind in ("floor", "ceiling"):
         return [(b.centre, (SLAB_HALF_M, SLAB_HALF_M, b.half[2]))]
     axis = 0 if b.half[0] >= b.half[1] else 1
-    parts = _split(2 * b.half[axis])
+    parts = split_lengths(2 * b.half[axis], PIECES_M)
     if parts is None or len(parts) == 1:
         return [(b.centre, b.half)]
     out = []
