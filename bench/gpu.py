@@ -35,7 +35,6 @@ import functools
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import threading
@@ -323,10 +322,10 @@ def bench_update(dev: torch.device, reps: int) -> None:
 
 def header() -> dict[str, Any]:
     from gcs.device import cpu_has_bf16, describe_device
+    from gcs.provenance import short_commit
 
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
     info: dict[str, Any] = {
-        "commit": commit.stdout.strip() or "?",
+        "commit": short_commit(),
         "host": platform.node(),
         "cpu": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),

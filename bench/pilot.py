@@ -297,12 +297,12 @@ def main() -> int:
 
     gpu = resolve_device(args.device)
     devices = ["cpu"] + ([str(gpu)] if gpu.type == "cuda" else [])
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    from gcs.provenance import short_commit
+
+    commit = short_commit()
     load0 = os.getloadavg()
     shm = "off" if args.no_zenoh_shm else "on"
-    print(f"# bench/pilot.py  commit {commit or '?'}  cpus {os.cpu_count()}  {cpu_flags()}  zenoh shm {shm}")
+    print(f"# bench/pilot.py  commit {commit}  cpus {os.cpu_count()}  {cpu_flags()}  zenoh shm {shm}")
     print(f"# load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} (the machine is shared)")
     print(
         f"# device: {describe_device(gpu)}" if gpu.type == "cuda" else "# no CUDA device: CUDA rows skipped"

@@ -206,18 +206,17 @@ def main() -> int:
     ap.add_argument("--json", type=Path, help="also write the figures as JSON here")
     args = ap.parse_args()
 
+    from gcs.provenance import short_commit
+
     rows: list[tuple[str, str]] = []
     load0 = os.getloadavg()
-    git = subprocess.run(
-        ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
     rows.append(
         (
             "machine",
             f"{platform.machine()}, {os.cpu_count()} cores, load {load0[0]:.2f} at start",
         )
     )
-    rows.append(("commit", git or "?"))
+    rows.append(("commit", short_commit()))
 
     for part, ms in breakdown(args.arena).items():
         rows.append((part, f"{ms:.3f}" if "us" not in part else f"{ms:.1f}"))

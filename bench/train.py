@@ -322,13 +322,6 @@ def buffer_memory(n_steps: int = 256, n_envs: int = 2) -> dict[str, float]:
     return out
 
 
-def git_commit() -> str:
-    from gcs.provenance import git_commit as code
-
-    c = code()
-    return "?" if c["commit"] is None else c["commit"][:7] + ("+dirty" if c["dirty"] else "")
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(
         allow_abbrev=False, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -353,13 +346,14 @@ def main() -> int:
     import torch
 
     from gcs.device import describe_device, resolve_device
+    from gcs.provenance import short_commit
 
     gpu = resolve_device(args.device)
     devices = ["cpu"] + ([str(gpu)] if gpu.type == "cuda" else [])
+    commit = short_commit()
 
     print(
-        f"# bench/train.py  commit {git_commit()}  {platform.node()}  "
-        f"{platform.processor() or platform.machine()}"
+        f"# bench/train.py  commit {commit}  {platform.node()}  {platform.processor() or platform.machine()}"
     )
     print(
         f"# torch {torch.__version__}, {os.cpu_count()} CPUs, load average at start {load()}, "
@@ -370,7 +364,12 @@ def main() -> int:
         if gpu.type == "cuda"
         else "# no CUDA device: CUDA rows skipped"
     )
-    results: dict[str, Any] = {"commit": git_commit(), "load_start": load(), "steps": args.steps, "runs": []}
+    results: dict[str, Any] = {
+        "commit": commit,
+        "load_start": load(),
+        "steps": args.steps,
+        "runs": [],
+    }
     if args.collect_ab:
         ab = collect_ab(args.collect_ab, args.arena, args.seed)
         print(

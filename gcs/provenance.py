@@ -31,3 +31,10 @@ def git_commit() -> dict[str, Any]:
         return {"commit": sha, "dirty": dirty}
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
+
+
+def short_commit() -> str:
+    """:func:`git_commit` as a benchmark header prints it: the commit's first 7 hex digits,
+    ``+dirty`` when the tree had local changes, ``?`` outside a git checkout."""
+    c = git_commit()
+    return "?" if c["commit"] is None else c["commit"][:7] + ("+dirty" if c["dirty"] else "")
