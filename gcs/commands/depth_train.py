@@ -142,6 +142,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_device_arg(parser)
 
 
+def _render_wh(args: argparse.Namespace) -> tuple[int, int]:
+    """``--render WxH`` as (width, height)."""
+    w, h = (int(v) for v in args.render.lower().split("x"))
+    return w, h
+
+
 def _cached_frames(
     args: argparse.Namespace,
     name: str,
@@ -188,7 +194,7 @@ def _collect(
     """(frames, whether they came from the cache)."""
     from gcs.depth.data import collect_sim
 
-    w, h = (int(v) for v in args.render.lower().split("x"))
+    w, h = _render_wh(args)
     return _cached_frames(
         args,
         f"{arena}-{frames}-{seed}-{w}x{h}.npz",
@@ -212,7 +218,7 @@ def _collect_pilot(args: argparse.Namespace, train_kw: dict[str, object]) -> tup
     from gcs.depth.onpolicy import collect_pilot
 
     student, policy = args.init or shipped_metric_student(), shipped_policy()
-    w, h = (int(v) for v in args.render.lower().split("x"))
+    w, h = _render_wh(args)
     name = f"pilot-{args.pilot_frames}-{args.pilot_seed}-{_file_tag(student)}-{_file_tag(policy)}-{w}x{h}.npz"
     log.info("pilot frames: %s flying on %s", policy, student)
     # The training frames' appearance and lights, in layouts with corridors (as the pilot is tuned).
@@ -474,7 +480,7 @@ def run(args: argparse.Namespace) -> int:
             "init": str(args.init) if args.init is not None else None,
             "eval_frames": args.eval_frames,
             "layout_every": args.layout_every,
-            "render_wh": [int(v) for v in args.render.lower().split("x")],
+            "render_wh": list(_render_wh(args)),
             "cached": "collected by an earlier run" if cached else "",
         },
         "train": tc.to_dict(),

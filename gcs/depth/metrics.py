@@ -43,14 +43,21 @@ class FrameScore:
     shift: float
 
 
+def at_truth_size(pred_inv: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """A prediction at the truth's (h, w): bilinear in inverse depth (float32), as it is when it
+    is that size already."""
+    h, w = hw
+    if pred_inv.shape != (h, w):
+        return cv2.resize(pred_inv.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    return pred_inv
+
+
 def score_frame(pred_inv: np.ndarray, depth_m: np.ndarray, align: bool = True) -> FrameScore:
     """Score one prediction (any resolution; resized to the truth's) against metric truth.
 
     ``align=False`` scores a metric inverse depth (1/m) as it is (reported scale 1, shift 0).
     """
-    h, w = depth_m.shape
-    if pred_inv.shape != (h, w):
-        pred_inv = cv2.resize(pred_inv.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    pred_inv = at_truth_size(pred_inv, depth_m.shape)
     valid = np.isfinite(depth_m) & (depth_m > MIN_DEPTH_M) & (depth_m < MAX_DEPTH_M)
     if valid.sum() < 16:
         return FrameScore(float("nan"), float("nan"), float("nan"), float("nan"))
@@ -99,11 +106,7 @@ def near_read_far(
     band of true depth (:data:`NEAR_BANDS_M`), the share of its pixels estimated more than
     ``factor`` times too far, and the median ratio of estimate to truth. The AbsRel above weighs
     every pixel alike; this is the error that lets the pilot fly into what it passes close by."""
-    n, h, w = depths_m.shape
-    est = np.empty((n, h, w), np.float32)
-    for i, p in enumerate(preds_inv):
-        p = p.astype(np.float32)
-        est[i] = cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR) if p.shape != (h, w) else p
+    est = np.stack([at_truth_size(p, depths_m.shape[1:]) for p in preds_inv]).astype(np.float32)
     est = (1.0 / np.maximum(est, 1.0 / MAX_DEPTH_M)).astype(np.float32)
     d = depths_m.astype(np.float32)
     out: dict[str, dict[str, float]] = {}
