@@ -172,36 +172,42 @@ def run_pipeline(
             stdout=subprocess.PIPE,
             text=True,
         )  # fmt: skip
-        # Warm-up: the first frames pay one-off costs (allocator, oneDNN kernels); not measured.
-        idx, warm, t_end = 0, 0, None
-        while pub.poll() is None or slot.latest() is not None:
-            f = slot.take_newer(idx, 1.5)
-            if f is None:
-                break
-            idx = f.index
-            d = pipe.decide(f)
-            if d is None:
-                continue
-            rc = grid.rc_command(d.action, 0.5)
-            cmd.put(encode(seq.stamp(rc)))
-            now = time.monotonic_ns()
-            if reflex is not None:
-                reflex.flown()  # as gcs fly's step loop reports each flown move: the memory acts
-            warm += 1
-            if warm == 10:
-                base_overwritten = slot.overwritten
-                base_received = slot.received
-                t_end = time.monotonic() + seconds
-            if warm <= 10:
-                continue
-            lat.append((now - f.arrival_ns) / 1e6)
-            for k, v in d.latency_ms.items():
-                stages.setdefault(k, []).append(v)
-            if t_end is not None and time.monotonic() > t_end:
-                break
-        received = slot.received - base_received
-        dropped = slot.overwritten - base_overwritten
-        pub.wait(20)
+        # The publisher ends by itself after its seconds; an interrupted run ends it now.
+        try:
+            # Warm-up: the first frames pay one-off costs (allocator, oneDNN kernels); not measured.
+            idx, warm, t_end = 0, 0, None
+            while pub.poll() is None or slot.latest() is not None:
+                f = slot.take_newer(idx, 1.5)
+                if f is None:
+                    break
+                idx = f.index
+                d = pipe.decide(f)
+                if d is None:
+                    continue
+                rc = grid.rc_command(d.action, 0.5)
+                cmd.put(encode(seq.stamp(rc)))
+                now = time.monotonic_ns()
+                if reflex is not None:
+                    reflex.flown()  # as gcs fly's step loop reports each flown move: the memory acts
+                warm += 1
+                if warm == 10:
+                    base_overwritten = slot.overwritten
+                    base_received = slot.received
+                    t_end = time.monotonic() + seconds
+                if warm <= 10:
+                    continue
+                lat.append((now - f.arrival_ns) / 1e6)
+                for k, v in d.latency_ms.items():
+                    stages.setdefault(k, []).append(v)
+                if t_end is not None and time.monotonic() > t_end:
+                    break
+            received = slot.received - base_received
+            dropped = slot.overwritten - base_overwritten
+            pub.wait(20)
+        finally:
+            if pub.poll() is None:
+                pub.terminate()
+                pub.wait(5)
         slot.close()
         if hasattr(depth, "close"):
             depth.close()
@@ -350,4 +356,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        print("interrupted: bench/pilot.py stopped before it finished", file=sys.stderr)
+        sys.exit(130)
