@@ -301,7 +301,9 @@ def test_sim_pilot_loss_hovers_at_1s_and_lands_at_5s(
     land_s = (land.stamp_ns - cut) / 1e9
     assert 4.8 <= land_s < 6.0, land_s
     assert wait_until(lambda: not seen.last_state().flying, 6.0), seen.last_state()
-    assert seen.event_after(cut, "landed") is not None
+    # The event comes on its own key: Zenoh keeps no order between it and the state (CI once saw
+    # the grounded state first). It must still come, promptly.
+    assert wait_until(lambda: seen.event_after(cut, "landed") is not None, 2.0), [e.text for e in seen.events]
     # Telemetry keeps naming the rule that landed it (typed), for a pilot that missed the event.
     assert seen.last_state().landing_cause == "pilot_lost", seen.last_state()
     assert sim.poll() is None, Procs.output(sim)
