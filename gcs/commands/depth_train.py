@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from gcs.depth.data import FrameSet
 
 from gcs.assets import shipped_metric_student, shipped_policy, shipped_student
+from gcs.depth.metrics import NEAR_M
 from gcs.depth.onpolicy import PILOT_SEED
 from gcs.device import add_device_arg
 
@@ -88,6 +89,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=1.0,
         help="--loss metric: weight of the log-depth (scale) term (default: 1.0)",
+    )
+    parser.add_argument(
+        "--read-far-weight",
+        type=float,
+        default=0.0,
+        help=f"--loss metric: extra weight on reading a pixel nearer than {NEAR_M:g} m too far (one-sided: "
+        "reading it too near costs nothing extra) (default: 0.0)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed for data, init and batches (default: 0)")
     parser.add_argument(
@@ -332,6 +340,12 @@ def run(args: argparse.Namespace) -> int:
     if args.pilot_frames < 0:
         log.error("--pilot-frames must be >= 0, got %d", args.pilot_frames)
         return 2
+    if args.read_far_weight < 0:
+        log.error("--read-far-weight must be >= 0, got %g", args.read_far_weight)
+        return 2
+    if args.read_far_weight and not metric:
+        log.error("--read-far-weight needs --loss metric: a relative student has no true scale to read far")
+        return 2
     if args.pilot_frames and not metric:
         log.error("--pilot-frames needs --loss metric: the pilot's reflex reads metric depth")
         return 2
@@ -382,6 +396,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         loss=args.loss,
         metric_weight=args.metric_weight,
+        read_far_weight=args.read_far_weight,
     )
     net, history = train_student(
         train.rgb,

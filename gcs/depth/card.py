@@ -6,6 +6,8 @@ import platform
 from pathlib import Path
 from typing import Any
 
+from gcs.depth.metrics import NEAR_M
+
 
 def _near_table(evals: dict[str, Any]) -> str:
     """What the reflex needs of a metric student: how often it reads a near pixel far (reports
@@ -78,6 +80,12 @@ def write_card(path: Path, r: dict[str, Any]) -> None:
             "the same terms as the relative student's (they teach the shape) + "
             f"{r['train'].get('metric_weight', 1.0)} x the L1 of log inverse depth against the target "
             "in 1/m (it teaches the scale)"
+            + (
+                f" + {r['train']['read_far_weight']} x how far too far it reads pixels nearer than "
+                f"{NEAR_M:g} m (one-sided: the error the pilot crashes on)"
+                if r["train"].get("read_far_weight")
+                else ""
+            )
         )
         unaligned_rows = "\n".join(
             f"| {name} | {s['student_unaligned']['abs_rel']:.3f} | {s['student_unaligned']['delta1']:.3f} | "

@@ -97,6 +97,8 @@ def score_many(preds: list[np.ndarray], depths: list[np.ndarray], align: bool = 
 
 #: The near bands (m) :func:`near_read_far` reports: where the pilot's reflex acts (guard 1.25 m).
 NEAR_BANDS_M = ((0.1, 0.5), (0.5, 1.0), (1.0, 2.0))
+#: Nearer than this is near: the top of the near bands (the metric loss's ``read_far_weight``).
+NEAR_M = NEAR_BANDS_M[-1][1]
 
 
 def near_read_far(

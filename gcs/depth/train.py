@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from gcs.depth.metrics import Score, score_many
+from gcs.depth.metrics import NEAR_M, Score, score_many
 from gcs.depth.student import StudentConfig, StudentNet
 
 log = logging.getLogger(__name__)
@@ -53,6 +53,8 @@ class TrainConfig:
     loss: Literal["ssi", "metric"] = "ssi"
     #: ``metric`` loss: weight of the log-inverse-depth L1 (the scale term).
     metric_weight: float = 1.0
+    #: ``metric`` loss: extra weight on reading a near pixel (true depth < :data:`NEAR_M`) too far.
+    read_far_weight: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -102,18 +104,32 @@ def metric_loss(
     mask: torch.Tensor,
     grad_weight: float = 0.5,
     metric_weight: float = 1.0,
+    read_far_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """:func:`ssi_loss` (the shape) + ``metric_weight`` x masked mean |log pred - log target| (the scale).
+    """:func:`ssi_loss` (the shape) + ``metric_weight`` x masked mean |log pred - log target| (the scale)
+    + ``read_far_weight`` x the masked mean of how far too far a near pixel is read.
 
     ``pred`` and ``target`` are inverse depth in 1/m. The log makes an error of scale cost the
     same near and far (a 20 % error at 0.5 m and at 10 m), as the view's ``far_ref_m`` test needs.
+    The last term is one-sided: it costs reading a pixel nearer than :data:`NEAR_M` too far
+    (log pred below log target there), the error the pilot crashes on, and nothing for reading
+    it too near, which only makes the reflex careful. Its mean is over all valid pixels, so a frame
+    with little near costs little.
     """
     shape, parts = ssi_loss(pred, target, mask, grad_weight)
     mf = mask.float()
+    denom = mf.sum().clamp_min(1.0)
     lp = pred.clamp_min(_LOG_FLOOR).log()
     lt = target.clamp_min(_LOG_FLOOR).log()
-    log_l1 = ((lp - lt).abs() * mf).sum() / mf.sum().clamp_min(1.0)
-    return shape + metric_weight * log_l1, {**parts, "log_l1": float(log_l1.detach())}
+    log_l1 = ((lp - lt).abs() * mf).sum() / denom
+    loss = shape + metric_weight * log_l1
+    parts = {**parts, "log_l1": float(log_l1.detach())}
+    if read_far_weight > 0:
+        near = mf * (target > 1.0 / NEAR_M).float()
+        read_far = ((lt - lp).clamp_min(0.0) * near).sum() / denom
+        loss = loss + read_far_weight * read_far
+        parts["read_far"] = float(read_far.detach())
+    return loss, parts
 
 
 def _to_input(rgb: torch.Tensor, cfg: StudentConfig) -> torch.Tensor:
@@ -178,6 +194,8 @@ def train_student(
     device = torch.device(device)
     if tc.loss not in ("ssi", "metric"):
         raise ValueError(f"student loss must be 'ssi' or 'metric', got {tc.loss!r}")
+    if tc.read_far_weight and tc.loss != "metric":
+        raise ValueError("read_far_weight needs the metric loss: a relative student has no true scale")
     from tqdm import tqdm
 
     # --- seeding
@@ -227,7 +245,7 @@ def train_student(
                     :, 0
                 ]
             if tc.loss == "metric":
-                loss, parts = metric_loss(pred, y, m, tc.grad_weight, tc.metric_weight)
+                loss, parts = metric_loss(pred, y, m, tc.grad_weight, tc.metric_weight, tc.read_far_weight)
             else:
                 loss, parts = ssi_loss(pred, y, m, tc.grad_weight)
             opt.zero_grad(set_to_none=True)

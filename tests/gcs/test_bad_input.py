@@ -75,6 +75,14 @@ CASES: dict[str, tuple[list[str], str]] = {
         ["depth-train", "--pilot-frames", "10"],
         "--pilot-frames needs --loss metric: the pilot's reflex reads metric depth",
     ),
+    "depth-train-read-far-relative": (
+        ["depth-train", "--read-far-weight", "2"],
+        "--read-far-weight needs --loss metric: a relative student has no true scale to read far",
+    ),
+    "depth-train-read-far-negative": (
+        ["depth-train", "--loss", "metric", "--read-far-weight", "-1"],
+        "--read-far-weight must be >= 0, got -1",
+    ),
     "depth-train-init-other-kind": (
         ["depth-train", "--loss", "metric", "--init", "models/student/student.safetensors"],
         "is a relative student; --loss metric trains the other kind",

@@ -68,6 +68,25 @@ def test_metric_loss_sees_the_scale() -> None:
     assert metric_loss(wrong, t, m2)[1]["log_l1"] < 1e-6
 
 
+def test_read_far_weight_costs_only_reading_near_pixels_far() -> None:
+    # Left half 1 m away (near), right half 5 m (far); inverse depth in 1/m.
+    t = torch.full((2, 8, 16), 1.0 / 5.0)
+    t[:, :, :8] = 1.0
+    m = torch.ones_like(t, dtype=torch.bool)
+    base = metric_loss(t / 2, t, m)[0]
+    # Everything read twice as far: the near half adds log 2 over half the pixels, times the weight.
+    far, parts = metric_loss(t / 2, t, m, read_far_weight=3.0)
+    assert parts["read_far"] == pytest.approx(0.5 * np.log(2.0), rel=1e-4)
+    assert float(far - base) == pytest.approx(3.0 * 0.5 * np.log(2.0), rel=1e-3)
+    # Read twice as near: nothing extra (one-sided); and far pixels read far cost nothing extra.
+    assert metric_loss(2 * t, t, m, read_far_weight=3.0)[1]["read_far"] == 0.0
+    far_only = t.clone()
+    far_only[:, :, 8:] /= 2
+    assert metric_loss(far_only, t, m, read_far_weight=3.0)[1]["read_far"] == 0.0
+    # The term is absent where its weight is 0 (the default: the shipped students' loss).
+    assert "read_far" not in metric_loss(t / 2, t, m)[1]
+
+
 def test_unaligned_scores_count_the_scale() -> None:
     # Not _room(): its draws from the module's generator would move the later tests' scenes.
     depth = np.linspace(0.5, 6.0, 96 * 128, dtype=np.float32).reshape(96, 128)
