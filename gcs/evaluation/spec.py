@@ -56,7 +56,9 @@ class EvalSpec:
     #: Extra env kwargs (e.g. randomisation), as JSON on the command line.
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     #: Step limit per run.
-    max_steps: int | None = field(default=None, metadata={"help_default": "from the cap"})
+    max_steps: int | None = field(
+        default=None, metadata={"help_default": "from the cap; twice that with --reflex, whose turns fly nothing"}
+    )
     #: Horizontal length of one step (m); the baselines fly it too.
     step_m: float | None = field(
         default=None,
@@ -83,9 +85,15 @@ class EvalSpec:
             self.jpeg_quality = None
 
     def steps_limit(self) -> int:
+        if self.max_steps:
+            return self.max_steps
         # Every action flies one step_m horizontally: the cap is reached in cap/step_m steps (+ margin).
         step = self.step_m if self.step_m is not None else ActionGrid().step_m
-        return self.max_steps or math.ceil(self.cap_m / step * 1.2) + 10
+        moves = math.ceil(self.cap_m / step * 1.2) + 10
+        # The reflex's turn in place takes a step and flies nothing: as many steps again for its
+        # turns, so that a run which turns still ends at its cap or a collision, not just short
+        # of the cap (three recorded runs did before; docs/results.md, session 17).
+        return 2 * moves if self.reflex else moves
 
 
 __all__ = ["BASELINES", "DEFAULT_ENV_ID", "EvalSpec", "default_policies"]

@@ -247,3 +247,11 @@ def test_eval_refuses_a_malformed_flag_in_one_line(
     err = capsys.readouterr().err.splitlines()
     assert says in err[-1] and err[-1].startswith("python -m gcs eval: error:"), err
     assert not (tmp_path / "o").exists()
+
+
+def test_step_limit_leaves_the_reflex_room_for_its_turns() -> None:
+    # 100 m of 0.4 m steps, +20 % and 10: 310 steps. A turn in place flies nothing, so with the
+    # reflex a run gets as many again; an explicit --max-steps is kept as it is.
+    assert EvalSpec(cap_m=100.0).steps_limit() == 310
+    assert EvalSpec(cap_m=100.0, reflex=True).steps_limit() == 620
+    assert EvalSpec(cap_m=100.0, reflex=True, max_steps=50).steps_limit() == 50
