@@ -57,7 +57,8 @@ class EvalSpec:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     #: Step limit per run.
     max_steps: int | None = field(
-        default=None, metadata={"help_default": "from the cap; twice that with --reflex, whose turns fly nothing"}
+        default=None,
+        metadata={"help_default": "from the cap; twice that with --reflex, whose turns fly nothing"},
     )
     #: Horizontal length of one step (m); the baselines fly it too.
     step_m: float | None = field(
