@@ -77,3 +77,31 @@ def test_what_a_crash_hit_and_where_it_was_seen() -> None:
     seen = hit["last_seen"]
     assert seen == last[-1] and seen["estimate_m"] == seen["true_m"]
     assert abs(seen["true_m"] - (seen["ahead_m"] - 0.05)) < 0.15  # its z-depth from the camera
+
+
+@pytest.mark.timeout(240)
+def test_student_near_scores_students_on_the_pilots_frames(tmp_path: Path) -> None:
+    """A short real run: 6 of the pilot's decisions per appearance, the shipped metric student
+    twice (the same file gives the same figures), and a relative student refused by name."""
+    out = tmp_path / "near.json"
+    cmd = [sys.executable, "-m", "analysis.student_near", "--frames", "6", "--held-out-frames", "0"]
+    ok = ["a=models/student/metric.safetensors", "b=models/student/metric.safetensors"]
+    done = subprocess.run(
+        [*cmd, *ok, "--cache", str(tmp_path), "--json", str(out)], capture_output=True, text=True, timeout=200
+    )
+    assert done.returncode == 0, done.stderr
+    sets = json.loads(out.read_text())["sets"]
+    assert set(sets) == {"pilot, randomised", "pilot, default"}
+    for by_student in sets.values():
+        assert by_student["a"] == by_student["b"]
+        for band in by_student["a"].values():
+            assert band["pixels"] == 0 or 0.0 <= band["read_far"] + band["read_near"] <= 1.0
+    assert sorted(p.name for p in tmp_path.glob("pilot-eval-*.npz")) == [
+        "pilot-eval-6-7000-default.npz",
+        "pilot-eval-6-7000.npz",
+    ]
+    assert "| pilot, default (6) | a |" in done.stdout
+    bad = subprocess.run(
+        [*cmd, "r=models/student/student.safetensors"], capture_output=True, text=True, timeout=60
+    )
+    assert bad.returncode == 2 and "is a relative student" in bad.stderr

@@ -16,16 +16,22 @@ def _near_table(evals: dict[str, Any]) -> str:
     if not rows:
         return ""
     bands = list(rows[0][1])
-    head = " | ".join(f"{b} read far | {b} est/true" for b in bands)
+    # Reports from session 17 have no read_near yet: "-" there.
+    head = " | ".join(f"{b} read far / near | {b} est/true" for b in bands)
     body = "\n".join(
         f"| {name} | "
-        + " | ".join(f"{near[b]['read_far']:.1%} | {near[b]['median_ratio']:.2f}" for b in bands)
+        + " | ".join(
+            f"{near[b]['read_far']:.1%} / "
+            + (f"{near[b]['read_near']:.1%}" if "read_near" in near[b] else "-")
+            + f" | {near[b]['median_ratio']:.2f}"
+            for b in bands
+        )
         + " |"
         for name, near in rows
     )
     return f"""
-Near pixels read far (estimate more than 1.5 times the truth; `gcs.depth.metrics.near_read_far`),
-by true depth, with the median ratio of estimate to truth:
+Near pixels read far (estimate more than 1.5 times the truth) and read near (less than 1/1.5 of
+it; `gcs.depth.metrics.near_read_far`), by true depth, with the median ratio of estimate to truth:
 
 | arena | {head} |
 |---|{"---|" * (2 * len(bands))}

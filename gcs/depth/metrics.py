@@ -107,7 +107,9 @@ def near_read_far(
     """How often a metric prediction (inverse depth in 1/m, as it is) reads a near pixel far: per
     band of true depth (:data:`NEAR_BANDS_M`), the share of its pixels estimated more than
     ``factor`` times too far, and the median ratio of estimate to truth. The AbsRel above weighs
-    every pixel alike; this is the error that lets the pilot fly into what it passes close by."""
+    every pixel alike; this is the error that lets the pilot fly into what it passes close by.
+    ``read_near`` is the other side, the share estimated more than ``factor`` times too near,
+    which makes the pilot's reflex refuse moves that were clear."""
     est = np.stack([at_truth_size(p, depths_m.shape[1:]) for p in preds_inv]).astype(np.float32)
     est = (1.0 / np.maximum(est, 1.0 / MAX_DEPTH_M)).astype(np.float32)
     d = depths_m.astype(np.float32)
@@ -118,6 +120,7 @@ def near_read_far(
         out[f"{lo}-{hi} m"] = {
             "pixels": int(m.sum()),
             "read_far": float(np.mean(ratio > factor)) if m.any() else float("nan"),
+            "read_near": float(np.mean(ratio < 1.0 / factor)) if m.any() else float("nan"),
             "median_ratio": float(np.median(ratio)) if m.any() else float("nan"),
         }
     return out

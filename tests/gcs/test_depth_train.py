@@ -272,6 +272,10 @@ def test_near_read_far_counts_the_near_pixels_a_student_reads_far() -> None:
         1.0, rel=0.05
     )
     assert got["0.1-0.5 m"]["pixels"] == 0
+    assert got["0.5-1.0 m"]["read_near"] == 0.0 and got["1.0-2.0 m"]["read_near"] == 0.0
+    # Read three times as near: read near, not far.
+    near = near_read_far(3.0 / depth[:, ::2, ::2], depth)["1.0-2.0 m"]
+    assert near["read_near"] == pytest.approx(1.0) and near["read_far"] == 0.0
 
 
 def test_pilot_frames_are_the_frames_the_pilot_decided_on() -> None:
