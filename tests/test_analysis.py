@@ -105,3 +105,38 @@ def test_student_near_scores_students_on_the_pilots_frames(tmp_path: Path) -> No
         [*cmd, "r=models/student/student.safetensors"], capture_output=True, text=True, timeout=60
     )
     assert bad.returncode == 2 and "is a relative student" in bad.stderr
+
+
+def _msf(folder: Path, flights: list[float], seeds: list[int] | None = None) -> Path:
+    folder.mkdir()
+    runs = [
+        {
+            "arena": "meta",
+            "density": "medium",
+            "run": i,
+            "seed": (seeds or list(range(2000, 2000 + len(flights))))[i],
+            "start_index": i,
+            "safe_flight_m": m,
+            "collided": m < 100.0,
+        }
+        for i, m in enumerate(flights)
+    ]
+    (folder / "msf.json").write_text(json.dumps({"meta": {}, "summary": [], "runs": runs}))
+    return folder
+
+
+def test_paired_compares_the_same_runs_run_for_run(tmp_path: Path) -> None:
+    from analysis.paired import compare, load_runs, main
+
+    cand = load_runs(_msf(tmp_path / "c", [100.0, 40.0, 30.0, 100.0]))
+    base = load_runs(_msf(tmp_path / "b", [100.0, 20.0, 50.0, 60.0]))
+    r = compare(cand, base)
+    # Differences 0, +20, -20, +40: mean +10, sample std 25.82, SE 12.91.
+    assert r["runs"] == 4 and (r["longer"], r["shorter"], r["same"]) == (2, 1, 1)
+    assert r["difference"][0] == pytest.approx(10.0) and r["difference"][1] == pytest.approx(12.91, abs=0.01)
+    assert r["candidate"][0] == pytest.approx(67.5) and r["collisions"] == (2, 3)
+    assert main([str(tmp_path / "c"), str(tmp_path / "b")]) == 0
+    # Runs from other layouts are not paired: refused, as is a folder with no records.
+    _msf(tmp_path / "other", [1.0, 2.0, 3.0, 4.0], seeds=[1, 2, 3, 4])
+    assert main([str(tmp_path / "c"), str(tmp_path / "other")]) == 2
+    assert main([str(tmp_path / "c"), str(tmp_path)]) == 2
