@@ -2,13 +2,17 @@
 
     .venv/bin/python -m analysis.reflex_crashes [--runs 40] [--seed 2000] [--reflex-guard-m 1.0 ...]
         [--json docs/results/reflex2/crashes-shipped.json]
+    .venv/bin/python -m analysis.reflex_crashes --arena hallway --seed 0 --first-run 10 --runs 10 --cap-m 500
 
 Flies the shipped policy with the pilot's reflex (``gcs.pilot.reflex``, its ``--reflex-*`` flags)
 on the shipped metric student, through ``meta`` layouts with corridors (``--seed`` onwards: the
 tuning layouts, not the validation seeds 1040-1119 selection rules use), step mode, 100 m cap,
 exactly as ``gcs eval --reflex`` does (the same runner; the pilot path: 320x240 render -> camera
-JPEG q85 -> the student). At every decision it also reads the simulator's true depth of the same
-frame. Each crash is put in one class by the flown move's *true* clearance at the last decision:
+JPEG q85 -> the student). ``--arena`` flies another arena instead, with ``gcs eval``'s seeds
+(run ``i`` is seed ``--seed + i`` from start pose ``i``; ``--first-run`` starts at run ``i``), to
+look at held-out crashes, never to choose a setting by them. At every decision it also reads the
+simulator's true depth of the same frame. Each crash is put in one class by the flown move's
+*true* clearance at the last decision:
 
 - ``in the window``: under the guard in the move's +-``window`` image window: the obstacle was in
   front, and the estimate read it farther than it was (or every move was blocked: ``forced``);
@@ -56,7 +60,23 @@ def main() -> None:
         default="models/student/metric.safetensors",
         help="a metric student (default: models/student/metric.safetensors)",
     )
+    ap.add_argument(
+        "--arena",
+        choices=("meta", "hallway", "testbed", "warehouse"),
+        default="meta",
+        help="meta: layouts with corridors, a new one each run; else a held-out arena (testbed: medium) "
+        "(default: meta)",
+    )
+    ap.add_argument(
+        "--meta-kwargs",
+        type=json.loads,
+        default={"corridor_p": 0.4},
+        metavar="JSON",
+        help="the meta generator's settings (default: {\"corridor_p\": 0.4}; loops like the hallway's: "
+        '{"loop_p": 1.0})',
+    )
     ap.add_argument("--runs", type=int, default=40, help="layouts, one run each (default: 40)")
+    ap.add_argument("--first-run", type=int, default=0, help="the first run (default: 0)")
     ap.add_argument("--seed", type=int, default=2000, help="first layout seed (default: 2000)")
     ap.add_argument("--cap-m", type=float, default=100.0, help="(default: 100)")
     ap.add_argument(
@@ -77,7 +97,7 @@ def main() -> None:
     import torch
 
     from gcs.depth import DepthOptions
-    from gcs.evaluation.runner import _last_estimate, backend_view, fly
+    from gcs.evaluation.runner import EvalSpec, _last_estimate, backend_view, fly
     from gcs.pilot.reflex import KeepLast, Reflex, Reflexed, needs_metric
     from gcs.policy.files import load_policy
     from shared.grid import ActionGrid
@@ -86,13 +106,17 @@ def main() -> None:
     torch.set_num_threads(1)
     grid = ActionGrid()  # the env's, which the shipped policy's contract holds
     pol = load_policy(args.policy)
+    # gcs eval's step limit (room for the reflex's turns), and its env for the arena.
+    max_steps = EvalSpec(cap_m=args.cap_m, reflex=True).steps_limit()
     env = gym.make(
         "sim:MavNav-v0",
-        arena="meta",
+        arena=args.arena,
+        density="medium",
         mode="step",
-        max_steps=1000,
-        meta={"corridor_p": 0.4},
+        max_steps=max_steps,
         view_version=pol.view.version,
+        # meta draws a new layout from each run's seed; a held-out arena is made with gcs eval's seed.
+        **({"meta": args.meta_kwargs} if args.arena == "meta" else {"seed": args.seed}),
     )
     backend = DepthOptions(model=args.depth_model, engine="onnxruntime").build("student", "cpu", metric=True)
     needs_metric(backend, f"--depth-model {args.depth_model}")
@@ -127,12 +151,12 @@ def main() -> None:
             return r
 
     reflex = Watched(cfg, grid)
-    label = {"arena": "meta", "density": "medium", "policy": "dppo", "depth": "student", "mode": "step"}
+    label = {"arena": args.arena, "density": "medium", "policy": "dppo", "depth": "student", "mode": "step"}
     crashes: list[dict[str, Any]] = []
     flown: list[dict[str, Any]] = []
     msf = []
     t0 = time.monotonic()
-    for i in range(args.runs):
+    for i in range(args.first_run, args.first_run + args.runs):
         decisions.clear()
         frames.clear()
         rec = fly(
@@ -142,7 +166,7 @@ def main() -> None:
             seed=args.seed + i,
             start_index=i,
             cap_m=args.cap_m,
-            max_steps=1000,
+            max_steps=max_steps,
             label={**label, "run": i},
             reflex=reflex,
             depth_of=functools.partial(_last_estimate, keep),
@@ -168,7 +192,7 @@ def main() -> None:
                     "hit": what_it_hit(env, frames),
                 }
             )
-        done = i + 1
+        done = i + 1 - args.first_run
         eta = (time.monotonic() - t0) / done * (args.runs - done)
         print(
             f"run {done}/{args.runs} seed {args.seed + i}: {rec.safe_flight_m:.1f} m"
@@ -178,8 +202,9 @@ def main() -> None:
 
     m = np.asarray(msf)
     print(
-        f"\n{args.policy}, reflex {cfg}, metric student {args.depth_model}, {args.runs} meta layouts from "
-        f"seed {args.seed}, {args.cap_m:g} m cap ({time.monotonic() - t0:.0f} s): MSF {m.mean():.1f} ± "
+        f"\n{args.policy}, reflex {cfg}, metric student {args.depth_model}, {args.runs} {args.arena} "
+        f"runs from seed {args.seed + args.first_run}, {args.cap_m:g} m cap ({time.monotonic() - t0:.0f} s): "
+        f"MSF {m.mean():.1f} ± "
         f"{m.std(ddof=1) / math.sqrt(len(m)) if len(m) > 1 else 0.0:.1f} m, {len(crashes)} crashes\n"
     )
     print("| crash class (the flown move's true clearance, last decision) | crashes | right after a turn |")
