@@ -46,6 +46,29 @@ def test_reflex_crashes_flies_the_product_reflex_and_classes_its_crashes(tmp_pat
     assert bad.returncode == 2 and "--reflex-guard-m 0.0: the guard must be > 0 m" in bad.stderr
 
 
+@pytest.mark.timeout(240)
+def test_reflex_crashes_flies_a_held_out_arena_as_gcs_eval_does(tmp_path: Path) -> None:
+    """--arena/--first-run: hallway run 1 (seed 0 + 1, start pose 1) flies what gcs eval flies."""
+    out = tmp_path / "crashes.json"
+    tool = [sys.executable, "-m", "analysis.reflex_crashes", "--arena", "hallway", "--seed", "0"]
+    done = subprocess.run(
+        [*tool, "--first-run", "1", "--runs", "1", "--cap-m", "2", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=200,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "1 hallway runs from seed 1" in done.stdout
+    ev = tmp_path / "eval"
+    cmd = [sys.executable, "-m", "gcs", "eval", "--arena", "hallway", "--seed", "0", "--runs", "2"]
+    cmd += ["--cap-m", "2", "--policy", "models/policy/dppo.pt", "--depth", "student", "--reflex"]
+    cmd += ["--depth-engine", "onnxruntime", "--no-plots", "--out", str(ev)]
+    assert subprocess.run(cmd, capture_output=True, text=True, timeout=200).returncode == 0
+    run1 = next(r for r in json.loads((ev / "msf.json").read_text())["runs"] if r["run"] == 1)
+    assert run1["safe_flight_m"] > 1.0
+    assert json.loads(out.read_text())["msf_m"] == [pytest.approx(run1["safe_flight_m"], abs=1e-9)]
+
+
 def test_what_a_crash_hit_and_where_it_was_seen() -> None:
     """Straight at the hallway's corner until the crash: the wall hit lay dead ahead at each
     decision, nearer each time, in view, and (here the estimate is the truth) read as it is."""
