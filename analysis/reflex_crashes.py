@@ -77,6 +77,14 @@ def main() -> None:
     )
     ap.add_argument("--runs", type=int, default=40, help="layouts, one run each (default: 40)")
     ap.add_argument("--first-run", type=int, default=0, help="the first run (default: 0)")
+    ap.add_argument(
+        "--start-yaw-offset-deg",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="turn every start pose by this much, as gcs eval's flag (180: the other way round a loop) "
+        "(default: 0)",
+    )
     ap.add_argument("--seed", type=int, default=2000, help="first layout seed (default: 2000)")
     ap.add_argument("--cap-m", type=float, default=100.0, help="(default: 100)")
     ap.add_argument(
@@ -165,6 +173,7 @@ def main() -> None:
             view_fn,
             seed=args.seed + i,
             start_index=i,
+            start_yaw_offset_deg=args.start_yaw_offset_deg,
             cap_m=args.cap_m,
             max_steps=max_steps,
             label={**label, "run": i},

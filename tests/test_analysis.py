@@ -48,9 +48,11 @@ def test_reflex_crashes_flies_the_product_reflex_and_classes_its_crashes(tmp_pat
 
 @pytest.mark.timeout(240)
 def test_reflex_crashes_flies_a_held_out_arena_as_gcs_eval_does(tmp_path: Path) -> None:
-    """--arena/--first-run: hallway run 1 (seed 0 + 1, start pose 1) flies what gcs eval flies."""
+    """--arena/--first-run/--start-yaw-offset-deg: hallway run 1 (seed 0 + 1, start pose 1, turned
+    round) flies what gcs eval flies."""
     out = tmp_path / "crashes.json"
     tool = [sys.executable, "-m", "analysis.reflex_crashes", "--arena", "hallway", "--seed", "0"]
+    tool += ["--start-yaw-offset-deg", "180"]
     done = subprocess.run(
         [*tool, "--first-run", "1", "--runs", "1", "--cap-m", "2", "--json", str(out)],
         capture_output=True,
@@ -62,7 +64,7 @@ def test_reflex_crashes_flies_a_held_out_arena_as_gcs_eval_does(tmp_path: Path) 
     ev = tmp_path / "eval"
     cmd = [sys.executable, "-m", "gcs", "eval", "--arena", "hallway", "--seed", "0", "--runs", "2"]
     cmd += ["--cap-m", "2", "--policy", "models/policy/dppo.pt", "--depth", "student", "--reflex"]
-    cmd += ["--depth-engine", "onnxruntime", "--no-plots", "--out", str(ev)]
+    cmd += ["--depth-engine", "onnxruntime", "--no-plots", "--start-yaw-offset-deg", "180", "--out", str(ev)]
     assert subprocess.run(cmd, capture_output=True, text=True, timeout=200).returncode == 0
     run1 = next(r for r in json.loads((ev / "msf.json").read_text())["runs"] if r["run"] == 1)
     assert run1["safe_flight_m"] > 1.0
