@@ -21,12 +21,21 @@ from pathlib import Path
 from typing import Any
 
 
-def load_runs(folder: Path) -> dict[tuple[str, str, int], dict[str, Any]]:
-    """(arena, density, run) -> the run's record, from ``folder``'s msf.json or msf.json.gz."""
+def load_runs(folder: Path, policy: str | None = None) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """(arena, density, run) -> the run's record, from ``folder``'s msf.json or msf.json.gz; of
+    ``policy``'s runs, which must be given where the evaluation flew more than one policy."""
     for p in (folder / "msf.json", folder / "msf.json.gz"):
         if p.is_file():
             raw = gzip.decompress(p.read_bytes()) if p.suffix == ".gz" else p.read_bytes()
-            return {(r["arena"], r.get("density", ""), int(r["run"])): r for r in json.loads(raw)["runs"]}
+            runs = json.loads(raw)["runs"]
+            names = sorted({str(r.get("policy", "")) for r in runs})
+            if policy is None and len(names) > 1:
+                raise ValueError(f"{folder} flew policies {', '.join(names)}: name one (--policy)")
+            return {
+                (r["arena"], r.get("density", ""), int(r["run"])): r
+                for r in runs
+                if policy is None or r.get("policy") == policy
+            }
     raise FileNotFoundError(f"{folder}: no msf.json or msf.json.gz (a `gcs eval --out` folder)")
 
 
@@ -70,9 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("candidate", type=Path)
     ap.add_argument("baseline", type=Path)
     ap.add_argument("--arena", help="only this arena's runs (default: every arena both have)")
+    ap.add_argument(
+        "--policy", help="only this policy's runs, in both (needed where an evaluation flew several)"
+    )
     args = ap.parse_args(argv)
     try:
-        cand, base = load_runs(args.candidate), load_runs(args.baseline)
+        cand, base = load_runs(args.candidate, args.policy), load_runs(args.baseline, args.policy)
         if args.arena:
             cand = {k: v for k, v in cand.items() if k[0] == args.arena}
             base = {k: v for k, v in base.items() if k[0] == args.arena}

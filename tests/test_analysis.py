@@ -165,3 +165,43 @@ def test_paired_compares_the_same_runs_run_for_run(tmp_path: Path) -> None:
     _msf(tmp_path / "other", [1.0, 2.0, 3.0, 4.0], seeds=[1, 2, 3, 4])
     assert main([str(tmp_path / "c"), str(tmp_path / "other")]) == 2
     assert main([str(tmp_path / "c"), str(tmp_path)]) == 2
+    # An evaluation of two policies: which one must be named.
+    two = json.loads((tmp_path / "b" / "msf.json").read_text())
+    two["runs"] += [{**r, "policy": "heuristic"} for r in two["runs"]]
+    for r in two["runs"][:4]:
+        r["policy"] = "dppo"
+    (tmp_path / "b" / "msf.json").write_text(json.dumps(two))
+    assert main([str(tmp_path / "c"), str(tmp_path / "b")]) == 2
+    dppo = load_runs(tmp_path / "b", "dppo")
+    assert {k: r["safe_flight_m"] for k, r in dppo.items()} == {
+        k: r["safe_flight_m"] for k, r in base.items()
+    }
+
+
+def test_loop_direction_says_which_way_round_a_path_went(tmp_path: Path) -> None:
+    from analysis.loop_direction import CENTRE, directions, main
+
+    cx, cy = CENTRE
+    # One lap anticlockwise (seen from above) on a 10 m circle round the centre, 0.4 m steps.
+    n = round(2 * np.pi * 10 / 0.4)
+    lap = [(cx + 10 * np.cos(2 * np.pi * i / n), cy + 10 * np.sin(2 * np.pi * i / n)) for i in range(n + 1)]
+    d = directions(lap)
+    assert d["net_deg"] == pytest.approx(360.0, abs=1e-6) and d["clockwise_m"] == 0.0
+    assert d["anticlockwise_m"] == pytest.approx(2 * np.pi * 10, abs=10.5)  # the last piece may be short
+    back = directions(lap[::-1])
+    assert back["net_deg"] == pytest.approx(-360.0, abs=1e-6) and back["first_deg"] < 0
+    # Set off clockwise for a quarter lap, then turned round: the net says anticlockwise, the
+    # first 30 m clockwise, and both ways are counted.
+    q = n // 4
+    turned = lap[q::-1] + lap[1:]
+    t = directions(turned)
+    assert t["first_deg"] < 0 < t["net_deg"] and t["clockwise_m"] > 0 and t["anticlockwise_m"] > 0
+    folder = tmp_path / "eval"
+    folder.mkdir()
+    runs = [
+        {"arena": "hallway", "density": "medium", "run": i, "path": p}
+        for i, p in enumerate([lap, lap[::-1], turned])
+    ]
+    (folder / "msf.json").write_text(json.dumps({"runs": runs}))
+    assert main([str(folder)]) == 0
+    assert main([str(tmp_path / "nothing")]) == 2
