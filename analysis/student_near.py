@@ -159,4 +159,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except KeyboardInterrupt:
+        # Frames already collected stay in --cache; a set cut short is not written.
+        sys.stderr.write("interrupted: no figures written\n")
+        raise SystemExit(130) from None
