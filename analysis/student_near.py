@@ -18,8 +18,9 @@ The frame sets:
 - ``hallway``, ``testbed``, ``warehouse``: depth-train's held-out frames (``--held-out-frames``,
   300 each by default, its seeds), so the figures match the students' reports.
 
-Frames are collected once per ``--cache`` (the same file names as depth-train's, so its cache
-serves both).
+Frames are collected once per ``--cache``, by depth-train's own collection
+(``gcs.commands.depth_train.cached_frames`` and ``held_out_frames``: the same file names, so its
+cache serves both).
 """
 
 from __future__ import annotations
@@ -28,57 +29,43 @@ import argparse
 import json
 import logging
 import sys
-import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-log = logging.getLogger("analysis.student_near")
-
-#: depth-train's held-out arenas and their collection seeds (gcs.commands.depth_train._held_out).
-HELD_OUT_SEEDS = {"hallway": (10_000, 0), "testbed": (10_001, 1), "warehouse": (10_002, 2)}
-RANDOMISED = {"appearance": True, "lighting": True}
-
-
-def _cached(cache: Path | None, name: str, collect: Any) -> Any:
+if TYPE_CHECKING:
     from gcs.depth.data import FrameSet
 
-    path = None if cache is None else cache / name
-    if path is not None and path.is_file():
-        log.info("reusing %s", path)
-        return FrameSet.load(str(path))
-    t0 = time.monotonic()
-    fs = collect()
-    log.info("collected %s (%d frames) in %.0f s", name, len(fs), time.monotonic() - t0)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fs.save(str(path))
-    return fs
+log = logging.getLogger("analysis.student_near")
 
 
 def frame_sets(frames: int, seed: int, held_out_frames: int, cache: Path | None) -> dict[str, Any]:
     from gcs.assets import shipped_metric_student, shipped_policy
-    from gcs.depth.data import collect_sim
+    from gcs.commands.depth_train import HELD_OUT, RANDOMISATION, cached_frames
+    from gcs.commands.depth_train import held_out_frames as held_out
     from gcs.depth.onpolicy import collect_pilot
 
     sets: dict[str, Any] = {}
-    for label, rand in (("pilot, randomised", RANDOMISED), ("pilot, default", None)):
+    for label, rand in (("pilot, randomised", RANDOMISATION), ("pilot, default", None)):
         kw: dict[str, Any] = {"meta": {"corridor_p": 0.4}, **({"randomisation": rand} if rand else {})}
         tag = "" if rand else "-default"
-        sets[label] = _cached(
-            cache,
-            f"pilot-eval-{frames}-{seed}{tag}.npz",
-            lambda kw=kw: collect_pilot(
-                frames, seed, policy=shipped_policy(), student=shipped_metric_student(), env_kwargs=kw
-            ),
+
+        def collect(tick: Callable[[int], None], kw: dict[str, Any] = kw) -> FrameSet:
+            return collect_pilot(
+                frames,
+                seed,
+                policy=shipped_policy(),
+                student=shipped_metric_student(),
+                env_kwargs=kw,
+                progress=tick,
+            )
+
+        sets[label], _ = cached_frames(
+            cache, f"pilot-eval-{frames}-{seed}{tag}.npz", f"frames {label}", frames, collect
         )
-    for arena, (cseed, kseed) in HELD_OUT_SEEDS.items() if held_out_frames else ():
-        sets[arena] = _cached(
-            cache,
-            f"{arena}-{held_out_frames}-{cseed}-320x240.npz",
-            lambda arena=arena, cseed=cseed, kseed=kseed: collect_sim(
-                arena, held_out_frames, cseed, render_wh=(320, 240), env_kwargs={"seed": kseed}
-            ),
-        )
+    if held_out_frames:
+        held, _ = held_out(held_out_frames, cache_dir=cache, arenas=HELD_OUT)
+        sets.update(held)
     return sets
 
 
@@ -117,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from gcs.depth.base import DepthModelError
-    from gcs.depth.metrics import near_read_far
+    from gcs.depth.metrics import NEAR_BANDS_M, near_read_far
     from gcs.depth.student import load_student
     from gcs.depth.train import predict
 
@@ -139,15 +126,12 @@ def main(argv: list[str] | None = None) -> int:
             name: near_read_far(predict(net, fs.rgb), fs.depth.astype(np.float32))
             for name, net in nets.items()
         }
-    lines = [
-        "| frames | student | "
-        + " | ".join(f"{b} far / near" for b in next(iter(out.values()))[next(iter(nets))])
-        + " |"
-    ]
-    lines.append("|---|---|" + "---|" * len(next(iter(out.values()))[next(iter(nets))]))
+    bands = [f"{lo}-{hi} m" for lo, hi in NEAR_BANDS_M]  # near_read_far's keys
+    lines = ["| frames | student | " + " | ".join(f"{b} far / near" for b in bands) + " |"]
+    lines.append("|---|---|" + "---|" * len(bands))
     for set_name, by_student in out.items():
-        for name, bands in by_student.items():
-            cells = " | ".join(f"{v['read_far']:.1%} / {v['read_near']:.1%}" for v in bands.values())
+        for name, by_band in by_student.items():
+            cells = " | ".join(f"{by_band[b]['read_far']:.1%} / {by_band[b]['read_near']:.1%}" for b in bands)
             lines.append(f"| {set_name} ({len(sets[set_name])}) | {name} | {cells} |")
     sys.stdout.write("\n".join(lines) + "\n")
     if args.json is not None:

@@ -37,6 +37,8 @@ log = logging.getLogger(__name__)
 #: Where the files it writes go by default: beside the shipped student, which they replace.
 STUDENT_DIR = shipped_student().parent
 HELD_OUT = ("hallway", "testbed", "warehouse")
+#: The training frames' domain randomisation (and the pilot frames' that go with them).
+RANDOMISATION: dict[str, object] = {"appearance": True, "lighting": True}
 #: The files written, by flag: (relative student's, metric student's) names in STUDENT_DIR. A
 #: metric run writes beside the shipped student, never over it.
 OUTPUTS = {
@@ -156,21 +158,22 @@ def _render_wh(args: argparse.Namespace) -> tuple[int, int]:
     return w, h
 
 
-def _cached_frames(
-    args: argparse.Namespace,
+def cached_frames(
+    cache_dir: Path | None,
     name: str,
     desc: str,
     total: int,
     collect: Callable[[Callable[[int], None]], FrameSet],
+    progress: bool = True,
 ) -> tuple[FrameSet, bool]:
-    """Frames from ``--cache``'s file ``name`` when it is there, else ``collect(tick)`` with a
+    """Frames from ``cache_dir``'s file ``name`` when it is there, else ``collect(tick)`` with a
     progress bar, saved there; and whether they came from the cache."""
     from tqdm import tqdm
 
     from gcs.depth.data import FrameSet
     from shared.lifecycle import on_stop_signals
 
-    cache = None if args.cache is None else args.cache / name
+    cache = None if cache_dir is None else cache_dir / name
     if cache is not None and cache.is_file():
         log.info("reusing %s", cache)
         return FrameSet.load(str(cache)), True
@@ -186,7 +189,7 @@ def _cached_frames(
             raise KeyboardInterrupt(asked[0])
 
     try:
-        with tqdm(total=total, desc=desc, unit="frame", disable=args.no_progress) as bar:
+        with tqdm(total=total, desc=desc, unit="frame", disable=not progress) as bar:
             fs = collect(tick)
     finally:
         restore()
@@ -196,19 +199,43 @@ def _cached_frames(
     return fs, False
 
 
-def _collect(
-    arena: str, frames: int, seed: int, args: argparse.Namespace, env_kwargs: dict[str, object]
+def collect_frames(
+    arena: str,
+    frames: int,
+    seed: int,
+    env_kwargs: dict[str, object],
+    *,
+    cache_dir: Path | None,
+    render_wh: tuple[int, int] = (320, 240),
+    progress: bool = True,
 ) -> tuple[FrameSet, bool]:
-    """(frames, whether they came from the cache)."""
+    """``frames`` random-move frames of ``arena`` (``gcs.depth.data.collect_sim``), through
+    :func:`cached_frames`: (frames, whether they came from the cache)."""
     from gcs.depth.data import collect_sim
 
-    w, h = _render_wh(args)
-    return _cached_frames(
-        args,
+    w, h = render_wh
+    return cached_frames(
+        cache_dir,
         f"{arena}-{frames}-{seed}-{w}x{h}.npz",
         f"frames {arena}",
         frames,
         lambda tick: collect_sim(arena, frames, seed, render_wh=(w, h), env_kwargs=env_kwargs, progress=tick),
+        progress,
+    )
+
+
+def _collect(
+    arena: str, frames: int, seed: int, args: argparse.Namespace, env_kwargs: dict[str, object]
+) -> tuple[FrameSet, bool]:
+    """(frames, whether they came from the cache)."""
+    return collect_frames(
+        arena,
+        frames,
+        seed,
+        env_kwargs,
+        cache_dir=args.cache,
+        render_wh=_render_wh(args),
+        progress=not args.no_progress,
     )
 
 
@@ -231,8 +258,8 @@ def _collect_pilot(args: argparse.Namespace, train_kw: dict[str, object]) -> tup
     log.info("pilot frames: %s flying on %s", policy, student)
     # The training frames' appearance and lights, in layouts with corridors (as the pilot is tuned).
     env_kwargs = {"randomisation": train_kw["randomisation"], "meta": {"corridor_p": 0.4}}
-    return _cached_frames(
-        args,
+    return cached_frames(
+        args.cache,
         name,
         "frames pilot",
         args.pilot_frames,
@@ -245,6 +272,7 @@ def _collect_pilot(args: argparse.Namespace, train_kw: dict[str, object]) -> tup
             render_wh=(w, h),
             progress=tick,
         ),
+        not args.no_progress,
     )
 
 
@@ -253,18 +281,40 @@ def meta_output(metric: bool) -> DepthOutput:
     return "metric" if metric else "inverse"
 
 
-def _held_out(args: argparse.Namespace) -> tuple[dict[str, FrameSet], bool]:
-    """The held-out frames (and whether every set came from --cache): the arenas of HELD_OUT and
-    unseen meta layouts, each with its fixed seed, so every run scores the same frames."""
+#: The held-out frame sets, in the order their seeds come from (set ``k``: seed ``10_000 + k``).
+HELD_OUT_SETS = (*HELD_OUT, "meta")
+
+
+def held_out_frames(
+    frames: int,
+    *,
+    cache_dir: Path | None,
+    render_wh: tuple[int, int] = (320, 240),
+    progress: bool = True,
+    arenas: tuple[str, ...] = HELD_OUT_SETS,
+) -> tuple[dict[str, FrameSet], bool]:
+    """The held-out frames of ``arenas`` (and whether every set came from the cache): the arenas
+    of HELD_OUT and unseen meta layouts, each with its fixed seed, so every run scores the same
+    frames."""
     evals: dict[str, FrameSet] = {}
     cached = True
-    for k, arena in enumerate((*HELD_OUT, "meta")):
+    for arena in arenas:
+        k = HELD_OUT_SETS.index(arena)
         # Unseen meta layouts: another seed range than training's.
         kw: dict[str, object] = {"seed": 10_000 + k} if arena == "meta" else {"seed": k}
-        fs, hit = _collect(arena, args.eval_frames, 10_000 + k, args, kw)
+        fs, hit = collect_frames(
+            arena, frames, 10_000 + k, kw, cache_dir=cache_dir, render_wh=render_wh, progress=progress
+        )
         cached = cached and hit
         evals["meta (unseen layouts)" if arena == "meta" else arena] = fs
     return evals, cached
+
+
+def _held_out(args: argparse.Namespace) -> tuple[dict[str, FrameSet], bool]:
+    """:func:`held_out_frames` at ``--eval-frames``, from ``--cache``."""
+    return held_out_frames(
+        args.eval_frames, cache_dir=args.cache, render_wh=_render_wh(args), progress=not args.no_progress
+    )
 
 
 def _fit_errors_only(args: argparse.Namespace, device: torch.device) -> int:
@@ -367,7 +417,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
     # --- data
     train_kw: dict[str, object] = {
-        "randomisation": {"appearance": True, "lighting": True},
+        "randomisation": RANDOMISATION,
         "layout_every": args.layout_every,
         "seed": args.seed,
     }
