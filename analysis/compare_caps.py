@@ -10,23 +10,22 @@ gives the 500 m-capped figure as ``min(safe_flight, 500)``. Reads the evaluation
 from __future__ import annotations
 
 import argparse
-import gzip
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from analysis.paired import read_runs
+
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
 
 def runs(name: str) -> list[dict[str, Any]]:
-    for p in (RESULTS / name / "msf.json", RESULTS / name / "msf.json.gz"):
-        if p.exists():
-            text = gzip.decompress(p.read_bytes()) if p.suffix == ".gz" else p.read_bytes()
-            return list(json.loads(text)["runs"])
-    raise SystemExit(f"no msf.json(.gz) in {RESULTS / name}: run `make {name}` first")
+    try:
+        return read_runs(RESULTS / name)
+    except FileNotFoundError:
+        raise SystemExit(f"no msf.json(.gz) in {RESULTS / name}: run `make {name}` first") from None
 
 
 def mean(rows: list[dict[str, Any]], arena: str, density: str, policy: str, cap: float) -> float:

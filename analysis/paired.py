@@ -21,22 +21,27 @@ from pathlib import Path
 from typing import Any
 
 
-def load_runs(folder: Path, policy: str | None = None) -> dict[tuple[str, str, int], dict[str, Any]]:
-    """(arena, density, run) -> the run's record, from ``folder``'s msf.json or msf.json.gz; of
-    ``policy``'s runs, which must be given where the evaluation flew more than one policy."""
+def read_runs(folder: Path) -> list[dict[str, Any]]:
+    """The run records of a ``gcs eval`` output folder: its msf.json, or msf.json.gz as committed."""
     for p in (folder / "msf.json", folder / "msf.json.gz"):
         if p.is_file():
             raw = gzip.decompress(p.read_bytes()) if p.suffix == ".gz" else p.read_bytes()
-            runs = json.loads(raw)["runs"]
-            names = sorted({str(r.get("policy", "")) for r in runs})
-            if policy is None and len(names) > 1:
-                raise ValueError(f"{folder} flew policies {', '.join(names)}: name one (--policy)")
-            return {
-                (r["arena"], r.get("density", ""), int(r["run"])): r
-                for r in runs
-                if policy is None or r.get("policy") == policy
-            }
+            return list(json.loads(raw)["runs"])
     raise FileNotFoundError(f"{folder}: no msf.json or msf.json.gz (a `gcs eval --out` folder)")
+
+
+def load_runs(folder: Path, policy: str | None = None) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """(arena, density, run) -> the run's record (:func:`read_runs`); of ``policy``'s runs, which
+    must be given where the evaluation flew more than one policy."""
+    runs = read_runs(folder)
+    names = sorted({str(r.get("policy", "")) for r in runs})
+    if policy is None and len(names) > 1:
+        raise ValueError(f"{folder} flew policies {', '.join(names)}: name one (--policy)")
+    return {
+        (r["arena"], r.get("density", ""), int(r["run"])): r
+        for r in runs
+        if policy is None or r.get("policy") == policy
+    }
 
 
 def mean_se(xs: list[float]) -> tuple[float, float]:
